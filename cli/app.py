@@ -1,0 +1,34 @@
+"""The `karnet` application: one module per command group, composed here."""
+
+from __future__ import annotations
+
+import typer
+
+from karnet_cli import dataset, evaluate, ingest, train
+from karnet_cli.common import setup_logging
+
+app = typer.Typer(
+    name="karnet",
+    help=(
+        "Driving logs into versioned KARNet datasets, and the KARNet world model trained on them.\n\n"
+        "Start with `karnet ingest highway --out data/hw` (no download needed)."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.callback()
+def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages.")) -> None:
+    setup_logging(verbose)
+
+
+app.add_typer(ingest.app, name="ingest")
+app.add_typer(dataset.app, name="dataset")
+app.add_typer(train.app, name="train")
+app.command("eval-classifier")(evaluate.eval_classifier)
+
+
+def main() -> None:
+    app()

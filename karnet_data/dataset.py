@@ -1,0 +1,86 @@
+"""Open a dataset folder written by the pipeline: its meta files, shards and version."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from karnet_data import FORMAT_VERSION
+from karnet_data.errors import DatasetError
+from karnet_data.schema import (
+    EPISODES_PATH,
+    INFO_PATH,
+    MANIFEST_PATH,
+    PROVENANCE_PATH,
+    STATS_PATH,
+)
+
+
+@dataclass(frozen=True)
+class Dataset:
+    root: Path
+    info: dict[str, Any]
+    stats: dict[str, Any]
+    manifest: dict[str, Any]
+    provenance: dict[str, Any]
+
+    @property
+    def version_id(self) -> str:
+        return str(self.manifest["version_id"])
+
+    @property
+    def recipe_id(self) -> str:
+        return str(self.provenance["recipe_id"])
+
+    def shard_paths(self) -> list[Path]:
+        return [self.root / name for name in self.info["shards"]]
+
+    def episodes(self) -> pa.Table:
+        return pq.read_table(self.root / EPISODES_PATH)
+
+    def column_stats(self, column: str) -> dict[str, float]:
+        """Train-split statistics of one scalar column (`ekf_corrected[2]` for list entries)."""
+        try:
+            return dict(self.stats["columns"][column])
+        except KeyError:
+            raise DatasetError(f"{self.root / STATS_PATH}: no statistics for column {column!r}") from None
+
+
+def _read_json(path: Path, root: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise DatasetError(
+            f"{root}: not a karnet dataset ({path.relative_to(root)} is missing); "
+            f"build one with `karnet ingest highway --out {root}`"
+        )
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{path}: unreadable JSON ({err}); rebuild the dataset") from None
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: expected a JSON object; rebuild the dataset")
+    return data
+
+
+def open_dataset(path: Path | str) -> Dataset:
+    """Read a dataset's meta files; raise DatasetError naming what is missing and how to fix it."""
+    root = Path(path)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: no such dataset folder; build one with `karnet ingest highway --out {root}`")
+    info = _read_json(root / INFO_PATH, root)
+    if info.get("format_version", "").split(".")[0] != FORMAT_VERSION.split(".")[0]:
+        raise DatasetError(
+            f"{root}: format version {info.get('format_version')!r}, this karnet reads {FORMAT_VERSION}; "
+            "rebuild it with `karnet dataset rebuild`"
+        )
+    return Dataset(
+        root=root,
+        info=info,
+        stats=_read_json(root / STATS_PATH, root),
+        manifest=_read_json(root / MANIFEST_PATH, root),
+        provenance=_read_json(root / PROVENANCE_PATH, root),
+    )

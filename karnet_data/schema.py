@@ -1,0 +1,65 @@
+"""The on-disk format as named constants: paths, the frame schema, the class table.
+
+Readers (the model package, `karnet dataset`, MCAP export) use these names rather than string literals.
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from karnet_data import FORMAT_VERSION
+
+DATA_DIR = "data"
+META_DIR = "meta"
+MCAP_DIR = "mcap"
+SHARD_PATTERN = "data/shard-{index:05d}.parquet"
+INFO_PATH = "meta/info.json"
+EPISODES_PATH = "meta/episodes.parquet"
+STATS_PATH = "meta/stats.json"
+PROVENANCE_PATH = "meta/provenance.json"
+MANIFEST_PATH = "meta/manifest.json"
+CARD_PATH = "README.md"
+
+SPLITS = ("train", "val", "test")
+NUM_CLASSES = 9
+STATE_COLUMNS = ("ekf_corrected", "ekf_predicted")  # [east m, north m, v_east m/s, v_north m/s]
+STATE_FIELDS = ("east_m", "north_m", "v_east_mps", "v_north_mps")
+
+# Aligned sensor values, one column each, so a shard reads with pyarrow alone.
+IMU_FIELDS = ("imu_ax_mps2", "imu_ay_mps2", "imu_az_mps2", "imu_wx_radps", "imu_wy_radps", "imu_wz_radps")
+GNSS_FIELDS = ("gnss_lat_deg", "gnss_lon_deg", "gnss_alt_m")  # null where the fix is staler than tolerance
+ALIGNED_SIGNALS = ("imu", "gnss", "steering", "accel", "speed")
+STALENESS_FIELDS = tuple(f"stale_{name}_ns" for name in ALIGNED_SIGNALS)
+
+_state = pa.list_(pa.float64(), 4)
+
+FRAME_SCHEMA = pa.schema(
+    [
+        pa.field("episode_id", pa.string(), nullable=False),
+        pa.field("frame_index", pa.int32(), nullable=False),
+        pa.field("t_ns", pa.int64(), nullable=False),
+        pa.field("image", pa.binary(), nullable=False),
+        pa.field("steering_rad", pa.float64(), nullable=False),
+        pa.field("accel_mps2", pa.float64(), nullable=False),
+        pa.field("speed_mps", pa.float64(), nullable=False),
+        pa.field("action_class", pa.int8(), nullable=False),
+        *(pa.field(name, pa.float64(), nullable=False) for name in IMU_FIELDS),
+        *(pa.field(name, pa.float64(), nullable=True) for name in GNSS_FIELDS),
+        pa.field("ekf_corrected", _state, nullable=False),
+        pa.field("ekf_predicted", _state, nullable=False),
+        pa.field("truth_state", _state, nullable=True),  # simulator truth in the EKF frame; null for real drives
+        *(pa.field(name, pa.int64(), nullable=True) for name in STALENESS_FIELDS),
+        pa.field("split", pa.string(), nullable=False),
+    ],
+    metadata={"karnet.format_version": FORMAT_VERSION},
+)
+
+# Columns whose train-split statistics go into stats.json (list columns expand to name[i]).
+STATS_COLUMNS = (
+    "steering_rad",
+    "accel_mps2",
+    "speed_mps",
+    *IMU_FIELDS,
+    "ekf_corrected",
+    "ekf_predicted",
+)
