@@ -75,6 +75,7 @@ class DriveSignals:
     camera_stamp_source: StampSource
     streams: dict[str, Stream]  # "imu", "gnss", "steering", "accel", "speed" where present
     truth: Stream | None = None  # simulator ground truth (TRUTH_COLUMNS), sources with a simulator only
+    truth_origin_lla: tuple[float, float, float] | None = None  # the ENU origin of `truth`
     notes: dict[str, str] = field(default_factory=dict)  # e.g. {"accel_source": "brake_info_report"}
     counts: dict[str, int] = field(default_factory=dict)  # counted skips found while reading
 

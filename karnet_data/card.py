@@ -1,0 +1,201 @@
+"""The data card: Hugging Face YAML header plus datasheet sections, generated from the meta files.
+
+Every number comes from info.json, episodes.parquet, stats.json and provenance.json, so a card can be
+regenerated at any time (`karnet dataset card DIR`) and always matches the data.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from karnet_data.schema import SPLITS
+
+_SOURCE_TEXT = {
+    "highway": (
+        "Synthetic rollouts of highway-env, driven by its own IDM/MOBIL autopilot in place of the ego "
+        "vehicle; virtual sensors (heading-up camera, IMU, GNSS, steering, acceleration, speed) are "
+        "sampled from the simulated motion with seeded noise."
+    ),
+    "udacity": "Real driving of the Udacity self-driving car (2016 Lincoln MKZ) from its public ROS1 bags.",
+    "rosbag": "Real driving read from ROS bags through a user-supplied topic map.",
+}
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "n/a"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _yaml_header(info: dict[str, Any], provenance: dict[str, Any]) -> str:
+    source = info["source"]
+    return "\n".join(
+        [
+            "---",
+            "license: mit" if source == "highway" else "license: other",
+            "pretty_name: karnet " + source + " dataset",
+            "task_categories:",
+            "- robotics",
+            "- image-classification",
+            "tags:",
+            "- driving",
+            "- world-model",
+            "- karnet",
+            f"- {source}",
+            "configs:",
+            "- config_name: default",
+            "  data_files:",
+            "  - split: all",
+            "    path: data/*.parquet",
+            f"karnet_format_version: '{info['format_version']}'",
+            f"karnet_recipe_id: {provenance['recipe_id']}",
+            "---",
+            "",
+        ]
+    )
+
+
+def _split_table(info: dict[str, Any]) -> list[str]:
+    lines = ["| split | episodes | frames |", "|---|---:|---:|"]
+    for s in SPLITS:
+        lines.append(f"| {s} | {info['splits'][s]['episodes']} | {info['splits'][s]['frames']} |")
+    return lines
+
+
+def _class_table(info: dict[str, Any]) -> list[str]:
+    lines = ["| class | steering | acceleration | label | " + " | ".join(SPLITS) + " |", "|---:|---|---|---|" + "---:|" * len(SPLITS)]
+    for row in info["class_table"]:
+        c = int(row["class"])
+        counts = " | ".join(str(info["class_histogram"][s][c]) for s in SPLITS)
+        lines.append(f"| {c} | {row['steering_bin']} | {row['accel_bin']} | {row['label']} | {counts} |")
+    filled = sum(1 for c in range(9) if sum(info["class_histogram"][s][c] for s in SPLITS) > 0)
+    lines.append("")
+    lines.append(f"{filled} of the 9 classes are present.")
+    return lines
+
+
+def _counts_table(title: str, counts: dict[str, int]) -> list[str]:
+    if not counts:
+        return [f"{title}: none."]
+    lines = [f"| {title} | frames or samples |", "|---|---:|"]
+    lines += [f"| {k} | {v} |" for k, v in sorted(counts.items())]
+    return lines
+
+
+def _ekf_lines(info: dict[str, Any], provenance: dict[str, Any]) -> list[str]:
+    ekf, cfg = info["ekf"], provenance["config"]["ekf"]
+    lines = [
+        "An error-state EKF (nominal position, velocity, orientation; 9-D error state) runs once per",
+        "episode, offline and in time order: the IMU predicts with each sample's real dt, GNSS position",
+        "fixes correct it. Geodetic fixes are converted to east-north-up metres at each episode's first fix.",
+        "",
+        "| figure | value |",
+        "|---|---:|",
+        f"| position RMSE of `ekf_corrected` against the simulator's truth (m) | {_fmt(ekf['position_rmse_m'])} |",
+        f"| speed RMSE against the simulator's truth (m/s) | {_fmt(ekf['speed_rmse_mps'])} |",
+        f"| worst per-episode RMS distance to the GNSS fixes after update (m) | {_fmt(ekf['fix_residual_rms_m'])} |",
+        f"| GNSS fixes used | {ekf['fixes_used']} |",
+        f"| GNSS gaps longer than {cfg.get('gnss_gap_s', 'n/a')} s | {ekf['gnss_gaps']} |",
+        f"| longest GNSS gap (s) | {_fmt(ekf['longest_gnss_gap_s'], 2)} |",
+        "",
+        "Noise parameters: " + ", ".join(f"`{k}` = {v}" for k, v in sorted(cfg.items())) + ".",
+    ]
+    return lines
+
+
+def _episode_table(episodes: list[dict[str, Any]]) -> list[str]:
+    lines = ["| episode | frames | train | val | test | EKF pos RMSE (m) | GNSS gaps |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for e in episodes:
+        lines.append(
+            f"| {e['episode_id']} | {e['frames']} | {e['frames_train']} | {e['frames_val']} | {e['frames_test']} "
+            f"| {_fmt(e['ekf_position_rmse_m'])} | {e['gnss_gaps']} |"
+        )
+    return lines
+
+
+def render_card(
+    info: dict[str, Any], episodes: list[dict[str, Any]], stats: dict[str, Any], provenance: dict[str, Any], version_id: str
+) -> str:
+    source = info["source"]
+    described = provenance["source"]
+    sections = [
+        _yaml_header(info, provenance),
+        f"# karnet dataset: {source}",
+        "",
+        f"- version id: `{version_id}`",
+        f"- recipe id: `{provenance['recipe_id']}`",
+        f"- format version: {info['format_version']}; built by karnet {provenance['versions'].get('karnet')}",
+        f"- {info['episodes']} episodes, {info['frames']} frames at {info['fps']} Hz, "
+        f"{info['image']['width']}x{info['image']['height']} grayscale {info['image']['codec']}",
+        "",
+        "## Motivation",
+        "Training and evaluating the KARNet world model (Manjunatha et al.): an autoencoder, a GRU that",
+        "predicts the next latent frame, and the vehicle state from an offline EKF, with a classifier of the",
+        "driver's action as one of nine classes.",
+        "",
+        "## Composition",
+        "One row per front-camera frame: `episode_id`, `frame_index`, `t_ns`, `image`, `steering_rad`,",
+        "`accel_mps2`, `speed_mps`, `action_class`, the aligned IMU and GNSS values, `ekf_corrected` and",
+        "`ekf_predicted` ([east m, north m, v_east m/s, v_north m/s], not normalised), `truth_state`",
+        "(simulator only), the staleness of each aligned signal in ns, and `split`.",
+        "",
+        f"Splits ({info['split_method']}):",
+        "",
+        *_split_table(info),
+        "",
+        "Action classes (`class = 3 * steering_bin + accel_bin`) per split:",
+        "",
+        *_class_table(info),
+        "",
+        "## Collection process",
+        _SOURCE_TEXT.get(source, source),
+        "",
+        "Source settings: " + ", ".join(f"`{k}` = {v}" for k, v in sorted(described.items()) if k != "name") + ".",
+        "",
+        "## Preprocessing",
+        "Every signal is aligned to the front-camera stamps (per-signal method and tolerance below); a frame",
+        "whose required signal is missing or stale is dropped and counted, optional signals become null.",
+        "Nothing is filled with zero.",
+        "",
+        "Alignment: "
+        + ", ".join(
+            f"{name} {spec['method']} within {spec['tolerance_ms']} ms ({'required' if spec['required'] else 'optional'})"
+            for name, spec in sorted(provenance["config"]["align"].items())
+        )
+        + ".",
+        "",
+        *_counts_table("frames dropped because of", info["dropped"]),
+        "",
+        *_counts_table("frames with a null optional signal", info["null"]),
+        "",
+        *_counts_table("stamp repairs and skips", info["repairs"]),
+        "",
+        "### EKF",
+        *_ekf_lines(info, provenance),
+        "",
+        f"### Images\nGrayscale, {info['image']['resize']} to {info['image']['width']}x{info['image']['height']}, "
+        f"{info['image']['codec']} ({'lossless' if info['image']['codec'] == 'png' else 'lossy'}).",
+        "",
+        "### Episodes",
+        *_episode_table(episodes),
+        "",
+        "## Uses",
+        "Pre-training the autoencoder, training KARNet with fusion none / early / late, and the nine-class",
+        "action classifier (`karnet train`, `karnet eval-classifier`, `karnet reproduce`). Normalisation",
+        f"constants are in `meta/stats.json` (train split only, {len(stats['columns'])} columns).",
+        "Synthetic data is not a substitute for real driving in any safety argument.",
+        "",
+        "## Distribution",
+        "Parquet shards (`data/`, one episode per shard, row groups of at most 256 frames) with `meta/`",
+        "(info, episodes, stats, provenance, manifest). `karnet dataset verify` re-hashes every file.",
+        "",
+        "## Maintenance",
+        "Rebuild from the recorded recipe with `karnet dataset rebuild DIR --check`; the same sources, config",
+        "and library versions give the same version id. Library versions: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(provenance["versions"].items()))
+        + ".",
+        "",
+    ]
+    return "\n".join(sections)

@@ -1,0 +1,277 @@
+"""One drive through every stage into one shard: the unit of work a worker process runs.
+
+Order matters for memory: the small signals are read first, aligned and filtered, so that which frames
+survive is known before any image is touched; images then stream from the source straight into the
+shard writer.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from karnet_data import geo
+from karnet_data.actions import discretise
+from karnet_data.align import MISSING_NS, AlignResult, align_drive, monotonic_keep, sort_and_dedupe
+from karnet_data.ekf import EkfResult, run_ekf
+from karnet_data.errors import SourceError
+from karnet_data.images import encode, to_square
+from karnet_data.records import DriveSignals, FloatArray, Int64Array, SourceFile, Stream
+from karnet_data.schema import ALIGNED_SIGNALS, GNSS_FIELDS, IMU_FIELDS, NUM_CLASSES, SPLITS, STATS_COLUMNS
+from karnet_data.shards import ShardWriter
+from karnet_data.splits import TIME_BLOCKS, time_block_splits
+from karnet_data.stats import Moments, column_moments
+
+if TYPE_CHECKING:  # the pipeline imports this module
+    from karnet_data.pipeline import IngestConfig
+
+log = logging.getLogger(__name__)
+Tick = Callable[[int], None]
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    """What the meta files and the card need of one episode; small and picklable."""
+
+    drive_id: str
+    episode_index: int
+    shard: str
+    frames: int
+    camera_frames: int
+    t_start_ns: int
+    t_end_ns: int
+    camera_stamp_source: str
+    split_frames: dict[str, int]
+    class_histogram: dict[str, list[int]]
+    dropped: dict[str, int]
+    null: dict[str, int]
+    counts: dict[str, int]
+    notes: dict[str, str]
+    ekf: dict[str, float | int | None]
+    source_files: list[SourceFile] = field(default_factory=list)
+    moments: dict[str, Moments] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Per-frame values of the frames that survive alignment and the EKF (images excepted)."""
+
+    t_ns: Int64Array
+    split: list[str]
+    columns: dict[str, FloatArray]
+    classes: np.ndarray
+    staleness: dict[str, Int64Array]
+    truth: FloatArray | None
+
+
+def process_drive(
+    drive: Any, episode_index: int, split_plan: str, config: IngestConfig, shard_path: Path, tick: Tick
+) -> EpisodeSummary:
+    signals = drive.read_signals()
+    camera_keep = monotonic_keep(signals.camera_t_ns)
+    camera_t = signals.camera_t_ns[camera_keep]
+    streams, counts = _clean_streams(signals)
+    counts["camera_nonmonotonic_or_duplicate"] = int(np.count_nonzero(~camera_keep))
+    ekf = _run_ekf(drive.drive_id, streams, camera_t, config)
+    aligned = align_drive(camera_t, streams, config.align)
+    ekf_ok = ~np.isnan(ekf.corrected).any(axis=1) & ~np.isnan(ekf.predicted).any(axis=1)
+    keep = aligned.keep & ekf_ok
+    dropped = dict(aligned.dropped)
+    dropped["ekf_not_initialised"] = int(np.count_nonzero(aligned.keep & ~ekf_ok))
+    span = (int(camera_t[0]), int(camera_t[-1])) if len(camera_t) else (0, 0)
+    rows = _rows(camera_t, keep, aligned, ekf, signals, split_plan, span, config)
+    written = _write_shard(drive, camera_keep, keep, rows, config, shard_path, tick)
+    dropped["corrupt_image"] = int(np.count_nonzero(~written))
+    return _summarise(drive, episode_index, signals, camera_t, rows, written, ekf, aligned, dropped, counts, shard_path)
+
+
+def _clean_streams(signals: DriveSignals) -> tuple[dict[str, Stream], dict[str, int]]:
+    streams: dict[str, Stream] = {}
+    counts = dict(signals.counts)
+    for name, stream in sorted(signals.streams.items()):
+        clean, repairs = sort_and_dedupe(stream)
+        streams[name] = clean
+        for key, value in repairs.items():
+            counts[key] = counts.get(key, 0) + value
+    return streams, counts
+
+
+def _run_ekf(drive_id: str, streams: dict[str, Stream], camera_t: Int64Array, config: IngestConfig) -> EkfResult:
+    missing = [name for name in ("imu", "gnss") if name not in streams or len(streams[name]) == 0]
+    if missing:
+        raise SourceError(
+            f"{drive_id}: no {' or '.join(missing).upper()} samples; the EKF needs both. "
+            "Check the topic map with `karnet inspect`"
+        )
+    if len(camera_t) == 0:
+        raise SourceError(f"{drive_id}: no camera frames; check the camera topic with `karnet inspect`")
+    return run_ekf(streams["imu"], streams["gnss"], camera_t, config.ekf)
+
+
+def _rows(
+    camera_t: Int64Array,
+    keep: np.ndarray,
+    aligned: AlignResult,
+    ekf: EkfResult,
+    signals: DriveSignals,
+    split_plan: str,
+    span: tuple[int, int],
+    config: IngestConfig,
+) -> _Rows:
+    t = camera_t[keep]
+    steering = aligned.signals["steering"].values[keep, 0]
+    accel = aligned.signals["accel"].values[keep, 0]
+    imu = aligned.signals["imu"].values[keep, :6]
+    gnss = aligned.signals["gnss"].values[keep, :3]
+    columns: dict[str, FloatArray] = {
+        "steering_rad": steering,
+        "accel_mps2": accel,
+        "speed_mps": aligned.signals["speed"].values[keep, 0],
+        **{name: imu[:, i] for i, name in enumerate(IMU_FIELDS)},
+        **{name: gnss[:, i] for i, name in enumerate(GNSS_FIELDS)},
+        "ekf_corrected": ekf.corrected[keep],
+        "ekf_predicted": ekf.predicted[keep],
+    }
+    split = time_block_splits(t, span, config.split) if split_plan == TIME_BLOCKS else [split_plan] * len(t)
+    staleness = {name: aligned.signals[name].staleness_ns[keep] for name in ALIGNED_SIGNALS}
+    return _Rows(t, split, columns, discretise(steering, accel, config.actions), staleness, _truth(t, signals, ekf))
+
+
+def _truth(t: Int64Array, signals: DriveSignals, ekf: EkfResult) -> FloatArray | None:
+    """Simulator truth at the frame stamps, moved into the EKF's ENU frame (origin: first fix)."""
+    if signals.truth is None or signals.truth_origin_lla is None:
+        return None
+    truth = signals.truth
+    idx = np.clip(np.searchsorted(truth.t_ns, t), 0, len(truth) - 1)
+    if not np.array_equal(truth.t_ns[idx], t):
+        raise SourceError("simulator truth must be sampled at every camera stamp")
+    values = truth.values[idx].copy()
+    enu = np.column_stack([values[:, 0], values[:, 1], np.zeros(len(t))])
+    lla = geo.enu_to_geodetic(enu, signals.truth_origin_lla)
+    moved = geo.geodetic_to_enu(lla[:, 0], lla[:, 1], lla[:, 2], ekf.origin_lla)
+    values[:, :2] = moved[:, :2]  # the frames' axes differ by < 1e-4 rad over a drive: velocities kept
+    return values
+
+
+def _write_shard(
+    drive: Any,
+    camera_keep: np.ndarray,
+    keep: np.ndarray,
+    rows: _Rows,
+    config: IngestConfig,
+    shard_path: Path,
+    tick: Tick,
+) -> np.ndarray:
+    """Stream frames into the shard; returns, per kept row, whether its image decoded."""
+    written = np.zeros(len(rows.t_ns), dtype=bool)
+    row = 0  # index into rows (frames kept after alignment)
+    kept_stamp = 0  # index into camera stamps after the monotonic filter
+    frame_index = 0
+    pending = 0
+    with ShardWriter(shard_path, config.shards) as writer:
+        for raw_index, frame in enumerate(drive.iter_frames()):
+            if raw_index >= len(camera_keep) or not camera_keep[raw_index]:
+                continue
+            survives = bool(keep[kept_stamp])
+            kept_stamp += 1
+            if not survives:
+                continue
+            if frame.t_ns != rows.t_ns[row]:
+                raise SourceError(f"{drive.drive_id}: frame stamp {frame.t_ns} out of step with the signals")
+            if frame.image is not None:
+                writer.append(_frame_row(drive.drive_id, frame_index, row, frame.image, rows, config))
+                written[row] = True
+                frame_index += 1
+            row += 1
+            pending += 1
+            if pending == 32:
+                tick(pending)
+                pending = 0
+    tick(pending)
+    if row != len(rows.t_ns):
+        raise SourceError(f"{drive.drive_id}: the source yielded {row} of {len(rows.t_ns)} expected frames")
+    return written
+
+
+def _frame_row(
+    drive_id: str, frame_index: int, row: int, image: np.ndarray, rows: _Rows, config: IngestConfig
+) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "episode_id": drive_id,
+        "frame_index": frame_index,
+        "t_ns": int(rows.t_ns[row]),
+        "image": encode(to_square(image, config.image), config.image),
+        "action_class": int(rows.classes[row]),
+        "truth_state": None if rows.truth is None else rows.truth[row].tolist(),
+        "split": rows.split[row],
+    }
+    for name, values in rows.columns.items():
+        value = values[row]
+        out[name] = value.tolist() if np.ndim(value) else (None if np.isnan(value) else float(value))
+    for name, stale in rows.staleness.items():
+        out[f"stale_{name}_ns"] = None if stale[row] == MISSING_NS else int(stale[row])
+    return out
+
+
+def _summarise(
+    drive: Any,
+    episode_index: int,
+    signals: DriveSignals,
+    camera_t: Int64Array,
+    rows: _Rows,
+    written: np.ndarray,
+    ekf: EkfResult,
+    aligned: AlignResult,
+    dropped: dict[str, int],
+    counts: dict[str, int],
+    shard_path: Path,
+) -> EpisodeSummary:
+    split = np.asarray(rows.split)[written]
+    classes = rows.classes[written]
+    histogram = {s: np.bincount(classes[split == s], minlength=NUM_CLASSES).tolist() for s in SPLITS}
+    train = written & (np.asarray(rows.split) == "train")
+    moments = column_moments({name: rows.columns[name][train] for name in STATS_COLUMNS})
+    t_written = rows.t_ns[written]
+    return EpisodeSummary(
+        drive_id=drive.drive_id,
+        episode_index=episode_index,
+        shard=f"{shard_path.parent.name}/{shard_path.name}",
+        frames=int(np.count_nonzero(written)),
+        camera_frames=len(signals.camera_t_ns),
+        t_start_ns=int(t_written[0]) if len(t_written) else 0,
+        t_end_ns=int(t_written[-1]) if len(t_written) else 0,
+        camera_stamp_source=str(signals.camera_stamp_source),
+        split_frames={s: int(np.count_nonzero(split == s)) for s in SPLITS},
+        class_histogram=histogram,
+        dropped=dropped,
+        null=dict(aligned.null),
+        counts=counts,
+        notes=dict(signals.notes),
+        ekf=_ekf_summary(ekf, rows, written),
+        source_files=list(drive.source_files()),
+        moments=moments,
+    )
+
+
+def _ekf_summary(ekf: EkfResult, rows: _Rows, written: np.ndarray) -> dict[str, float | int | None]:
+    summary: dict[str, float | int | None] = {
+        "fixes_used": ekf.fixes_used,
+        "gnss_gaps": ekf.gnss_gaps,
+        "longest_gnss_gap_s": ekf.longest_gnss_gap_s,
+        "fix_residual_rms_m": ekf.fix_residual_rms_m,
+        "position_rmse_m": None,
+        "speed_rmse_mps": None,
+        "truth_frames": 0,
+    }
+    if rows.truth is not None and np.any(written):
+        est, truth = rows.columns["ekf_corrected"][written], rows.truth[written]
+        summary["position_rmse_m"] = float(np.sqrt(np.mean(np.sum((est[:, :2] - truth[:, :2]) ** 2, axis=1))))
+        speed_err = np.linalg.norm(est[:, 2:], axis=1) - np.linalg.norm(truth[:, 2:], axis=1)
+        summary["speed_rmse_mps"] = float(np.sqrt(np.mean(speed_err**2)))
+        summary["truth_frames"] = int(np.count_nonzero(written))
+    return summary

@@ -1,0 +1,345 @@
+"""Build a dataset: drives through `episode.process_drive` in a process pool, then the meta files.
+
+The output depends only on the sources and the config: episodes are numbered by sorted drive id, each
+worker writes whole shards, and everything global (stats, info, card, manifest) is computed afterwards in
+episode order. The build happens in a hidden temporary folder renamed into place when complete, so an
+interrupted run never leaves a folder that looks like a dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import os
+import queue
+import shutil
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from karnet_data import FORMAT_VERSION
+from karnet_data.actions import ActionConfig, class_table
+from karnet_data.align import AlignConfig
+from karnet_data.card import render_card
+from karnet_data.config import canonical_json, to_dict
+from karnet_data.ekf import EkfConfig
+from karnet_data.episode import EpisodeSummary, process_drive
+from karnet_data.errors import DatasetError, SourceError
+from karnet_data.images import ImageConfig
+from karnet_data.records import Drive
+from karnet_data.schema import (
+    CARD_PATH,
+    DATA_DIR,
+    EPISODES_PATH,
+    FRAME_SCHEMA,
+    INFO_PATH,
+    MANIFEST_PATH,
+    META_DIR,
+    NUM_CLASSES,
+    PROVENANCE_PATH,
+    SHARD_PATTERN,
+    SPLITS,
+    STATS_PATH,
+)
+from karnet_data.shards import ShardConfig
+from karnet_data.sources.base import Source
+from karnet_data.splits import TIME_BLOCKS, SplitConfig, plan_splits
+from karnet_data.stats import merge_all
+from karnet_data.versioning import build_manifest, library_versions, recipe_id
+
+log = logging.getLogger(__name__)
+
+# progress(kind, n): kind "frames" (n frames written) or "episode" (n episodes finished).
+Progress = Callable[[str, int], None]
+
+
+@dataclass(frozen=True, kw_only=True)
+class IngestConfig:
+    """Everything after the source: recorded whole in provenance.json."""
+
+    align: AlignConfig = AlignConfig()
+    ekf: EkfConfig = EkfConfig()
+    actions: ActionConfig = ActionConfig()
+    image: ImageConfig = ImageConfig()
+    split: SplitConfig = SplitConfig()
+    shards: ShardConfig = ShardConfig()
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    path: Path
+    version_id: str
+    recipe_id: str
+    episodes: list[EpisodeSummary]
+
+    @property
+    def frames(self) -> int:
+        return sum(e.frames for e in self.episodes)
+
+
+def planned_recipe_id(source: Source, config: IngestConfig) -> str:
+    """The recipe id a build of `source` with `config` will record, known before building."""
+    return recipe_id(to_dict(config), {"name": source.name, **source.describe()}, library_versions())
+
+
+def build_dataset(
+    source: Source,
+    config: IngestConfig,
+    out: Path,
+    *,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+) -> BuildResult:
+    _check_destination(out, overwrite)
+    drives = source.drives()
+    if not drives:
+        raise SourceError(f"source {source.name!r} has no drives to ingest")
+    ids = [d.drive_id for d in drives]
+    if ids != sorted(ids) or len(set(ids)) != len(ids):
+        raise SourceError(f"source {source.name!r} must yield unique drives sorted by id, got {ids}")
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / DATA_DIR).mkdir(parents=True)
+    (tmp / META_DIR).mkdir()
+    try:
+        summaries = _run_episodes(drives, plan_splits(ids, config.split), config, tmp, workers, progress)
+        kept = [s for s in summaries if s.frames > 0]
+        if not kept:
+            raise SourceError(f"source {source.name!r}: no frame survived alignment; see `karnet inspect`")
+        for empty in (s for s in summaries if s.frames == 0):
+            (tmp / empty.shard).unlink(missing_ok=True)
+            log.warning("episode %s has no frames after alignment; left out", empty.drive_id)
+        provenance = _provenance(source, config)
+        _write_meta(tmp, kept, config, provenance)
+        manifest = write_card_and_manifest(tmp)
+        _replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return BuildResult(out, str(manifest["version_id"]), str(provenance["recipe_id"]), kept)
+
+
+def _check_destination(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out}: exists and is not a folder; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise DatasetError(f"{out}: already exists and is not empty; pass --overwrite to replace it")
+
+
+def _replace(tmp: Path, out: Path) -> None:
+    """Swap the finished build into place; the old dataset is removed only after the rename."""
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    if out.exists():
+        out.rename(old)
+    tmp.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _shard_path(root: Path, index: int) -> Path:
+    return root / SHARD_PATTERN.format(index=index)
+
+
+def _run_episodes(
+    drives: list[Drive],
+    plan: list[str],
+    config: IngestConfig,
+    tmp: Path,
+    workers: int,
+    progress: Progress | None,
+) -> list[EpisodeSummary]:
+    report = progress or (lambda kind, n: None)
+    if workers <= 1 or len(drives) == 1:
+        summaries = []
+        for i, drive in enumerate(drives):
+            summaries.append(process_drive(drive, i, plan[i], config, _shard_path(tmp, i), lambda n: report("frames", n)))
+            report("episode", 1)
+        return summaries
+    return _run_pool(drives, plan, config, tmp, workers, report)
+
+
+def _run_pool(
+    drives: list[Drive], plan: list[str], config: IngestConfig, tmp: Path, workers: int, report: Progress
+) -> list[EpisodeSummary]:
+    # spawn, not fork: simulators and codecs keep process-wide state that must not be shared.
+    context = multiprocessing.get_context("spawn")
+    with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
+        ticks: Any = manager.Queue()
+        futures: list[Future[EpisodeSummary]] = [
+            pool.submit(_worker, drive, i, plan[i], config, _shard_path(tmp, i), ticks)
+            for i, drive in enumerate(drives)
+        ]
+        pending = set(futures)
+        while pending:
+            _drain(ticks, report)
+            for future in [f for f in pending if f.done()]:
+                pending.discard(future)
+                future.result()  # re-raise a worker's error here, in the parent
+                report("episode", 1)
+        _drain(ticks, report, timeout_s=0.0)
+        return [f.result() for f in futures]  # episode order, never completion order
+
+
+def _drain(ticks: Any, report: Progress, timeout_s: float = 0.1) -> None:
+    try:
+        report("frames", ticks.get(timeout=timeout_s) if timeout_s else ticks.get_nowait())
+        while True:
+            report("frames", ticks.get_nowait())
+    except queue.Empty:
+        return
+
+
+def _worker(drive: Drive, index: int, plan: str, config: IngestConfig, shard: Path, ticks: Any) -> EpisodeSummary:
+    return process_drive(drive, index, plan, config, shard, ticks.put)
+
+
+def _provenance(source: Source, config: IngestConfig) -> dict[str, Any]:
+    described = {"name": source.name, **source.describe()}
+    versions = library_versions()
+    return {
+        "format_version": FORMAT_VERSION,
+        "recipe_id": recipe_id(to_dict(config), described, versions),
+        "source": described,
+        "config": to_dict(config),
+        "versions": versions,
+    }
+
+
+def _write_meta(root: Path, episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]) -> None:
+    stats = merge_all([e.moments for e in episodes])
+    stats_json = {"split": "train", "columns": {name: m.summary() for name, m in sorted(stats.items())}}
+    info = _info(episodes, config, provenance)
+    (root / STATS_PATH).write_text(canonical_json(stats_json))
+    (root / INFO_PATH).write_text(canonical_json(info))
+    (root / PROVENANCE_PATH).write_text(canonical_json(provenance))
+    pq.write_table(_episodes_table(episodes), root / EPISODES_PATH, compression="zstd")
+
+
+def write_card_and_manifest(root: Path) -> dict[str, Any]:
+    """Write the card (which quotes the version id of the content files) and then the manifest."""
+    content = build_manifest(root, exclude_derived=True)
+    info = json.loads((root / INFO_PATH).read_text())
+    stats = json.loads((root / STATS_PATH).read_text())
+    provenance = json.loads((root / PROVENANCE_PATH).read_text())
+    episodes = pq.read_table(root / EPISODES_PATH).to_pylist()
+    card = render_card(info, episodes, stats, provenance, str(content["version_id"]))
+    (root / CARD_PATH).write_text(card)
+    manifest = build_manifest(root)
+    (root / MANIFEST_PATH).write_text(canonical_json(manifest))
+    return manifest
+
+
+def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]) -> dict[str, Any]:
+    histogram = {s: [sum(e.class_histogram[s][c] for e in episodes) for c in range(NUM_CLASSES)] for s in SPLITS}
+    splits = {
+        s: {"episodes": sum(1 for e in episodes if e.split_frames[s] > 0), "frames": sum(e.split_frames[s] for e in episodes)}
+        for s in SPLITS
+    }
+    return {
+        "format_version": FORMAT_VERSION,
+        "source": provenance["source"]["name"],
+        "recipe_id": provenance["recipe_id"],
+        "episodes": len(episodes),
+        "frames": sum(e.frames for e in episodes),
+        "shards": [e.shard for e in episodes],
+        "fps": _fps(episodes),
+        "image": {
+            "height": config.image.size_px,
+            "width": config.image.size_px,
+            "channels": 1,
+            "codec": config.image.codec,
+            "resize": config.image.resize,
+        },
+        "schema": [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_SCHEMA],
+        "split_method": "time_blocks" if len(episodes) < config.split.min_episodes_for_episode_split else "episodes",
+        "splits": splits,
+        "class_table": class_table(),
+        "class_histogram": histogram,
+        "dropped": _sum_counts([e.dropped for e in episodes]),
+        "null": _sum_counts([e.null for e in episodes]),
+        "repairs": _sum_counts([e.counts for e in episodes]),
+        "ekf": _ekf_totals(episodes),
+    }
+
+
+def _fps(episodes: list[EpisodeSummary]) -> float:
+    frames = sum(max(e.frames - 1, 0) for e in episodes)
+    duration_s = sum((e.t_end_ns - e.t_start_ns) / 1e9 for e in episodes)
+    return round(frames / duration_s, 3) if duration_s > 0 else 0.0
+
+
+def _sum_counts(dicts: list[dict[str, int]]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for d in dicts:
+        for key, value in d.items():
+            total[key] = total.get(key, 0) + int(value)
+    return dict(sorted(total.items()))
+
+
+def _ekf_totals(episodes: list[EpisodeSummary]) -> dict[str, Any]:
+    def pooled_rmse(key: str) -> float | None:
+        pairs = [(e.ekf[key], e.ekf["truth_frames"]) for e in episodes if e.ekf[key] is not None]
+        n = sum(int(w or 0) for _, w in pairs)
+        return (sum(float(v or 0) ** 2 * int(w or 0) for v, w in pairs) / n) ** 0.5 if n else None
+
+    return {
+        "position_rmse_m": pooled_rmse("position_rmse_m"),
+        "speed_rmse_mps": pooled_rmse("speed_rmse_mps"),
+        "fixes_used": sum(int(e.ekf["fixes_used"] or 0) for e in episodes),
+        "gnss_gaps": sum(int(e.ekf["gnss_gaps"] or 0) for e in episodes),
+        "longest_gnss_gap_s": max(float(e.ekf["longest_gnss_gap_s"] or 0.0) for e in episodes),
+        "fix_residual_rms_m": max(float(e.ekf["fix_residual_rms_m"] or 0.0) for e in episodes),
+    }
+
+
+def _episode_row(e: EpisodeSummary) -> dict[str, Any]:
+    return {
+        "episode_id": e.drive_id,
+        "episode_index": e.episode_index,
+        "shard": e.shard,
+        "frames": e.frames,
+        "camera_frames": e.camera_frames,
+        "t_start_ns": e.t_start_ns,
+        "t_end_ns": e.t_end_ns,
+        "camera_stamp_source": e.camera_stamp_source,
+        **{f"frames_{s}": e.split_frames[s] for s in SPLITS},
+        "source_files": [f.path for f in e.source_files],
+        "source_sha256": [f.sha256 for f in e.source_files],
+        "dropped": canonical_json(e.dropped).strip(),
+        "notes": canonical_json(e.notes).strip(),
+        "ekf_position_rmse_m": e.ekf["position_rmse_m"],
+        "ekf_speed_rmse_mps": e.ekf["speed_rmse_mps"],
+        "ekf_fix_residual_rms_m": e.ekf["fix_residual_rms_m"],
+        "gnss_gaps": e.ekf["gnss_gaps"],
+    }
+
+
+def _episodes_table(episodes: list[EpisodeSummary]) -> pa.Table:
+    rows = [_episode_row(e) for e in episodes]
+    schema = pa.schema(
+        [
+            ("episode_id", pa.string()),
+            ("episode_index", pa.int32()),
+            ("shard", pa.string()),
+            ("frames", pa.int64()),
+            ("camera_frames", pa.int64()),
+            ("t_start_ns", pa.int64()),
+            ("t_end_ns", pa.int64()),
+            ("camera_stamp_source", pa.string()),
+            *((f"frames_{s}", pa.int64()) for s in SPLITS),
+            ("source_files", pa.list_(pa.string())),
+            ("source_sha256", pa.list_(pa.string())),
+            ("dropped", pa.string()),
+            ("notes", pa.string()),
+            ("ekf_position_rmse_m", pa.float64()),
+            ("ekf_speed_rmse_mps", pa.float64()),
+            ("ekf_fix_residual_rms_m", pa.float64()),
+            ("gnss_gaps", pa.int64()),
+        ]
+    )
+    return pa.Table.from_pylist(rows, schema=schema)

@@ -1,0 +1,309 @@
+"""The built-in source: highway-env rollouts driven by highway-env's own autopilot.
+
+The ego vehicle is replaced by an IDM/MOBIL vehicle (highway-env's autopilot, like the CARLA autopilot in
+the paper), whose target speed is redrawn every few seconds so that it brakes and accelerates; on the
+racetrack it also steers through the curves, which fills the nine action classes. Each simulation step
+is one IMU sample; every few steps a heading-up "front camera" frame is rendered. Virtual sensors
+(`sensors.py`) turn the motion into the same streams a real bag gives, so the sim takes the same path.
+
+Coordinates: highway-env's y axis points down and its positive steering turns right; everything leaving
+this module is east-north-up with positive steering to the left (ROS convention).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Literal
+
+# pygame must not pick the "dummy" video driver: it renders all-black frames. Set before any import.
+if os.environ.get("SDL_VIDEODRIVER", "dummy") == "dummy":
+    os.environ["SDL_VIDEODRIVER"] = "offscreen"
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+import cv2
+import numpy as np
+
+from karnet_data.config import from_dict, to_dict
+from karnet_data.errors import ConfigError, SourceError
+from karnet_data.records import CameraFrame, DriveSignals, ImageArray, SourceFile, StampSource
+from karnet_data.sources.base import Source, register_source
+from karnet_data.sources.sensors import (
+    SensorConfig,
+    Trajectory,
+    camera_stamps,
+    can_streams,
+    gnss_stream,
+    imu_stream,
+    truth_stream,
+)
+
+START_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z: a fixed clock keeps stamps reproducible
+EPISODE_SPACING_NS = 3600 * 10**9
+EGO_COLOR = (0, 0, 0)  # black: traffic is light blue; forced so the ego differs in grayscale
+HEADING_UP_RENDER_PX = 512  # ego centred; rotated and cropped to the output size
+
+
+@dataclass(frozen=True, kw_only=True)
+class HighwayConfig:
+    env_id: str = "racetrack-v0"
+    episodes: int = 12
+    steps: int = 300  # camera frames per episode (fewer if the ego crashes or leaves the road)
+    seed: int = 0
+    sim_hz: int = 100  # simulation = IMU rate; the policy runs at the same rate, so actions match motion
+    camera_hz: int = 20
+    warmup_s: float = 3.0  # dropped after reset: traffic settles and the EKF converges
+    view: Literal["heading_up", "world"] = "heading_up"
+    image_px: int = 256
+    scaling_px_per_m: float = 5.5
+    other_vehicles: int = 8
+    target_speed_mps: tuple[float, float] = (4.0, 12.0)  # ego target speed redrawn from U(low, high) ...
+    target_speed_every_s: tuple[float, float] = (2.0, 5.0)  # ... every U(low, high) seconds
+    sensors: SensorConfig = SensorConfig()
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.steps < 1:
+            raise ConfigError(f"episodes and steps must be >= 1, got {self.episodes} and {self.steps}")
+        if self.sim_hz % self.camera_hz:
+            raise ConfigError(f"sim_hz ({self.sim_hz}) must be a multiple of camera_hz ({self.camera_hz})")
+        if self.sim_hz % self.sensors.can_hz:
+            raise ConfigError(f"sim_hz ({self.sim_hz}) must be a multiple of sensors.can_hz ({self.sensors.can_hz})")
+        if not 0 < self.target_speed_mps[0] <= self.target_speed_mps[1]:
+            raise ConfigError(f"target_speed_mps must be 0 < low <= high, got {self.target_speed_mps}")
+
+
+@dataclass(frozen=True)
+class _Rollout:
+    trajectory: Trajectory
+    frame_steps: np.ndarray  # simulation step of each rendered frame
+    frames: list[ImageArray]
+    crashed: bool
+
+
+class HighwayDrive:
+    """One seeded episode; simulated on first use and kept in memory (a few MB of 256x256 frames)."""
+
+    def __init__(self, config: HighwayConfig, index: int, seed: int) -> None:
+        self.config = config
+        self.index = index
+        self.seed = seed
+        self._rollout: _Rollout | None = None
+
+    @property
+    def drive_id(self) -> str:
+        env = self.config.env_id.split("-v")[0]
+        return f"{env}-s{self.config.seed}-e{self.index:04d}"
+
+    def source_files(self) -> list[SourceFile]:
+        return []
+
+    def rollout(self) -> _Rollout:
+        if self._rollout is None:
+            self._rollout = simulate(self.config, self.seed)
+        return self._rollout
+
+    def read_signals(self) -> DriveSignals:
+        roll = self.rollout()
+        rng = np.random.default_rng([self.seed, 1])  # sensor noise: independent of the traffic
+        sensors, sim_hz = self.config.sensors, self.config.sim_hz
+        camera_t = camera_stamps(roll.trajectory, roll.frame_steps, sensors, rng)
+        streams = {
+            "imu": imu_stream(roll.trajectory, sim_hz, sensors, rng),
+            "gnss": gnss_stream(roll.trajectory, sim_hz, sensors, rng),
+            **can_streams(roll.trajectory, sim_hz, sensors),
+        }
+        return DriveSignals(
+            camera_t_ns=camera_t,
+            camera_stamp_source=StampSource.SIMULATION,
+            streams=streams,
+            truth=truth_stream(roll.trajectory, roll.frame_steps, camera_t),
+            truth_origin_lla=sensors.origin_lla,
+            notes={"accel_source": "simulator applied acceleration", "steering_source": "simulator road-wheel angle"},
+            counts={"crashed_episodes": int(roll.crashed)},
+        )
+
+    def iter_frames(self) -> Iterator[CameraFrame]:
+        roll = self.rollout()
+        camera_t = self.read_signals().camera_t_ns
+        for t, image in zip(camera_t, roll.frames, strict=True):
+            yield CameraFrame(int(t), image)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Workers simulate for themselves: never ship frames between processes.
+        return {"config": self.config, "index": self.index, "seed": self.seed, "_rollout": None}
+
+
+class HighwaySource:
+    name = "highway"
+
+    def __init__(self, config: HighwayConfig) -> None:
+        self.config = config
+
+    def drives(self) -> list[HighwayDrive]:  # type: ignore[override]
+        children = np.random.SeedSequence(self.config.seed).spawn(self.config.episodes)
+        seeds = [int(child.generate_state(1)[0]) for child in children]
+        return [HighwayDrive(self.config, i, seed) for i, seed in enumerate(seeds)]
+
+    def describe(self) -> dict[str, Any]:
+        described: dict[str, Any] = to_dict(self.config)
+        return described
+
+
+def _from_described(described: dict[str, Any]) -> Source:
+    fields = {k: v for k, v in described.items() if k != "name"}
+    return HighwaySource(from_dict(HighwayConfig, fields, "provenance.source"))
+
+
+register_source("highway", _from_described)
+
+
+# --- simulation -----------------------------------------------------------------------------------
+
+
+@contextmanager
+def _restored_vehicle_classes() -> Iterator[None]:
+    """Some envs (intersection-v0) overwrite IDM class parameters for the whole process: undo it."""
+    from highway_env.vehicle import behavior, kinematics
+
+    classes = [obj for obj in vars(behavior).values() if isinstance(obj, type)] + [kinematics.Vehicle]
+    saved = [(cls, {k: v for k, v in vars(cls).items() if k.isupper()}) for cls in classes]
+    try:
+        yield
+    finally:
+        for cls, attrs in saved:
+            for key, value in attrs.items():
+                setattr(cls, key, value)
+
+
+def _make_env(config: HighwayConfig) -> Any:
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    # gymnasium warns that racetrack-v0 has a v1; v0 is what highway-env 1.x documents and we pin.
+    warnings.filterwarnings("ignore", message=r".*is out of date.*")
+
+    side = HEADING_UP_RENDER_PX if config.view == "heading_up" else config.image_px
+    env_config = {
+        "simulation_frequency": config.sim_hz,
+        "policy_frequency": config.sim_hz,
+        "other_vehicles": config.other_vehicles,
+        "vehicles_count": config.other_vehicles,
+        "screen_width": side,
+        "screen_height": side,
+        "centering_position": [0.5, 0.5],
+        "scaling": config.scaling_px_per_m,
+        "duration": 10**6,
+        "offscreen_rendering": True,
+    }
+    try:
+        return gym.make(config.env_id, render_mode="rgb_array", config=env_config)
+    except gym.error.Error as err:
+        raise ConfigError(f"highway-env has no environment {config.env_id!r} ({err}); try racetrack-v0") from None
+
+
+def _autopilot(env: Any, rng: np.random.Generator, config: HighwayConfig) -> Any:
+    """Swap the ego for highway-env's IDM/MOBIL vehicle at the same state."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    ego = env.vehicle
+    auto = IDMVehicle(
+        env.road,
+        ego.position.copy(),
+        heading=ego.heading,
+        speed=ego.speed,
+        target_lane_index=ego.lane_index,
+        target_speed=float(rng.uniform(*config.target_speed_mps)),
+        route=getattr(ego, "route", None),
+    )
+    auto.color = EGO_COLOR
+    env.road.vehicles[env.road.vehicles.index(ego)] = auto
+    env.controlled_vehicles = [auto]
+    return auto
+
+
+def simulate(config: HighwayConfig, seed: int) -> _Rollout:
+    """Run one episode: record the ego state every step and render every camera step."""
+    rng = np.random.default_rng([seed, 0])
+    with _restored_vehicle_classes():
+        env = _make_env(config)
+        try:
+            return _run(env.unwrapped, config, seed, rng)
+        finally:
+            env.close()
+
+
+def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -> _Rollout:
+    env.reset(seed=seed % 2**31)
+    ego = _autopilot(env, rng, config)
+    every = config.sim_hz // config.camera_hz
+    warmup = round(config.warmup_s * config.sim_hz)
+    total = warmup + config.steps * every
+    dt = 1.0 / config.sim_hz
+    log = np.full((total, 7), np.nan)  # x, y, heading, speed, steering, acceleration, beta (sim axes)
+    frame_steps: list[int] = []
+    frames: list[ImageArray] = []
+    next_change = 0
+    crashed = False
+    for k in range(total):
+        if k >= next_change:
+            ego.target_speed = float(rng.uniform(*config.target_speed_mps))
+            next_change = k + round(rng.uniform(*config.target_speed_every_s) * config.sim_hz)
+        log[k, :4] = (*ego.position, ego.heading, ego.speed)
+        frame = _render(env, ego, config) if k >= warmup and (k - warmup) % every == 0 else None
+        env.road.act()  # what AbstractEnv._simulate does for one step, minus the unused observation
+        env.road.step(dt)
+        steering = float(ego.action["steering"])
+        log[k, 4:] = (steering, float(ego.action["acceleration"]), np.arctan(0.5 * np.tan(steering)))
+        if ego.crashed or not ego.on_road:
+            crashed = True
+            log = log[:k]  # the step that crashed and everything after it are dropped
+            break
+        if frame is not None:
+            frame_steps.append(k)
+            frames.append(frame)
+    if len(log) < 2:
+        raise SourceError(f"highway episode seed {seed}: the ego crashed immediately; try another --seed")
+    return _Rollout(_trajectory(log, config, dt), np.asarray(frame_steps, np.int64), frames, crashed)
+
+
+def _trajectory(log: np.ndarray, config: HighwayConfig, dt: float) -> Trajectory:
+    """Simulator log (y down, steering right-positive) to east-north-up, as the bicycle model moves."""
+    x, y, heading, speed, steering, accel, beta = log.T
+    half_length = 2.5  # highway-env's Vehicle.LENGTH / 2
+    v_sim = speed[:, None] * np.column_stack([np.cos(heading + beta), np.sin(heading + beta)])
+    yaw_rate_sim = speed * np.sin(beta) / half_length
+    t_ns = START_NS + np.arange(len(log), dtype=np.int64) * round(dt * 1e9)
+    return Trajectory(
+        t_ns=t_ns,
+        east_m=x,
+        north_m=-y,
+        yaw_rad=-heading,
+        velocity_mps=np.column_stack([v_sim[:, 0], -v_sim[:, 1]]),
+        yaw_rate_radps=-yaw_rate_sim,
+        speed_mps=speed,
+        steering_rad=-steering,
+        accel_mps2=accel,
+    )
+
+
+def _render(env: Any, ego: Any, config: HighwayConfig) -> ImageArray:
+    rgb = env.render()
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    if not gray.any():
+        raise SourceError(
+            "highway-env rendered an all-black frame; unset SDL_VIDEODRIVER or set it to 'offscreen'"
+        )
+    if config.view == "world":
+        out: ImageArray = gray
+        return out
+    # Rotate so the heading points up, ego near the bottom centre (like a forward camera), one warp.
+    side = config.image_px
+    centre = HEADING_UP_RENDER_PX / 2
+    matrix = cv2.getRotationMatrix2D((centre, centre), float(np.degrees(ego.heading)) + 90.0, 1.0)
+    matrix[0, 2] -= centre - side / 2
+    matrix[1, 2] -= centre - side * 7 / 8
+    rotated: ImageArray = cv2.warpAffine(gray, matrix, (side, side), flags=cv2.INTER_LINEAR, borderValue=0)
+    return rotated

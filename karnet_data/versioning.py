@@ -1,0 +1,95 @@
+"""Dataset versions: the manifest, the version id, the recipe id, and verification.
+
+- The version id is the sha256 of the canonical manifest of the content files (data/ and meta/, sorted
+  paths with sizes and sha256). The data card and MCAP files are derived views: they are listed with
+  their digests so `verify` checks them, but they do not change the version id.
+- The recipe id hashes what goes into a build (config, source description with source digests, tool
+  and library versions); it is known before the build starts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import platform
+from pathlib import Path
+from typing import Any
+
+from karnet_data import FORMAT_VERSION, __version__
+from karnet_data.config import canonical_json, digest
+from karnet_data.records import sha256_file
+from karnet_data.schema import CARD_PATH, MANIFEST_PATH, MCAP_DIR
+
+# Libraries whose versions can change the bytes written; recorded in provenance and the recipe id.
+RECORDED_LIBRARIES = (
+    "numpy",
+    "pyarrow",
+    "opencv-python-headless",
+    "highway-env",
+    "gymnasium",
+    "pygame-ce",
+    "pygame",
+    "rosbags",
+    "pymap3d",
+    "filterpy",
+    "mcap",
+)
+
+
+def library_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version(), "karnet": __version__}
+    for name in RECORDED_LIBRARIES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+def recipe_id(config: dict[str, Any], source: dict[str, Any], versions: dict[str, str]) -> str:
+    return digest({"config": config, "source": source, "versions": versions, "format": FORMAT_VERSION})
+
+
+def _is_derived(relpath: str) -> bool:
+    return relpath == CARD_PATH or relpath.startswith(f"{MCAP_DIR}/")
+
+
+def list_files(root: Path) -> list[str]:
+    """Every file below `root` except the manifest itself, as sorted POSIX relative paths."""
+    paths = (p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+    return sorted(p for p in paths if p != MANIFEST_PATH)
+
+
+def file_entry(root: Path, relpath: str) -> dict[str, Any]:
+    path = root / relpath
+    return {"path": relpath, "size": path.stat().st_size, "sha256": sha256_file(path)}
+
+
+def version_id_of(files: list[dict[str, Any]]) -> str:
+    content = [f for f in sorted(files, key=lambda f: str(f["path"])) if not _is_derived(str(f["path"]))]
+    return hashlib.sha256(canonical_json(content).encode()).hexdigest()
+
+
+def build_manifest(root: Path, exclude_derived: bool = False) -> dict[str, Any]:
+    files = [file_entry(root, rel) for rel in list_files(root) if not (exclude_derived and _is_derived(rel))]
+    return {"format_version": FORMAT_VERSION, "version_id": version_id_of(files), "files": files}
+
+
+def verify(root: Path, manifest: dict[str, Any]) -> list[str]:
+    """Problems found, one line each naming the file; empty when the dataset matches its manifest."""
+    problems: list[str] = []
+    recorded = {str(f["path"]): f for f in manifest.get("files", [])}
+    present = set(list_files(root))
+    for relpath, entry in sorted(recorded.items()):
+        if relpath not in present:
+            problems.append(f"{relpath}: missing")
+            continue
+        actual = file_entry(root, relpath)
+        if actual["size"] != entry["size"]:
+            problems.append(f"{relpath}: size {actual['size']} != recorded {entry['size']}")
+        elif actual["sha256"] != entry["sha256"]:
+            problems.append(f"{relpath}: sha256 differs from the manifest (the file was modified)")
+    problems += [f"{relpath}: not in the manifest" for relpath in sorted(present - set(recorded))]
+    if version_id_of(list(recorded.values())) != manifest.get("version_id"):
+        problems.append(f"{MANIFEST_PATH}: version_id does not match the files it lists")
+    return problems
