@@ -19,3 +19,17 @@ def real_fixtures() -> Path:
     if not REAL_FIXTURES.is_dir():
         pytest.skip(f"real recordings not found at {REAL_FIXTURES}")
     return REAL_FIXTURES
+
+
+TINY_HIGHWAY = {"episodes": 3, "steps": 24}
+
+
+@pytest.fixture(scope="session")
+def tiny_highway(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real highway-env dataset of 3 short episodes, built once per test session (read-only)."""
+    from karnet_data.pipeline import IngestConfig, build_dataset
+    from karnet_data.sources.highway import HighwayConfig, HighwaySource
+
+    out = tmp_path_factory.mktemp("tiny") / "hw"
+    build_dataset(HighwaySource(HighwayConfig(**TINY_HIGHWAY)), IngestConfig(), out)
+    return out
