@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from karnet_cli import dataset, evaluate, ingest, train
-from karnet_cli.common import setup_logging
+from . import dataset, evaluate, ingest, train
+from .common import setup_logging
 
 app = typer.Typer(
     name="karnet",

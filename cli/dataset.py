@@ -8,7 +8,7 @@ from typing import Any
 
 import typer
 
-from karnet_cli.common import fails_cleanly
+from .common import fails_cleanly
 
 app = typer.Typer(help="Inspect, verify and compare datasets.", no_args_is_help=True)
 
@@ -38,7 +38,9 @@ def summary(root: Path) -> dict[str, Any]:
 
 @app.command()
 @fails_cleanly
-def info(root: Path = DIR, as_json: bool = typer.Option(False, "--json", help="Print one JSON object.")) -> None:
+def info(
+    root: Path = DIR, as_json: bool = typer.Option(False, "--json", help="Print one JSON object.")
+) -> None:
     """Version id, episodes, frames, splits and the class histogram of a dataset."""
     data = summary(root)
     if as_json:
@@ -50,7 +52,9 @@ def info(root: Path = DIR, as_json: bool = typer.Option(False, "--json", help="P
     out = Console()
     out.print(f"[bold]{data['path']}[/]  ({data['source']}, format {data['format_version']})")
     out.print(f"version id  {data['version_id']}\nrecipe id   {data['recipe_id']}")
-    out.print(f"{data['episodes']} episodes, {data['frames']} frames at {data['fps']} Hz, split by {data['split_method']}")
+    out.print(
+        f"{data['episodes']} episodes, {data['frames']} frames at {data['fps']} Hz, split by {data['split_method']}"
+    )
     table = Table("class", *data["splits"].keys(), title="class histogram")
     for c in range(9):
         table.add_row(str(c), *(str(data["class_histogram"][s][c]) for s in data["splits"]))
@@ -58,7 +62,9 @@ def info(root: Path = DIR, as_json: bool = typer.Option(False, "--json", help="P
     out.print(table)
     ekf = data["ekf"]
     if ekf.get("position_rmse_m") is not None:
-        out.print(f"EKF vs truth: position RMSE {ekf['position_rmse_m']:.3f} m, speed RMSE {ekf['speed_rmse_mps']:.3f} m/s")
+        out.print(
+            f"EKF vs truth: position RMSE {ekf['position_rmse_m']:.3f} m, speed RMSE {ekf['speed_rmse_mps']:.3f} m/s"
+        )
     if data["dropped"]:
         out.print("dropped: " + ", ".join(f"{k} {v}" for k, v in data["dropped"].items() if v))
 
@@ -75,6 +81,9 @@ def verify(root: Path = DIR) -> None:
     if problems:
         for line in problems:
             typer.echo(f"{root / line}", err=True)
-        typer.echo(f"error: {root}: {len(problems)} problem(s); rebuild with `karnet dataset rebuild {root}`", err=True)
+        typer.echo(
+            f"error: {root}: {len(problems)} problem(s); rebuild with `karnet dataset rebuild {root}`",
+            err=True,
+        )
         raise typer.Exit(1)
     typer.echo(f"ok: {len(ds.manifest['files'])} files match version {ds.version_id}")

@@ -7,16 +7,22 @@ from typing import Any
 
 import typer
 
-from karnet_cli.common import console, fails_cleanly, progress_bar
+from .common import console, fails_cleanly, progress_bar
 
 app = typer.Typer(help="Build a versioned dataset from a source.", no_args_is_help=True)
 
-OUT = typer.Option(..., "--out", "-o", help="Dataset folder to create (refused if it exists, see --overwrite).")
+OUT = typer.Option(
+    ..., "--out", "-o", help="Dataset folder to create (refused if it exists, see --overwrite)."
+)
 WORKERS = typer.Option(1, "--workers", "-j", min=1, help="Drives processed in parallel; output is identical.")
-OVERWRITE = typer.Option(False, "--overwrite", help="Replace an existing dataset at --out (only once the new one is complete).")
+OVERWRITE = typer.Option(
+    False, "--overwrite", help="Replace an existing dataset at --out (only once the new one is complete)."
+)
 
 
-def run_build(source: Any, config: Any, out: Path, *, workers: int, overwrite: bool, expected_frames: int | None) -> Any:
+def run_build(
+    source: Any, config: Any, out: Path, *, workers: int, overwrite: bool, expected_frames: int | None
+) -> Any:
     """Build with a progress bar and print the summary; shared by every `ingest` command."""
     from karnet_data.pipeline import build_dataset, planned_recipe_id
 
@@ -42,10 +48,18 @@ def run_build(source: Any, config: Any, out: Path, *, workers: int, overwrite: b
 def highway(
     out: Path = OUT,
     episodes: int = typer.Option(12, min=1, help="Episodes (each a separate seeded rollout)."),
-    steps: int = typer.Option(300, min=1, help="Camera frames per episode at --camera-hz (fewer if the ego crashes)."),
-    seed: int = typer.Option(0, help="Seed of the traffic, the autopilot's speed schedule and the sensor noise."),
-    env: str = typer.Option("racetrack-v0", "--env", help="highway-env environment id (racetrack-v0 fills the nine classes)."),
-    view: str = typer.Option("heading-up", help="heading-up (like a forward camera) or world (top-down, north up)."),
+    steps: int = typer.Option(
+        300, min=1, help="Camera frames per episode at --camera-hz (fewer if the ego crashes)."
+    ),
+    seed: int = typer.Option(
+        0, help="Seed of the traffic, the autopilot's speed schedule and the sensor noise."
+    ),
+    env: str = typer.Option(
+        "racetrack-v0", "--env", help="highway-env environment id (racetrack-v0 fills the nine classes)."
+    ),
+    view: str = typer.Option(
+        "heading-up", help="heading-up (like a forward camera) or world (top-down, north up)."
+    ),
     gnss_sigma_m: float = typer.Option(1.0, help="GNSS horizontal noise std in metres."),
     workers: int = WORKERS,
     overwrite: bool = OVERWRITE,
@@ -73,4 +87,11 @@ def highway(
         sensors=SensorConfig(gnss_sigma_m=gnss_sigma_m),
     )
     ingest = IngestConfig(ekf=dataclasses.replace(EkfConfig(), gnss_sigma_m=gnss_sigma_m))
-    run_build(HighwaySource(config), ingest, out, workers=workers, overwrite=overwrite, expected_frames=episodes * steps)
+    run_build(
+        HighwaySource(config),
+        ingest,
+        out,
+        workers=workers,
+        overwrite=overwrite,
+        expected_frames=episodes * steps,
+    )

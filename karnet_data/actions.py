@@ -51,7 +51,9 @@ def to_bins(values: FloatArray, thresholds: tuple[float, float]) -> npt.NDArray[
     return bins
 
 
-def discretise(steering_rad: FloatArray, accel_mps2: FloatArray, config: ActionConfig) -> npt.NDArray[np.int8]:
+def discretise(
+    steering_rad: FloatArray, accel_mps2: FloatArray, config: ActionConfig
+) -> npt.NDArray[np.int8]:
     """Action class 0..8 for each (steering, acceleration) pair."""
     if np.isnan(steering_rad).any() or np.isnan(accel_mps2).any():
         raise ValueError("discretise got NaN: drop those frames at alignment, never label them")

@@ -65,7 +65,10 @@ def _split_table(info: dict[str, Any]) -> list[str]:
 
 
 def _class_table(info: dict[str, Any]) -> list[str]:
-    lines = ["| class | steering | acceleration | label | " + " | ".join(SPLITS) + " |", "|---:|---|---|---|" + "---:|" * len(SPLITS)]
+    lines = [
+        "| class | steering | acceleration | label | " + " | ".join(SPLITS) + " |",
+        "|---:|---|---|---|" + "---:|" * len(SPLITS),
+    ]
     for row in info["class_table"]:
         c = int(row["class"])
         counts = " | ".join(str(info["class_histogram"][s][c]) for s in SPLITS)
@@ -106,7 +109,10 @@ def _ekf_lines(info: dict[str, Any], provenance: dict[str, Any]) -> list[str]:
 
 
 def _episode_table(episodes: list[dict[str, Any]]) -> list[str]:
-    lines = ["| episode | frames | train | val | test | EKF pos RMSE (m) | GNSS gaps |", "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| episode | frames | train | val | test | EKF pos RMSE (m) | GNSS gaps |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for e in episodes:
         lines.append(
             f"| {e['episode_id']} | {e['frames']} | {e['frames_train']} | {e['frames_val']} | {e['frames_test']} "
@@ -116,7 +122,11 @@ def _episode_table(episodes: list[dict[str, Any]]) -> list[str]:
 
 
 def render_card(
-    info: dict[str, Any], episodes: list[dict[str, Any]], stats: dict[str, Any], provenance: dict[str, Any], version_id: str
+    info: dict[str, Any],
+    episodes: list[dict[str, Any]],
+    stats: dict[str, Any],
+    provenance: dict[str, Any],
+    version_id: str,
 ) -> str:
     source = info["source"]
     described = provenance["source"]
@@ -152,7 +162,9 @@ def render_card(
         "## Collection process",
         _SOURCE_TEXT.get(source, source),
         "",
-        "Source settings: " + ", ".join(f"`{k}` = {v}" for k, v in sorted(described.items()) if k != "name") + ".",
+        "Source settings: "
+        + ", ".join(f"`{k}` = {v}" for k, v in sorted(described.items()) if k != "name")
+        + ".",
         "",
         "## Preprocessing",
         "Every signal is aligned to the front-camera stamps (per-signal method and tolerance below); a frame",

@@ -70,7 +70,9 @@ def open_dataset(path: Path | str) -> Dataset:
     """Read a dataset's meta files; raise DatasetError naming what is missing and how to fix it."""
     root = Path(path)
     if not root.is_dir():
-        raise DatasetError(f"{root}: no such dataset folder; build one with `karnet ingest highway --out {root}`")
+        raise DatasetError(
+            f"{root}: no such dataset folder; build one with `karnet ingest highway --out {root}`"
+        )
     info = _read_json(root / INFO_PATH, root)
     if info.get("format_version", "").split(".")[0] != FORMAT_VERSION.split(".")[0]:
         raise DatasetError(

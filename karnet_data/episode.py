@@ -87,7 +87,9 @@ def process_drive(
     rows = _rows(camera_t, keep, aligned, ekf, signals, split_plan, span, config)
     written = _write_shard(drive, camera_keep, keep, rows, config, shard_path, tick)
     dropped["corrupt_image"] = int(np.count_nonzero(~written))
-    return _summarise(drive, episode_index, signals, camera_t, rows, written, ekf, aligned, dropped, counts, shard_path)
+    return _summarise(
+        drive, episode_index, signals, camera_t, rows, written, ekf, aligned, dropped, counts, shard_path
+    )
 
 
 def _clean_streams(signals: DriveSignals) -> tuple[dict[str, Stream], dict[str, int]]:
@@ -101,7 +103,9 @@ def _clean_streams(signals: DriveSignals) -> tuple[dict[str, Stream], dict[str, 
     return streams, counts
 
 
-def _run_ekf(drive_id: str, streams: dict[str, Stream], camera_t: Int64Array, config: IngestConfig) -> EkfResult:
+def _run_ekf(
+    drive_id: str, streams: dict[str, Stream], camera_t: Int64Array, config: IngestConfig
+) -> EkfResult:
     missing = [name for name in ("imu", "gnss") if name not in streams or len(streams[name]) == 0]
     if missing:
         raise SourceError(
@@ -139,7 +143,9 @@ def _rows(
     }
     split = time_block_splits(t, span, config.split) if split_plan == TIME_BLOCKS else [split_plan] * len(t)
     staleness = {name: aligned.signals[name].staleness_ns[keep] for name in ALIGNED_SIGNALS}
-    return _Rows(t, split, columns, discretise(steering, accel, config.actions), staleness, _truth(t, signals, ekf))
+    return _Rows(
+        t, split, columns, discretise(steering, accel, config.actions), staleness, _truth(t, signals, ekf)
+    )
 
 
 def _truth(t: Int64Array, signals: DriveSignals, ekf: EkfResult) -> FloatArray | None:

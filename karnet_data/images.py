@@ -45,8 +45,7 @@ def to_square(image: ImageArray, config: ImageConfig) -> ImageArray:
         return image
     shrinking = image.shape[0] > size or image.shape[1] > size
     interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-    out: ImageArray = cv2.resize(image, (size, size), interpolation=interpolation)
-    return out
+    return np.asarray(cv2.resize(image, (size, size), interpolation=interpolation), dtype=np.uint8)
 
 
 def encode(image: ImageArray, config: ImageConfig) -> bytes:
@@ -64,5 +63,4 @@ def decode(data: bytes) -> ImageArray:
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise SourceError("frame bytes are not a decodable PNG/JPEG image")
-    out: ImageArray = image
-    return out
+    return np.asarray(image, dtype=np.uint8)

@@ -49,7 +49,7 @@ from karnet_data.schema import (
 )
 from karnet_data.shards import ShardConfig
 from karnet_data.sources.base import Source
-from karnet_data.splits import TIME_BLOCKS, SplitConfig, plan_splits
+from karnet_data.splits import SplitConfig, plan_splits
 from karnet_data.stats import merge_all
 from karnet_data.versioning import build_manifest, library_versions, recipe_id
 
@@ -98,7 +98,7 @@ def build_dataset(
     progress: Progress | None = None,
 ) -> BuildResult:
     _check_destination(out, overwrite)
-    drives = source.drives()
+    drives = list(source.drives())
     if not drives:
         raise SourceError(f"source {source.name!r} has no drives to ingest")
     ids = [d.drive_id for d in drives]
@@ -157,7 +157,9 @@ def _run_episodes(
     if workers <= 1 or len(drives) == 1:
         summaries = []
         for i, drive in enumerate(drives):
-            summaries.append(process_drive(drive, i, plan[i], config, _shard_path(tmp, i), lambda n: report("frames", n)))
+            summaries.append(
+                process_drive(drive, i, plan[i], config, _shard_path(tmp, i), lambda n: report("frames", n))
+            )
             report("episode", 1)
         return summaries
     return _run_pool(drives, plan, config, tmp, workers, report)
@@ -194,7 +196,9 @@ def _drain(ticks: Any, report: Progress, timeout_s: float = 0.1) -> None:
         return
 
 
-def _worker(drive: Drive, index: int, plan: str, config: IngestConfig, shard: Path, ticks: Any) -> EpisodeSummary:
+def _worker(
+    drive: Drive, index: int, plan: str, config: IngestConfig, shard: Path, ticks: Any
+) -> EpisodeSummary:
     return process_drive(drive, index, plan, config, shard, ticks.put)
 
 
@@ -210,7 +214,9 @@ def _provenance(source: Source, config: IngestConfig) -> dict[str, Any]:
     }
 
 
-def _write_meta(root: Path, episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]) -> None:
+def _write_meta(
+    root: Path, episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]
+) -> None:
     stats = merge_all([e.moments for e in episodes])
     stats_json = {"split": "train", "columns": {name: m.summary() for name, m in sorted(stats.items())}}
     info = _info(episodes, config, provenance)
@@ -235,9 +241,14 @@ def write_card_and_manifest(root: Path) -> dict[str, Any]:
 
 
 def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]) -> dict[str, Any]:
-    histogram = {s: [sum(e.class_histogram[s][c] for e in episodes) for c in range(NUM_CLASSES)] for s in SPLITS}
+    histogram = {
+        s: [sum(e.class_histogram[s][c] for e in episodes) for c in range(NUM_CLASSES)] for s in SPLITS
+    }
     splits = {
-        s: {"episodes": sum(1 for e in episodes if e.split_frames[s] > 0), "frames": sum(e.split_frames[s] for e in episodes)}
+        s: {
+            "episodes": sum(1 for e in episodes if e.split_frames[s] > 0),
+            "frames": sum(e.split_frames[s] for e in episodes),
+        }
         for s in SPLITS
     }
     return {
@@ -256,7 +267,9 @@ def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict
             "resize": config.image.resize,
         },
         "schema": [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_SCHEMA],
-        "split_method": "time_blocks" if len(episodes) < config.split.min_episodes_for_episode_split else "episodes",
+        "split_method": "time_blocks"
+        if len(episodes) < config.split.min_episodes_for_episode_split
+        else "episodes",
         "splits": splits,
         "class_table": class_table(),
         "class_histogram": histogram,

@@ -47,7 +47,9 @@ FRAME_SCHEMA = pa.schema(
         *(pa.field(name, pa.float64(), nullable=True) for name in GNSS_FIELDS),
         pa.field("ekf_corrected", _state, nullable=False),
         pa.field("ekf_predicted", _state, nullable=False),
-        pa.field("truth_state", _state, nullable=True),  # simulator truth in the EKF frame; null for real drives
+        pa.field(
+            "truth_state", _state, nullable=True
+        ),  # simulator truth in the EKF frame; null for real drives
         *(pa.field(name, pa.int64(), nullable=True) for name in STALENESS_FIELDS),
         pa.field("split", pa.string(), nullable=False),
     ],

@@ -28,7 +28,9 @@ class Moments:
         if len(values) == 0:
             return Moments(0, 0.0, 0.0, math.inf, -math.inf)
         mean = float(values.mean())
-        return Moments(len(values), mean, float(((values - mean) ** 2).sum()), float(values.min()), float(values.max()))
+        return Moments(
+            len(values), mean, float(((values - mean) ** 2).sum()), float(values.min()), float(values.max())
+        )
 
     def merge(self, other: Moments) -> Moments:
         if other.count == 0:

@@ -6,7 +6,7 @@ that (alignment, EKF, classes, images, shards) is shared, so a new source is a n
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 from karnet_data.errors import ConfigError
@@ -19,7 +19,7 @@ class Source(Protocol):
 
     name: str
 
-    def drives(self) -> list[Drive]:
+    def drives(self) -> Sequence[Drive]:
         """Every drive, sorted by `drive_id` (never by discovery or completion order)."""
         ...
 

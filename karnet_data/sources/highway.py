@@ -70,7 +70,9 @@ class HighwayConfig:
         if self.sim_hz % self.camera_hz:
             raise ConfigError(f"sim_hz ({self.sim_hz}) must be a multiple of camera_hz ({self.camera_hz})")
         if self.sim_hz % self.sensors.can_hz:
-            raise ConfigError(f"sim_hz ({self.sim_hz}) must be a multiple of sensors.can_hz ({self.sensors.can_hz})")
+            raise ConfigError(
+                f"sim_hz ({self.sim_hz}) must be a multiple of sensors.can_hz ({self.sensors.can_hz})"
+            )
         if not 0 < self.target_speed_mps[0] <= self.target_speed_mps[1]:
             raise ConfigError(f"target_speed_mps must be 0 < low <= high, got {self.target_speed_mps}")
 
@@ -121,7 +123,10 @@ class HighwayDrive:
             streams=streams,
             truth=truth_stream(roll.trajectory, roll.frame_steps, camera_t),
             truth_origin_lla=sensors.origin_lla,
-            notes={"accel_source": "simulator applied acceleration", "steering_source": "simulator road-wheel angle"},
+            notes={
+                "accel_source": "simulator applied acceleration",
+                "steering_source": "simulator road-wheel angle",
+            },
             counts={"crashed_episodes": int(roll.crashed)},
         )
 
@@ -142,7 +147,7 @@ class HighwaySource:
     def __init__(self, config: HighwayConfig) -> None:
         self.config = config
 
-    def drives(self) -> list[HighwayDrive]:  # type: ignore[override]
+    def drives(self) -> list[HighwayDrive]:
         children = np.random.SeedSequence(self.config.seed).spawn(self.config.episodes)
         seeds = [int(child.generate_state(1)[0]) for child in children]
         return [HighwayDrive(self.config, i, seed) for i, seed in enumerate(seeds)]
@@ -201,7 +206,9 @@ def _make_env(config: HighwayConfig) -> Any:
     try:
         return gym.make(config.env_id, render_mode="rgb_array", config=env_config)
     except gym.error.Error as err:
-        raise ConfigError(f"highway-env has no environment {config.env_id!r} ({err}); try racetrack-v0") from None
+        raise ConfigError(
+            f"highway-env has no environment {config.env_id!r} ({err}); try racetrack-v0"
+        ) from None
 
 
 def _autopilot(env: Any, rng: np.random.Generator, config: HighwayConfig) -> Any:
@@ -305,5 +312,5 @@ def _render(env: Any, ego: Any, config: HighwayConfig) -> ImageArray:
     matrix = cv2.getRotationMatrix2D((centre, centre), float(np.degrees(ego.heading)) + 90.0, 1.0)
     matrix[0, 2] -= centre - side / 2
     matrix[1, 2] -= centre - side * 7 / 8
-    rotated: ImageArray = cv2.warpAffine(gray, matrix, (side, side), flags=cv2.INTER_LINEAR, borderValue=0)
-    return rotated
+    rotated = cv2.warpAffine(gray, matrix, (side, side), flags=cv2.INTER_LINEAR, borderValue=0)
+    return np.asarray(rotated, dtype=np.uint8)

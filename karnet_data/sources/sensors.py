@@ -87,7 +87,11 @@ def gnss_stream(traj: Trajectory, sim_hz: int, config: SensorConfig, rng: np.ran
     """Noisy fixes every 1/gnss_hz seconds, converted to geodetic around the origin."""
     every = max(1, round(sim_hz / config.gnss_hz))
     idx = np.arange(0, len(traj.t_ns), every)
-    noise = rng.normal(size=(len(idx), 3)) * [config.gnss_sigma_m, config.gnss_sigma_m, config.gnss_vertical_sigma_m]
+    noise = rng.normal(size=(len(idx), 3)) * [
+        config.gnss_sigma_m,
+        config.gnss_sigma_m,
+        config.gnss_vertical_sigma_m,
+    ]
     enu = np.column_stack([traj.east_m[idx], traj.north_m[idx], np.zeros(len(idx))]) + noise
     lla = geo.enu_to_geodetic(enu, config.origin_lla)
     return Stream("gnss", traj.t_ns[idx], lla, GNSS_COLUMNS, StampSource.SIMULATION)
@@ -117,7 +121,9 @@ def truth_stream(traj: Trajectory, frame_steps: Int64Array, camera_t_ns: Int64Ar
     return Stream("truth", camera_t_ns, values, TRUTH_COLUMNS, StampSource.SIMULATION)
 
 
-def camera_stamps(traj: Trajectory, frame_steps: Int64Array, config: SensorConfig, rng: np.random.Generator) -> Int64Array:
+def camera_stamps(
+    traj: Trajectory, frame_steps: Int64Array, config: SensorConfig, rng: np.random.Generator
+) -> Int64Array:
     """Render time plus Gaussian jitter, as int64 ns (strictly increasing for jitter << frame period)."""
     jitter = np.round(rng.normal(size=len(frame_steps)) * config.camera_jitter_ms * 1e6).astype(np.int64)
     return traj.t_ns[frame_steps] + jitter

@@ -6,9 +6,8 @@ import json
 import shutil
 from pathlib import Path
 
-from typer.testing import CliRunner
-
 from karnet_cli.app import app
+from typer.testing import CliRunner
 
 runner = CliRunner()
 
@@ -22,14 +21,18 @@ def test_help_lists_every_command_group() -> None:
 
 def test_ingest_highway_prints_the_version_id(tmp_path: Path) -> None:
     out = tmp_path / "hw"
-    result = runner.invoke(app, ["ingest", "highway", "--out", str(out), "--episodes", "1", "--steps", "5", "--seed", "3"])
+    result = runner.invoke(
+        app, ["ingest", "highway", "--out", str(out), "--episodes", "1", "--steps", "5", "--seed", "3"]
+    )
     assert result.exit_code == 0, result.output
     version = json.loads((out / "meta" / "manifest.json").read_text())["version_id"]
     assert f"version id: {version}" in result.stdout
 
 
 def test_ingest_refuses_an_existing_dataset(tiny_highway: Path) -> None:
-    result = runner.invoke(app, ["ingest", "highway", "--out", str(tiny_highway), "--episodes", "1", "--steps", "2"])
+    result = runner.invoke(
+        app, ["ingest", "highway", "--out", str(tiny_highway), "--episodes", "1", "--steps", "2"]
+    )
     assert result.exit_code == 1
     assert "already exists and is not empty; pass --overwrite" in result.stderr
     assert "Traceback" not in result.output

@@ -74,7 +74,9 @@ def test_optional_signal_is_null_not_dropped() -> None:
 
 def test_linear_alignment_does_not_extrapolate() -> None:
     samples = np.array([100, 200]) * MS
-    aligned = align_stream(np.array([50, 200, 250]) * MS, ramp(samples), SignalAlign(method=AlignMethod.LINEAR, tolerance_ms=500))
+    aligned = align_stream(
+        np.array([50, 200, 250]) * MS, ramp(samples), SignalAlign(method=AlignMethod.LINEAR, tolerance_ms=500)
+    )
     assert aligned.valid.tolist() == [False, True, False]
     assert aligned.staleness_ns[0] == MISSING_NS
 

@@ -79,7 +79,9 @@ def test_intersection_env_does_not_leak_its_idm_parameters() -> None:
     from highway_env.vehicle.behavior import IDMVehicle
 
     before = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
-    HighwaySource(HighwayConfig(env_id="intersection-v0", episodes=1, steps=2, warmup_s=0.1)).drives()[0].rollout()
+    HighwaySource(HighwayConfig(env_id="intersection-v0", episodes=1, steps=2, warmup_s=0.1)).drives()[
+        0
+    ].rollout()
     assert {k: v for k, v in vars(IDMVehicle).items() if k.isupper()} == before
 
 

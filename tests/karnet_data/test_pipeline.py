@@ -32,7 +32,7 @@ def test_shards_read_with_pyarrow_alone(tiny_highway: Path) -> None:
     assert len(ds.shard_paths()) == 3
     for shard in ds.shard_paths():
         table = pq.read_table(shard)
-        assert REQUIRED_COLUMNS <= set(table.column_names)
+        assert set(table.column_names) >= REQUIRED_COLUMNS
         t_ns = np.asarray(table["t_ns"])
         assert (np.diff(t_ns) > 0).all()
         assert table["frame_index"].to_pylist() == list(range(table.num_rows))
@@ -98,7 +98,9 @@ def test_an_interrupted_build_leaves_nothing_behind(tmp_path: Path, monkeypatch:
 def test_overwrite_replaces_only_when_complete(tmp_path: Path) -> None:
     out = tmp_path / "hw"
     first = build_dataset(HighwaySource(HighwayConfig(episodes=1, steps=4, seed=1)), IngestConfig(), out)
-    second = build_dataset(HighwaySource(HighwayConfig(episodes=1, steps=4, seed=2)), IngestConfig(), out, overwrite=True)
+    second = build_dataset(
+        HighwaySource(HighwayConfig(episodes=1, steps=4, seed=2)), IngestConfig(), out, overwrite=True
+    )
     assert first.version_id != second.version_id
     assert open_dataset(out).version_id == second.version_id
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hw"]
