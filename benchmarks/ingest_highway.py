@@ -63,7 +63,8 @@ def main() -> None:
     args = parser.parse_args()
     config = HighwayConfig(episodes=args.episodes, steps=args.steps)
 
-    # Floor: the rollouts alone, in this process.
+    # Floor: the rollouts alone, in this process, after one warm-up rollout (imports, pygame init).
+    HighwaySource(HighwayConfig(episodes=1, steps=2)).drives()[0].rollout()
     start = time.perf_counter()
     frames = sum(len(d.rollout().frames) for d in HighwaySource(config).drives())
     floor_s = time.perf_counter() - start
