@@ -191,14 +191,10 @@ class TopicMap:
 
     def with_camera(self, choice: str) -> TopicMap:
         if not self.camera.choices:
-            raise ConfigError(
-                f"topic map {self.name!r} has no camera choices; --camera does not apply"
-            )
+            raise ConfigError(f"topic map {self.name!r} has no camera choices; --camera does not apply")
         if choice not in self.camera.choices:
             known = ", ".join(sorted(self.camera.choices))
-            raise ConfigError(
-                f"camera {choice!r} is not in topic map {self.name!r}; use one of: {known}"
-            )
+            raise ConfigError(f"camera {choice!r} is not in topic map {self.name!r}; use one of: {known}")
         return replace(self, camera=replace(self.camera, choice=choice))
 
 
@@ -268,12 +264,8 @@ def _parse_stream(data: Any, where: str) -> StreamSpec:
             item = {"topic": item}
         _no_unknown(item, {"topic", "fields"}, f"{where} topic")
         fields = item.get("fields", {})
-        _no_unknown(
-            fields, set(STREAM_COLUMNS[where.rsplit("[", 1)[1].rstrip("]")]), f"{where} fields"
-        )
-        topics.append(
-            TopicSpec(topic=str(item["topic"]), fields={str(k): str(v) for k, v in fields.items()})
-        )
+        _no_unknown(fields, set(STREAM_COLUMNS[where.rsplit("[", 1)[1].rstrip("]")]), f"{where} fields")
+        topics.append(TopicSpec(topic=str(item["topic"]), fields={str(k): str(v) for k, v in fields.items()}))
     if not topics:
         raise ConfigError(f"{where}: list at least one topic, e.g. topics = ['/imu/data']")
     return StreamSpec(
@@ -285,9 +277,7 @@ def _parse_stream(data: Any, where: str) -> StreamSpec:
 
 def _parse_camera(data: Any, where: str) -> CameraSpec:
     _no_unknown(data, {"topics", "choices", "choice", "swaps", "required", "clock"}, where)
-    choices = {
-        str(k): _str_tuple(v, f"{where} choices.{k}") for k, v in data.get("choices", {}).items()
-    }
+    choices = {str(k): _str_tuple(v, f"{where} choices.{k}") for k, v in data.get("choices", {}).items()}
     topics = _str_tuple(data.get("topics", []), f"{where} topics")
     if not choices and not topics:
         raise ConfigError(f"{where}: give topics = [...] or a [camera.choices] table")
@@ -365,9 +355,7 @@ class BagFile:
 def find_bag_paths(inputs: Sequence[Path]) -> list[Path]:
     """Expand files and folders into bag paths, sorted; bad paths are a SourceError naming them."""
     if not inputs:
-        raise SourceError(
-            "no input given; pass one or more .bag files, ROS2 bag folders or folders of bags"
-        )
+        raise SourceError("no input given; pass one or more .bag files, ROS2 bag folders or folders of bags")
     found: list[Path] = []
     for path in inputs:
         found.extend(_expand(path))
@@ -376,9 +364,7 @@ def find_bag_paths(inputs: Sequence[Path]) -> list[Path]:
 
 def _expand(path: Path) -> list[Path]:
     if not path.exists():
-        raise SourceError(
-            f"{path} does not exist; pass a .bag file, a ROS2 bag folder or a folder of bags"
-        )
+        raise SourceError(f"{path} does not exist; pass a .bag file, a ROS2 bag folder or a folder of bags")
     if path.name.endswith(".bag.active"):
         raise SourceError(
             f"{path} is an unfinished recording (.bag.active, no index): reindex it with "
@@ -401,9 +387,7 @@ def _walk(folder: Path) -> Iterator[Path]:
         if child.is_dir():
             yield from ([child] if (child / "metadata.yaml").is_file() else _walk(child))
         elif child.name.endswith(".bag.active"):
-            yield from _expand(
-                child
-            )  # raises: an unfinished recording would silently shorten a drive
+            yield from _expand(child)  # raises: an unfinished recording would silently shorten a drive
         elif child.suffix == ".bag" or (child.suffix in ROS2_SUFFIXES and not _in_ros2_dir(child)):
             yield child
 
@@ -564,8 +548,7 @@ class BagSet:
             raise
         except Exception as err:
             raise SourceError(
-                f"bag {path} is damaged ({err or type(err).__name__}); reindex or re-copy it, "
-                "or leave it out"
+                f"bag {path} is damaged ({err or type(err).__name__}); reindex or re-copy it, or leave it out"
             ) from None
 
     def deserialize(self, msg: Message) -> Any:
@@ -581,9 +564,7 @@ class BagSet:
     def _store(self, path: str, conn: Connection) -> Typestore:
         key = (conn.msgtype, conn.msgdef.data, conn.digest)
         if key not in self._stores:
-            self._stores[key] = _typestore_for(
-                path, conn, ros1=isinstance(self._readers[path], Reader1)
-            )
+            self._stores[key] = _typestore_for(path, conn, ros1=isinstance(self._readers[path], Reader1))
         return self._stores[key]
 
 
@@ -653,12 +634,17 @@ def header_stamp_ns(message: Any) -> int:
 
 
 _STAMP = struct.Struct("<4xLL")  # std_msgs/Header (ROS1): seq, stamp.sec, stamp.nsec
-_STAMP_CDR = struct.Struct("<4xlL")  # CDR encapsulation header, then stamp.sec, stamp.nanosec
+_STAMP_CDR_LE = struct.Struct("<4xlL")  # CDR encapsulation header, then stamp.sec, stamp.nanosec
+_STAMP_CDR_BE = struct.Struct(">4xlL")
 
 
 def raw_header_stamp_ns(raw: bytes, *, ros1: bool) -> int:
     """Header stamp of a message whose first field is a std_msgs/Header, without deserialising."""
-    sec, nsec = (_STAMP if ros1 else _STAMP_CDR).unpack_from(raw)
+    if ros1:
+        sec, nsec = _STAMP.unpack_from(raw)
+        return int(sec) * 1_000_000_000 + int(nsec)
+    # byte 1 of the CDR encapsulation header: 0 big endian, 1 little endian
+    sec, nsec = (_STAMP_CDR_LE if raw[1] & 1 else _STAMP_CDR_BE).unpack_from(raw)
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
@@ -694,8 +680,10 @@ def choose_stamps(
 
 def strictly_increasing(t_ns: Int64Array, valid: BoolArray) -> tuple[BoolArray, dict[str, int]]:
     """Keep a valid stamp only when later than every valid stamp before it (for streamed frames)."""
-    masked = np.where(valid, t_ns, np.iinfo(np.int64).min)
-    before = np.concatenate(([np.iinfo(np.int64).min], np.maximum.accumulate(masked)[:-1]))
+    lowest = np.iinfo(np.int64).min
+    masked = np.where(valid, t_ns, lowest)
+    before = np.full(len(t_ns), lowest, dtype=np.int64)
+    before[1:] = np.maximum.accumulate(masked)[:-1]
     keep = valid & (t_ns > before)
     counts = {
         "duplicate": int(np.count_nonzero(valid & (t_ns == before))),
@@ -715,15 +703,14 @@ def clean_stream(
     nonmonotonic = int(np.count_nonzero(np.diff(t_ns) < 0))
     order = np.argsort(t_ns, kind="stable")
     t_ns, values = t_ns[order], values[order]
-    first = np.concatenate(([True], t_ns[1:] != t_ns[:-1]))
+    first = np.ones(len(t_ns), dtype=bool)
+    first[1:] = t_ns[1:] != t_ns[:-1]
     counts = {
         f"{name}_nan_dropped": int(np.count_nonzero(~finite)),
         f"{name}_nonmonotonic": nonmonotonic,
         f"{name}_duplicate": int(np.count_nonzero(~first)),
     }
-    stream = Stream(
-        name=name, t_ns=t_ns[first], values=values[first], columns=columns, stamp_source=source
-    )
+    stream = Stream(name=name, t_ns=t_ns[first], values=values[first], columns=columns, stamp_source=source)
     return stream, _nonzero(counts)
 
 
@@ -890,9 +877,7 @@ class RosbagDrive:
             camera = self._camera_selection(topics, bags)
             selected = self._stream_selection(topics, bags)
             samples = {
-                name: _Samples(
-                    spec.topic, conns[0][1].msgtype, self._fields(name, spec, conns[0][1])
-                )
+                name: _Samples(spec.topic, conns[0][1].msgtype, self._fields(name, spec, conns[0][1]))
                 for name, (spec, conns) in selected.items()
             }
             by_topic: dict[str, list[tuple[str, _Samples]]] = {}
@@ -910,7 +895,10 @@ class RosbagDrive:
                     receive_ns.append(msg.receive_ns)
                 if topic in by_topic:
                     self._add_samples(by_topic[topic], msg, bags)
-        return self._signals(camera[0] if camera else None, header_ns, receive_ns, samples)
+        signals = self._signals(camera[0] if camera else None, header_ns, receive_ns, samples)
+        if differing := _differing_definitions(wanted):
+            signals.notes["definitions_differ"] = differing
+        return signals
 
     def _camera_topics(self) -> tuple[tuple[str, ...], str | None]:
         first = Path(self.files[0].path)
@@ -975,9 +963,7 @@ class RosbagDrive:
         try:
             message = bags.deserialize(msg)
         except Exception as err:  # a message that does not deserialise: a counted skip
-            log.warning(
-                "bag %s: skipped an undecodable %s message: %s", msg.path, msg.connection.topic, err
-            )
+            log.warning("bag %s: skipped an undecodable %s message: %s", msg.path, msg.connection.topic, err)
             for _name, s in targets:
                 s.skipped += 1
             return
@@ -1018,6 +1004,8 @@ class RosbagDrive:
         self._finish_accel(streams, samples, counts, notes)
         if "gnss" in streams:
             counts.update(_gnss_gaps(streams["gnss"], opts.gnss_max_gap_s, notes))
+        if "imu" in streams:
+            _imu_warnings(streams["imu"], notes)
         for name in STREAM_NAMES:
             if name not in streams:
                 notes.setdefault(f"{name}_topic", "absent")
@@ -1157,6 +1145,26 @@ def _decode(bags: BagSet, msg: Message) -> ImageArray | None:
     return decode_raw(message, where)
 
 
+def _differing_definitions(selected: Sequence[tuple[str, Connection]]) -> str:
+    """Types read with more than one definition (each bag with its own), for the notes."""
+    digests: dict[str, set[str]] = {}
+    for _path, conn in selected:
+        digests.setdefault(conn.msgtype, set()).add(conn.digest or conn.msgdef.data)
+    differing = sorted(t for t, d in digests.items() if len(d) > 1)
+    for msgtype in differing:
+        log.info(
+            "%s has %d definitions in these bags; each read with its own", msgtype, len(digests[msgtype])
+        )
+    return ", ".join(differing)
+
+
+def _imu_warnings(imu: Stream, notes: dict[str, str]) -> None:
+    rates = imu.values[:, 3:6]
+    if len(imu) and not np.any(rates):
+        notes["imu_warning"] = "angular velocity identically zero"
+        log.warning("IMU %s: angular velocity is identically zero", notes.get("imu_topic", ""))
+
+
 def _orientation_unknown(message: Any, msgtype: str, row: list[float]) -> bool:
     if msgtype == IMU_TYPE and float(message.orientation_covariance[0]) == -1.0:
         return True
@@ -1237,9 +1245,7 @@ class RosbagSource:
         bags = [b for b in bags if b.message_count]
         if not bags:
             names = ", ".join(b.path for b in empty)
-            raise SourceError(
-                f"no messages in any input bag ({names}); pass bags that hold recordings"
-            )
+            raise SourceError(f"no messages in any input bag ({names}); pass bags that hold recordings")
         groups = group_drives(bags, self.join_gap_s)
         drives = [
             RosbagDrive(drive_id=i, files=g, topic_map=self.topic_map)
@@ -1253,9 +1259,7 @@ class RosbagSource:
         have = {b.path: b.sha256 for b in bags}
         for path, sha in sorted(self._expected.items()):
             if path not in have:
-                raise SourceError(
-                    f"recorded input {path} is missing; restore it to rebuild this dataset"
-                )
+                raise SourceError(f"recorded input {path} is missing; restore it to rebuild this dataset")
             if have[path] != sha:
                 raise SourceError(
                     f"input {path} changed since the dataset was built (sha256 "
