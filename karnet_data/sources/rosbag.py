@@ -418,7 +418,7 @@ def _open_error(path: Path, err: Exception) -> str:
     return f"cannot open bag {path}: {text}; {fix}, or leave it out"
 
 
-def scan_bag(path: Path) -> BagFile:
+def scan_bag(path: Path, *, digest: bool = True) -> BagFile:
     """Span and message count from the bag's index (cheap), plus size and sha256 of the file(s)."""
     reader = open_reader(path)
     try:
@@ -432,7 +432,7 @@ def scan_bag(path: Path) -> BagFile:
         end_ns=end if count else 0,
         message_count=count,
         size=sum(p.stat().st_size for p in files),
-        sha256=_digest(files),
+        sha256=_digest(files) if digest else "",
     )
 
 

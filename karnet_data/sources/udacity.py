@@ -26,9 +26,9 @@ STEERING_RATIO = 14.8  # also in the map; kept here for readers and tests
 def udacity_topic_map(camera: str = "center") -> TopicMap:
     """The shipped Udacity topic map with `camera` selected."""
     text = resources.files("karnet_data").joinpath("topic_maps/udacity.toml").read_text("utf-8")
-    return parse_topic_map(
-        tomllib.loads(text), where="karnet_data/topic_maps/udacity.toml"
-    ).with_camera(camera)
+    return parse_topic_map(tomllib.loads(text), where="karnet_data/topic_maps/udacity.toml").with_camera(
+        camera
+    )
 
 
 class UdacitySource:

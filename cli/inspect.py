@@ -1,0 +1,98 @@
+"""`karnet inspect BAG_OR_FOLDER...`: what the bags hold, and whether a topic map fits them."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from .common import fails_cleanly
+
+if TYPE_CHECKING:  # imported lazily so `karnet --help` stays instant
+    from karnet_data.inspect import BagReport, InspectReport
+
+PATHS = typer.Argument(..., help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them.")
+TOPICS = typer.Option(None, "--topics", help="Check this topic map (TOML) instead of the Udacity preset.")
+STARTER_MAP = typer.Option(
+    False, "--topic-map", help="Print only a starter topic map (TOML) guessed from the topics."
+)
+JOIN_GAP = typer.Option(5.0, "--join-gap-s", min=0.0, help="Pause that separates two drives in a folder.")
+
+
+@fails_cleanly
+def inspect(
+    paths: list[Path] = PATHS,
+    topic_map: bool = STARTER_MAP,
+    topics: Path | None = TOPICS,
+    join_gap_s: float = JOIN_GAP,
+) -> None:
+    """Topics, types, counts, rates and time span of each bag; how the files group into drives;
+    which topics of the Udacity preset (or of --topics MAP.toml) were found.
+
+    Drives are grouped as `karnet ingest` groups them: bags of one folder form one drive while each
+    starts no later than --join-gap-s after the previous ones end; a longer pause, or another
+    folder, starts a new drive.
+
+    `karnet inspect BAGS --topic-map > car.toml` writes a starter map for `karnet ingest rosbag`.
+    """
+    from karnet_data.inspect import inspect_bags, starter_topic_map
+    from karnet_data.sources.rosbag import load_topic_map
+    from karnet_data.sources.udacity import udacity_topic_map
+
+    chosen = load_topic_map(topics) if topics else udacity_topic_map()
+    report = inspect_bags(paths, chosen, join_gap_s=join_gap_s)
+    if topic_map:
+        typer.echo(starter_topic_map(report.topic_types()), nl=False)
+        return
+    out = Console(soft_wrap=True)
+    for bag in report.bags:
+        out.print(_bag_table(bag))
+    out.print(_drives_table(report.drives))
+    out.print(_matches_table(report))
+
+
+def _utc(t_ns: int | None) -> str:
+    if not t_ns:
+        return "-"
+    return datetime.fromtimestamp(t_ns / 1e9, tz=UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+
+
+def _bag_table(bag: BagReport) -> Table:
+    title = (
+        f"{bag.path}  ({bag.kind}, chunks: {bag.compression}, {bag.message_count} messages, "
+        f"{bag.duration_s:.1f} s from {_utc(bag.start_ns)} UTC)"
+    )
+    table = Table(title=title, title_justify="left")
+    for column in ("topic", "type", "count", "rate Hz", "first +s", "definition"):
+        numeric = column in ("count", "rate Hz", "first +s")
+        table.add_column(column, justify="right" if numeric else "left", overflow="fold")
+    for t in bag.topics:
+        rate = f"{t.rate_hz:.2f}" if t.rate_hz is not None else "-"
+        first = f"{(t.first_ns - bag.start_ns) / 1e9:.3f}" if t.first_ns is not None else "-"
+        table.add_row(t.topic, t.msgtype, str(t.count), rate, first, t.definition)
+    if not bag.topics:
+        table.add_row("(no messages)", "", "0", "-", "-", "")
+    return table
+
+
+def _drives_table(drives: list[tuple[str, list[str]]]) -> Table:
+    table = Table(title="drives (one episode each)", title_justify="left")
+    table.add_column("drive id", overflow="fold")
+    table.add_column("bags", overflow="fold")
+    for drive_id, files in drives:
+        table.add_row(drive_id, "\n".join(files))
+    return table
+
+
+def _matches_table(report: InspectReport) -> Table:
+    table = Table(title=f"topic map {report.topic_map!r}", title_justify="left")
+    for column in ("stream", "found", "candidates (preference order)", "required"):
+        table.add_column(column, overflow="fold")
+    for m in report.matches:
+        found = m.found or ("[red]MISSING[/]" if m.required else "-")
+        table.add_row(m.stream, found, ", ".join(m.candidates), "yes" if m.required else "no")
+    return table
