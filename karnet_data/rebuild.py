@@ -1,0 +1,229 @@
+"""Rerun a dataset's recorded recipe, and regenerate its derived views (card, manifest).
+
+The recipe is meta/provenance.json: the source rebuilt from its description through the source registry,
+and the `IngestConfig` from its recorded dict. Recorded source files are checked by size and sha256
+before anything is built. The same sources, config and library versions give the same version id;
+library versions that differ from the recorded ones are reported, since they alone can change bytes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import logging
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from karnet_data.config import from_dict
+from karnet_data.dataset import Dataset, open_dataset
+from karnet_data.diff import Change, compare_files, is_derived
+from karnet_data.errors import DatasetError, SourceError
+from karnet_data.pipeline import IngestConfig, Progress, build_dataset, write_card_and_manifest
+from karnet_data.records import sha256_file
+from karnet_data.schema import MANIFEST_PATH, PROVENANCE_PATH
+from karnet_data.sources.base import Source, get_source
+from karnet_data.versioning import build_manifest, library_versions, recipe_id
+
+log = logging.getLogger(__name__)
+
+# Importing a source module registers it; the optional ones may be absent from an installation.
+SOURCE_MODULES = ("karnet_data.sources.highway",)
+OPTIONAL_SOURCE_MODULES = ("karnet_data.sources.udacity", "karnet_data.sources.rosbag")
+
+
+@dataclass(frozen=True)
+class RebuildResult:
+    recorded_version_id: str
+    rebuilt_version_id: str
+    recorded_recipe_id: str
+    rebuilt_recipe_id: str
+    path: Path | None  # where the rebuild is kept; None when it was removed (--check)
+    differing_files: list[Change]  # content files only: the card and MCAP files are derived
+    warnings: list[str] = field(default_factory=list)
+    provenance_edited: bool = False  # the recorded settings no longer hash to the recorded recipe id
+    versions_differ: bool = False
+
+    @property
+    def matches(self) -> bool:
+        return self.recorded_version_id == self.rebuilt_version_id
+
+    def reason(self) -> str:
+        """Why the version ids differ, in one line; empty when they match."""
+        if self.matches:
+            return ""
+        if self.provenance_edited:
+            return (
+                f"{PROVENANCE_PATH} was changed after the build: its settings no longer give its recipe id "
+                f"{self.recorded_recipe_id[:12]}"
+            )
+        if self.versions_differ:
+            return "the installed library versions differ from the recorded ones"
+        if self.recorded_recipe_id != self.rebuilt_recipe_id:
+            return f"the recipe id differs ({self.recorded_recipe_id[:12]} -> {self.rebuilt_recipe_id[:12]})"
+        return "same recipe and library versions but other bytes: the build is not deterministic; report it"
+
+
+# --- the recorded recipe -------------------------------------------------------------------------
+
+
+def _register_sources() -> None:
+    for name in SOURCE_MODULES:
+        importlib.import_module(name)
+    for name in OPTIONAL_SOURCE_MODULES:
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
+
+
+def recorded_recipe(ds: Dataset) -> tuple[Source, IngestConfig]:
+    """The source and config a dataset was built with, from meta/provenance.json."""
+    where = str(ds.root / PROVENANCE_PATH)
+    described = ds.provenance.get("source")
+    if not isinstance(described, dict) or "name" not in described:
+        raise DatasetError(f"{where}: no recorded source (key 'source.name'); rebuild with `karnet ingest`")
+    _register_sources()
+    config = from_dict(IngestConfig, ds.provenance.get("config"), f"{where}: config")
+    return get_source(str(described["name"]), described), config
+
+
+def recorded_source_files(ds: Dataset) -> dict[str, str]:
+    """{path: sha256} of every source file the provenance or episodes.parquet names."""
+    files = {str(f["path"]): str(f["sha256"]) for f in ds.provenance.get("source", {}).get("files", [])}
+    for row in ds.episodes().select(["source_files", "source_sha256"]).to_pylist():
+        files.update(zip(row["source_files"] or [], row["source_sha256"] or [], strict=True))
+    return dict(sorted(files.items()))
+
+
+def check_source_files(ds: Dataset) -> None:
+    """Raise SourceError naming the first recorded source file that is missing or changed."""
+    sizes = {str(f["path"]): f.get("size") for f in ds.provenance.get("source", {}).get("files", [])}
+    for path, sha in recorded_source_files(ds).items():
+        file = Path(path)
+        if not file.is_file():
+            raise SourceError(
+                f"{ds.root / PROVENANCE_PATH}: source file {path} (sha256 {sha[:12]}) is missing; "
+                "restore it to rebuild this dataset"
+            )
+        size = sizes.get(path)
+        changed = size is not None and file.stat().st_size != size
+        if changed or sha256_file(file) != sha:
+            raise SourceError(
+                f"source file {path} changed since {ds.root} was built (recorded sha256 {sha[:12]}); "
+                "restore the original to rebuild, or ingest the new file as a new dataset"
+            )
+
+
+def provenance_edited(provenance: dict[str, Any]) -> bool:
+    """True when the recorded settings do not hash to the recorded recipe id."""
+    config, source, versions = (provenance.get(k) for k in ("config", "source", "versions"))
+    if not (isinstance(config, dict) and isinstance(source, dict) and isinstance(versions, dict)):
+        return True
+    return bool(recipe_id(config, source, versions) != provenance.get("recipe_id"))
+
+
+def version_drift(recorded: dict[str, str]) -> list[str]:
+    """One line per library whose installed version differs from the recorded one."""
+    installed = library_versions()
+    lines = []
+    for name in sorted(set(recorded) | set(installed)):
+        was, now = recorded.get(name, "absent"), installed.get(name, "absent")
+        if was != now:
+            lines.append(f"{name} {was} recorded, {now} installed")
+    return lines
+
+
+# --- derived views -------------------------------------------------------------------------------
+
+
+def content_changes(ds: Dataset) -> list[Change]:
+    """Content files (data/, meta/) that differ from the manifest; derived files are ignored."""
+    recorded = [f for f in ds.manifest.get("files", []) if not is_derived(str(f["path"]))]
+    current = build_manifest(ds.root, exclude_derived=True)["files"]
+    return compare_files(recorded, current)
+
+
+def check_content(ds: Dataset) -> None:
+    """Raise DatasetError when the content no longer matches the manifest (the fix: verify, rebuild)."""
+    changes = content_changes(ds)
+    if changes:
+        names = ", ".join(f"{c.key} ({c.kind})" for c in changes[:5])
+        raise DatasetError(
+            f"{ds.root}: {len(changes)} file(s) differ from {MANIFEST_PATH}: {names}; see "
+            f"`karnet dataset verify {ds.root}` or rebuild with `karnet dataset rebuild {ds.root} --out NEW`"
+        )
+
+
+def refresh_derived(root: Path, *, check: bool = True) -> dict[str, Any]:
+    """Regenerate the card and the manifest (which then lists the MCAP files); the version id is kept."""
+    ds = open_dataset(root)
+    if check:
+        check_content(ds)
+    manifest = write_card_and_manifest(root)
+    if manifest["version_id"] != ds.version_id:
+        raise DatasetError(f"{root}: version id changed on refresh; run `karnet dataset verify {root}`")
+    return manifest
+
+
+# --- rebuilding ----------------------------------------------------------------------------------
+
+
+def _scratch(root: Path) -> Path:
+    return root.resolve().parent / f".{root.resolve().name}.rebuild-{os.getpid()}"
+
+
+def rebuild(
+    root: Path,
+    out: Path | None = None,
+    *,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+) -> RebuildResult:
+    """Rerun the recipe of `root` into `out`, or into a scratch folder removed afterwards (out=None)."""
+    ds = open_dataset(root)
+    if out is not None and out.resolve() == root.resolve():
+        raise DatasetError(f"{out}: is the dataset being rebuilt; pass another --out (or --check)")
+    drift = version_drift(ds.provenance.get("versions", {}))
+    warnings = [f"library version differs: {line}" for line in drift] + _modified_warning(ds)
+    check_source_files(ds)
+    source, config = recorded_recipe(ds)
+    target = out if out is not None else _scratch(root)
+    if out is None:
+        shutil.rmtree(target, ignore_errors=True)
+    try:
+        result = build_dataset(
+            source, config, target, workers=workers, overwrite=overwrite, progress=progress
+        )
+        rebuilt = open_dataset(target)
+        differing = _content_diff(ds, rebuilt)
+    finally:
+        if out is None:
+            shutil.rmtree(target, ignore_errors=True)
+    return RebuildResult(
+        recorded_version_id=ds.version_id,
+        rebuilt_version_id=result.version_id,
+        recorded_recipe_id=ds.recipe_id,
+        rebuilt_recipe_id=result.recipe_id,
+        path=out,
+        differing_files=differing,
+        warnings=warnings,
+        provenance_edited=provenance_edited(ds.provenance),
+        versions_differ=bool(drift),
+    )
+
+
+def _modified_warning(ds: Dataset) -> list[str]:
+    modified = content_changes(ds)
+    if not modified:
+        return []
+    names = ", ".join(c.key for c in modified[:5])
+    return [f"{ds.root} no longer matches its manifest ({names}); the recipe is read as it is now"]
+
+
+def _content_diff(recorded: Dataset, rebuilt: Dataset) -> list[Change]:
+    def content(ds: Dataset) -> list[dict[str, Any]]:
+        return [f for f in ds.manifest.get("files", []) if not is_derived(str(f["path"]))]
+
+    return compare_files(content(recorded), content(rebuilt))
