@@ -1,0 +1,74 @@
+"""`karnet export mcap`: write episodes as MCAP files for Foxglove."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import typer
+
+from .common import fails_cleanly, progress_bar
+
+if TYPE_CHECKING:
+    from karnet_data.dataset import Dataset
+
+DIR = typer.Argument(..., help="A dataset folder written by `karnet ingest`.")
+OUT = typer.Option(
+    None,
+    "--out",
+    "-o",
+    help="With --episode: the .mcap file; with --all: a folder. Left out: DIR/mcap/, "
+    "listed in the dataset's manifest (its version id does not change).",
+)
+
+app = typer.Typer(help="Export a dataset for viewing in other tools.", no_args_is_help=True)
+
+
+@app.callback()
+def _group() -> None:
+    """Export a dataset for viewing in other tools."""  # a callback keeps `mcap` a subcommand
+
+
+@app.command()
+@fails_cleanly
+def mcap(
+    root: Path = DIR,
+    episode: str | None = typer.Option(None, "--episode", "-e", help="Export this episode id only."),
+    all_episodes: bool = typer.Option(False, "--all", help="Export every episode."),
+    out: Path | None = OUT,
+) -> None:
+    """Camera frames (foxglove.CompressedImage), EKF states, IMU, GNSS, vehicle signals and action classes.
+
+    Open the file in Foxglove: the Image panel shows /camera/front, the Plot panel /ekf/corrected.east_m,
+    /vehicle.speed_mps or /action.class, the Map panel /gnss. The same dataset gives the same bytes.
+    """
+    from karnet_data.dataset import open_dataset
+
+    if (episode is None) == (not all_episodes):
+        raise typer.BadParameter("pass exactly one of --episode ID and --all")
+    ds = open_dataset(root)
+    paths = _all(ds, out) if episode is None else [_one(ds, episode, out)]
+    for path in paths:
+        typer.echo(f"wrote {path}")
+
+
+def _one(ds: Dataset, episode: str, out: Path | None) -> Path:
+    from karnet_data.mcap_export import write_episode_mcap
+    from karnet_data.rebuild import check_content, refresh_derived
+    from karnet_data.schema import MCAP_DIR
+
+    if out is not None:
+        return write_episode_mcap(ds, episode, out)
+    check_content(ds)  # refuse before writing into a damaged dataset
+    path = write_episode_mcap(ds, episode, ds.root / MCAP_DIR / f"{episode}.mcap")
+    refresh_derived(ds.root, check=False)
+    return path
+
+
+def _all(ds: Dataset, out: Path | None) -> list[Path]:
+    from karnet_data.mcap_export import episode_ids, export_dataset_mcap, export_mcap_files
+
+    with progress_bar("mcap", len(episode_ids(ds))) as advance:
+        if out is None:
+            return export_dataset_mcap(ds.root, on_episode=lambda e: advance(1, e))
+        return export_mcap_files(ds, out, on_episode=lambda e: advance(1, e))
