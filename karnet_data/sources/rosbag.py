@@ -466,11 +466,11 @@ def group_drives(bags: Sequence[BagFile], join_gap_s: float) -> list[list[BagFil
 
 
 def drive_ids(groups: Sequence[Sequence[BagFile]]) -> list[str]:
-    """`FOLDER-FIRSTSTEM` per drive, made unique with a short hash of the folder path if needed."""
+    """`FOLDER-STEM` per drive (the first bag name in sorted order), unique with a hash if needed."""
     import hashlib
 
     def base(group: Sequence[BagFile]) -> str:
-        first = Path(group[0].path)
+        first = min(Path(b.path) for b in group)
         stem = first.name.removesuffix(first.suffix) if first.suffix else first.name
         return _safe_id(f"{first.parent.name}-{stem}" if first.parent.name else stem)
 
@@ -901,8 +901,8 @@ class RosbagDrive:
         return signals
 
     def _camera_topics(self) -> tuple[tuple[str, ...], str | None]:
-        first = Path(self.files[0].path)
-        return self.topic_map.camera.candidates([first.name, first.parent.name])
+        names = {n for f in self.files for n in (Path(f.path).name, Path(f.path).parent.name)}
+        return self.topic_map.camera.candidates(sorted(names))
 
     def _camera_selection(
         self, topics: dict[str, list[tuple[str, Connection]]], bags: BagSet
