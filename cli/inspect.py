@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -48,7 +49,7 @@ def inspect(
     if topic_map:
         typer.echo(starter_topic_map(report.topic_types()), nl=False)
         return
-    out = Console(soft_wrap=True)
+    out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 200)  # piped: do not fold topics
     for bag in report.bags:
         out.print(_bag_table(bag))
     out.print(_drives_table(report.drives))

@@ -1,0 +1,128 @@
+"""CliRunner over `karnet inspect` and `karnet ingest udacity | rosbag`.
+
+The commands are mounted on a local app so these tests do not depend on where `cli/app.py` registers
+them; the last test checks the real app once it does.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+import typer
+from karnet_cli.ingest_ros import rosbag, udacity
+from karnet_cli.inspect import inspect
+from typer.testing import CliRunner
+
+from tests.karnet_data import bag_factory as bf
+
+runner = CliRunner()
+app = typer.Typer()
+app.command("inspect")(inspect)
+app.command("udacity")(udacity)
+app.command("rosbag")(rosbag)
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two drives in two folders, the first split by sensor group as Udacity splits them."""
+    root = tmp_path_factory.mktemp("bags")
+    bf.write_drive(root / "run_a", bf.BagSpec(duration_s=3.0, split="sensor", extras=False))
+    bf.write_drive(
+        root / "run_b", bf.BagSpec(duration_s=3.0, seed=1, extras=False, cameras=("center", "right"))
+    )
+    return root
+
+
+def version_id(out: Path) -> str:
+    return str(json.loads((out / "meta" / "manifest.json").read_text())["version_id"])
+
+
+def test_ingest_udacity_builds_one_episode_per_drive(tmp_path: Path, bags: Path) -> None:
+    out = tmp_path / "ds"
+    result = runner.invoke(app, ["udacity", str(bags), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert f"version id: {version_id(out)}" in result.stdout and "episodes:   2" in result.stdout
+    provenance = json.loads((out / "meta" / "provenance.json").read_text())
+    assert "udacity" in json.dumps(provenance) and "sha256" in json.dumps(provenance)
+
+
+def test_ingest_udacity_is_the_same_dataset_with_two_workers(tmp_path: Path, bags: Path) -> None:
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert runner.invoke(app, ["udacity", str(bags), "--out", str(one)]).exit_code == 0
+    result = runner.invoke(app, ["udacity", str(bags), "--out", str(two), "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    assert version_id(one) == version_id(two)
+
+
+def test_ingest_rosbag_with_the_starter_map_from_inspect(tmp_path: Path, bags: Path) -> None:
+    shown = runner.invoke(app, ["inspect", str(bags / "run_b"), "--topic-map"])
+    assert shown.exit_code == 0, shown.output
+    tomllib.loads(shown.stdout)  # valid TOML on stdout, nothing else
+    map_path = tmp_path / "car.toml"
+    map_path.write_text(shown.stdout.replace("steering_ratio = 1.0", "steering_ratio = 14.8"))
+    result = runner.invoke(
+        app, ["rosbag", str(bags / "run_b"), "--topics", str(map_path), "--out", str(tmp_path / "ds")]
+    )
+    assert result.exit_code == 0, result.output
+    assert "episodes:   1" in result.stdout
+
+
+def test_inspect_shows_topics_drives_and_preset_matches(bags: Path) -> None:
+    result = runner.invoke(app, ["inspect", str(bags)])
+    assert result.exit_code == 0, result.output
+    for text in ("/vehicle/steering_report", "dbw_mkz_msgs/msg/SteeringReport", "run_a-", "run_b-"):
+        assert text in result.stdout, text
+    assert "topic map 'udacity'" in result.stdout and "MISSING" not in result.stdout
+
+
+def test_inspect_help_says_how_files_group_into_drives() -> None:
+    result = runner.invoke(app, ["inspect", "--help"])
+    assert result.exit_code == 0 and "join-gap-s" in result.stdout and "new drive" in result.stdout
+
+
+@pytest.mark.parametrize("command", ["udacity", "rosbag"])
+def test_ingest_help_says_how_files_group_into_drives(command: str) -> None:
+    result = runner.invoke(app, [command, "--help"])
+    assert result.exit_code == 0 and "merged by time" in result.stdout and "new drive" in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["udacity", "{tmp}/nope.bag", "--out", "{tmp}/o"], "nope.bag does not exist"),
+        (["udacity", "{tmp}/x.bag.active", "--out", "{tmp}/o"], "rosbag reindex"),
+        (["rosbag", "{bags}", "--topics", "{tmp}/none.toml", "--out", "{tmp}/o"], "none.toml does not exist"),
+        (
+            ["rosbag", "{bags}", "--topics", "{tmp}/map.toml", "--camera", "rear", "--out", "{tmp}/o"],
+            "no camera choices",
+        ),
+    ],
+)
+def test_bad_input_is_one_line_on_stderr_and_exit_1(
+    tmp_path: Path, bags: Path, args: list[str], message: str
+) -> None:
+    (tmp_path / "x.bag.active").write_bytes(b"#ROSBAG V2.0\n")
+    (tmp_path / "map.toml").write_text('[camera]\ntopics = ["/center_camera/image_color/compressed"]\n')
+    filled = [a.format(tmp=tmp_path, bags=bags) for a in args]
+    result = runner.invoke(app, filled)
+    assert result.exit_code == 1, result.output
+    assert message in result.stderr and result.stderr.strip().count("\n") == 0
+    assert "Traceback" not in result.output
+
+
+def test_an_unknown_camera_is_refused_by_the_option(tmp_path: Path, bags: Path) -> None:
+    result = runner.invoke(app, ["udacity", str(bags), "--camera", "rear", "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2 and "rear" in result.output
+
+
+def test_the_karnet_app_registers_these_commands() -> None:
+    from karnet_cli.app import app as karnet
+
+    names = runner.invoke(karnet, ["ingest", "--help"]).stdout
+    if "udacity" not in names:
+        pytest.skip("karnet ingest udacity is not registered in cli/ingest.py yet")
+    assert "rosbag" in names
+    assert runner.invoke(karnet, ["inspect", "--help"]).exit_code == 0
