@@ -75,6 +75,7 @@ class BagSpec:
     twist: bool = False
     extras: bool = True  # throttle, brake and gear reports
     steering_definition: str | None = None  # another SteeringReport definition (driver version)
+    texture: float = 0.0  # std of a blurred noise field on each frame: real-sized JPEGs (12: ~50 kB)
     # faults
     corrupt_frames: tuple[int, ...] = ()
     truncated_frames: tuple[int, ...] = ()
@@ -144,7 +145,13 @@ def typestore(steering_definition: str | None = None) -> Typestore:
 # --- frames -----------------------------------------------------------------------------------
 
 
-def frame_bgr(index: int, t_s: float) -> np.ndarray:
+@functools.lru_cache(maxsize=2)
+def _texture(std: float) -> np.ndarray:
+    noise = np.random.default_rng(7).normal(0.0, 3 * std, (HEIGHT, 2 * WIDTH)).astype(np.float32)
+    return cv2.GaussianBlur(noise, (0, 0), 1.5)
+
+
+def frame_bgr(index: int, t_s: float, texture: float = 0.0) -> np.ndarray:
     """A 640x480 BGR frame: a road offset by the steering, the index code and two colour patches."""
     image = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
     image[:, :] = np.linspace(60, 180, WIDTH, dtype=np.uint8)[None, :, None]
@@ -154,6 +161,10 @@ def frame_bgr(index: int, t_s: float) -> np.ndarray:
         np.array([[centre - 30, 300], [centre + 30, 300], [centre + 200, 479], [centre - 200, 479]]),
         (90, 90, 90),
     )
+    if texture:
+        shift = (index * 37) % WIDTH
+        field_ = _texture(texture)[:, shift : shift + WIDTH, None]
+        image = np.clip(image + field_, 0, 255).astype(np.uint8)
     image[RED_PATCH] = (0, 0, 255)
     image[BLUE_PATCH] = (255, 0, 0)
     for bit in range(CODE_BITS):
@@ -257,7 +268,7 @@ def _camera_records(spec: BagSpec, m: _Messages, rng: np.random.Generator, out: 
 def _camera_message(
     spec: BagSpec, m: _Messages, index: int, t_s: float, header_ns: int, camera: str
 ) -> bytes:
-    bgr = frame_bgr(index, t_s)
+    bgr = frame_bgr(index, t_s, spec.texture)
     header = m.header(header_ns, f"{camera}_camera")
     if spec.raw_encoding:
         pixels, channels = raw_pixels(bgr, spec.raw_encoding)
