@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from karnet_data import FORMAT_VERSION
 from karnet_data.config import from_dict
 from karnet_data.dataset import Dataset, open_dataset
 from karnet_data.diff import Change, compare_files, is_derived
@@ -44,6 +45,7 @@ class RebuildResult:
     differing_files: list[Change]  # content files only: the card and MCAP files are derived
     warnings: list[str] = field(default_factory=list)
     provenance_edited: bool = False  # the recorded settings no longer hash to the recorded recipe id
+    format_differs: bool = False  # built by a karnet with another FORMAT_VERSION
     versions_differ: bool = False
 
     @property
@@ -59,6 +61,8 @@ class RebuildResult:
                 f"{PROVENANCE_PATH} was changed after the build: its settings no longer give its recipe id "
                 f"{self.recorded_recipe_id[:12]}"
             )
+        if self.format_differs:
+            return f"the dataset was written in another format version than this karnet's {FORMAT_VERSION}"
         if self.versions_differ:
             return "the installed library versions differ from the recorded ones"
         if self.recorded_recipe_id != self.rebuilt_recipe_id:
@@ -190,6 +194,8 @@ def rebuild(
     check_source_files(ds)
     source, config = recorded_recipe(ds)
     target = out if out is not None else _scratch(root)
+    same_format = ds.provenance.get("format_version") == FORMAT_VERSION
+    log.info("rebuilding %s from its recorded %s source into %s", root, source.name, target)
     if out is None:
         shutil.rmtree(target, ignore_errors=True)
     try:
@@ -209,7 +215,8 @@ def rebuild(
         path=out,
         differing_files=differing,
         warnings=warnings,
-        provenance_edited=provenance_edited(ds.provenance),
+        provenance_edited=same_format and provenance_edited(ds.provenance),
+        format_differs=not same_format,
         versions_differ=bool(drift),
     )
 
