@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import enum
 import fnmatch
+import hashlib
 import heapq
 import logging
 import math
@@ -217,7 +218,7 @@ def parse_topic_map(data: dict[str, Any], where: str = "topic map") -> TopicMap:
     _no_unknown(data, known, where)
     if "camera" not in data:
         raise ConfigError(f"{where}: a [camera] table is required")
-    streams = {n: _parse_stream(data[n], f"{where}: [{n}]") for n in STREAM_NAMES if n in data}
+    streams = {n: _parse_stream(n, data[n], f"{where}: [{n}]") for n in STREAM_NAMES if n in data}
     return TopicMap(
         name=str(data.get("name", "custom")),
         description=str(data.get("description", "")),
@@ -256,15 +257,17 @@ def _str_tuple(value: Any, where: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _parse_stream(data: Any, where: str) -> StreamSpec:
+def _parse_stream(name: str, data: Any, where: str) -> StreamSpec:
     _no_unknown(data, {"topics", "required", "clock"}, where)
     topics = []
     for item in data.get("topics", []):
         if isinstance(item, str):
             item = {"topic": item}
         _no_unknown(item, {"topic", "fields"}, f"{where} topic")
+        if "topic" not in item:
+            raise ConfigError(f"{where}: every entry of topics needs topic = '/name', got {item!r}")
         fields = item.get("fields", {})
-        _no_unknown(fields, set(STREAM_COLUMNS[where.rsplit("[", 1)[1].rstrip("]")]), f"{where} fields")
+        _no_unknown(fields, set(STREAM_COLUMNS[name]), f"{where} fields")
         topics.append(TopicSpec(topic=str(item["topic"]), fields={str(k): str(v) for k, v in fields.items()}))
     if not topics:
         raise ConfigError(f"{where}: list at least one topic, e.g. topics = ['/imu/data']")
@@ -307,7 +310,9 @@ def _parse_options(data: Any, where: str) -> MapOptions:
     axes = tuple(str(a) for a in data.get("imu_axes", defaults.imu_axes))
     if len(axes) != 3 or not set(axes) <= set(_AXES) or len({a[-1] for a in axes}) != 3:
         raise ConfigError(f"{where}: imu_axes {list(axes)} must permute x, y, z with optional '-'")
-    numbers = {k: float(v) for k, v in data.items() if k not in ("imu_axes", "accel_from_speed")}
+    numbers = {
+        k: _number(v, f"{where} {k}") for k, v in data.items() if k not in ("imu_axes", "accel_from_speed")
+    }
     for key, value in numbers.items():
         if not math.isfinite(value) or (key != "steering_sign" and value <= 0):
             raise ConfigError(f"{where}: {key} = {value} must be a positive number")
@@ -321,16 +326,17 @@ def _parse_options(data: Any, where: str) -> MapOptions:
     )
 
 
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    return float(value)
+
+
 # -------------------------------------------------------------------------------------------------
 # Finding bags and grouping them into drives
 # -------------------------------------------------------------------------------------------------
 
 ROS2_SUFFIXES = (".mcap", ".db3")
-BAG_HELP = (
-    "Files of one folder form one drive while each bag starts no later than --join-gap-s after "
-    "the previous ones end (split recordings, merged by time); a longer pause, or another folder, "
-    "starts a new drive. A folder is searched recursively for .bag, .mcap and ROS2 bag folders."
-)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -343,10 +349,6 @@ class BagFile:
     message_count: int
     size: int
     sha256: str
-
-    @property
-    def is_ros2(self) -> bool:
-        return not self.path.endswith(".bag")
 
     def source_file(self) -> SourceFile:
         return SourceFile(path=self.path, sha256=self.sha256, size=self.size)
@@ -437,10 +439,9 @@ def scan_bag(path: Path, *, digest: bool = True) -> BagFile:
 
 
 def _digest(files: list[Path]) -> str:
+    """sha256 of a file; for a ROS2 bag folder, of the names and digests of its files."""
     if len(files) == 1:
         return sha256_file(files[0])
-    import hashlib
-
     combined = "".join(f"{p.name}:{sha256_file(p)}\n" for p in files)
     return hashlib.sha256(combined.encode()).hexdigest()
 
@@ -467,18 +468,18 @@ def group_drives(bags: Sequence[BagFile], join_gap_s: float) -> list[list[BagFil
 
 def drive_ids(groups: Sequence[Sequence[BagFile]]) -> list[str]:
     """`FOLDER-STEM` per drive (the first bag name in sorted order), unique with a hash if needed."""
-    import hashlib
 
     def base(group: Sequence[BagFile]) -> str:
         first = min(Path(b.path) for b in group)
         stem = first.name.removesuffix(first.suffix) if first.suffix else first.name
         return _safe_id(f"{first.parent.name}-{stem}" if first.parent.name else stem)
 
-    ids = [base(g) for g in groups]
-    for i, group in enumerate(groups):
-        if ids.count(ids[i]) > 1:
-            tag = hashlib.sha256(str(Path(group[0].path).parent).encode()).hexdigest()[:8]
-            ids[i] = f"{ids[i]}-{tag}"
+    bases = [base(g) for g in groups]
+    ids = []
+    for name, group in zip(bases, groups, strict=True):
+        if bases.count(name) > 1:
+            name += "-" + hashlib.sha256(str(Path(group[0].path).parent).encode()).hexdigest()[:8]
+        ids.append(name)
     return ids
 
 
@@ -639,7 +640,12 @@ _STAMP_CDR_BE = struct.Struct(">4xlL")
 
 
 def raw_header_stamp_ns(raw: bytes, *, ros1: bool) -> int:
-    """Header stamp of a message whose first field is a std_msgs/Header, without deserialising."""
+    """Header stamp of a message whose first field is a std_msgs/Header, without deserialising.
+
+    0 (no stamp) for a message too short to hold one; decoding it later gives a corrupt frame.
+    """
+    if len(raw) < 12:
+        return 0
     if ros1:
         sec, nsec = _STAMP.unpack_from(raw)
         return int(sec) * 1_000_000_000 + int(nsec)
