@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from . import dataset, evaluate, ingest, train
+from . import dataset, dataset_extra, evaluate, export, ingest, train
 from .common import setup_logging
 
 app = typer.Typer(
@@ -24,8 +24,13 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
     setup_logging(verbose)
 
 
+dataset.app.command("diff")(dataset_extra.diff)
+dataset.app.command("rebuild")(dataset_extra.rebuild)
+dataset.app.command("card")(dataset_extra.card)
+
 app.add_typer(ingest.app, name="ingest")
 app.add_typer(dataset.app, name="dataset")
+app.add_typer(export.app, name="export")
 app.add_typer(train.app, name="train")
 app.command("eval-classifier")(evaluate.eval_classifier)
 

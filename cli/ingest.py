@@ -15,13 +15,23 @@ OUT = typer.Option(
     ..., "--out", "-o", help="Dataset folder to create (refused if it exists, see --overwrite)."
 )
 WORKERS = typer.Option(1, "--workers", "-j", min=1, help="Drives processed in parallel; output is identical.")
+MCAP = typer.Option(
+    False, "--mcap", help="Also write mcap/EPISODE.mcap for Foxglove (not part of the version id)."
+)
 OVERWRITE = typer.Option(
     False, "--overwrite", help="Replace an existing dataset at --out (only once the new one is complete)."
 )
 
 
 def run_build(
-    source: Any, config: Any, out: Path, *, workers: int, overwrite: bool, expected_frames: int | None
+    source: Any,
+    config: Any,
+    out: Path,
+    *,
+    workers: int,
+    overwrite: bool,
+    expected_frames: int | None,
+    mcap: bool = False,
 ) -> Any:
     """Build with a progress bar and print the summary; shared by every `ingest` command."""
     from karnet_data.pipeline import build_dataset, planned_recipe_id
@@ -36,6 +46,11 @@ def run_build(
             overwrite=overwrite,
             progress=lambda kind, n: advance(n, "") if kind == "frames" else None,
         )
+    if mcap:
+        from karnet_data.mcap_export import export_dataset_mcap
+
+        with progress_bar("mcap", len(result.episodes)) as advance:
+            export_dataset_mcap(result.path, on_episode=lambda *_: advance(1, ""))
     typer.echo(f"dataset:    {result.path}")
     typer.echo(f"version id: {result.version_id}")
     typer.echo(f"recipe id:  {result.recipe_id}")
@@ -63,6 +78,7 @@ def highway(
     gnss_sigma_m: float = typer.Option(1.0, help="GNSS horizontal noise std in metres."),
     workers: int = WORKERS,
     overwrite: bool = OVERWRITE,
+    mcap: bool = MCAP,
 ) -> None:
     """Simulate highway-env rollouts driven by its IDM/MOBIL autopilot and build a dataset.
 
@@ -94,4 +110,5 @@ def highway(
         workers=workers,
         overwrite=overwrite,
         expected_frames=episodes * steps,
+        mcap=mcap,
     )

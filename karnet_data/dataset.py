@@ -41,7 +41,12 @@ class Dataset:
         return [self.root / name for name in self.info["shards"]]
 
     def episodes(self) -> pa.Table:
-        return pq.read_table(self.root / EPISODES_PATH)
+        path = self.root / EPISODES_PATH
+        if not path.is_file():
+            raise DatasetError(
+                f"{path}: missing; the dataset is incomplete, rebuild it with `karnet dataset rebuild`"
+            )
+        return pq.read_table(path)
 
     def column_stats(self, column: str) -> dict[str, float]:
         """Train-split statistics of one scalar column (`ekf_corrected[2]` for list entries)."""
