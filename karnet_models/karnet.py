@@ -1,0 +1,78 @@
+"""KARNet: the autoencoder plus a GRU that predicts the next latent, fused with the EKF state.
+
+    l_t      = W_fc1 [e_t, s...]        e_t = E(x_t), the frame's latent
+    h_t      = GRU(l_t, h_{t-1})
+    l̂_{t+1} = W_fc2 [h_t, s...]        x̂_{t+1} = D(l̂_{t+1})
+
+Fusion says where the EKF states enter: `none` (images only), `early` (s^c_t and s^p_t beside e_t,
+before the GRU) or `late` (s^c_t before the GRU, s^p_t beside h_t before the FC that feeds the decoder).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
+
+
+class Fusion(enum.StrEnum):
+    NONE = "none"
+    EARLY = "early"
+    LATE = "late"
+
+
+@dataclass(frozen=True, kw_only=True)
+class KARNetConfig:
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
+    hidden_dim: int = 128  # GRU
+    state_dim: int = 4  # [east m, north m, v_east m/s, v_north m/s], normalised
+    fusion: Fusion = Fusion.EARLY
+
+
+class KARNet(nn.Module):
+    def __init__(self, config: KARNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        latent, hidden, state = config.autoencoder.latent_dim, config.hidden_dim, config.state_dim
+        before = {Fusion.NONE: 0, Fusion.EARLY: 2 * state, Fusion.LATE: state}[config.fusion]
+        after = state if config.fusion is Fusion.LATE else 0
+        self.autoencoder = Autoencoder(config.autoencoder)
+        self.fc_in = nn.Linear(latent + before, latent)  # W_fc1
+        self.gru = nn.GRUCell(latent, hidden)
+        self.fc_out = nn.Linear(hidden + after, latent)  # W_fc2
+
+    def encode(self, frames: Tensor) -> Tensor:
+        """(B, T, 1, H, W) -> (B, T, L): every frame through the encoder at once."""
+        b, t = frames.shape[:2]
+        return self.autoencoder.encode(frames.flatten(0, 1)).view(b, t, -1)
+
+    def predict_latents(self, latents: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
+        """(B, T, L) latents, (B, T, S) states -> (B, T, L): step t predicts the latent of t+1."""
+        fusion = self.config.fusion
+        h = latents.new_zeros(latents.shape[0], self.gru.hidden_size)  # (B, H)
+        predicted = []
+        for t in range(latents.shape[1]):
+            before = {
+                Fusion.NONE: [],
+                Fusion.EARLY: [state_c[:, t], state_p[:, t]],
+                Fusion.LATE: [state_c[:, t]],
+            }
+            h = self.gru(self.fc_in(torch.cat([latents[:, t], *before[fusion]], dim=-1)), h)
+            after = [state_p[:, t]] if fusion is Fusion.LATE else []
+            predicted.append(self.fc_out(torch.cat([h, *after], dim=-1)))  # (B, L)
+        return torch.stack(predicted, dim=1)
+
+    def forward(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> tuple[Tensor, Tensor]:
+        """Latents of the frames and the predicted next latents, both (B, T, L)."""
+        latents = self.encode(frames)
+        return latents, self.predict_latents(latents, state_c, state_p)
+
+    def predict_frames(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
+        """Frames 2..T predicted from frames 1..T-1: (B, T, 1, H, W) -> (B, T-1, 1, H, W)."""
+        _, predicted = self(frames[:, :-1], state_c[:, :-1], state_p[:, :-1])
+        b, t = predicted.shape[:2]
+        return self.autoencoder.decode(predicted.flatten(0, 1)).view(b, t, *frames.shape[2:])
