@@ -1,0 +1,302 @@
+"""Windows of T consecutive frames of one episode, read from a dataset's shards on demand.
+
+The index is built once from the small columns (episode, time, split, label, EKF states); images are
+read a row group at a time when a window first needs them, decoded, and kept in a small LRU. A window
+never crosses an episode, a split change (long real drives are split into contiguous time blocks) or a
+gap in `t_ns` larger than `gap_factor` times the episode's median frame interval. Its label is the
+action class of its last frame; its EKF states are normalised with the training statistics.
+
+`WindowBatches` orders the windows for one epoch from (seed, epoch) alone and groups them by row group
+(shuffled groups, shuffled windows within a bucket of groups), so the LRU holds what the next batches
+read; it can start part-way into an epoch, which is how a resumed run sees the batches it missed.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import pyarrow.parquet as pq
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset as TorchDataset
+from torch.utils.data import Sampler
+
+from karnet_data.dataset import Dataset
+from karnet_data.errors import DatasetError
+from karnet_data.schema import SPLITS, STATE_COLUMNS, STATS_PATH
+from karnet_models.errors import WindowError
+
+log = logging.getLogger(__name__)
+
+SMALL_COLUMNS = ("episode_id", "t_ns", "split", "action_class", *STATE_COLUMNS)
+STATE_DIM = 4
+Batch = dict[str, Tensor]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Normaliser:
+    """Per-component mean and std of `[s^c (4), s^p (4)]`, from the train split's stats.json."""
+
+    mean: tuple[float, ...]
+    std: tuple[float, ...]
+
+    @staticmethod
+    def from_dataset(dataset: Dataset) -> Normaliser:
+        mean: list[float] = []
+        std: list[float] = []
+        for column in STATE_COLUMNS:
+            for i in range(STATE_DIM):
+                stats = dataset.column_stats(f"{column}[{i}]")
+                if stats.get("mean") is None or stats.get("std") is None:
+                    raise DatasetError(
+                        f"{dataset.root / STATS_PATH}: no train statistics for {column}[{i}] "
+                        "(the train split is empty); rebuild the dataset with train episodes"
+                    )
+                mean.append(float(stats["mean"]))
+                std.append(
+                    float(stats["std"]) if float(stats["std"]) > 1e-9 else 1.0
+                )  # constant: centre only
+        return Normaliser(mean=tuple(mean), std=tuple(std))
+
+    def apply(self, states: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
+        """(N, 8) raw states -> (N, 8) normalised float32."""
+        return np.asarray((states - np.asarray(self.mean)) / np.asarray(self.std), dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class _Location:
+    shard: int
+    row_group: int
+    offset: int  # row within the row group
+
+
+class FrameIndex:
+    """Per-frame small columns of every shard, in shard order, and where each frame's image lives."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.paths = dataset.shard_paths()
+        episodes, t_ns, splits, labels, states = [], [], [], [], []
+        shard_of, group_of, offset_of = [], [], []
+        for shard, path in enumerate(self.paths):
+            if not path.is_file():
+                raise DatasetError(f"{path}: shard listed in meta/info.json is missing; rebuild the dataset")
+            parquet = pq.ParquetFile(path)
+            table = parquet.read(columns=list(SMALL_COLUMNS))
+            episodes.append(np.asarray(table["episode_id"].to_numpy(zero_copy_only=False)))
+            t_ns.append(table["t_ns"].to_numpy())
+            splits.append(np.asarray(table["split"].to_numpy(zero_copy_only=False)))
+            labels.append(table["action_class"].to_numpy().astype(np.int64))
+            states.append(np.hstack([_list_column(table[c].combine_chunks()) for c in STATE_COLUMNS]))
+            for group in range(parquet.metadata.num_row_groups):
+                rows = parquet.metadata.row_group(group).num_rows
+                shard_of.append(np.full(rows, shard, np.int32))
+                group_of.append(np.full(rows, group, np.int32))
+                offset_of.append(np.arange(rows, dtype=np.int32))
+        if not episodes:
+            raise DatasetError(f"{dataset.root}: meta/info.json lists no shards; rebuild the dataset")
+        self.episode_id = np.concatenate(episodes)
+        self.t_ns = np.concatenate(t_ns).astype(np.int64)
+        self.split = np.concatenate(splits)
+        self.label = np.concatenate(labels)
+        self.states = np.vstack(states)  # (N, 8): s^c then s^p, raw
+        self.shard = np.concatenate(shard_of)
+        self.row_group = np.concatenate(group_of)
+        self.offset = np.concatenate(offset_of)
+        # a row group's global id: consecutive (shard, row group) pairs numbered in order
+        change = np.r_[True, (np.diff(self.shard) != 0) | (np.diff(self.row_group) != 0)]
+        self.group_id = np.cumsum(change) - 1
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def segments(self, gap_factor: float) -> npt.NDArray[np.int64]:
+        """Segment id per frame: a new segment at each episode, split change or gap in t_ns."""
+        new_episode = np.r_[True, self.episode_id[1:] != self.episode_id[:-1]]
+        dt = np.r_[0, np.diff(self.t_ns)]
+        breaks = new_episode | np.r_[True, self.split[1:] != self.split[:-1]]
+        starts = np.flatnonzero(new_episode)
+        for start, end in zip(starts, np.r_[starts[1:], len(self)], strict=True):
+            steps = dt[start + 1 : end]
+            if (steps <= 0).any():
+                raise DatasetError(
+                    f"episode {self.episode_id[start]}: t_ns is not strictly increasing "
+                    f"(frame {int(np.argmax(steps <= 0)) + 1}); rebuild the dataset"
+                )
+            if len(steps):
+                breaks[start + 1 : end] |= steps > gap_factor * np.median(steps)
+        return np.cumsum(breaks) - 1
+
+    def location(self, row: int) -> _Location:
+        return _Location(int(self.shard[row]), int(self.row_group[row]), int(self.offset[row]))
+
+
+def _list_column(column: object) -> npt.NDArray[np.float64]:
+    """A fixed-size list<float64>[4] column as an (N, 4) array."""
+    values = column.flatten().to_numpy()  # type: ignore[attr-defined]
+    return np.asarray(values, dtype=np.float64).reshape(-1, STATE_DIM)
+
+
+def decode_png(data: bytes) -> npt.NDArray[np.uint8]:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DatasetError("a frame's image bytes do not decode as PNG; rebuild the dataset")
+    return np.asarray(image, dtype=np.uint8)
+
+
+class WindowDataset(TorchDataset[Batch]):
+    """Item i: `frames` (T, 1, H, W) uint8, `state_c` / `state_p` (T, 4) float32, `label` () int64.
+
+    `index` shares one FrameIndex between the splits of a dataset (it is built from the whole dataset).
+    """
+
+    def __init__(
+        self,
+        dataset: Dataset,
+        split: str,
+        *,
+        window: int,
+        normaliser: Normaliser,
+        gap_factor: float = 1.5,
+        cache_row_groups: int = 16,
+        images: bool = True,
+        index: FrameIndex | None = None,
+    ) -> None:
+        if split not in SPLITS:
+            raise WindowError(f"unknown split {split!r}; use one of {', '.join(SPLITS)}")
+        if window < 1:
+            raise WindowError(f"window must be at least 1 frame, got {window}")
+        self.root = dataset.root
+        self.split = split
+        self.window = window
+        self.index = index if index is not None else FrameIndex(dataset)
+        self.states = normaliser.apply(self.index.states)
+        image = dataset.info.get("image", {})
+        self.image_size = (int(image.get("height", 0)), int(image.get("width", 0)))
+        segment = self.index.segments(gap_factor)
+        last = np.arange(len(self.index)) + window - 1
+        valid = last < len(self.index)
+        valid[valid] &= segment[last[valid]] == segment[np.flatnonzero(valid)]
+        valid &= self.index.split == split
+        self.starts = np.flatnonzero(valid)  # first frame of each window
+        self.cache_row_groups = cache_row_groups
+        self.images = images  # False: items carry an empty `frames` (inputs that need no pictures)
+        self._cache: OrderedDict[tuple[int, int], npt.NDArray[np.uint8]] = OrderedDict()
+        self._files: dict[int, pq.ParquetFile] = {}
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def require(self, count: int, what: str) -> None:
+        """Raise a WindowError unless the split has at least `count` windows."""
+        if len(self) < count:
+            raise WindowError(
+                f"{self.root}: the {self.split} split has {len(self)} window(s) of {self.window} consecutive "
+                f"frames, {what} needs {count}; build a larger dataset "
+                f"(`karnet ingest highway --out DIR --episodes N --steps M`) or pass a smaller --batch-size"
+            )
+
+    def groups(self) -> npt.NDArray[np.int64]:
+        """Row-group id of each window's first frame (what `WindowBatches` groups by)."""
+        return np.asarray(self.index.group_id[self.starts], dtype=np.int64)
+
+    def __getitem__(self, i: int) -> Batch:
+        rows = range(int(self.starts[i]), int(self.starts[i]) + self.window)
+        if self.images:
+            frames = torch.from_numpy(np.stack([self._image(row) for row in rows])[:, None])  # (T, 1, H, W)
+        else:
+            frames = torch.zeros(0, dtype=torch.uint8)
+        states = self.states[rows.start : rows.stop]  # (T, 8)
+        return {
+            "frames": frames,
+            "state_c": torch.from_numpy(states[:, :STATE_DIM].copy()),
+            "state_p": torch.from_numpy(states[:, STATE_DIM:].copy()),
+            "label": torch.tensor(int(self.index.label[rows.stop - 1])),
+        }
+
+    def _image(self, row: int) -> npt.NDArray[np.uint8]:
+        where = self.index.location(row)
+        key = (where.shard, where.row_group)
+        group = self._cache.get(key)
+        if group is None:
+            group = self._read_group(*key)
+            self._cache[key] = group
+            while len(self._cache) > self.cache_row_groups:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(key)
+        image: npt.NDArray[np.uint8] = group[where.offset]
+        return image
+
+    def _read_group(self, shard: int, group: int) -> npt.NDArray[np.uint8]:
+        parquet = self._files.get(shard)
+        if parquet is None:
+            parquet = self._files[shard] = pq.ParquetFile(self.index.paths[shard])
+        column = parquet.read_row_group(group, columns=["image"])["image"]
+        frames = np.stack([decode_png(b) for b in column.to_pylist()])  # (rows, H, W)
+        if frames.ndim != 3 or (self.image_size[0] and frames.shape[1:] != self.image_size):
+            raise DatasetError(
+                f"{self.index.paths[shard]}: frames are {frames.shape[1:]}, meta/info.json says "
+                f"{self.image_size} single-channel; rebuild the dataset"
+            )
+        return frames
+
+    def __getstate__(self) -> dict[str, object]:
+        # workers start with an empty cache and open their own files
+        state = dict(self.__dict__)
+        state["_cache"] = OrderedDict()
+        state["_files"] = {}
+        return state
+
+
+class WindowBatches(Sampler[list[int]]):
+    """Batches of window indices for one epoch, a pure function of (seed, epoch, start).
+
+    shuffle: row groups in random order, taken `bucket` at a time, windows shuffled within a bucket;
+    otherwise the windows in order. Incomplete last batches are dropped when shuffling (BatchNorm needs
+    full batches), kept otherwise (evaluation sees every window).
+    """
+
+    def __init__(
+        self,
+        groups: npt.NDArray[np.int64],
+        batch_size: int,
+        *,
+        seed: int,
+        shuffle: bool,
+        bucket: int = 8,
+    ) -> None:
+        self.groups = groups
+        self.batch_size = batch_size
+        self.seed = seed
+        self.shuffle = shuffle
+        self.bucket = bucket
+        self.epoch = 0
+        self.start = 0  # batches to skip at the start of the epoch
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch = epoch
+        self.start = start
+
+    def order(self) -> npt.NDArray[np.int64]:
+        if not self.shuffle:
+            return np.arange(len(self.groups))
+        rng = np.random.default_rng([self.seed, self.epoch])
+        _, group = np.unique(self.groups, return_inverse=True)
+        bucket = rng.permutation(int(group.max(initial=-1)) + 1)[group] // self.bucket
+        return np.lexsort((rng.random(len(self.groups)), bucket))  # by bucket, random within
+
+    def __len__(self) -> int:
+        n = len(self.groups)
+        full = n // self.batch_size if self.shuffle else -(-n // self.batch_size)
+        return max(0, full - self.start)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        order = self.order()
+        for b in range(self.start, self.start + len(self)):
+            yield order[b * self.batch_size : (b + 1) * self.batch_size].tolist()

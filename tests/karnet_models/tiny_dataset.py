@@ -1,0 +1,187 @@
+"""A tiny dataset folder in the pipeline's exact layout, written with pyarrow in milliseconds.
+
+It keeps the model tests independent of the simulator: a few episodes of 256x256 grayscale PNG frames
+(a bright bar that moves across a textured background, so consecutive frames are predictable), EKF
+states that follow a straight drive, seeded action classes, all three splits, one episode split into
+train and val time blocks, and one gap in `t_ns`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from karnet_data import FORMAT_VERSION
+from karnet_data.actions import class_table
+from karnet_data.schema import (
+    FRAME_SCHEMA,
+    GNSS_FIELDS,
+    IMU_FIELDS,
+    INFO_PATH,
+    MANIFEST_PATH,
+    PROVENANCE_PATH,
+    SHARD_PATTERN,
+    SPLITS,
+    STALENESS_FIELDS,
+    STATS_COLUMNS,
+    STATS_PATH,
+)
+
+FRAME_INTERVAL_NS = 50_000_000  # 20 Hz
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    episode_id: str
+    splits: tuple[tuple[str, int], ...]  # contiguous (split, frames) blocks in time order
+    gap_after: int | None = None  # frame index after which t_ns jumps by 10 intervals
+
+    @property
+    def frames(self) -> int:
+        return sum(n for _, n in self.splits)
+
+
+DEFAULT_EPISODES = (
+    EpisodeSpec("ep-000", (("train", 24),)),
+    EpisodeSpec("ep-001", (("train", 16), ("val", 8))),  # a long drive cut into time blocks
+    EpisodeSpec("ep-002", (("train", 20),), gap_after=9),
+    EpisodeSpec("ep-003", (("val", 12),)),
+    EpisodeSpec("ep-004", (("test", 16),)),
+)
+
+
+def frame_image(episode: int, k: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    """A textured gradient with a bright vertical bar that moves 6 px per frame."""
+    y, x = np.mgrid[0:size, 0:size]
+    image = 40 + 60 * x / size + 30 * np.sin(y / (7 + episode))
+    left = (20 + 6 * k + 37 * episode) % (size - 24)
+    image[:, left : left + 24] = 220
+    image[size // 2 + 20 : size // 2 + 40, :] = 90 + 10 * episode  # a "road marking" band
+    image = image + rng.normal(0, 4, image.shape)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def _episode_rows(index: int, spec: EpisodeSpec, size: int, seed: int) -> dict[str, list[object]]:
+    rng = np.random.default_rng([seed, index])
+    n = spec.frames
+    t = np.arange(n, dtype=np.int64) * FRAME_INTERVAL_NS + 1_000_000_000 * (index + 1)
+    if spec.gap_after is not None:
+        t[spec.gap_after + 1 :] += 10 * FRAME_INTERVAL_NS
+    t_s = (t - t[0]) / 1e9
+    speed = 10.0 + 2.0 * index
+    east, north = speed * t_s, 0.5 * t_s
+    corrected = np.stack([east, north, np.full(n, speed), np.full(n, 0.5)], axis=1)
+    corrected += rng.normal(0, 0.1, corrected.shape)
+    predicted = corrected + rng.normal(0, 0.05, corrected.shape)
+    splits = [name for name, count in spec.splits for _ in range(count)]
+    steering = rng.uniform(-0.3, 0.3, n)
+    accel = rng.uniform(-4, 4, n)
+    rows: dict[str, list[object]] = {
+        "episode_id": [spec.episode_id] * n,
+        "frame_index": list(range(n)),
+        "t_ns": t.tolist(),
+        "image": [cv2.imencode(".png", frame_image(index, k, size, rng))[1].tobytes() for k in range(n)],
+        "steering_rad": steering.tolist(),
+        "accel_mps2": accel.tolist(),
+        "speed_mps": [speed] * n,
+        "action_class": rng.integers(0, 9, n).tolist(),
+        "ekf_corrected": corrected.tolist(),
+        "ekf_predicted": predicted.tolist(),
+        "truth_state": corrected.tolist(),
+        "split": splits,
+    }
+    for name in IMU_FIELDS:
+        rows[name] = rng.normal(0, 1, n).tolist()
+    for name in GNSS_FIELDS:
+        rows[name] = rng.normal(0, 1, n).tolist()
+    for name in STALENESS_FIELDS:
+        rows[name] = [0] * n
+    return rows
+
+
+def _stats(tables: list[pa.Table]) -> dict[str, object]:
+    frames = pa.concat_tables(tables)
+    train = frames.filter(pc.equal(frames["split"], "train"))
+    columns: dict[str, object] = {}
+    for name in STATS_COLUMNS:
+        values = np.asarray(train[name].to_pylist(), dtype=np.float64)
+        for i, column in enumerate(values.T if values.ndim == 2 else [values]):
+            key = f"{name}[{i}]" if values.ndim == 2 else name
+            columns[key] = {
+                "count": len(column),
+                "mean": float(column.mean()),
+                "std": float(column.std()),
+                "min": float(column.min()),
+                "max": float(column.max()),
+            }
+    return {"split": "train", "columns": columns}
+
+
+def write_tiny_dataset(
+    root: Path,
+    episodes: tuple[EpisodeSpec, ...] = DEFAULT_EPISODES,
+    *,
+    row_group_frames: int = 8,
+    image_size: int = 256,
+    seed: int = 0,
+) -> Path:
+    """Write the dataset under `root` (created) and return `root`."""
+    (root / "data").mkdir(parents=True, exist_ok=True)
+    (root / "meta").mkdir(exist_ok=True)
+    tables, shards = [], []
+    for index, spec in enumerate(episodes):
+        table = pa.Table.from_pydict(_episode_rows(index, spec, image_size, seed), schema=FRAME_SCHEMA)
+        name = SHARD_PATTERN.format(index=index)
+        pq.write_table(table, root / name, row_group_size=row_group_frames, compression="zstd")
+        tables.append(table)
+        shards.append(name)
+    split_counts = {
+        split: {
+            "episodes": sum(any(s == split for s, _ in e.splits) for e in episodes),
+            "frames": sum(n for e in episodes for s, n in e.splits if s == split),
+        }
+        for split in SPLITS
+    }
+    labels = pa.concat_tables(tables).select(["split", "action_class"]).to_pydict()
+    histogram = {
+        split: [
+            sum(
+                1
+                for s, c in zip(labels["split"], labels["action_class"], strict=True)
+                if s == split and c == k
+            )
+            for k in range(9)
+        ]
+        for split in SPLITS
+    }
+    info = {
+        "format_version": FORMAT_VERSION,
+        "shards": shards,
+        "image": {"height": image_size, "width": image_size, "channels": 1, "codec": "png"},
+        "fps": 20.0,
+        "episodes": len(episodes),
+        "frames": sum(e.frames for e in episodes),
+        "splits": split_counts,
+        "class_table": class_table(),
+        "class_histogram": histogram,
+    }
+    _write_json(root / INFO_PATH, info)
+    _write_json(root / STATS_PATH, _stats(tables))
+    _write_json(root / PROVENANCE_PATH, {"recipe_id": f"tiny-recipe-{seed}", "config": {"seed": seed}})
+    digest = hashlib.sha256()
+    for name in shards:
+        digest.update((root / name).read_bytes())
+    _write_json(root / MANIFEST_PATH, {"version_id": digest.hexdigest(), "files": shards})
+    return root
+
+
+def _write_json(path: Path, data: object) -> None:
+    path.write_text(json.dumps(data, sort_keys=True, indent=2) + "\n")
