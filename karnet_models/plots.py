@@ -1,0 +1,89 @@
+"""PNG pictures of a run: loss curves, frame strips, a confusion matrix.
+
+matplotlib's object API (Figure + Agg canvas), never pyplot: no global backend, no windows, safe in
+worker processes and tests.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+
+def _save(fig: Figure, path: Path) -> None:
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=100)
+
+
+def loss_curves(rows: Sequence[dict[str, str]], path: Path, *, title: str) -> None:
+    """Training loss per step (and its running mean) and validation loss per evaluation."""
+    fig = Figure(figsize=(7, 4), layout="constrained")
+    ax = fig.add_subplot()
+    for phase, style in (("train", "-"), ("val", "o-")):
+        points = [(int(r["step"]), float(r["loss"])) for r in rows if r["phase"] == phase and r["loss"]]
+        if not points:
+            continue
+        steps, losses = np.array(points).T
+        ax.plot(steps, losses, style, alpha=0.4 if phase == "train" else 1.0, label=phase)
+        if phase == "train" and len(losses) >= 20:
+            k = max(len(losses) // 20, 2)
+            smooth = np.convolve(losses, np.ones(k) / k, mode="valid")
+            ax.plot(steps[k - 1 :], smooth, "-", label=f"train (mean of {k})")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if ax.lines:
+        ax.legend()
+    _save(fig, path)
+
+
+def frame_strip(rows: Sequence[tuple[str, npt.NDArray[np.floating]]], path: Path, *, title: str) -> None:
+    """One row of grayscale frames per (label, (N, H, W) array in [0, 1])."""
+    columns = max(len(frames) for _, frames in rows)
+    fig = Figure(figsize=(1.6 * columns, 1.7 * len(rows)), layout="constrained")
+    axes = fig.subplots(len(rows), columns, squeeze=False)
+    for r, (label, frames) in enumerate(rows):
+        for c in range(columns):
+            ax = axes[r][c]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c < len(frames):
+                ax.imshow(frames[c], cmap="gray", vmin=0.0, vmax=1.0)
+            else:
+                ax.set_axis_off()
+        axes[r][0].set_ylabel(label)
+    fig.suptitle(title)
+    _save(fig, path)
+
+
+def confusion(matrix: npt.NDArray[np.int64], labels: Sequence[str], path: Path, *, title: str) -> None:
+    """Counts with row-normalised colour (rows: true class, columns: predicted)."""
+    totals = matrix.sum(axis=1, keepdims=True)
+    share = np.divide(matrix, totals, out=np.zeros(matrix.shape), where=totals > 0)
+    fig = Figure(figsize=(7.5, 6.5), layout="constrained")
+    ax = fig.add_subplot()
+    image = ax.imshow(share, cmap="Blues", vmin=0.0, vmax=1.0)
+    for i in range(matrix.shape[0]):
+        for j in range(matrix.shape[1]):
+            ax.text(
+                j,
+                i,
+                str(matrix[i, j]),
+                ha="center",
+                va="center",
+                color="white" if share[i, j] > 0.5 else "black",
+                fontsize=8,
+            )
+    ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
+    ax.set_yticks(range(len(labels)), labels, fontsize=7)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title)
+    fig.colorbar(image, ax=ax, label="share of the true class")
+    _save(fig, path)
