@@ -85,11 +85,14 @@ def reduced_psnr_db(jpegs: list[bytes]) -> float:
 
 
 def real_jpegs(path: Path) -> list[bytes]:
-    """Every JPEG CompressedImage of a bag, on any topic."""
+    """The 640x480 JPEG CompressedImages of a bag, on any topic."""
     with BagSet([str(path)]) as bags:
         conns = [c for cs in bags.topics().values() for c in cs if c[1].msgtype.endswith("CompressedImage")]
         messages = [bags.deserialize(m) for m in bags.messages(conns)]
-    return [bytes(m.data) for m in messages if "jpeg" in m.format]
+    jpegs = [bytes(m.data) for m in messages if "jpeg" in m.format]
+    return [
+        j for j in jpegs if cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_GRAYSCALE).shape == (480, 640)
+    ]
 
 
 def end_to_end(folder: Path) -> tuple[float, int]:

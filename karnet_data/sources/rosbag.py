@@ -25,14 +25,17 @@ longer pause starts a new drive.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import fnmatch
 import hashlib
 import heapq
 import logging
 import math
+import queue
 import re
 import struct
+import threading
 import tomllib
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import ExitStack
@@ -1090,7 +1093,7 @@ class RosbagDrive:
         with BagSet([f.path for f in self.files]) as bags:
             conns = bags.topics().get(plan.topic, [])
             kept = iter(plan.t_ns)
-            for index, msg in enumerate(bags.messages(conns)):
+            for index, msg in enumerate(prefetched(bags.messages(conns))):
                 if index >= len(plan.keep):
                     break
                 if plan.keep[index]:
@@ -1114,6 +1117,41 @@ class RosbagDrive:
             self.topic_map.options.max_stamp_offset_s,
         )
         return self._plan
+
+
+def prefetched(items: Iterator[Message], depth: int = 32) -> Iterator[Message]:
+    """`items` read ahead by a thread, at most `depth` messages ahead.
+
+    Chunk decompression (bz2, lz4) releases the GIL, so reading the bag overlaps with decoding the
+    frames in the caller. Errors of the reader surface in the caller; closing stops the thread.
+    """
+    ahead: queue.Queue[Message | BaseException | None] = queue.Queue(maxsize=depth)  # None: the end
+    stop = threading.Event()
+
+    def read() -> None:
+        try:
+            for item in items:
+                if stop.is_set():
+                    return
+                ahead.put(item)
+        except BaseException as err:  # handed to the caller, which raises it
+            ahead.put(err)
+        finally:
+            ahead.put(None)
+
+    thread = threading.Thread(target=read, name="bag-prefetch", daemon=True)
+    thread.start()
+    try:
+        while (item := ahead.get()) is not None:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a reader waiting on a full queue, then let it finish
+            with contextlib.suppress(queue.Empty):
+                ahead.get(timeout=0.01)
+        thread.join()
 
 
 def _add_sample(name: str, s: _Samples, message: Any, msg: Message) -> None:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import pickle
 import tracemalloc
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -505,3 +507,20 @@ def test_real_zero_header_stamp_frame_uses_the_receive_time(real_fixtures: Path)
     assert signals.camera_stamp_source == StampSource.RECEIVE
     (frame,) = list(drive.iter_frames())
     assert frame.t_ns == 1539268786723917961 and frame.image is not None
+
+
+def test_prefetch_passes_reader_errors_and_stops_its_thread_when_closed() -> None:
+    import threading
+
+    from karnet_data.sources.rosbag import prefetched
+
+    def failing() -> Iterator[Any]:
+        yield 1
+        raise SourceError("bag x.bag is damaged")
+
+    with pytest.raises(SourceError, match="damaged"):
+        list(prefetched(failing()))  # type: ignore[arg-type]
+    endless = prefetched(iter(range(10**9)), depth=4)  # type: ignore[arg-type]
+    assert next(endless) == 0
+    endless.close()
+    assert not any(t.name == "bag-prefetch" for t in threading.enumerate())
