@@ -57,10 +57,16 @@ def jpeg_bytes(drive: RosbagDrive) -> list[bytes]:
         return [bytes(bags.deserialize(m).data) for m in bags.messages(conns)]
 
 
+def grey(data: bytes, flag: int = cv2.IMREAD_GRAYSCALE) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    if image is None:
+        raise RuntimeError("a benchmark frame does not decode")
+    return np.asarray(image, dtype=np.uint8)
+
+
 def floor(jpegs: list[bytes], flag: int = cv2.IMREAD_GRAYSCALE) -> int:
     for data in jpegs:
-        grey = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-        encode(to_square(grey, IMAGE), IMAGE)
+        encode(to_square(grey(data, flag), IMAGE), IMAGE)
     return len(jpegs)
 
 
@@ -77,9 +83,8 @@ def reduced_psnr_db(jpegs: list[bytes]) -> float:
     """PSNR at 256x256 of decoding at half size (IMREAD_REDUCED_GRAYSCALE_2) against full size."""
     errors = []
     for data in jpegs[:: max(1, len(jpegs) // 50)]:
-        buf = np.frombuffer(data, np.uint8)
-        full = to_square(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), IMAGE).astype(np.float64)
-        half = to_square(cv2.imdecode(buf, cv2.IMREAD_REDUCED_GRAYSCALE_2), IMAGE).astype(np.float64)
+        full = to_square(grey(data), IMAGE).astype(np.float64)
+        half = to_square(grey(data, cv2.IMREAD_REDUCED_GRAYSCALE_2), IMAGE).astype(np.float64)
         errors.append(np.mean((full - half) ** 2))
     return float(10 * np.log10(255.0**2 / np.mean(errors)))
 
@@ -90,9 +95,7 @@ def real_jpegs(path: Path) -> list[bytes]:
         conns = [c for cs in bags.topics().values() for c in cs if c[1].msgtype.endswith("CompressedImage")]
         messages = [bags.deserialize(m) for m in bags.messages(conns)]
     jpegs = [bytes(m.data) for m in messages if "jpeg" in m.format]
-    return [
-        j for j in jpegs if cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_GRAYSCALE).shape == (480, 640)
-    ]
+    return [j for j in jpegs if grey(j).shape == (480, 640)]
 
 
 def end_to_end(folder: Path) -> tuple[float, int]:

@@ -37,11 +37,11 @@ import re
 import struct
 import threading
 import tomllib
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Generator, Iterable, Iterator, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -77,6 +77,7 @@ from karnet_data.sources.base import register_source
 log = logging.getLogger(__name__)
 
 BoolArray = npt.NDArray[np.bool_]
+T = TypeVar("T")
 
 # -------------------------------------------------------------------------------------------------
 # The topic map
@@ -1119,13 +1120,13 @@ class RosbagDrive:
         return self._plan
 
 
-def prefetched(items: Iterator[Message], depth: int = 32) -> Iterator[Message]:
+def prefetched(items: Iterator[T], depth: int = 32) -> Generator[T, None, None]:
     """`items` read ahead by a thread, at most `depth` messages ahead.
 
     Chunk decompression (bz2, lz4) releases the GIL, so reading the bag overlaps with decoding the
     frames in the caller. Errors of the reader surface in the caller; closing stops the thread.
     """
-    ahead: queue.Queue[Message | BaseException | None] = queue.Queue(maxsize=depth)  # None: the end
+    ahead: queue.Queue[tuple[T] | BaseException | None] = queue.Queue(maxsize=depth)  # None: the end
     stop = threading.Event()
 
     def read() -> None:
@@ -1133,7 +1134,7 @@ def prefetched(items: Iterator[Message], depth: int = 32) -> Iterator[Message]:
             for item in items:
                 if stop.is_set():
                     return
-                ahead.put(item)
+                ahead.put((item,))
         except BaseException as err:  # handed to the caller, which raises it
             ahead.put(err)
         finally:
@@ -1145,7 +1146,7 @@ def prefetched(items: Iterator[Message], depth: int = 32) -> Iterator[Message]:
         while (item := ahead.get()) is not None:
             if isinstance(item, BaseException):
                 raise item
-            yield item
+            yield item[0]
     finally:
         stop.set()
         while thread.is_alive():  # unblock a reader waiting on a full queue, then let it finish

@@ -519,8 +519,8 @@ def test_prefetch_passes_reader_errors_and_stops_its_thread_when_closed() -> Non
         raise SourceError("bag x.bag is damaged")
 
     with pytest.raises(SourceError, match="damaged"):
-        list(prefetched(failing()))  # type: ignore[arg-type]
-    endless = prefetched(iter(range(10**9)), depth=4)  # type: ignore[arg-type]
+        list(prefetched(failing()))
+    endless = prefetched(iter(range(10**9)), depth=4)
     assert next(endless) == 0
     endless.close()
     assert not any(t.name == "bag-prefetch" for t in threading.enumerate())
