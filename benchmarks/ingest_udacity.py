@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -41,14 +42,27 @@ TOPIC = "/center_camera/image_color/compressed"
 IMAGE = ImageConfig()
 
 
-def best_of(repeats: int, run: Callable[[], int]) -> tuple[float, int]:
-    """Shortest wall time of `repeats` runs, and what the run counted."""
-    best, count = float("inf"), 0
+@dataclass
+class Best:
+    """Shortest wall and CPU (this process, all threads) seconds over the repeats."""
+
+    wall_s: float = float("inf")
+    cpu_s: float = float("inf")
+    count: int = 0
+
+
+def interleaved(runs: dict[str, Callable[[], int]], repeats: int) -> dict[str, Best]:
+    """Each run `repeats` times, alternating, so that load from other processes hits all alike."""
+    best = {name: Best() for name in runs}
     for _ in range(repeats):
-        start = time.perf_counter()
-        count = run()
-        best = min(best, time.perf_counter() - start)
-    return best, count
+        for name, run in runs.items():
+            wall, cpu = time.perf_counter(), time.process_time()
+            count = run()
+            b = best[name]
+            b.wall_s = min(b.wall_s, time.perf_counter() - wall)
+            b.cpu_s = min(b.cpu_s, time.process_time() - cpu)
+            b.count = count
+    return best
 
 
 def jpeg_bytes(drive: RosbagDrive) -> list[bytes]:
@@ -127,35 +141,48 @@ def main() -> None:
     n = len(jpegs)
 
     floor(jpegs[:20])  # warm-up: cv2 and zlib initialisation
-    floor_s, _ = best_of(args.repeats, lambda: floor(jpegs))
-    signals_s, _ = best_of(args.repeats, lambda: len(drive.read_signals().camera_t_ns))
-    source_s, frames = best_of(args.repeats, lambda: through_source(drive))
-    reduced_s, _ = best_of(args.repeats, lambda: floor(jpegs, cv2.IMREAD_REDUCED_GRAYSCALE_2))
+    t = interleaved(
+        {
+            "floor": lambda: floor(jpegs),
+            "source": lambda: through_source(drive),
+            "signals": lambda: len(drive.read_signals().camera_t_ns),
+            "reduced": lambda: floor(jpegs, cv2.IMREAD_REDUCED_GRAYSCALE_2),
+        },
+        args.repeats,
+    )
     e2e_s, e2e_frames = end_to_end(folder)
 
+    def rate(name: str, extra: str = "") -> str:
+        b, f = t[name], t["floor"]
+        return (
+            f"{b.count / b.wall_s:7.1f} frames/s ({f.wall_s / b.wall_s:.2f} x floor; CPU time "
+            f"{f.cpu_s / b.cpu_s:.2f} x){extra}"
+        )
+
     size_mb = sum(p.stat().st_size for p in written.paths) / 1e6
-    print(f"date: {datetime.now(UTC):%Y-%m-%d %H:%M} UTC")
+    both = Best(t["source"].wall_s + t["signals"].wall_s, t["source"].cpu_s + t["signals"].cpu_s, n)
+    t["both"] = both
     print(
-        f"machine: {platform.machine()} {platform.processor() or ''}, {platform.system()}, python {platform.python_version()}, opencv {cv2.__version__}"
+        f"date: {datetime.now(UTC):%Y-%m-%d %H:%M} UTC; load average {' '.join(Path('/proc/loadavg').read_text().split()[:3])}"
     )
     print(
-        f"bag: {args.seconds:g} s, {n} JPEG 640x480 frames, {args.compression} chunks, {size_mb:.1f} MB (written in {write_s:.1f} s)"
-    )
-    print(f"floor (decode + square + PNG, bytes in memory): {n / floor_s:7.1f} frames/s")
-    print(
-        f"source iter_frames + square + PNG, 1 worker:    {frames / source_s:7.1f} frames/s  ({floor_s / source_s:.2f} x floor)"
+        f"machine: {platform.machine()} {platform.processor() or ''}, {platform.system()}, "
+        f"python {platform.python_version()}, opencv {cv2.__version__}"
     )
     print(
-        f"read_signals (one pass, all streams):           {signals_s:7.2f} s  ({n / signals_s:.0f} camera frames/s)"
+        f"bag: {args.seconds:g} s, {n} JPEG 640x480 frames, {args.compression} chunks, {size_mb:.1f} MB; "
+        f"written in {write_s:.1f} s; best of {args.repeats}, interleaved"
     )
-    print(
-        f"iter_frames + read_signals:                     {frames / (source_s + signals_s):7.1f} frames/s  ({floor_s / (source_s + signals_s):.2f} x floor)"
-    )
+    print(f"floor (decode + square + PNG, bytes in memory): {n / t['floor'].wall_s:7.1f} frames/s")
+    print(f"source iter_frames + square + PNG, 1 worker:    {rate('source')}")
+    print(f"read_signals (one pass, all streams):           {t['signals'].wall_s:7.2f} s")
+    print(f"iter_frames + read_signals:                     {rate('both')}")
     print(
         f"end to end, build_dataset 1 worker:             {e2e_frames / e2e_s:7.1f} frames/s  ({e2e_frames} frames kept)"
     )
     print(
-        f"IMREAD_REDUCED_GRAYSCALE_2 floor:               {n / reduced_s:7.1f} frames/s  ({floor_s / reduced_s:.2f} x full), PSNR at 256x256 vs full decode {reduced_psnr_db(jpegs):.1f} dB"
+        f"IMREAD_REDUCED_GRAYSCALE_2 instead of full:     {rate('reduced')}, "
+        f"PSNR at 256x256 vs full decode {reduced_psnr_db(jpegs):.1f} dB"
     )
     if args.real_bag:
         real = real_jpegs(args.real_bag)
