@@ -54,7 +54,8 @@ H_POSITION = np.hstack([np.eye(3), np.zeros((3, 6))])  # (3, 9): a fix observes 
 NS_PER_S = 1_000_000_000
 OUTPUT_INDEX = [0, 1, 3, 4]  # [east_m, north_m, v_east_mps, v_north_mps] of the nominal state
 
-_IMU, _GNSS, _FRAME = 0, 1, 2  # event kinds, in their order at equal stamps
+_IMU, _GNSS, _SPEED, _FRAME = 0, 1, 2, 3  # event kinds, in their order at equal stamps
+MIN_SPEED_UPDATE_MPS = 0.5  # below this the direction of v is undefined: no speed update
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -74,6 +75,10 @@ class EkfConfig:
     # every sample and ignore the gyro (for IMUs without a usable gyro, e.g. the Udacity CH03 sample).
     attitude: Literal["gyro", "imu_orientation"] = "gyro"
     gnss_gap_s: float = 2.0  # a gap between fixes longer than this is reported
+    # The car's own speed report (wheel odometry), fused as |v_horizontal| when a speed stream is
+    # given; None ignores it. Without it, 1 Hz fixes leave the heading, and so the velocity between
+    # fixes, weakly observed: on highway-env the 2-D position error stayed at the fixes' own 1.4 m.
+    speed_sigma_mps: float | None = 0.1
     # imu_orientation: what the message quaternion rotates into what (Udacity CH03: enu_to_body),
     # a heading offset applied after that, and the std of its error per axis (taken as white).
     orientation_frame: Literal["body_to_enu", "enu_to_body"] = "body_to_enu"
@@ -100,6 +105,8 @@ class EkfConfig:
         ):
             _check_number(name, getattr(self, name), positive=False)
         _check_number("orientation_yaw_offset_rad", self.orientation_yaw_offset_rad, positive=None)
+        if self.speed_sigma_mps is not None:
+            _check_number("speed_sigma_mps", self.speed_sigma_mps, positive=True)
         _check_choice("attitude", self.attitude, ("gyro", "imu_orientation"))
         _check_choice("orientation_frame", self.orientation_frame, ("body_to_enu", "enu_to_body"))
 
@@ -289,6 +296,31 @@ def update(x: FloatArray, P: FloatArray, z_enu_m: FloatArray, V: FloatArray) -> 
     The linear step is filterpy's `kalman.update`, which uses the Joseph form.
     """
     dx, P_post = kalman_update(np.zeros(ERROR_DIM), P, z_enu_m - x[0:3], V, H_POSITION)
+    return _inject(x, dx, P_post)
+
+
+def update_speed(
+    x: FloatArray, P: FloatArray, speed_mps: float, sigma_mps: float
+) -> tuple[FloatArray, FloatArray]:
+    """Speed report update: the measured speed observes the horizontal speed s = |v_h|.
+
+    y = speed - s,  H = [0, v_hᵀ / s, 0]  (1 x 9),  S = H P Hᵀ + σ²,  K = P Hᵀ S⁻¹
+    then injection and reset as in `update`. Skipped (returned unchanged) below
+    MIN_SPEED_UPDATE_MPS, where the direction of v is undefined.
+    """
+    s = math.hypot(x[3], x[4])
+    if s < MIN_SPEED_UPDATE_MPS or speed_mps < MIN_SPEED_UPDATE_MPS:
+        return x, P
+    H = np.zeros((1, ERROR_DIM))
+    H[0, 3], H[0, 4] = x[3] / s, x[4] / s
+    dx, P_post = kalman_update(
+        np.zeros(ERROR_DIM), P, np.array([speed_mps - s]), np.array([[sigma_mps**2]]), H
+    )
+    return _inject(x, dx, P_post)
+
+
+def _inject(x: FloatArray, dx: FloatArray, P_post: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Add the error estimate to the nominal state and reset the error covariance."""
     x_new = np.empty(NOMINAL_DIM)
     x_new[0:6] = x[0:6] + dx[0:6]
     x_new[6:10] = quat_mul(x[6:10], quat_exp(dx[6:9]))
@@ -491,8 +523,13 @@ def _no_start_message(imu: Stream, gnss_t_ns: Int64Array, config: EkfConfig) -> 
 # The drive
 
 
-def run_ekf(imu: Stream, gnss: Stream, frame_t_ns: Int64Array, config: EkfConfig) -> EkfResult:
-    """Filter one drive offline and sample its state at the camera frames (module docstring)."""
+def run_ekf(
+    imu: Stream, gnss: Stream, frame_t_ns: Int64Array, config: EkfConfig, speed: Stream | None = None
+) -> EkfResult:
+    """Filter one drive offline and sample its state at the camera frames (module docstring).
+
+    `speed` (column speed_mps), when given and `config.speed_sigma_mps` is set, is fused too.
+    """
     frame_t_ns = np.asarray(frame_t_ns)
     _check_inputs(imu, gnss, frame_t_ns, config)
     origin = (float(gnss.values[0, 0]), float(gnss.values[0, 1]), float(gnss.values[0, 2]))
@@ -501,7 +538,9 @@ def run_ekf(imu: Stream, gnss: Stream, frame_t_ns: Int64Array, config: EkfConfig
     init = initialise(imu, imu_q, gnss.t_ns, fixes, config)
     corrected = np.full((len(frame_t_ns), 4), np.nan)
     predicted = np.full((len(frame_t_ns), 4), np.nan)
-    residuals = _filter(imu, imu_q, gnss.t_ns, fixes, frame_t_ns, init, config, corrected, predicted)
+    if speed is None or config.speed_sigma_mps is None:
+        speed = Stream("speed", np.zeros(0, np.int64), np.zeros((0, 1)), ("speed_mps",))
+    residuals = _filter(imu, imu_q, gnss.t_ns, fixes, speed, frame_t_ns, init, config, corrected, predicted)
     gaps, longest_s = _gap_summary(gnss.t_ns, config.gnss_gap_s)
     result = EkfResult(
         corrected=corrected,
@@ -521,6 +560,7 @@ def _filter(
     imu_q: FloatArray | None,
     gnss_t_ns: Int64Array,
     fixes: FloatArray,
+    speed: Stream,
     frame_t_ns: Int64Array,
     init: Initial,
     config: EkfConfig,
@@ -539,7 +579,8 @@ def _filter(
     next_dt_s = _frame_intervals_s(frame_t_ns)
     residuals: list[float] = []
     t_state = start_ns
-    for t, kind, k in zip(*_events(imu.t_ns, gnss_t_ns, frame_t_ns, start_ns), strict=True):
+    speeds = speed.values[:, 0]
+    for t, kind, k in zip(*_events(imu.t_ns, gnss_t_ns, speed.t_ns, frame_t_ns, start_ns), strict=True):
         if kind == _FRAME:
             x_frame = propagate(x, f, w, (t - t_state) / NS_PER_S) if t > t_state else x
             corrected[k] = x_frame[OUTPUT_INDEX]
@@ -552,6 +593,8 @@ def _filter(
             f, w = f_all[k], w_all[k]
             if imu_q is not None:
                 x, P = replace_attitude(x, P, imu_q[k], so)
+        elif kind == _SPEED:
+            x, P = update_speed(x, P, float(speeds[k]), float(config.speed_sigma_mps or 0.0))
         else:
             x, P = update(x, P, fixes[k], V)
             residuals.append(math.hypot(fixes[k, 0] - x[0], fixes[k, 1] - x[1]))
@@ -559,16 +602,18 @@ def _filter(
 
 
 def _events(
-    imu_t_ns: Int64Array, gnss_t_ns: Int64Array, frame_t_ns: Int64Array, start_ns: int
+    imu_t_ns: Int64Array, gnss_t_ns: Int64Array, speed_t_ns: Int64Array, frame_t_ns: Int64Array, start_ns: int
 ) -> tuple[list[int], list[int], list[int]]:
-    """Stamps, kinds and indices of the IMU and GNSS events after the start and the frames at or
-    after it, sorted by (stamp, kind)."""
-    imu_idx = np.flatnonzero(imu_t_ns > start_ns)
-    gnss_idx = np.flatnonzero(gnss_t_ns > start_ns)
+    """Stamps, kinds and indices of the IMU, GNSS and speed events after the start and the frames
+    at or after it, sorted by (stamp, kind)."""
+    streams = [(imu_t_ns, _IMU), (gnss_t_ns, _GNSS), (speed_t_ns, _SPEED)]
+    indices = [np.flatnonzero(t_ns > start_ns) for t_ns, _ in streams]
     frame_idx = np.flatnonzero(frame_t_ns >= start_ns)
-    t = np.concatenate([imu_t_ns[imu_idx], gnss_t_ns[gnss_idx], frame_t_ns[frame_idx]])
-    kind = np.repeat([_IMU, _GNSS, _FRAME], [len(imu_idx), len(gnss_idx), len(frame_idx)])
-    index = np.concatenate([imu_idx, gnss_idx, frame_idx])
+    t = np.concatenate(
+        [t_ns[i] for (t_ns, _), i in zip(streams, indices, strict=True)] + [frame_t_ns[frame_idx]]
+    )
+    kind = np.repeat([k for _, k in streams] + [_FRAME], [len(i) for i in indices] + [len(frame_idx)])
+    index = np.concatenate([*indices, frame_idx])
     order = np.lexsort((kind, t))
     return t[order].tolist(), kind[order].tolist(), index[order].tolist()
 

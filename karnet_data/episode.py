@@ -114,7 +114,7 @@ def _run_ekf(
         )
     if len(camera_t) == 0:
         raise SourceError(f"{drive_id}: no camera frames; check the camera topic with `karnet inspect`")
-    return run_ekf(streams["imu"], streams["gnss"], camera_t, config.ekf)
+    return run_ekf(streams["imu"], streams["gnss"], camera_t, config.ekf, speed=streams.get("speed"))
 
 
 def _rows(

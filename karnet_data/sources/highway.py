@@ -55,7 +55,7 @@ class HighwayConfig:
     seed: int = 0
     sim_hz: int = 100  # simulation = IMU rate; the policy runs at the same rate, so actions match motion
     camera_hz: int = 20
-    warmup_s: float = 3.0  # dropped after reset: traffic settles and the EKF converges
+    warmup_s: float = 10.0  # dropped after reset: traffic settles and the EKF converges (cheap: no rendering)
     view: Literal["heading_up", "world"] = "heading_up"
     image_px: int = 256
     scaling_px_per_m: float = 5.5
