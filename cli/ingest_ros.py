@@ -18,6 +18,9 @@ WORKERS = typer.Option(1, "--workers", "-j", min=1, help="Drives processed in pa
 OVERWRITE = typer.Option(
     False, "--overwrite", help="Replace an existing dataset at --out (only once the new one is complete)."
 )
+MCAP = typer.Option(
+    False, "--mcap", help="Also write mcap/EPISODE.mcap for Foxglove (not part of the version id)."
+)
 SEED = typer.Option(0, "--seed", help="Seed of the train/val/test assignment of drives.")
 JOIN_GAP = typer.Option(5.0, "--join-gap-s", min=0.0, help="Pause (s) that separates two drives in a folder.")
 
@@ -46,6 +49,7 @@ def udacity(
     workers: int = WORKERS,
     overwrite: bool = OVERWRITE,
     seed: int = SEED,
+    mcap: bool = MCAP,
 ) -> None:
     """Build a dataset from Udacity self-driving-car bags with the shipped topic map.
 
@@ -60,7 +64,7 @@ def udacity(
     from karnet_data.sources.udacity import UdacitySource
 
     source = UdacitySource(paths, camera=camera.value, join_gap_s=join_gap_s)
-    _build(source, out, workers=workers, overwrite=overwrite, seed=seed)
+    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap)
 
 
 @fails_cleanly
@@ -73,6 +77,7 @@ def rosbag(
     workers: int = WORKERS,
     overwrite: bool = OVERWRITE,
     seed: int = SEED,
+    mcap: bool = MCAP,
 ) -> None:
     """Build a dataset from any ROS bags that rosbags reads, through a topic map.
 
@@ -88,16 +93,11 @@ def rosbag(
     topic_map = load_topic_map(topics)
     if camera is not None:
         topic_map = topic_map.with_camera(camera)
-    _build(
-        RosbagSource(paths, topic_map, join_gap_s=join_gap_s),
-        out,
-        workers=workers,
-        overwrite=overwrite,
-        seed=seed,
-    )
+    source = RosbagSource(paths, topic_map, join_gap_s=join_gap_s)
+    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap)
 
 
-def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int) -> None:
+def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool) -> None:
     import dataclasses
 
     from karnet_data.pipeline import IngestConfig
@@ -106,4 +106,4 @@ def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int) 
     from .ingest import run_build  # imported here: ingest.py registers these commands
 
     config = IngestConfig(split=dataclasses.replace(SplitConfig(), seed=seed))
-    run_build(source, config, out, workers=workers, overwrite=overwrite, expected_frames=None)
+    run_build(source, config, out, workers=workers, overwrite=overwrite, expected_frames=None, mcap=mcap)

@@ -49,6 +49,13 @@ def test_ingest_udacity_builds_one_episode_per_drive(tmp_path: Path, bags: Path)
     assert "udacity" in json.dumps(provenance) and "sha256" in json.dumps(provenance)
 
 
+def test_ingest_udacity_mcap_writes_one_file_per_episode(tmp_path: Path, bags: Path) -> None:
+    out = tmp_path / "ds"
+    result = runner.invoke(app, ["udacity", str(bags / "run_b"), "--out", str(out), "--mcap"])
+    assert result.exit_code == 0, result.output
+    assert len(list((out / "mcap").glob("*.mcap"))) == 1
+
+
 def test_ingest_udacity_is_the_same_dataset_with_two_workers(tmp_path: Path, bags: Path) -> None:
     one, two = tmp_path / "one", tmp_path / "two"
     assert runner.invoke(app, ["udacity", str(bags), "--out", str(one)]).exit_code == 0
