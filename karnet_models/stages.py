@@ -35,6 +35,7 @@ from karnet_models.train import (
     StepResult,
     Task,
     TrainConfig,
+    deterministic,
     fit,
     load_checkpoint,
     load_weights,
@@ -179,6 +180,7 @@ def train_autoencoder(
     _check_images(dataset, model)
     train = dataclasses.replace(train, window=1)
     config = RunConfig(stage=Stage.AE, train=train, data=_data_ref(dataset), autoencoder=model)
+    deterministic(train.seed)  # the initial weights follow the seed
     net = Autoencoder(model)
     train_set, val_set = _splits(dataset, config, window=1)
     task = Task(
@@ -213,6 +215,7 @@ def train_karnet(
     config = RunConfig(
         stage=Stage.KARNET, train=train, data=_data_ref(dataset), karnet=model, parents=parents
     )
+    deterministic(train.seed)
     net = KARNet(model)
     if ae is not None and not resume:
         load_weights(net.autoencoder, load_checkpoint(ae), ae)
@@ -271,6 +274,7 @@ def train_classifier(
         classifier=model,
         parents=parents,
     )
+    deterministic(train.seed)
     net = ActionClassifier(model)
     if net.features is not None and karnet is not None and not resume:
         load_weights(net.features, load_checkpoint(karnet), karnet)

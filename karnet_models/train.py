@@ -178,8 +178,7 @@ def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "
         raise RunError(f"{path}: unreadable run config ({err}); train the run again") from None
     if expect is not None and config.stage is not expect:
         raise RunError(
-            f"{run_dir} is a {config.stage} run, but {flag} needs a {expect} run "
-            f"(the --out of `karnet train {expect}`)"
+            f"{run_dir} holds a `{config.stage}` run, but {flag} needs the --out of `karnet train {expect}`"
         )
     return config
 
@@ -320,7 +319,7 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def _deterministic(seed: int) -> None:
+def deterministic(seed: int) -> None:
     """Seeded and, where PyTorch has them, deterministic kernels (CUDA needs the cuBLAS workspace)."""
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.manual_seed(seed)
@@ -422,7 +421,7 @@ def fit(
     config = task.config.train
     task.train_set.require(config.batch_size, f"one training batch (--batch-size {config.batch_size})")
     _prepare_run_dir(run_dir, task.config, resume)
-    _deterministic(config.seed)
+    deterministic(config.seed)
     task.model.to(device)
     train_batches = WindowBatches(
         task.train_set.groups(),
@@ -473,6 +472,7 @@ def fit(
     if pos.last_eval_step != pos.step:  # stopped between the last step and its evaluation
         final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
         save_last()
+    _draw(task, metrics, run_dir)
     log.info("%s: %d steps in %.1f s", run_dir, pos.step, time.perf_counter() - started)
     return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss)
 
@@ -486,7 +486,7 @@ def _evaluate_and_keep(
     optimizer: torch.optim.Optimizer,
     scheduler: Any,
 ) -> float:
-    """Validation loss (or recent training loss), best.pt when it improved, and the pictures."""
+    """Validation loss (or the training loss since the last evaluation), and best.pt when it improved."""
     if val_loader is not None:
         result = evaluate(task.model, task.step, val_loader)
     else:  # the training steps since the last evaluation, read back so a resumed run agrees
@@ -508,11 +508,11 @@ def _evaluate_and_keep(
     if result["loss"] < pos.best_loss or not (run_dir / BEST_CHECKPOINT).exists():
         pos.best_loss = min(pos.best_loss, result["loss"])
         _save_checkpoint(run_dir / BEST_CHECKPOINT, task, optimizer, scheduler, pos)
-    _draw(task, val_loader, metrics, run_dir)
     return result["loss"]
 
 
-def _draw(task: Task, val_loader: DataLoader[Batch] | None, metrics: MetricsLog, run_dir: Path) -> None:
+def _draw(task: Task, metrics: MetricsLog, run_dir: Path) -> None:
+    """loss.png, and the stage's picture of six windows spread over the validation split."""
     from karnet_models import plots  # matplotlib only when a picture is drawn
 
     plots.loss_curves(metrics.rows, run_dir / LOSS_PICTURE, title=f"{task.config.stage} loss")

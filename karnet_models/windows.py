@@ -115,25 +115,38 @@ class FrameIndex:
     def __len__(self) -> int:
         return len(self.t_ns)
 
-    def segments(self, gap_factor: float) -> npt.NDArray[np.int64]:
-        """Segment id per frame: a new segment at each episode, split change or gap in t_ns."""
-        new_episode = np.r_[True, self.episode_id[1:] != self.episode_id[:-1]]
-        dt = np.r_[0, np.diff(self.t_ns)]
-        breaks = new_episode | np.r_[True, self.split[1:] != self.split[:-1]]
-        starts = np.flatnonzero(new_episode)
-        for start, end in zip(starts, np.r_[starts[1:], len(self)], strict=True):
-            steps = dt[start + 1 : end]
-            if (steps <= 0).any():
-                raise DatasetError(
-                    f"episode {self.episode_id[start]}: t_ns is not strictly increasing "
-                    f"(frame {int(np.argmax(steps <= 0)) + 1}); rebuild the dataset"
-                )
-            if len(steps):
-                breaks[start + 1 : end] |= steps > gap_factor * np.median(steps)
-        return np.cumsum(breaks) - 1
-
     def location(self, row: int) -> _Location:
         return _Location(int(self.shard[row]), int(self.row_group[row]), int(self.offset[row]))
+
+
+def segments(
+    episode_id: npt.NDArray[np.object_],
+    t_ns: npt.NDArray[np.int64],
+    split: npt.NDArray[np.object_],
+    gap_factor: float,
+) -> npt.NDArray[np.int64]:
+    """Segment id per frame: a new segment at each episode, split change, or gap in t_ns larger than
+    `gap_factor` times the episode's median frame interval. Rows of an episode are contiguous."""
+    new_episode = np.r_[True, episode_id[1:] != episode_id[:-1]]
+    breaks = new_episode | np.r_[True, split[1:] != split[:-1]]
+    dt = np.r_[0, np.diff(t_ns)]
+    starts = np.flatnonzero(new_episode)
+    for start, end in zip(starts, np.r_[starts[1:], len(t_ns)], strict=True):
+        steps = dt[start + 1 : end]
+        if (steps <= 0).any():
+            raise DatasetError(
+                f"episode {episode_id[start]}: t_ns is not strictly increasing "
+                f"(frame {int(np.argmax(steps <= 0)) + 1}); rebuild the dataset"
+            )
+        if len(steps):
+            breaks[start + 1 : end] |= steps > gap_factor * np.median(steps)
+    return np.asarray(np.cumsum(breaks) - 1, dtype=np.int64)
+
+
+def window_starts(segment: npt.NDArray[np.int64], window: int) -> npt.NDArray[np.int64]:
+    """Rows r whose window r .. r+window-1 lies inside one segment."""
+    first = np.arange(max(len(segment) - window + 1, 0), dtype=np.int64)
+    return np.asarray(first[segment[first] == segment[first + window - 1]], dtype=np.int64)
 
 
 def _list_column(column: object) -> npt.NDArray[np.float64]:
@@ -178,12 +191,9 @@ class WindowDataset(TorchDataset[Batch]):
         self.states = normaliser.apply(self.index.states)
         image = dataset.info.get("image", {})
         self.image_size = (int(image.get("height", 0)), int(image.get("width", 0)))
-        segment = self.index.segments(gap_factor)
-        last = np.arange(len(self.index)) + window - 1
-        valid = last < len(self.index)
-        valid[valid] &= segment[last[valid]] == segment[np.flatnonzero(valid)]
-        valid &= self.index.split == split
-        self.starts = np.flatnonzero(valid)  # first frame of each window
+        index = self.index
+        starts = window_starts(segments(index.episode_id, index.t_ns, index.split, gap_factor), window)
+        self.starts = starts[index.split[starts] == split]  # first frame of each window
         self.cache_row_groups = cache_row_groups
         self.images = images  # False: items carry an empty `frames` (inputs that need no pictures)
         self._cache: OrderedDict[tuple[int, int], npt.NDArray[np.uint8]] = OrderedDict()
