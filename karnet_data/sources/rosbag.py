@@ -351,11 +351,7 @@ class BagFile:
     start_ns: int
     end_ns: int
     message_count: int
-    size: int
-    sha256: str
-
-    def source_file(self) -> SourceFile:
-        return SourceFile(path=self.path, sha256=self.sha256, size=self.size)
+    files: tuple[SourceFile, ...]  # the file itself; for a ROS2 folder, metadata.yaml and storage files
 
 
 def find_bag_paths(inputs: Sequence[Path]) -> list[Path]:
@@ -437,17 +433,11 @@ def scan_bag(path: Path, *, digest: bool = True) -> BagFile:
         start_ns=start if count else 0,
         end_ns=end if count else 0,
         message_count=count,
-        size=sum(p.stat().st_size for p in files),
-        sha256=_digest(files) if digest else "",
+        files=tuple(
+            SourceFile(path=str(f), sha256=sha256_file(f) if digest else "", size=f.stat().st_size)
+            for f in files
+        ),
     )
-
-
-def _digest(files: list[Path]) -> str:
-    """sha256 of a file; for a ROS2 bag folder, of the names and digests of its files."""
-    if len(files) == 1:
-        return sha256_file(files[0])
-    combined = "".join(f"{p.name}:{sha256_file(p)}\n" for p in files)
-    return hashlib.sha256(combined.encode()).hexdigest()
 
 
 def group_drives(bags: Sequence[BagFile], join_gap_s: float) -> list[list[BagFile]]:
@@ -877,7 +867,7 @@ class RosbagDrive:
         return f"RosbagDrive({self._drive_id!r}, {len(self.files)} bag(s))"
 
     def source_files(self) -> list[SourceFile]:
-        return [f.source_file() for f in self.files]
+        return [f for bag in self.files for f in bag.files]
 
     # -- signals -------------------------------------------------------------------------------
 
@@ -1265,7 +1255,7 @@ class RosbagSource:
         return list(self._scan())
 
     def describe(self) -> dict[str, Any]:
-        files = [f.source_file() for d in self._scan() for f in d.files]
+        files = [f for d in self._scan() for f in d.source_files()]
         return {
             "inputs": [str(p) for p in self.inputs],
             "files": sorted(
@@ -1301,7 +1291,7 @@ class RosbagSource:
     def _check_expected(self, bags: Iterable[BagFile]) -> None:
         if self._expected is None:
             return
-        have = {b.path: b.sha256 for b in bags}
+        have = {f.path: f.sha256 for b in bags for f in b.files}
         for path, sha in sorted(self._expected.items()):
             if path not in have:
                 raise SourceError(f"recorded input {path} is missing; restore it to rebuild this dataset")

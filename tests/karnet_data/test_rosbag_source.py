@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from rosbags.highlevel import AnyReader, AnyReaderError
 
 from karnet_data.errors import ConfigError, SourceError
-from karnet_data.records import Drive, StampSource, sha256_file
+from karnet_data.records import Drive, SourceFile, StampSource, sha256_file
 from karnet_data.sources import get_source
 from karnet_data.sources.rosbag import (
     BagFile,
@@ -167,8 +167,9 @@ def test_raw_header_stamp_matches_deserialised_header(clean_bag: bf.Written) -> 
 
 
 def _bag(path: str, start_s: float, end_s: float) -> BagFile:
+    files = (SourceFile(path=path, sha256="x", size=1),)
     return BagFile(
-        path=path, start_ns=int(start_s * 1e9), end_ns=int(end_s * 1e9), message_count=1, size=1, sha256="x"
+        path=path, start_ns=int(start_s * 1e9), end_ns=int(end_s * 1e9), message_count=1, files=files
     )
 
 
@@ -413,6 +414,7 @@ def test_ros2_bag_folder_mcap_file_and_sqlite_read_through_a_topic_map(tmp_path:
     sqlite = bf.write_ros2_drive(tmp_path / "db_bag", "sqlite3")
     for path in (mcap, next(mcap.glob("*.mcap")), sqlite):
         drive = only_drive([path], topic_map)
+        assert all(Path(f.path).is_file() and len(f.sha256) == 64 for f in drive.source_files())
         signals = drive.read_signals()
         assert len(signals.camera_t_ns) == 20 and len(signals.streams["imu"]) == 100
         assert [bf.frame_index_of(f.image) for f in drive.iter_frames() if f.image is not None] == list(

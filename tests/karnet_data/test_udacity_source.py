@@ -203,3 +203,13 @@ def test_describe_records_camera_map_and_digests_and_rebuilds(tmp_path: Path) ->
     rebuilt = get_source("udacity", described)
     assert rebuilt.describe() == described
     assert rebuilt.drives()[0].read_signals().notes["camera_topic"] == "/right_camera/image_color/compressed"
+
+
+def test_a_udacity_dataset_rebuilds_to_the_same_version_id(tmp_path: Path) -> None:
+    from karnet_data.pipeline import IngestConfig, build_dataset
+    from karnet_data.rebuild import rebuild
+
+    bf.write_drive(tmp_path / "bags" / "run", bf.BagSpec(duration_s=2.5, extras=False))
+    built = build_dataset(UdacitySource([tmp_path / "bags"]), IngestConfig(), tmp_path / "ds")
+    again = rebuild(tmp_path / "ds")
+    assert again.rebuilt_version_id == again.recorded_version_id == built.version_id
