@@ -526,3 +526,41 @@ def test_prefetch_passes_reader_errors_and_stops_its_thread_when_closed() -> Non
     assert next(endless) == 0
     endless.close()
     assert not any(t.name == "bag-prefetch" for t in threading.enumerate())
+
+
+def _raw_image(encoding: str, pixels: np.ndarray, *, bigendian: int = 0, step: int | None = None) -> Any:
+    from types import SimpleNamespace
+
+    height, width = pixels.shape[:2]
+    rows = pixels.reshape(height, -1).view(np.uint8)
+    step = step or rows.shape[1]
+    data = np.zeros((height, step), np.uint8)
+    data[:, : rows.shape[1]] = rows
+    return SimpleNamespace(
+        encoding=encoding,
+        height=height,
+        width=width,
+        step=step,
+        is_bigendian=bigendian,
+        data=data.reshape(-1),
+    )
+
+
+def test_sixteen_bit_images_honour_is_bigendian() -> None:
+    from karnet_data.sources.rosbag import decode_raw
+
+    value = np.full((2, 3), 0x1234, np.uint16)
+    little = decode_raw(_raw_image("mono16", value.astype("<u2")), "test")
+    big = decode_raw(_raw_image("16UC1", value.astype(">u2"), bigendian=1, step=8), "test")
+    assert little is not None and big is not None
+    assert little.tolist() == big.tolist() == [[0x12] * 3] * 2
+
+
+def test_an_unsupported_encoding_names_it_and_a_short_buffer_is_corrupt() -> None:
+    from karnet_data.sources.rosbag import decode_raw
+
+    with pytest.raises(SourceError, match=r"image encoding 'bayer_rggb8' is not supported"):
+        decode_raw(_raw_image("bayer_rggb8", np.zeros((2, 2), np.uint8)), "bag x.bag: topic /cam")
+    short = _raw_image("rgb8", np.zeros((4, 4, 3), np.uint8))
+    short.data = short.data[:10]
+    assert decode_raw(short, "test") is None
