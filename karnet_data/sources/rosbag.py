@@ -52,6 +52,7 @@ from rosbags.rosbag2 import Reader as Reader2
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from karnet_data.align import sort_and_dedupe
 from karnet_data.config import to_dict
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import (
@@ -695,23 +696,13 @@ def strictly_increasing(t_ns: Int64Array, valid: BoolArray) -> tuple[BoolArray, 
 def clean_stream(
     name: str, t_ns: Int64Array, values: FloatArray, source: StampSource
 ) -> tuple[Stream, dict[str, int]]:
-    """Drop rows with NaN in required columns, stable-sort by stamp, keep the first of equals."""
+    """Drop rows with NaN in required columns, then stable-sort and de-duplicate (align's repair)."""
     columns = STREAM_COLUMNS[name]
     required = [columns.index(c) for c in REQUIRED_COLUMNS[name]]
     finite = np.all(np.isfinite(values[:, required]), axis=1)
-    t_ns, values = t_ns[finite], values[finite]
-    nonmonotonic = int(np.count_nonzero(np.diff(t_ns) < 0))
-    order = np.argsort(t_ns, kind="stable")
-    t_ns, values = t_ns[order], values[order]
-    first = np.ones(len(t_ns), dtype=bool)
-    first[1:] = t_ns[1:] != t_ns[:-1]
-    counts = {
-        f"{name}_nan_dropped": int(np.count_nonzero(~finite)),
-        f"{name}_nonmonotonic": nonmonotonic,
-        f"{name}_duplicate": int(np.count_nonzero(~first)),
-    }
-    stream = Stream(name=name, t_ns=t_ns[first], values=values[first], columns=columns, stamp_source=source)
-    return stream, _nonzero(counts)
+    raw = Stream(name=name, t_ns=t_ns[finite], values=values[finite], columns=columns, stamp_source=source)
+    stream, counts = sort_and_dedupe(raw)
+    return stream, _nonzero({f"{name}_nan_dropped": int(np.count_nonzero(~finite)), **counts})
 
 
 def _nonzero(counts: dict[str, int]) -> dict[str, int]:
