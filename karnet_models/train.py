@@ -41,7 +41,7 @@ from karnet_models.classifier import ClassifierConfig
 from karnet_models.errors import RunError
 from karnet_models.karnet import KARNetConfig
 from karnet_models.losses import Loss
-from karnet_models.windows import Batch, Normaliser, WindowBatches, WindowDataset
+from karnet_models.windows import Batch, Normaliser, WindowBatches, WindowDataset, collate_windows
 
 log = logging.getLogger(__name__)
 
@@ -334,6 +334,7 @@ def loader(
     return DataLoader(
         dataset,
         batch_sampler=batches,
+        collate_fn=collate_windows,
         num_workers=workers,
         persistent_workers=workers > 0,
         pin_memory=device.type == "cuda",

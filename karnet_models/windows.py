@@ -264,6 +264,12 @@ class WindowDataset(TorchDataset[Batch]):
         return state
 
 
+def collate_windows(items: list[Batch]) -> Batch:
+    """Stack items into a batch. numpy stacks the uint8 frames: torch.stack of many uint8 tensors
+    takes ~40x longer than of float32 ones on CPU (0.4 s for 64 frames, longer than a training step)."""
+    return {key: torch.from_numpy(np.stack([item[key].numpy() for item in items])) for key in items[0]}
+
+
 class WindowBatches(Sampler[list[int]]):
     """Batches of window indices for one epoch, a pure function of (seed, epoch, start).
 
