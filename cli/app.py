@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from . import dataset, dataset_extra, evaluate, export, ingest, train
+from . import dataset, dataset_extra, evaluate, export, ingest, ingest_ros, reproduce, train
+from . import inspect as inspect_cmd
 from .common import setup_logging
 
 app = typer.Typer(
@@ -24,6 +25,8 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
     setup_logging(verbose)
 
 
+ingest.app.command("udacity")(ingest_ros.udacity)
+ingest.app.command("rosbag")(ingest_ros.rosbag)
 dataset.app.command("diff")(dataset_extra.diff)
 dataset.app.command("rebuild")(dataset_extra.rebuild)
 dataset.app.command("card")(dataset_extra.card)
@@ -33,6 +36,8 @@ app.add_typer(dataset.app, name="dataset")
 app.add_typer(export.app, name="export")
 app.add_typer(train.app, name="train")
 app.command("eval-classifier")(evaluate.eval_classifier)
+app.command("inspect")(inspect_cmd.inspect)
+app.command("reproduce")(reproduce.reproduce)
 
 
 def main() -> None:

@@ -1,0 +1,89 @@
+"""`karnet reproduce`: the paper's comparison (no state / late / early fusion) in one command."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from .common import console, fails_cleanly
+
+
+@contextmanager
+def stage_bars() -> Iterator[Callable[[str], Callable[[Any], None]]]:
+    """One rich bar per training stage, each opened at its first step (when its total is known)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (
+        TextColumn("{task.description:<28}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[message]}"),
+    )
+    with Progress(*columns, console=console) as bars:
+
+        def progress(description: str) -> Callable[[Any], None]:
+            task: Any = None
+
+            def report(event: Any) -> None:
+                nonlocal task
+                if task is None:
+                    task = bars.add_task(description, total=event.total, message="")
+                bars.update(task, completed=event.step, message=f"loss {event.loss:.4f}")
+
+            return report
+
+        yield progress
+
+
+@fails_cleanly
+def reproduce(
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Folder for the dataset, the runs, report.md and results.json."
+    ),
+    quick: bool = typer.Option(
+        False, "--quick", help="Minutes on a laptop CPU: small data, few steps, 2 seeds."
+    ),
+    seeds: int | None = typer.Option(None, min=1, help="Seeds (default 2 with --quick, else 5)."),
+    device: str = typer.Option("auto", help="auto, cpu or cuda."),
+    workers: int = typer.Option(1, "--workers", "-j", min=1, help="Processes for the dataset build."),
+) -> None:
+    """The paper's comparison in one command: no EKF state, late fusion, early fusion.
+
+    Builds (or reuses) the highway dataset, trains the autoencoder, KARNet with fusion none / late /
+    early and a classifier on each, plus two baselines (EKF states alone, autoencoder latent alone),
+    for every seed; score all on the test split and write OUT/report.md and OUT/results.json.
+
+    A rerun with the same arguments reuses the dataset (same recipe id) and gives the same numbers on
+    the CPU.
+    """
+    from karnet_models.report import write_report
+    from karnet_models.reproduce import QUICK, ExperimentConfig, run_experiment
+    from karnet_models.stages import Runtime
+
+    config = QUICK if quick else ExperimentConfig()
+    if seeds is not None:
+        config = dataclasses.replace(config, seeds=seeds)
+    if device not in ("auto", "cpu", "cuda"):
+        raise typer.BadParameter("--device must be auto, cpu or cuda")
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+
+    def notify(message: str) -> None:
+        console.print(f"[bold cyan]reproduce[/] {message}")
+
+    with stage_bars() as progress:
+        results: dict[str, Any] = run_experiment(
+            config, out, runtime=Runtime(device=device), workers=workers, notify=notify, progress=progress
+        )
+    results["wall_time_s"] = round(time.perf_counter() - start, 1)
+    report = write_report(results, out)
+    typer.echo(results["conclusion"]["sentence"])
+    typer.echo(f"report: {report}")
+    typer.echo(f"results: {out / 'results.json'} ({results['wall_time_s']} s)")
