@@ -5,8 +5,8 @@
     python benchmarks/train_speed.py --device cuda        # the same on a GPU
 
 A step is forward, loss, backward and an Adam update on random frames (the speed does not depend on the
-pixels). Steps are interleaved (MSE, MS-SSIM, MSE, ...) and the median is reported, so a neighbour's load
-hits both alike. The loader is timed through the same DataLoader and shuffled row-group batches that
+pixels). Steps are interleaved (MSE, MS-SSIM, MSE, ...) and each is compared with the MSE step just before
+it (the median of those ratios), so a neighbour's load on a shared machine hits both sides alike. The loader is timed through the same DataLoader and shuffled row-group batches that
 training uses, from a cold cache at the start of an epoch. Prints a Markdown block for results_models.md.
 """
 
@@ -146,19 +146,17 @@ def steps_table(
     """Print the step table; return the images/s each MS-SSIM step consumes."""
     ae = autoencoder_steps(args.ae_batch, args.reps, device, losses)
     km = karnet_steps(args.karnet_batch, args.window, args.reps, device, losses)
-    print(f"load average before: {_load()}\n")
-    print("| step | loss | median s/step | min s/step | images/s | vs MSE step |")
+    print(f"load average after the steps: {_load()}\n")
+    print("| step | loss | median s/step | min s/step | images/s (median) | vs MSE step (paired median) |")
     print("|---|---|---|---|---|---|")
     consumed = {}
-    for name, times, images in zip(
-        names, (ae, km), (args.ae_batch, args.karnet_batch * args.window), strict=True
-    ):
-        mse = statistics.median(times["mse"])
+    sizes = (args.ae_batch, args.karnet_batch * args.window)
+    for name, times, images in zip(names, (ae, km), sizes, strict=True):
         for loss, values in times.items():
+            # each step against the MSE step just before it: a neighbour's load cancels out
+            paired = statistics.median(v / m for v, m in zip(values, times["mse"], strict=False))
             med = statistics.median(values)
-            print(
-                f"| {name} | {loss} | {med:.3f} | {min(values):.3f} | {images / med:.0f} | {med / mse:.2f}x |"
-            )
+            print(f"| {name} | {loss} | {med:.3f} | {min(values):.3f} | {images / med:.0f} | {paired:.2f}x |")
         consumed[name] = images / statistics.median(times["msssim"])
     return consumed
 

@@ -222,7 +222,10 @@ def _identity(config: RunConfig) -> dict[str, Any]:
 
 
 def _prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
+    """Check a run to resume against `config`, or create a fresh run folder and its config.json."""
     if resume:
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise RunError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); run without --resume")
         stored = read_run_config(run_dir, expect=config.stage, flag="--out")
         differences = _config_differences(_identity(stored), _identity(config))
         if differences:
@@ -230,9 +233,7 @@ def _prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
                 f"{run_dir}: cannot resume, the run was started with {'; '.join(differences)}; "
                 "resume with the same options (or leave them out), or train into a new --out"
             )
-        if not (run_dir / LAST_CHECKPOINT).is_file():
-            raise RunError(f"{run_dir}: nothing to resume (no {LAST_CHECKPOINT}); run without --resume")
-        return
+        return  # without last.pt (stopped before its first checkpoint) it starts again from step 0
     if (run_dir / CONFIG_FILE).exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose a new --out")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -434,8 +435,9 @@ def fit(
     total = planned_steps(config, len(train_batches))
     optimizer = torch.optim.Adam(task.parameters, lr=config.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total, eta_min=config.lr_final)
-    pos = _restore(task, optimizer, scheduler, run_dir) if resume else Position()
-    metrics = MetricsLog(run_dir / METRICS_FILE, keep_until_step=pos.step if resume else None)
+    restore = resume and (run_dir / LAST_CHECKPOINT).is_file()
+    pos = _restore(task, optimizer, scheduler, run_dir) if restore else Position()
+    metrics = MetricsLog(run_dir / METRICS_FILE, keep_until_step=pos.step if restore else None)
     train_loader = loader(task.train_set, train_batches, workers, device)
     val_loader = None
     if task.val_set is not None and len(task.val_set) > 0:

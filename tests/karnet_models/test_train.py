@@ -97,6 +97,21 @@ def test_a_run_stopped_and_resumed_ends_with_the_weights_of_one_that_never_stopp
     assert [r["loss"] for r in _metrics(tmp_path / "a")] == [r["loss"] for r in _metrics(tmp_path / "b")]
 
 
+def test_a_run_stopped_before_its_first_checkpoint_resumes_from_the_start(
+    small_dataset: Path, tmp_path: Path
+) -> None:
+    config = _config(max_steps=2, checkpoint_every=10)
+    with pytest.raises(_Stop):
+        train_autoencoder(small_dataset, tmp_path / "b", train=config, model=SMALL_AE, runtime=CPU,
+                          on_progress=_stop_after(1))  # fmt: skip
+    assert not (tmp_path / "b/last.pt").exists()
+    train_autoencoder(small_dataset, tmp_path / "b", train=config, model=SMALL_AE, runtime=CPU, resume=True)
+    train_autoencoder(small_dataset, tmp_path / "a", train=config, model=SMALL_AE, runtime=CPU)
+    a, b = (torch.load(tmp_path / f"{r}/last.pt", weights_only=True)["model"] for r in "ab")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert [r["step"] for r in _metrics(tmp_path / "b")] == ["1", "2", "2"]  # two steps and one evaluation
+
+
 def test_checkpoints_load_with_weights_only_and_hold_what_a_resume_needs(
     small_dataset: Path, tmp_path: Path
 ) -> None:
@@ -206,6 +221,9 @@ def test_a_checkpoint_that_does_not_fit_the_model_is_a_one_line_error(
 
 
 def test_an_existing_run_needs_resume_and_a_resume_needs_a_run(small_dataset: Path, tmp_path: Path) -> None:
+    with pytest.raises(RunError, match="nothing to resume"):
+        train_autoencoder(small_dataset, tmp_path / "ae", train=_config(max_steps=1), model=SMALL_AE, runtime=CPU,
+                          resume=True)  # fmt: skip
     train_autoencoder(small_dataset, tmp_path / "ae", train=_config(max_steps=1), model=SMALL_AE, runtime=CPU)
     with pytest.raises(RunError, match="already holds a run; pass --resume"):
         train_autoencoder(
