@@ -26,6 +26,7 @@ from karnet_models.errors import RunError
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import reconstruction_loss
 from karnet_models.train import (
+    CONFIG_FILE,
     DataRef,
     FitResult,
     ProgressFn,
@@ -158,7 +159,7 @@ def _splits(
 
 def _stored(out: Path, stage: Stage, flag: str) -> RunConfig:
     """The config of the run being resumed (where a parent flag was left out)."""
-    if not (out / "config.json").is_file():
+    if not (out / CONFIG_FILE).is_file():
         raise RunError(f"{flag} is required (there is no run in {out} to resume)")
     return read_run_config(out, expect=stage, flag="--out")
 
@@ -211,6 +212,8 @@ def train_karnet(
     else:
         raise RunError("--ae is required: pass the --out of `karnet train ae`")
     _check_images(dataset, ae_config)
+    if train.window < 2:
+        raise RunError(f"--window {train.window}: KARNet predicts the next frame, give at least 2 frames")
     model = KARNetConfig(autoencoder=ae_config, fusion=fusion)
     config = RunConfig(
         stage=Stage.KARNET, train=train, data=_data_ref(dataset), karnet=model, parents=parents
@@ -219,8 +222,6 @@ def train_karnet(
     net = KARNet(model)
     if ae is not None and not resume:
         load_weights(net.autoencoder, load_checkpoint(ae), ae)
-    if train.window < 2:
-        raise RunError(f"--window {train.window}: KARNet predicts the next frame, give at least 2 frames")
     train_set, val_set = _splits(dataset, config, window=train.window)
     task = Task(config, net, list(net.parameters()), karnet_step(train), train_set, val_set, _karnet_picture)
     return _fit(task, out, runtime or Runtime(), resume, on_progress)
@@ -244,6 +245,7 @@ def train_classifier(
     parents: dict[str, str] = {}
     if input is not ClassifierInput.EKF:
         if karnet is not None:
+            # the frozen KARNet sees states normalised as in its own training: keep its normaliser
             parent = read_run_config(karnet, expect=Stage.KARNET, flag="--karnet")
             karnet_config, normaliser, parents = (
                 parent.karnet,

@@ -32,6 +32,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.optim.lr_scheduler import LRScheduler
 from torch.utils.data import DataLoader
 
 from karnet_data.config import canonical_json, from_dict, to_dict
@@ -251,7 +252,7 @@ def _prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
 
 
 def _save_checkpoint(
-    path: Path, task: Task, optimizer: torch.optim.Optimizer, scheduler: Any, pos: Position
+    path: Path, task: Task, optimizer: torch.optim.Optimizer, scheduler: LRScheduler, pos: Position
 ) -> None:
     rng: dict[str, Any] = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
@@ -271,7 +272,7 @@ def _save_checkpoint(
     os.replace(tmp, path)  # a stop mid-write never leaves a broken checkpoint
 
 
-def _restore(task: Task, optimizer: torch.optim.Optimizer, scheduler: Any, run_dir: Path) -> Position:
+def _restore(task: Task, optimizer: torch.optim.Optimizer, scheduler: LRScheduler, run_dir: Path) -> Position:
     checkpoint = torch.load(run_dir / LAST_CHECKPOINT, map_location="cpu", weights_only=True)
     load_weights(task.model, checkpoint, run_dir / LAST_CHECKPOINT)
     optimizer.load_state_dict(checkpoint["optimizer"])
@@ -345,7 +346,7 @@ def loader(
 def train_one_epoch(
     task: Task,
     optimizer: torch.optim.Optimizer,
-    scheduler: Any,
+    scheduler: LRScheduler,
     batches: Iterable[Batch],
     pos: Position,
     *,
@@ -353,10 +354,9 @@ def train_one_epoch(
     metrics: MetricsLog,
     save: Callable[[], None],
     on_progress: ProgressFn | None,
-) -> list[float]:
-    """Steps until the epoch's batches run out or `total` steps are done; the step losses."""
+) -> None:
+    """Steps until the epoch's batches run out or `total` steps are done."""
     task.model.train()
-    losses: list[float] = []
     for batch in batches:
         result = task.step(task.model, batch)
         optimizer.zero_grad(set_to_none=True)
@@ -366,7 +366,6 @@ def train_one_epoch(
         pos.step += 1
         pos.step_in_epoch += 1
         loss = float(result.loss.detach())
-        losses.append(loss)
         accuracy = None if result.correct is None else result.correct / result.count
         metrics.append(
             step=pos.step,
@@ -382,7 +381,6 @@ def train_one_epoch(
             save()
         if pos.step >= total:
             break
-    return losses
 
 
 @torch.no_grad()
@@ -487,7 +485,7 @@ def _evaluate_and_keep(
     metrics: MetricsLog,
     run_dir: Path,
     optimizer: torch.optim.Optimizer,
-    scheduler: Any,
+    scheduler: LRScheduler,
 ) -> float:
     """Validation loss (or the training loss since the last evaluation), and best.pt when it improved."""
     if val_loader is not None:
