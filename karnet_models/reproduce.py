@@ -66,7 +66,7 @@ QUICK = ExperimentConfig(
     data=HighwayConfig(episodes=10, steps=120),
     ae=TrainConfig(epochs=None, max_steps=40, batch_size=16, lr=2e-3),
     karnet=TrainConfig(epochs=None, max_steps=25, batch_size=4, lr=1e-3),
-    classifier=TrainConfig(epochs=None, max_steps=60, batch_size=32, lr=2e-3),
+    classifier=TrainConfig(epochs=None, max_steps=30, batch_size=16, lr=2e-3),
     eval_batch_size=32,
 )
 
