@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 import typer
-from karnet_cli import dataset_extra, export
 from typer.testing import CliRunner, Result
 
+from karnet_cli import dataset_extra, export
 from karnet_data.dataset import open_dataset
 from karnet_data.schema import CARD_PATH, PROVENANCE_PATH
 

@@ -6,8 +6,9 @@ import json
 import shutil
 from pathlib import Path
 
-from karnet_cli.app import app
 from typer.testing import CliRunner
+
+from karnet_cli.app import app
 
 runner = CliRunner()
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 import typer
-from karnet_cli.ingest_ros import rosbag, udacity
-from karnet_cli.inspect import inspect
 from typer.testing import CliRunner
 
+from karnet_cli.ingest_ros import rosbag, udacity
+from karnet_cli.inspect import inspect
 from tests.karnet_data import bag_factory as bf
 
 runner = CliRunner()
