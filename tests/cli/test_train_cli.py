@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from karnet_cli.app import app
 from typer.testing import CliRunner
 
+from karnet_cli.app import app
 from tests.karnet_models.tiny_dataset import EpisodeSpec, write_tiny_dataset
 
 runner = CliRunner()
@@ -21,6 +21,11 @@ EPISODES = (
     EpisodeSpec("ep-b", (("train", 8), ("val", 6))),
     EpisodeSpec("ep-c", (("test", 9),)),
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> None:
+    torch.set_num_threads(1)  # see tests/karnet_models/conftest.py
 
 
 def _invoke(*args: str) -> tuple[int, str, str]:

@@ -13,8 +13,9 @@ from tests.karnet_models.tiny_dataset import write_tiny_dataset
 
 @pytest.fixture(autouse=True)
 def _few_threads() -> None:
-    # the suite runs on two cores beside other work: no oversubscription, stable timings
-    torch.set_num_threads(2)
+    # Small models on a shared 2-core machine: with 2 threads every op waits at a barrier for a thread
+    # the neighbours descheduled (the suite took 150 s under load, 25 s with one thread).
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
