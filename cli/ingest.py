@@ -85,11 +85,7 @@ def highway(
     Needs no download. Each episode: a heading-up 256x256 camera at 20 Hz, a 100 Hz IMU, 1 Hz GNSS,
     steering, acceleration and speed at 50 Hz, all seeded; the first 3 s after reset are dropped.
     """
-    import dataclasses
-
-    from karnet_data.ekf import EkfConfig
-    from karnet_data.pipeline import IngestConfig
-    from karnet_data.sources.highway import HighwayConfig, HighwaySource
+    from karnet_data.sources.highway import HighwayConfig, HighwaySource, highway_ingest_config
     from karnet_data.sources.sensors import SensorConfig
 
     if view not in ("heading-up", "world"):
@@ -102,7 +98,7 @@ def highway(
         view="heading_up" if view == "heading-up" else "world",
         sensors=SensorConfig(gnss_sigma_m=gnss_sigma_m),
     )
-    ingest = IngestConfig(ekf=dataclasses.replace(EkfConfig(), gnss_sigma_m=gnss_sigma_m))
+    ingest = highway_ingest_config(gnss_sigma_m)
     run_build(
         HighwaySource(config),
         ingest,

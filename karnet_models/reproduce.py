@@ -23,8 +23,8 @@ import torch
 
 from karnet_data.config import to_dict
 from karnet_data.dataset import open_dataset
-from karnet_data.pipeline import IngestConfig, build_dataset, planned_recipe_id
-from karnet_data.sources.highway import HighwayConfig, HighwaySource
+from karnet_data.pipeline import build_dataset, planned_recipe_id
+from karnet_data.sources.highway import HighwayConfig, HighwaySource, highway_ingest_config
 from karnet_models.classifier import ClassifierInput
 from karnet_models.evaluate import evaluate_classifier
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
@@ -80,7 +80,7 @@ def with_seed(config: TrainConfig, seed: int) -> TrainConfig:
 def dataset_for(config: ExperimentConfig, out: Path, notify: Notify, workers: int) -> Path:
     """Reuse OUT/dataset when its recipe id is the planned one; otherwise (re)build it."""
     path = out / "dataset"
-    source, ingest = HighwaySource(config.data), IngestConfig()
+    source, ingest = HighwaySource(config.data), highway_ingest_config()
     planned = planned_recipe_id(source, ingest)
     if (path / "meta" / "manifest.json").is_file():
         if open_dataset(path).recipe_id == planned:

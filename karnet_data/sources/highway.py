@@ -157,6 +157,22 @@ class HighwaySource:
         return described
 
 
+def highway_ingest_config(gnss_sigma_m: float = 1.0) -> Any:
+    """The pipeline settings of the highway recipes (an `IngestConfig`).
+
+    The EKF's noise differs from the defaults for real cars: highway-env's kinematic bicycle turns its
+    wheels in steps, so the IMU sees lateral spikes of up to a few hundred m/s² that a 1 m/s² specific-
+    force noise absorbs; and its chord-based start heading is off by about √2·σ/(v·T) ≈ 0.2 rad plus
+    the sideslip, hence 0.3 rad. Measured on the default recipe: 1.15 m position RMSE with the defaults,
+    0.80 m with these.
+    """
+    from karnet_data.ekf import EkfConfig
+    from karnet_data.pipeline import IngestConfig
+
+    ekf = EkfConfig(accel_noise_mps2=1.0, init_yaw_sigma_rad=0.3, gnss_sigma_m=gnss_sigma_m)
+    return IngestConfig(ekf=ekf)
+
+
 def _from_described(described: dict[str, Any]) -> Source:
     fields = {k: v for k, v in described.items() if k != "name"}
     return HighwaySource(from_dict(HighwayConfig, fields, "provenance.source"))

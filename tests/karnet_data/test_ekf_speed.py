@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from karnet_data.ekf import ERROR_DIM, EkfConfig, update_speed
 from karnet_data.errors import ConfigError
-from karnet_data.pipeline import IngestConfig, build_dataset
-from karnet_data.sources.highway import HighwayConfig, HighwaySource
+from karnet_data.pipeline import build_dataset
+from karnet_data.sources.highway import HighwayConfig, HighwaySource, highway_ingest_config
 
 
 def state(vx: float, vy: float) -> np.ndarray:
@@ -39,9 +41,10 @@ def test_speed_sigma_must_be_positive() -> None:
 @pytest.mark.parametrize("speed_sigma", [0.1, None])
 def test_ekf_against_the_simulators_truth_on_the_default_recipe(tmp_path, speed_sigma) -> None:  # type: ignore[no-untyped-def]
     """The default highway recipe (two of its episodes, shortened): position RMSE below the GNSS
-    sigma (1 m) and speed RMSE below 0.5 m/s, with the speed report fused; without it the filter is
-    no better than the raw fixes (whose 2-D RMS error is 1.41 m): 1 Hz fixes observe the heading weakly."""
-    config = IngestConfig(ekf=EkfConfig(speed_sigma_mps=speed_sigma))
+    sigma (1 m) and speed RMSE below 0.5 m/s, with the speed report fused. Without it the filter is
+    worse than the raw fixes (whose 2-D RMS error is 1.41 m): 1 Hz fixes observe the heading weakly."""
+    recipe = highway_ingest_config()
+    config = dataclasses.replace(recipe, ekf=dataclasses.replace(recipe.ekf, speed_sigma_mps=speed_sigma))
     result = build_dataset(HighwaySource(HighwayConfig(episodes=2, steps=200)), config, tmp_path / "hw")
     frames = sum(e.ekf["truth_frames"] or 0 for e in result.episodes)
     pos = np.sqrt(
@@ -53,8 +56,8 @@ def test_ekf_against_the_simulators_truth_on_the_default_recipe(tmp_path, speed_
         / frames
     )
     if speed_sigma is not None:
-        assert pos == pytest.approx(0.709, abs=0.05) and pos < 1.0
+        assert pos == pytest.approx(0.774, abs=0.05) and pos < 1.0
         assert speed == pytest.approx(0.0026, abs=0.002)
     else:
-        assert pos == pytest.approx(1.443, abs=0.05)
-        assert speed == pytest.approx(0.462, abs=0.05)
+        assert pos == pytest.approx(1.596, abs=0.05)
+        assert speed == pytest.approx(0.759, abs=0.05)
