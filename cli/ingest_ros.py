@@ -9,17 +9,14 @@ from typing import Any
 import typer
 
 from .common import fails_cleanly
+from .ingest import MCAP, OUT, OVERWRITE, WORKERS, run_build
 
 PATHS = typer.Argument(..., help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them.")
-OUT = typer.Option(
-    ..., "--out", "-o", help="Dataset folder to create (refused if it exists, see --overwrite)."
-)
-WORKERS = typer.Option(1, "--workers", "-j", min=1, help="Drives processed in parallel; output is identical.")
-OVERWRITE = typer.Option(
-    False, "--overwrite", help="Replace an existing dataset at --out (only once the new one is complete)."
-)
-MCAP = typer.Option(
-    False, "--mcap", help="Also write mcap/EPISODE.mcap for Foxglove (not part of the version id)."
+ATTITUDE = typer.Option(
+    "gyro",
+    "--attitude",
+    help="EKF attitude: gyro (integrate the angular rate) or imu-orientation (the IMU message's "
+    "quaternion, for IMUs whose gyro reads zero, like the Udacity CH03 drives').",
 )
 SEED = typer.Option(0, "--seed", help="Seed of the train/val/test assignment of drives.")
 JOIN_GAP = typer.Option(5.0, "--join-gap-s", min=0.0, help="Pause (s) that separates two drives in a folder.")
@@ -50,6 +47,7 @@ def udacity(
     overwrite: bool = OVERWRITE,
     seed: int = SEED,
     mcap: bool = MCAP,
+    attitude: str = ATTITUDE,
 ) -> None:
     """Build a dataset from Udacity self-driving-car bags with the shipped topic map.
 
@@ -64,7 +62,9 @@ def udacity(
     from karnet_data.sources.udacity import UdacitySource
 
     source = UdacitySource(paths, camera=camera.value, join_gap_s=join_gap_s)
-    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap)
+    # The CH03_002 sample's quaternion turns ENU into the body (measured: benchmarks/RESULTS.md).
+    ekf = _ekf(attitude, orientation_frame="enu_to_body")
+    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf)
 
 
 @fails_cleanly
@@ -78,6 +78,7 @@ def rosbag(
     overwrite: bool = OVERWRITE,
     seed: int = SEED,
     mcap: bool = MCAP,
+    attitude: str = ATTITUDE,
 ) -> None:
     """Build a dataset from any ROS bags that rosbags reads, through a topic map.
 
@@ -94,16 +95,25 @@ def rosbag(
     if camera is not None:
         topic_map = topic_map.with_camera(camera)
     source = RosbagSource(paths, topic_map, join_gap_s=join_gap_s)
-    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap)
+    ekf = _ekf(attitude, orientation_frame="body_to_enu")  # the ROS convention
+    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf)
 
 
-def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool) -> None:
+def _ekf(attitude: str, *, orientation_frame: str) -> Any:
+    from karnet_data.ekf import EkfConfig
+
+    if attitude not in ("gyro", "imu-orientation"):
+        raise typer.BadParameter("--attitude must be gyro or imu-orientation")
+    if attitude == "gyro":
+        return EkfConfig()
+    return EkfConfig(attitude="imu_orientation", orientation_frame=orientation_frame)  # type: ignore[arg-type]
+
+
+def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool, ekf: Any) -> None:
     import dataclasses
 
     from karnet_data.pipeline import IngestConfig
     from karnet_data.splits import SplitConfig
 
-    from .ingest import run_build  # imported here: ingest.py registers these commands
-
-    config = IngestConfig(split=dataclasses.replace(SplitConfig(), seed=seed))
+    config = IngestConfig(split=dataclasses.replace(SplitConfig(), seed=seed), ekf=ekf)
     run_build(source, config, out, workers=workers, overwrite=overwrite, expected_frames=None, mcap=mcap)
