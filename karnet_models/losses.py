@@ -9,7 +9,8 @@ CPU, where the reference spends most of a training step in 1x11 depthwise convol
   `_BLOCK` outputs, so the products skip most of the band's zeros.
 - On the four finer scales only the contrast-structure term `cs` enters MS-SSIM; its gradient is
   written by hand (`_ContrastStructure`): three transposed blurs and a few in-place passes, where autograd
-  would keep and revisit some twenty full-size maps.
+  would keep and revisit some twenty full-size maps. The variances only enter as s_xx + s_yy, so
+  E[x^2] + E[y^2] is one blur: four blurs forward instead of five.
 
 The test suite pins the value and the gradient against pytorch_msssim.
 """
@@ -29,7 +30,7 @@ WIN_SIZE = 11
 WIN_SIGMA = 1.5
 K1, K2 = 0.01, 0.03
 _PAD = WIN_SIZE - 1  # a 'valid' blur shortens each side by this much
-_BLOCK = 64  # outputs per diagonal block of a band matrix
+_BLOCK = 32  # outputs per diagonal block of a band matrix (fastest of 32..256 on the 2-core Xeon)
 
 
 class Loss(enum.StrEnum):
@@ -80,8 +81,9 @@ def _blur_cols_t(g: Tensor) -> Tensor:
     blocks = _blocks(g.shape[-1])
     if len(blocks) == 1:
         return g @ _band(g.shape[-1], False, g.dtype, g.device)
+    # neighbouring blocks overlap by 10 inputs: accumulate (faster than joining the blocks)
     out = g.new_zeros(*g.shape[:-1], g.shape[-1] + _PAD)
-    for s, e in blocks:  # neighbouring blocks overlap by 10 inputs: accumulate
+    for s, e in blocks:
         out[..., s : e + _PAD] += g[..., s:e] @ _band(e - s, False, g.dtype, g.device)
     return out
 
@@ -110,17 +112,19 @@ def _gaussian_blur_t(g: Tensor) -> Tensor:
 class _ContrastStructure(torch.autograd.Function):
     """Mean contrast-structure term per (N, C) image, cs = (2 s_xy + C2) / (s_xx + s_yy + C2).
 
-    y is the target and gets no gradient. With B = s_xx + s_yy + C2 and u = dL/dcs / (B * pixels):
-    dL/dE[xy] = 2u, dL/dE[xx] = -cs u, dL/dmu_x = 2u (cs mu_x - mu_y); each moment map's gradient goes
-    back through the adjoint blur, and E[x^2], E[xy] bring the factors 2x and y.
+    y is the target and gets no gradient. With B = s_xx + s_yy + C2 and u = 2 dL/dcs / (B * pixels):
+    dL/dE[xy] = u, dL/dE[xx] = -cs u / 2, dL/dmu_x = cs u mu_x - u mu_y; each moment map's gradient
+    goes back through the adjoint blur, and E[x^2], E[xy] bring the factors 2x and y. The maps are
+    updated in place (each pass over a full-size map costs about as much as a blur).
     """
 
     @staticmethod
     def forward(ctx: Any, x: Tensor, y: Tensor, c2: float) -> Tensor:
         mu_x, mu_y = gaussian_blur(x), gaussian_blur(y)
-        denom = gaussian_blur(x * x).sub_(mu_x * mu_x).add_(gaussian_blur(y * y)).sub_(mu_y * mu_y)
-        denom.add_(c2)  # s_xx + s_yy + C2
-        cs = gaussian_blur(x * y).sub_(mu_x * mu_y).mul_(2).add_(c2).div_(denom)
+        # s_xx and s_yy only enter as their sum: one blur of x^2 + y^2 instead of two
+        denom = gaussian_blur(torch.mul(x, x).addcmul_(y, y))
+        denom.addcmul_(mu_x, mu_x, value=-1.0).addcmul_(mu_y, mu_y, value=-1.0).add_(c2)
+        cs = gaussian_blur(x * y).addcmul_(mu_x, mu_y, value=-1.0).mul_(2.0).add_(c2).div_(denom)
         ctx.save_for_backward(x, y, mu_x, mu_y, denom, cs)
         return cs.mean((-2, -1))  # (N, C)
 
@@ -128,22 +132,21 @@ class _ContrastStructure(torch.autograd.Function):
     def backward(ctx: Any, grad_cs: Tensor) -> tuple[Tensor, None, None]:
         x, y, mu_x, mu_y, denom, cs = ctx.saved_tensors  # used once: updated in place below
         pixels = denom.shape[-1] * denom.shape[-2]
-        u = denom.reciprocal_().mul_(grad_cs[..., None, None] / pixels)
-        g_xx = cs.mul_(u)  # -dL/dE[xx]
-        g_mu = mu_x.mul_(g_xx).sub_(mu_y.mul_(u)).mul_(2)  # dL/dmu_x
+        u = torch.div(grad_cs[..., None, None] * (2.0 / pixels), denom)  # dL/dE[xy]
+        g_xx = cs.mul_(u)  # -2 dL/dE[xx]
+        g_mu = mu_x.mul_(g_xx).addcmul_(mu_y, u, value=-1.0)  # dL/dmu_x
         grad = _gaussian_blur_t(g_mu)
-        grad.addcmul_(_gaussian_blur_t(u), y, value=2.0)
-        grad.addcmul_(_gaussian_blur_t(g_xx), x, value=-2.0)
+        grad.addcmul_(_gaussian_blur_t(u), y)
+        grad.addcmul_(_gaussian_blur_t(g_xx), x, value=-1.0)
         return grad, None, None
 
 
 def _ssim(x: Tensor, y: Tensor, c1: float, c2: float) -> Tensor:
     """Mean SSIM per (N, C) image (the coarsest scale only: small, so plain autograd)."""
     mu_x, mu_y = gaussian_blur(x), gaussian_blur(y)
-    s_xx = gaussian_blur(x * x) - mu_x * mu_x
-    s_yy = gaussian_blur(y * y) - mu_y * mu_y
+    s_sum = gaussian_blur(x * x + y * y) - mu_x * mu_x - mu_y * mu_y  # s_xx + s_yy
     s_xy = gaussian_blur(x * y) - mu_x * mu_y
-    cs = (2 * s_xy + c2) / (s_xx + s_yy + c2)
+    cs = (2 * s_xy + c2) / (s_sum + c2)
     luminance = (2 * mu_x * mu_y + c1) / (mu_x * mu_x + mu_y * mu_y + c1)
     return (luminance * cs).mean((-2, -1))
 
