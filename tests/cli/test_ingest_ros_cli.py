@@ -133,3 +133,19 @@ def test_the_karnet_app_registers_these_commands() -> None:
         pytest.skip("karnet ingest udacity is not registered in cli/ingest.py yet")
     assert "rosbag" in names
     assert runner.invoke(karnet, ["inspect", "--help"]).exit_code == 0
+
+
+def test_ingest_udacity_records_the_imu_orientation_attitude(tmp_path: Path, bags: Path) -> None:
+    out = tmp_path / "ds"
+    args = ["udacity", str(bags / "run_b"), "--out", str(out), "--attitude", "imu-orientation"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    ekf = json.loads((out / "meta" / "provenance.json").read_text())["config"]["ekf"]
+    assert (ekf["attitude"], ekf["orientation_frame"]) == ("imu_orientation", "enu_to_body")
+
+
+def test_ingest_rejects_an_unknown_attitude(tmp_path: Path, bags: Path) -> None:
+    result = runner.invoke(
+        app, ["udacity", str(bags / "run_b"), "--out", str(tmp_path / "x"), "--attitude", "magic"]
+    )
+    assert result.exit_code == 2 and "--attitude must be gyro or imu-orientation" in result.output
