@@ -1,6 +1,6 @@
 """EKF figures on the real Udacity CH03_002 sample, and EKF speed in IMU samples/s.
 
-Prints, as Markdown for benchmarks/results_ekf.md:
+Prints, as Markdown for benchmarks/RESULTS.md:
 - the sample's figures (the same the tests pin, tests/karnet_data/test_ekf_udacity_sample.py):
   every fix, and every 20th fix (1 Hz) with all fixes compared;
 - the synthetic drive of tests/karnet_data/test_ekf.py at --minutes (default 20: 120k IMU samples
