@@ -329,6 +329,9 @@ def _episode_row(e: EpisodeSummary) -> dict[str, Any]:
         "ekf_speed_rmse_mps": e.ekf["speed_rmse_mps"],
         "ekf_fix_residual_rms_m": e.ekf["fix_residual_rms_m"],
         "gnss_gaps": e.ekf["gnss_gaps"],
+        "ekf_origin_lat_deg": e.ekf["origin_lat_deg"],
+        "ekf_origin_lon_deg": e.ekf["origin_lon_deg"],
+        "ekf_origin_alt_m": e.ekf["origin_alt_m"],
     }
 
 
@@ -353,6 +356,9 @@ def _episodes_table(episodes: list[EpisodeSummary]) -> pa.Table:
             ("ekf_speed_rmse_mps", pa.float64()),
             ("ekf_fix_residual_rms_m", pa.float64()),
             ("gnss_gaps", pa.int64()),
+            ("ekf_origin_lat_deg", pa.float64()),
+            ("ekf_origin_lon_deg", pa.float64()),
+            ("ekf_origin_alt_m", pa.float64()),
         ]
     )
     return pa.Table.from_pylist(rows, schema=schema)

@@ -85,6 +85,7 @@ class BagSpec:
     imu_nan: tuple[int, ...] = ()
     imu_swapped: tuple[int, ...] = ()  # swap header stamps of IMU sample i and i + 1
     gnss_gap_s: tuple[float, float] | None = None  # no fixes in [start, end) seconds
+    gnss_sigma_m: float = 0.0  # std of the fixes' horizontal noise, per axis
 
 
 @dataclass(frozen=True)
@@ -485,6 +486,9 @@ def _gnss_records(
         lo, hi = spec.gnss_gap_s
         times = times[(times < lo) | (times >= hi)]
     east, north, _ = TRAJECTORY.pose(times)
+    if spec.gnss_sigma_m:
+        east = east + rng.normal(0.0, spec.gnss_sigma_m, len(times))
+        north = north + rng.normal(0.0, spec.gnss_sigma_m, len(times))
     out.gnss_t_ns = np.array([_ns(spec, t) for t in times], np.int64)
     for t, e, n in zip(times, east, north, strict=True):
         lat, lon = enu_to_latlon(float(e), float(n))
