@@ -11,10 +11,12 @@ import torch
 from tests.karnet_models.tiny_dataset import write_tiny_dataset
 
 
-@pytest.fixture(autouse=True)
-def _few_threads() -> None:
+@pytest.fixture(autouse=True, scope="session")
+def _one_thread() -> None:
     # Small models on a shared 2-core machine: with 2 threads every op waits at a barrier for a thread
-    # the neighbours descheduled (the suite took 150 s under load, 25 s with one thread).
+    # the neighbours descheduled (the suite took 150 s under load, 25 s with one thread). Session-wide,
+    # so module fixtures (set up before function ones) train with the tests' thread count: float sums,
+    # and so reruns, depend on it.
     torch.set_num_threads(1)
 
 
