@@ -183,10 +183,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="*", default=[0, 2])
     parser.add_argument("--loader-batches", type=int, default=12)
     parser.add_argument("--no-reference", action="store_true", help="skip the pytorch_msssim step")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--consumed", type=float, nargs=2, metavar=("AE", "KARNET"),
                         help="skip the steps: training's images/s (MS-SSIM) of the AE and KARNet steps")  # fmt: skip
     args = parser.parse_args()
     device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
     losses = ["mse", "msssim"] + ([] if args.no_reference else ["pytorch_msssim"])
