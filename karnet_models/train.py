@@ -52,7 +52,7 @@ LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
 LOSS_PICTURE = "loss.png"
 FRAMES_PICTURE = "frames.png"
-METRICS_COLUMNS = ("step", "epoch", "phase", "loss", "accuracy", "lr")
+METRICS_COLUMNS = ("step", "epoch", "phase", "loss", "accuracy", "lr")  # epoch: the one being trained
 CHECKPOINT_FORMAT = 1
 
 
@@ -284,12 +284,14 @@ def _restore(task: Task, optimizer: torch.optim.Optimizer, scheduler: LRSchedule
 
 
 class MetricsLog:
-    """metrics.csv, appended row by row; on resume, rows past the checkpoint are dropped."""
+    """metrics.csv, appended row by row; on resume, the rows logged after the checkpoint are dropped."""
 
-    def __init__(self, path: Path, keep_until_step: int | None) -> None:
+    def __init__(self, path: Path, resumed_at: Position | None) -> None:
         self.path = path
-        rows = self.read() if keep_until_step is not None else []
-        self.rows = [r for r in rows if keep_until_step is None or int(r["step"]) <= keep_until_step]
+        self.rows = []
+        if resumed_at is not None:
+            last = {"train": resumed_at.step, "val": resumed_at.last_eval_step}
+            self.rows = [r for r in self.read() if int(r["step"]) <= last[r["phase"]]]
         with path.open("w", newline="") as f:
             writer = csv.DictWriter(f, METRICS_COLUMNS)
             writer.writeheader()
@@ -435,7 +437,7 @@ def fit(
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total, eta_min=config.lr_final)
     restore = resume and (run_dir / LAST_CHECKPOINT).is_file()
     pos = _restore(task, optimizer, scheduler, run_dir) if restore else Position()
-    metrics = MetricsLog(run_dir / METRICS_FILE, keep_until_step=pos.step if restore else None)
+    metrics = MetricsLog(run_dir / METRICS_FILE, resumed_at=pos if restore else None)
     train_loader = loader(task.train_set, train_batches, workers, device)
     val_loader = None
     if task.val_set is not None and len(task.val_set) > 0:
@@ -464,11 +466,12 @@ def fit(
             on_progress=on_progress,
         )
         epoch_done = pos.step_in_epoch >= steps_per_epoch
+        if epoch_done or pos.step >= total:
+            final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
         if epoch_done:
             pos.epoch += 1
             pos.step_in_epoch = 0
         if epoch_done or pos.step >= total:
-            final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
             save_last()
     if pos.last_eval_step != pos.step:  # stopped between the last step and its evaluation
         final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)

@@ -59,21 +59,13 @@ class Normaliser:
                         "(the train split is empty); rebuild the dataset with train episodes"
                     )
                 mean.append(float(stats["mean"]))
-                std.append(
-                    float(stats["std"]) if float(stats["std"]) > 1e-9 else 1.0
-                )  # constant: centre only
+                spread = float(stats["std"])
+                std.append(spread if spread > 1e-9 else 1.0)  # a constant component is only centred
         return Normaliser(mean=tuple(mean), std=tuple(std))
 
     def apply(self, states: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
         """(N, 8) raw states -> (N, 8) normalised float32."""
         return np.asarray((states - np.asarray(self.mean)) / np.asarray(self.std), dtype=np.float32)
-
-
-@dataclass(frozen=True)
-class _Location:
-    shard: int
-    row_group: int
-    offset: int  # row within the row group
 
 
 class FrameIndex:
@@ -114,9 +106,6 @@ class FrameIndex:
 
     def __len__(self) -> int:
         return len(self.t_ns)
-
-    def location(self, row: int) -> _Location:
-        return _Location(int(self.shard[row]), int(self.row_group[row]), int(self.offset[row]))
 
 
 def segments(
@@ -230,8 +219,7 @@ class WindowDataset(TorchDataset[Batch]):
         }
 
     def _image(self, row: int) -> npt.NDArray[np.uint8]:
-        where = self.index.location(row)
-        key = (where.shard, where.row_group)
+        key = (int(self.index.shard[row]), int(self.index.row_group[row]))
         group = self._cache.get(key)
         if group is None:
             group = self._read_group(*key)
@@ -240,7 +228,7 @@ class WindowDataset(TorchDataset[Batch]):
                 self._cache.popitem(last=False)
         else:
             self._cache.move_to_end(key)
-        image: npt.NDArray[np.uint8] = group[where.offset]
+        image: npt.NDArray[np.uint8] = group[int(self.index.offset[row])]
         return image
 
     def _read_group(self, shard: int, group: int) -> npt.NDArray[np.uint8]:

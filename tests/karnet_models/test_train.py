@@ -112,6 +112,19 @@ def test_a_run_stopped_before_its_first_checkpoint_resumes_from_the_start(
     assert [r["step"] for r in _metrics(tmp_path / "b")] == ["1", "2", "2"]  # two steps and one evaluation
 
 
+def test_epochs_evaluate_at_each_end_and_the_cosine_ends_at_lr_final(
+    small_dataset: Path, tmp_path: Path
+) -> None:
+    result = train_autoencoder(small_dataset, tmp_path / "ae", train=_config(epochs=2, max_steps=None),
+                               model=SMALL_AE, runtime=CPU)  # fmt: skip
+    rows = _metrics(tmp_path / "ae")
+    assert (result.steps, result.epochs) == (6, 2)  # 60 train frames // 16 = 3 steps an epoch
+    assert [(r["step"], r["epoch"]) for r in rows if r["phase"] == "val"] == [("3", "0"), ("6", "1")]
+    train = [r for r in rows if r["phase"] == "train"]
+    assert float(train[0]["lr"]) < 1e-3 and float(train[-1]["lr"]) == pytest.approx(1e-5)
+    assert result.best_loss == min(float(r["loss"]) for r in rows if r["phase"] == "val")
+
+
 def test_checkpoints_load_with_weights_only_and_hold_what_a_resume_needs(
     small_dataset: Path, tmp_path: Path
 ) -> None:
