@@ -7,7 +7,7 @@
 A step is forward, loss, backward and an Adam update on random frames (the speed does not depend on the
 pixels). Steps are interleaved (MSE, MS-SSIM, MSE, ...) and each is compared with the MSE step just before
 it (the median of those ratios), so a neighbour's load on a shared machine hits both sides alike. The loader is timed through the same DataLoader and shuffled row-group batches that
-training uses, from a cold cache at the start of an epoch. Prints a Markdown block for results_models.md.
+training uses, from a cold cache at the start of an epoch. Prints a Markdown block for benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
