@@ -168,8 +168,12 @@ def _run_episodes(
 def _run_pool(
     drives: list[Drive], plan: list[str], config: IngestConfig, tmp: Path, workers: int, report: Progress
 ) -> list[EpisodeSummary]:
-    # spawn, not fork: simulators and codecs keep process-wide state that must not be shared.
-    context = multiprocessing.get_context("spawn")
+    # A forkserver, not fork: simulators and codecs keep process-wide state that must not be shared.
+    # Workers fork from a clean server that has imported the libraries once (spawn paid ~3 s each).
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(
+        ["karnet_data.episode", "karnet_data.sources.highway", "karnet_data.sources.rosbag"]
+    )
     with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
         ticks: Any = manager.Queue()
         futures: list[Future[EpisodeSummary]] = [
