@@ -51,7 +51,7 @@ from karnet_data.shards import ShardConfig
 from karnet_data.sources.base import Source
 from karnet_data.splits import SplitConfig, plan_splits
 from karnet_data.stats import merge_all
-from karnet_data.versioning import build_manifest, library_versions, recipe_id
+from karnet_data.versioning import build_manifest, library_versions, recipe_id, with_derived
 
 log = logging.getLogger(__name__)
 
@@ -239,7 +239,7 @@ def write_card_and_manifest(root: Path) -> dict[str, Any]:
     episodes = pq.read_table(root / EPISODES_PATH).to_pylist()
     card = render_card(info, episodes, stats, provenance, str(content["version_id"]))
     (root / CARD_PATH).write_text(card)
-    manifest = build_manifest(root)
+    manifest = with_derived(root, content)  # the content files are hashed once
     (root / MANIFEST_PATH).write_text(canonical_json(manifest))
     return manifest
 

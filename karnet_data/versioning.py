@@ -75,6 +75,13 @@ def build_manifest(root: Path, exclude_derived: bool = False) -> dict[str, Any]:
     return {"format_version": FORMAT_VERSION, "version_id": version_id_of(files), "files": files}
 
 
+def with_derived(root: Path, content: dict[str, Any]) -> dict[str, Any]:
+    """`content` (a manifest of the content files) plus entries for the derived files now present."""
+    derived = [file_entry(root, rel) for rel in list_files(root) if _is_derived(rel)]
+    files = sorted([*content["files"], *derived], key=lambda f: str(f["path"]))
+    return {**content, "files": files}
+
+
 def verify(root: Path, manifest: dict[str, Any]) -> list[str]:
     """Problems found, one line each naming the file; empty when the dataset matches its manifest."""
     problems: list[str] = []
