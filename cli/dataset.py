@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import typer
 
@@ -15,34 +14,15 @@ app = typer.Typer(help="Inspect, verify and compare datasets.", no_args_is_help=
 DIR = typer.Argument(..., help="A dataset folder written by `karnet ingest`.")
 
 
-def summary(root: Path) -> dict[str, Any]:
-    from karnet_data.dataset import open_dataset
-
-    ds = open_dataset(root)
-    return {
-        "path": str(root),
-        "version_id": ds.version_id,
-        "recipe_id": ds.recipe_id,
-        "format_version": ds.info["format_version"],
-        "source": ds.info["source"],
-        "episodes": ds.info["episodes"],
-        "frames": ds.info["frames"],
-        "fps": ds.info["fps"],
-        "split_method": ds.info["split_method"],
-        "splits": ds.info["splits"],
-        "class_histogram": ds.info["class_histogram"],
-        "dropped": ds.info["dropped"],
-        "ekf": ds.info["ekf"],
-    }
-
-
 @app.command()
 @fails_cleanly
 def info(
     root: Path = DIR, as_json: bool = typer.Option(False, "--json", help="Print one JSON object.")
 ) -> None:
     """Version id, episodes, frames, splits and the class histogram of a dataset."""
-    data = summary(root)
+    from karnet_data.dataset import open_dataset
+
+    data = open_dataset(root).summary()
     if as_json:
         typer.echo(json.dumps(data, indent=2, sort_keys=True))
         return

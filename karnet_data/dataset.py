@@ -20,6 +20,12 @@ from karnet_data.schema import (
     STATS_PATH,
 )
 
+# info.json keys that `Dataset.summary` reports.
+SUMMARY_KEYS = (
+    "format_version", "source", "episodes", "frames", "fps", "split_method",
+    "splits", "class_histogram", "dropped", "ekf",
+)  # fmt: skip
+
 
 @dataclass(frozen=True)
 class Dataset:
@@ -47,6 +53,15 @@ class Dataset:
                 f"{path}: missing; the dataset is incomplete, rebuild it with `karnet dataset rebuild`"
             )
         return pq.read_table(path)
+
+    def summary(self) -> dict[str, Any]:
+        """What `karnet dataset info` shows and reports quote: ids, sizes, splits, classes, EKF error."""
+        return {
+            "path": str(self.root),
+            "version_id": self.version_id,
+            "recipe_id": self.recipe_id,
+            **{key: self.info[key] for key in SUMMARY_KEYS},
+        }
 
     def column_stats(self, column: str) -> dict[str, float]:
         """Train-split statistics of one scalar column (`ekf_corrected[2]` for list entries)."""
