@@ -93,6 +93,7 @@ class HighwayDrive:
         self.index = index
         self.seed = seed
         self._rollout: _Rollout | None = None
+        self._signals: DriveSignals | None = None
 
     @property
     def drive_id(self) -> str:
@@ -108,6 +109,11 @@ class HighwayDrive:
         return self._rollout
 
     def read_signals(self) -> DriveSignals:
+        if self._signals is None:
+            self._signals = self._make_signals()
+        return self._signals
+
+    def _make_signals(self) -> DriveSignals:
         roll = self.rollout()
         rng = np.random.default_rng([self.seed, 1])  # sensor noise: independent of the traffic
         sensors, sim_hz = self.config.sensors, self.config.sim_hz
@@ -138,7 +144,13 @@ class HighwayDrive:
 
     def __getstate__(self) -> dict[str, Any]:
         # Workers simulate for themselves: never ship frames between processes.
-        return {"config": self.config, "index": self.index, "seed": self.seed, "_rollout": None}
+        return {
+            "config": self.config,
+            "index": self.index,
+            "seed": self.seed,
+            "_rollout": None,
+            "_signals": None,
+        }
 
 
 class HighwaySource:
