@@ -25,8 +25,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # the repository, for the test helpers
 
-from karnet_data.ekf import EkfConfig, EkfResult, run_ekf  # noqa: E402
 from karnet_data.records import GNSS_COLUMNS, Stream  # noqa: E402
+from karnet_data.stages.ekf import EkfConfig, EkfResult, run_ekf  # noqa: E402
 from tests.karnet_data.test_ekf import errors, synthetic_drive  # noqa: E402
 from tests.karnet_data.test_ekf_udacity_sample import (  # noqa: E402
     FIX_EVERY_1HZ,

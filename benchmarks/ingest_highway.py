@@ -19,10 +19,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from karnet_data import episode, shards
-from karnet_data.pipeline import IngestConfig, build_dataset
-from karnet_data.sources import highway
-from karnet_data.sources.highway import HighwayConfig, HighwaySource
+from karnet_data.build.pipeline import IngestConfig, build_dataset
+from karnet_data.format import shards
+from karnet_data.sources.highway import rollout as highway
+from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
+from karnet_data.stages import drive as episode
 
 TIMES: dict[str, float] = defaultdict(float)
 

@@ -4,7 +4,7 @@ A bag of 640x480 JPEG frames at 20 Hz (plus the vehicle topics at their real rat
 test factory. Measured in the same run, each the best of --repeats:
 
 - floor: the same JPEG bytes, already in memory, decoded to grey + squared to 256x256 + PNG-encoded
-  (karnet_data.images), i.e. the codec work alone;
+  (karnet_data.stages.images), i.e. the codec work alone;
 - source: `Drive.iter_frames()` (bag read, chunk decompression, deserialisation, decode) + the same
   square + encode, one worker;
 - read_signals: the one pass over the bag that collects the camera stamps and the other streams;
@@ -32,10 +32,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for the test factory
 
-from karnet_data.images import ImageConfig, encode, to_square
-from karnet_data.pipeline import IngestConfig, build_dataset
-from karnet_data.sources.rosbag import BagSet, RosbagDrive
-from karnet_data.sources.udacity import UdacitySource
+from karnet_data.build.pipeline import IngestConfig, build_dataset
+from karnet_data.sources.rosbag.source import BagSet, RosbagDrive
+from karnet_data.sources.rosbag.udacity import UdacitySource
+from karnet_data.stages.images import ImageConfig, encode, to_square
 from tests.karnet_data import bag_factory as bf
 
 TOPIC = "/center_camera/image_color/compressed"

@@ -20,8 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the test factory writes the bags
 
-from karnet_data.pipeline import IngestConfig, build_dataset
-from karnet_data.sources.udacity import UdacitySource
+from karnet_data.build.pipeline import IngestConfig, build_dataset
+from karnet_data.sources.rosbag.udacity import UdacitySource
 from tests.karnet_data import bag_factory as bf
 
 
@@ -39,7 +39,7 @@ def timed_build(root: Path, workers: int) -> tuple[float, int]:
 
 
 def peak_rss_child(folder: Path) -> None:
-    from karnet_data.images import ImageConfig, encode, to_square
+    from karnet_data.stages.images import ImageConfig, encode, to_square
 
     drive = UdacitySource([folder]).drives()[0]
     drive.read_signals()

@@ -20,7 +20,7 @@ def info(
     root: Path = DIR, as_json: bool = typer.Option(False, "--json", help="Print one JSON object.")
 ) -> None:
     """Version id, episodes, frames, splits and the class histogram of a dataset."""
-    from karnet_data.dataset import open_dataset
+    from karnet_data.format.dataset import open_dataset
 
     data = open_dataset(root).summary()
     if as_json:
@@ -53,8 +53,8 @@ def info(
 @fails_cleanly
 def verify(root: Path = DIR) -> None:
     """Re-hash every file against the manifest; exit 1 naming each bad or missing file."""
-    from karnet_data.dataset import open_dataset
-    from karnet_data.versioning import verify as verify_files
+    from karnet_data.format.dataset import open_dataset
+    from karnet_data.lineage.manifest import verify as verify_files
 
     ds = open_dataset(root)
     problems = verify_files(root, ds.manifest)

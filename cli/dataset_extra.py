@@ -14,7 +14,7 @@ import typer
 from .common import fails_cleanly, progress_bar
 
 if TYPE_CHECKING:
-    from karnet_data.rebuild import RebuildResult
+    from karnet_data.build.rebuild import RebuildResult
 
 DIR = typer.Argument(..., help="A dataset folder written by `karnet ingest`.")
 DIR_A = typer.Argument(..., help="The first dataset folder (A).")
@@ -32,7 +32,7 @@ def diff(
 
     Exit 0 when both have the same version id, 1 otherwise.
     """
-    from karnet_data.diff import describe, diff_datasets
+    from karnet_data.lineage.diff import describe, diff_datasets
 
     result = diff_datasets(dir_a, dir_b)
     if as_json:
@@ -59,8 +59,8 @@ def rebuild(
     Recorded source files are checked by sha256 first. With --check: exit 0 when the rebuilt version id
     equals the recorded one, 1 otherwise (naming the files that differ).
     """
-    from karnet_data.dataset import open_dataset
-    from karnet_data.rebuild import rebuild as run_rebuild
+    from karnet_data.build.rebuild import rebuild as run_rebuild
+    from karnet_data.format.dataset import open_dataset
 
     if check == (out is not None):
         raise typer.BadParameter("pass exactly one of --check and --out NEW")
@@ -104,8 +104,8 @@ def _change_words(kind: str) -> str:
 @fails_cleanly
 def card(root: Path = DIR) -> None:
     """Regenerate the data card (README.md) from the meta files and print its path."""
-    from karnet_data.rebuild import refresh_derived
-    from karnet_data.schema import CARD_PATH
+    from karnet_data.build.rebuild import refresh_derived
+    from karnet_data.format.schema import CARD_PATH
 
     manifest = refresh_derived(root)
     typer.echo(f"wrote {root / CARD_PATH} (version {manifest['version_id']})")

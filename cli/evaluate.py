@@ -28,7 +28,7 @@ def eval_classifier(
     is not the version the classifier was trained on.
     """
     from karnet_models.evaluate import evaluate_classifier
-    from karnet_models.stages import Runtime
+    from karnet_models.training.stages import Runtime
 
     report = evaluate_classifier(
         model, data, split=split, batch_size=batch_size, runtime=Runtime(device=device.value, workers=workers)

@@ -10,7 +10,7 @@ import typer
 from .common import fails_cleanly, progress_bar
 
 if TYPE_CHECKING:
-    from karnet_data.dataset import Dataset
+    from karnet_data.format.dataset import Dataset
 
 DIR = typer.Argument(..., help="A dataset folder written by `karnet ingest`.")
 OUT = typer.Option(
@@ -42,7 +42,7 @@ def mcap(
     Open the file in Foxglove: the Image panel shows /camera/front, the Plot panel /ekf/corrected.east_m,
     /vehicle.speed_mps or /action.class, the Map panel /gnss. The same dataset gives the same bytes.
     """
-    from karnet_data.dataset import open_dataset
+    from karnet_data.format.dataset import open_dataset
 
     if (episode is None) == (not all_episodes):
         raise typer.BadParameter("pass exactly one of --episode ID and --all")
@@ -53,9 +53,9 @@ def mcap(
 
 
 def _one(ds: Dataset, episode: str, out: Path | None) -> Path:
-    from karnet_data.mcap_export import write_episode_mcap
-    from karnet_data.rebuild import check_content, refresh_derived
-    from karnet_data.schema import MCAP_DIR
+    from karnet_data.build.rebuild import check_content, refresh_derived
+    from karnet_data.export.mcap import write_episode_mcap
+    from karnet_data.format.schema import MCAP_DIR
 
     if out is not None:
         return write_episode_mcap(ds, episode, out)
@@ -66,7 +66,7 @@ def _one(ds: Dataset, episode: str, out: Path | None) -> Path:
 
 
 def _all(ds: Dataset, out: Path | None) -> list[Path]:
-    from karnet_data.mcap_export import episode_ids, export_dataset_mcap, export_mcap_files
+    from karnet_data.export.mcap import episode_ids, export_dataset_mcap, export_mcap_files
 
     with progress_bar("mcap", len(episode_ids(ds))) as advance:
         if out is None:

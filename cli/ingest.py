@@ -34,7 +34,7 @@ def run_build(
     mcap: bool = False,
 ) -> Any:
     """Build with a progress bar and print the summary; shared by every `ingest` command."""
-    from karnet_data.pipeline import build_dataset, planned_recipe_id
+    from karnet_data.build.pipeline import build_dataset, planned_recipe_id
 
     console.print(f"recipe [bold]{planned_recipe_id(source, config)[:16]}[/] -> {out}")
     with progress_bar("ingest", expected_frames) as advance:
@@ -47,7 +47,7 @@ def run_build(
             progress=lambda kind, n: advance(n, "") if kind == "frames" else None,
         )
     if mcap:
-        from karnet_data.mcap_export import export_dataset_mcap
+        from karnet_data.export.mcap import export_dataset_mcap
 
         with progress_bar("mcap", len(result.episodes)) as advance:
             export_dataset_mcap(result.path, on_episode=lambda *_: advance(1, ""))
@@ -85,8 +85,8 @@ def highway(
     Needs no download. Each episode: a heading-up 256x256 camera at 20 Hz, a 100 Hz IMU, 1 Hz GNSS,
     steering, acceleration and speed at 50 Hz, all seeded; the first 3 s after reset are dropped.
     """
-    from karnet_data.sources.highway import HighwayConfig, HighwaySource, highway_ingest_config
-    from karnet_data.sources.sensors import SensorConfig
+    from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
+    from karnet_data.sources.highway.sensors import SensorConfig
 
     if view not in ("heading-up", "world"):
         raise typer.BadParameter("--view must be heading-up or world")

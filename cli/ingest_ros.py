@@ -59,7 +59,7 @@ def udacity(
     after the previous ones end: recordings split by size or sensor group are merged by time. A
     longer pause, or another folder, starts a new drive. Folders are searched recursively.
     """
-    from karnet_data.sources.udacity import UdacitySource
+    from karnet_data.sources.rosbag.udacity import UdacitySource
 
     source = UdacitySource(paths, camera=camera.value, join_gap_s=join_gap_s)
     # The CH03_002 sample's quaternion turns ENU into the body (measured: benchmarks/RESULTS.md).
@@ -89,7 +89,7 @@ def rosbag(
     after the previous ones end: recordings split by size or sensor group are merged by time. A
     longer pause, or another folder, starts a new drive. Folders are searched recursively.
     """
-    from karnet_data.sources.rosbag import RosbagSource, load_topic_map
+    from karnet_data.sources.rosbag.source import RosbagSource, load_topic_map
 
     topic_map = load_topic_map(topics)
     if camera is not None:
@@ -100,7 +100,7 @@ def rosbag(
 
 
 def _ekf(attitude: str, *, orientation_frame: str) -> Any:
-    from karnet_data.ekf import EkfConfig
+    from karnet_data.stages.ekf import EkfConfig
 
     if attitude not in ("gyro", "imu-orientation"):
         raise typer.BadParameter("--attitude must be gyro or imu-orientation")
@@ -112,8 +112,8 @@ def _ekf(attitude: str, *, orientation_frame: str) -> Any:
 def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool, ekf: Any) -> None:
     import dataclasses
 
-    from karnet_data.pipeline import IngestConfig
-    from karnet_data.splits import SplitConfig
+    from karnet_data.build.pipeline import IngestConfig
+    from karnet_data.stages.splits import SplitConfig
 
     config = IngestConfig(split=dataclasses.replace(SplitConfig(), seed=seed), ekf=ekf)
     run_build(source, config, out, workers=workers, overwrite=overwrite, expected_frames=None, mcap=mcap)

@@ -14,7 +14,7 @@ from rich.table import Table
 from .common import fails_cleanly
 
 if TYPE_CHECKING:  # imported lazily so `karnet --help` stays instant
-    from karnet_data.inspect import BagReport, InspectReport
+    from karnet_data.sources.rosbag.inspect import BagReport, InspectReport
 
 PATHS = typer.Argument(..., help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them.")
 TOPICS = typer.Option(None, "--topics", help="Check this topic map (TOML) instead of the Udacity preset.")
@@ -40,9 +40,9 @@ def inspect(
 
     `karnet inspect BAGS --topic-map > car.toml` writes a starter map for `karnet ingest rosbag`.
     """
-    from karnet_data.inspect import inspect_bags, starter_topic_map
-    from karnet_data.sources.rosbag import load_topic_map
-    from karnet_data.sources.udacity import udacity_topic_map
+    from karnet_data.sources.rosbag.inspect import inspect_bags, starter_topic_map
+    from karnet_data.sources.rosbag.source import load_topic_map
+    from karnet_data.sources.rosbag.udacity import udacity_topic_map
 
     chosen = load_topic_map(topics) if topics else udacity_topic_map()
     report = inspect_bags(paths, chosen, join_gap_s=join_gap_s)

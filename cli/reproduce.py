@@ -63,9 +63,9 @@ def reproduce(
     A rerun with the same arguments reuses the dataset (same recipe id) and gives the same numbers on
     the CPU.
     """
-    from karnet_models.report import write_report
-    from karnet_models.reproduce import QUICK, ExperimentConfig, run_experiment
-    from karnet_models.stages import Runtime
+    from karnet_models.experiment.report import write_report
+    from karnet_models.experiment.reproduce import QUICK, ExperimentConfig, run_experiment
+    from karnet_models.training.stages import Runtime
 
     config = QUICK if quick else ExperimentConfig()
     if seeds is not None:

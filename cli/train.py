@@ -1,4 +1,4 @@
-"""`karnet train ae | karnet | classifier`: thin over karnet_models.stages.
+"""`karnet train ae | karnet | classifier`: thin over karnet_models.training.stages.
 
 torch is imported inside the commands, so `karnet --help` stays instant. Tunable options default to
 None: a fresh run fills them from the paper's defaults, and `--resume` takes them from the run folder,
@@ -19,7 +19,7 @@ import typer
 from .common import fails_cleanly, progress_bar
 
 if TYPE_CHECKING:
-    from karnet_models.train import FitResult, Progress, RunConfig, Stage, TrainConfig
+    from karnet_models.training.train import FitResult, Progress, RunConfig, Stage, TrainConfig
 
 app = typer.Typer(
     help="Train the autoencoder, then KARNet from it, then the action classifier on a frozen KARNet.",
@@ -67,7 +67,7 @@ Resume = Annotated[bool, typer.Option("--resume", help="Continue the run in --ou
 
 def recorded(out: Path, stage: Stage, resume: bool) -> RunConfig | None:
     """With --resume, the config of the run in --out (None for a fresh run)."""
-    from karnet_models.train import CONFIG_FILE, read_run_config
+    from karnet_models.training.train import CONFIG_FILE, read_run_config
 
     if resume and (out / CONFIG_FILE).is_file():
         return read_run_config(out, expect=stage, flag="--out")
@@ -77,7 +77,7 @@ def recorded(out: Path, stage: Stage, resume: bool) -> RunConfig | None:
 def train_config(run: RunConfig | None, **given: Any) -> TrainConfig:
     """Defaults (or the resumed run's recorded config) with the options that were given."""
     from karnet_models.losses import Loss
-    from karnet_models.train import TrainConfig
+    from karnet_models.training.train import TrainConfig
 
     options = {k: (v.value if isinstance(v, enum.Enum) else v) for k, v in given.items() if v is not None}
     if "loss" in options:
@@ -112,7 +112,7 @@ def _summary(result: FitResult) -> None:
 
 
 def _runtime(device: DeviceName, workers: int) -> Any:
-    from karnet_models.stages import Runtime
+    from karnet_models.training.stages import Runtime
 
     return Runtime(device=device.value, workers=workers)
 
@@ -134,8 +134,8 @@ def train_ae(
     resume: Resume = False,
 ) -> None:
     """Pre-train the autoencoder (1x256x256 <-> 128) on single frames of the train split."""
-    from karnet_models.stages import train_autoencoder
-    from karnet_models.train import Stage
+    from karnet_models.training.stages import train_autoencoder
+    from karnet_models.training.train import Stage
 
     config = train_config(
         recorded(out, Stage.AE, resume), epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,
@@ -170,9 +170,9 @@ def train_karnet(
     resume: Resume = False,
 ) -> None:
     """Train KARNet: the pre-trained autoencoder (not frozen) and the GRU, on windows of T frames."""
-    from karnet_models import stages
     from karnet_models.karnet import Fusion
-    from karnet_models.train import Stage
+    from karnet_models.training import stages
+    from karnet_models.training.train import Stage
 
     run = recorded(out, Stage.KARNET, resume)
     config = train_config(
@@ -220,9 +220,9 @@ def train_classifier(
     resume: Resume = False,
 ) -> None:
     """Train the 9-class action classifier (MLP 256-128-128-64-9) on a frozen KARNet."""
-    from karnet_models import stages
     from karnet_models.classifier import ClassifierInput
-    from karnet_models.train import Stage
+    from karnet_models.training import stages
+    from karnet_models.training.train import Stage
 
     run = recorded(out, Stage.CLASSIFIER, resume)
     config = train_config(

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from karnet_data.schema import NUM_CLASSES
+from karnet_data.format.schema import NUM_CLASSES
 from karnet_models.karnet import KARNet, KARNetConfig
 
 

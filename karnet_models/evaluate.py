@@ -14,14 +14,14 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from karnet_data.actions import class_table
 from karnet_data.config import canonical_json
-from karnet_data.dataset import open_dataset
-from karnet_data.schema import NUM_CLASSES, SPLITS
+from karnet_data.format.dataset import open_dataset
+from karnet_data.format.schema import NUM_CLASSES, SPLITS
+from karnet_data.stages.actions import class_table
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput
 from karnet_models.errors import WindowError
-from karnet_models.stages import Runtime
-from karnet_models.train import (
+from karnet_models.training.stages import Runtime
+from karnet_models.training.train import (
     BEST_CHECKPOINT,
     Stage,
     load_checkpoint,

@@ -27,9 +27,9 @@ from torch import Tensor
 from torch.utils.data import Dataset as TorchDataset
 from torch.utils.data import Sampler
 
-from karnet_data.dataset import Dataset
 from karnet_data.errors import DatasetError
-from karnet_data.schema import SPLITS, STATE_COLUMNS, STATS_PATH
+from karnet_data.format.dataset import Dataset
+from karnet_data.format.schema import SPLITS, STATE_COLUMNS, STATS_PATH
 from karnet_models.errors import WindowError
 
 log = logging.getLogger(__name__)

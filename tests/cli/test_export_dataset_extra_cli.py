@@ -15,8 +15,8 @@ import typer
 from typer.testing import CliRunner, Result
 
 from karnet_cli import dataset_extra, export
-from karnet_data.dataset import open_dataset
-from karnet_data.schema import CARD_PATH, PROVENANCE_PATH
+from karnet_data.format.dataset import open_dataset
+from karnet_data.format.schema import CARD_PATH, PROVENANCE_PATH
 
 runner = CliRunner()
 

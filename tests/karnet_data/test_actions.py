@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from karnet_data.actions import ActionConfig, class_table, discretise
 from karnet_data.errors import ConfigError
+from karnet_data.stages.actions import ActionConfig, class_table, discretise
 
 
 def test_classes_follow_three_times_steering_plus_accel() -> None:

@@ -1,7 +1,9 @@
 import numpy as np
 import pytest
 
-from karnet_data.align import (
+from karnet_data.errors import ConfigError
+from karnet_data.records import Stream
+from karnet_data.stages.align import (
     MISSING_NS,
     AlignConfig,
     AlignMethod,
@@ -11,8 +13,6 @@ from karnet_data.align import (
     monotonic_keep,
     sort_and_dedupe,
 )
-from karnet_data.errors import ConfigError
-from karnet_data.records import Stream
 
 MS = 1_000_000
 

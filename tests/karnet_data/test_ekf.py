@@ -14,7 +14,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from karnet_data import config as config_io
-from karnet_data.ekf import (
+from karnet_data.errors import ConfigError, SourceError
+from karnet_data.records import (
+    GNSS_COLUMNS,
+    IMU_COLUMNS,
+    IMU_ORIENTATION_COLUMNS,
+    FloatArray,
+    Int64Array,
+    Stream,
+)
+from karnet_data.stages.ekf import (
     ERROR_DIM,
     EkfConfig,
     EkfResult,
@@ -28,16 +37,7 @@ from karnet_data.ekf import (
     run_ekf,
     update,
 )
-from karnet_data.errors import ConfigError, SourceError
-from karnet_data.geo import enu_to_geodetic, geodetic_to_enu
-from karnet_data.records import (
-    GNSS_COLUMNS,
-    IMU_COLUMNS,
-    IMU_ORIENTATION_COLUMNS,
-    FloatArray,
-    Int64Array,
-    Stream,
-)
+from karnet_data.stages.geo import enu_to_geodetic, geodetic_to_enu
 
 T0_NS = 1_479_424_215_885_702_800  # a 2016 epoch stamp: float seconds would lose ~0.2 µs here
 SIM_ORIGIN = (37.545265, -122.326492, 8.13)
@@ -579,7 +579,7 @@ def test_imu_orientation_mode_needs_the_orientation_columns() -> None:
 
 def test_an_all_zero_gyro_is_warned_about(caplog: pytest.LogCaptureFixture) -> None:
     imu, gnss, frames = small_drive()
-    with caplog.at_level(logging.WARNING, logger="karnet_data.ekf"):
+    with caplog.at_level(logging.WARNING, logger="karnet_data.stages.ekf"):
         run_ekf(imu, gnss, frames, EkfConfig())
     assert "the gyro is probably missing" in caplog.text
 

@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from karnet_data.ekf import ERROR_DIM, EkfConfig, update_speed
+from karnet_data.build.pipeline import build_dataset
 from karnet_data.errors import ConfigError
-from karnet_data.pipeline import build_dataset
-from karnet_data.sources.highway import HighwayConfig, HighwaySource, highway_ingest_config
+from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
+from karnet_data.stages.ekf import ERROR_DIM, EkfConfig, update_speed
 
 
 def state(vx: float, vy: float) -> np.ndarray:

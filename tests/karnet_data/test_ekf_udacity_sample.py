@@ -25,8 +25,6 @@ import numpy.typing as npt
 import pandas as pd
 import pytest
 
-from karnet_data.ekf import EkfConfig, EkfResult, imu_quaternions, quat_to_rot, run_ekf
-from karnet_data.geo import geodetic_to_enu
 from karnet_data.records import (
     GNSS_COLUMNS,
     IMU_COLUMNS,
@@ -35,6 +33,8 @@ from karnet_data.records import (
     Int64Array,
     Stream,
 )
+from karnet_data.stages.ekf import EkfConfig, EkfResult, imu_quaternions, quat_to_rot, run_ekf
+from karnet_data.stages.geo import geodetic_to_enu
 
 SAMPLE_NAME = "udacity_ch03_002_sample.csv"
 # The config that fits this sample: orientation from the message (ENU-to-body), and the noise of its

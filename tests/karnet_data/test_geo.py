@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from karnet_data.geo import enu_to_geodetic, geodetic_to_enu
+from karnet_data.stages.geo import enu_to_geodetic, geodetic_to_enu
 
 ORIGIN = (37.545265, -122.326492, 8.13)  # the Udacity CH03_002 sample's first fix
 WGS84_A_M = 6378137.0

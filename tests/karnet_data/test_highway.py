@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from karnet_data.errors import ConfigError
-from karnet_data.sources import highway
-from karnet_data.sources.highway import HighwayConfig, HighwayDrive, HighwaySource
-from karnet_data.sources.sensors import GRAVITY_MPS2
+from karnet_data.sources.highway import rollout as highway
+from karnet_data.sources.highway.rollout import HighwayConfig, HighwayDrive, HighwaySource
+from karnet_data.sources.highway.sensors import GRAVITY_MPS2
 
 SHORT = HighwayConfig(episodes=2, steps=40)
 

@@ -1,4 +1,4 @@
-"""`karnet_data.inspect`: topics, counts, rates, spans, preset matches and the starter topic map."""
+"""`karnet_data.sources.rosbag.inspect`: topics, counts, rates, spans, preset matches and the starter topic map."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from karnet_data.errors import SourceError
-from karnet_data.inspect import inspect_bags, starter_topic_map
-from karnet_data.sources.rosbag import BagSet, RosbagSource, parse_topic_map
-from karnet_data.sources.udacity import udacity_topic_map
+from karnet_data.sources.rosbag.inspect import inspect_bags, starter_topic_map
+from karnet_data.sources.rosbag.source import BagSet, RosbagSource, parse_topic_map
+from karnet_data.sources.rosbag.udacity import udacity_topic_map
 from tests.karnet_data import bag_factory as bf
 
 

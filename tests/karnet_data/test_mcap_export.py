@@ -12,11 +12,11 @@ import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 
-from karnet_data.actions import class_table
-from karnet_data.dataset import open_dataset
 from karnet_data.errors import DatasetError
-from karnet_data.mcap_export import CAMERA_TOPIC, METADATA_NAME, export_dataset_mcap, write_episode_mcap
-from karnet_data.versioning import verify
+from karnet_data.export.mcap import CAMERA_TOPIC, METADATA_NAME, export_dataset_mcap, write_episode_mcap
+from karnet_data.format.dataset import open_dataset
+from karnet_data.lineage.manifest import verify
+from karnet_data.stages.actions import class_table
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

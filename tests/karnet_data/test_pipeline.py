@@ -10,12 +10,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from karnet_data import pipeline
-from karnet_data.dataset import open_dataset
+from karnet_data.build import pipeline
+from karnet_data.build.pipeline import IngestConfig, build_dataset
 from karnet_data.errors import DatasetError, SourceError
-from karnet_data.pipeline import IngestConfig, build_dataset
-from karnet_data.sources.highway import HighwayConfig, HighwaySource
-from karnet_data.versioning import verify
+from karnet_data.format.dataset import open_dataset
+from karnet_data.lineage.manifest import verify
+from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
 
 REQUIRED_COLUMNS = {
     "episode_id", "frame_index", "t_ns", "image", "steering_rad", "accel_mps2", "action_class",

@@ -17,7 +17,7 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import Drive, SourceFile, StampSource, sha256_file
 from karnet_data.sources import get_source
-from karnet_data.sources.rosbag import (
+from karnet_data.sources.rosbag.source import (
     BagFile,
     Clock,
     RosbagDrive,
@@ -514,7 +514,7 @@ def test_real_zero_header_stamp_frame_uses_the_receive_time(real_fixtures: Path)
 def test_prefetch_passes_reader_errors_and_stops_its_thread_when_closed() -> None:
     import threading
 
-    from karnet_data.sources.rosbag import prefetched
+    from karnet_data.sources.rosbag.source import prefetched
 
     def failing() -> Iterator[Any]:
         yield 1
@@ -547,7 +547,7 @@ def _raw_image(encoding: str, pixels: np.ndarray, *, bigendian: int = 0, step: i
 
 
 def test_sixteen_bit_images_honour_is_bigendian() -> None:
-    from karnet_data.sources.rosbag import decode_raw
+    from karnet_data.sources.rosbag.source import decode_raw
 
     value = np.full((2, 3), 0x1234, np.uint16)
     little = decode_raw(_raw_image("mono16", value.astype("<u2")), "test")
@@ -557,7 +557,7 @@ def test_sixteen_bit_images_honour_is_bigendian() -> None:
 
 
 def test_an_unsupported_encoding_names_it_and_a_short_buffer_is_corrupt() -> None:
-    from karnet_data.sources.rosbag import decode_raw
+    from karnet_data.sources.rosbag.source import decode_raw
 
     with pytest.raises(SourceError, match=r"image encoding 'bayer_rggb8' is not supported"):
         decode_raw(_raw_image("bayer_rggb8", np.zeros((2, 2), np.uint8)), "bag x.bag: topic /cam")

@@ -130,7 +130,7 @@ def test_classifier_keeps_its_karnet_frozen_and_in_eval_mode() -> None:
 
 
 def test_autoencoder_overfits_a_handful_of_frames(tiny_dataset: Path) -> None:
-    from karnet_data.dataset import open_dataset
+    from karnet_data.format.dataset import open_dataset
     from karnet_models.losses import Loss, reconstruction_loss
     from karnet_models.windows import Normaliser, WindowDataset
 

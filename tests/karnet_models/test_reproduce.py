@@ -10,10 +10,10 @@ import pytest
 from typer.testing import CliRunner
 
 from karnet_cli.app import app
-from karnet_data.sources.highway import HighwayConfig
-from karnet_models import reproduce
-from karnet_models.reproduce import ExperimentConfig, conclusion
-from karnet_models.train import TrainConfig
+from karnet_data.sources.highway.rollout import HighwayConfig
+from karnet_models.experiment import reproduce
+from karnet_models.experiment.reproduce import ExperimentConfig, conclusion
+from karnet_models.training.train import TrainConfig
 
 MICRO = ExperimentConfig(
     seeds=2,

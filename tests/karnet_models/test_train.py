@@ -16,8 +16,14 @@ from karnet_models.classifier import ClassifierInput
 from karnet_models.errors import RunError, WindowError
 from karnet_models.karnet import Fusion
 from karnet_models.losses import Loss
-from karnet_models.stages import Runtime, build_model, train_autoencoder, train_classifier, train_karnet
-from karnet_models.train import (
+from karnet_models.training.stages import (
+    Runtime,
+    build_model,
+    train_autoencoder,
+    train_classifier,
+    train_karnet,
+)
+from karnet_models.training.train import (
     Progress,
     RunConfig,
     Stage,

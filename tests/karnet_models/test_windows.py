@@ -13,8 +13,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from karnet_data.dataset import open_dataset
 from karnet_data.errors import DatasetError
+from karnet_data.format.dataset import open_dataset
 from karnet_models.errors import WindowError
 from karnet_models.windows import (
     FrameIndex,

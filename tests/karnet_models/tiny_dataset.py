@@ -20,8 +20,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
-from karnet_data.actions import class_table
-from karnet_data.schema import (
+from karnet_data.format.schema import (
     FRAME_SCHEMA,
     GNSS_FIELDS,
     IMU_FIELDS,
@@ -34,6 +33,7 @@ from karnet_data.schema import (
     STATS_COLUMNS,
     STATS_PATH,
 )
+from karnet_data.stages.actions import class_table
 
 FRAME_INTERVAL_NS = 50_000_000  # 20 Hz
 

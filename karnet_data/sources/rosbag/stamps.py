@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from karnet_data.align import sort_and_dedupe
 from karnet_data.records import FloatArray, Int64Array, StampSource, Stream
-from karnet_data.sources.topic_map import REQUIRED_COLUMNS, STREAM_COLUMNS, Clock
+from karnet_data.sources.rosbag.topic_map import REQUIRED_COLUMNS, STREAM_COLUMNS, Clock
+from karnet_data.stages.align import sort_and_dedupe
 
 BoolArray = npt.NDArray[np.bool_]
 

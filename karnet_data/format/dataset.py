@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.errors import DatasetError
-from karnet_data.schema import (
+from karnet_data.format.schema import (
     EPISODES_PATH,
     INFO_PATH,
     MANIFEST_PATH,

@@ -5,7 +5,7 @@ classifier on each frozen KARNet, and two baselines (the EKF states alone; the a
 alone). Everything is scored on the test split of one dataset, built once (or reused when its recipe id
 matches). The seed varies model initialisation and data order, never the data.
 
-`run_experiment` returns the results as plain data; `karnet_models.report` writes them for people.
+`run_experiment` returns the results as plain data; `karnet_models.experiment.report` writes them for people.
 """
 
 from __future__ import annotations
@@ -21,16 +21,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from karnet_data.build.pipeline import build_dataset, planned_recipe_id
 from karnet_data.config import to_dict
-from karnet_data.dataset import open_dataset
-from karnet_data.pipeline import build_dataset, planned_recipe_id
-from karnet_data.sources.highway import HighwayConfig, HighwaySource, highway_ingest_config
+from karnet_data.format.dataset import open_dataset
+from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
 from karnet_models.classifier import ClassifierInput
 from karnet_models.evaluate import evaluate_classifier
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import ms_ssim
-from karnet_models.stages import Runtime, train_autoencoder, train_classifier, train_karnet
-from karnet_models.train import (
+from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
+from karnet_models.training.train import (
     BEST_CHECKPOINT,
     ProgressFn,
     Stage,

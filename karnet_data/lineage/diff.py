@@ -14,8 +14,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from karnet_data.dataset import Dataset, open_dataset
-from karnet_data.schema import CARD_PATH, MCAP_DIR
+from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.format.schema import CARD_PATH, MCAP_DIR
 
 Kind = Literal["changed", "added", "removed"]
 MAX_LINES = 20

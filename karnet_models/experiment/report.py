@@ -14,9 +14,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from karnet_data.actions import class_table
 from karnet_data.config import canonical_json
-from karnet_data.schema import SPLITS
+from karnet_data.format.schema import SPLITS
+from karnet_data.stages.actions import class_table
 from karnet_models.plots import confusion
 
 FIGURES = "figures"

@@ -24,16 +24,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
-from karnet_data.actions import ActionConfig, class_table
-from karnet_data.align import AlignConfig
-from karnet_data.card import render_card
 from karnet_data.config import canonical_json, to_dict
-from karnet_data.ekf import EkfConfig
-from karnet_data.episode import EpisodeSummary, process_drive
 from karnet_data.errors import DatasetError, SourceError
-from karnet_data.images import ImageConfig
-from karnet_data.records import Drive
-from karnet_data.schema import (
+from karnet_data.format.schema import (
     CARD_PATH,
     DATA_DIR,
     EPISODES_PATH,
@@ -47,11 +40,18 @@ from karnet_data.schema import (
     SPLITS,
     STATS_PATH,
 )
-from karnet_data.shards import ShardConfig
+from karnet_data.format.shards import ShardConfig
+from karnet_data.lineage.card import render_card
+from karnet_data.lineage.manifest import build_manifest, library_versions, recipe_id, with_derived
+from karnet_data.records import Drive
 from karnet_data.sources.base import Source
-from karnet_data.splits import SplitConfig, plan_splits
-from karnet_data.stats import merge_all
-from karnet_data.versioning import build_manifest, library_versions, recipe_id, with_derived
+from karnet_data.stages.actions import ActionConfig, class_table
+from karnet_data.stages.align import AlignConfig
+from karnet_data.stages.drive import EpisodeSummary, process_drive
+from karnet_data.stages.ekf import EkfConfig
+from karnet_data.stages.images import ImageConfig
+from karnet_data.stages.splits import SplitConfig, plan_splits
+from karnet_data.stages.stats import merge_all
 
 log = logging.getLogger(__name__)
 
@@ -172,7 +172,7 @@ def _run_pool(
     # Workers fork from a clean server that has imported the libraries once (spawn paid ~3 s each).
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(
-        ["karnet_data.episode", "karnet_data.sources.highway", "karnet_data.sources.rosbag"]
+        ["karnet_data.stages.drive", "karnet_data.sources.highway.rollout", "karnet_data.sources.rosbag.source"]
     )
     with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
         ticks: Any = manager.Queue()

@@ -54,7 +54,8 @@ from karnet_data.records import (
     StampSource,
     Stream,
 )
-from karnet_data.sources.bag_files import (
+from karnet_data.sources.base import register_source
+from karnet_data.sources.rosbag.bag_files import (
     ROS2_SUFFIXES,
     BagFile,
     drive_ids,
@@ -62,7 +63,7 @@ from karnet_data.sources.bag_files import (
     group_drives,
     scan_bag,
 )
-from karnet_data.sources.bag_reader import (
+from karnet_data.sources.rosbag.bag_reader import (
     BagSet,
     Message,
     header_stamp_ns,
@@ -71,8 +72,7 @@ from karnet_data.sources.bag_reader import (
     raw_header_stamp_ns,
     read_field,
 )
-from karnet_data.sources.base import register_source
-from karnet_data.sources.camera import (
+from karnet_data.sources.rosbag.camera import (
     CAMERA_TYPES,
     COMPRESSED_TYPE,
     IMAGE_TYPE,
@@ -80,7 +80,7 @@ from karnet_data.sources.camera import (
     decode_compressed,
     decode_raw,
 )
-from karnet_data.sources.stamps import (
+from karnet_data.sources.rosbag.stamps import (
     CameraPlan,
     StampChoice,
     choose_stamps,
@@ -89,7 +89,7 @@ from karnet_data.sources.stamps import (
     plan_camera,
     strictly_increasing,
 )
-from karnet_data.sources.topic_map import (
+from karnet_data.sources.rosbag.topic_map import (
     DEFAULT_FIELDS,
     IMU_TYPE,
     NAVSATFIX_TYPE,

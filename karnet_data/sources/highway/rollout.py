@@ -31,7 +31,7 @@ from karnet_data.config import from_dict, to_dict
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import CameraFrame, DriveSignals, ImageArray, SourceFile, StampSource
 from karnet_data.sources.base import Source, register_source
-from karnet_data.sources.sensors import (
+from karnet_data.sources.highway.sensors import (
     SensorConfig,
     Trajectory,
     camera_stamps,
@@ -178,8 +178,8 @@ def highway_ingest_config(gnss_sigma_m: float = 1.0) -> Any:
     the sideslip, hence 0.3 rad. Measured on the default recipe: 1.15 m position RMSE with the defaults,
     0.80 m with these.
     """
-    from karnet_data.ekf import EkfConfig
-    from karnet_data.pipeline import IngestConfig
+    from karnet_data.build.pipeline import IngestConfig
+    from karnet_data.stages.ekf import EkfConfig
 
     ekf = EkfConfig(accel_noise_mps2=1.0, init_yaw_sigma_rad=0.3, gnss_sigma_m=gnss_sigma_m)
     return IngestConfig(ekf=ekf)

@@ -26,17 +26,17 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from karnet_data import __version__
-from karnet_data.actions import class_table
 from karnet_data.config import canonical_json
-from karnet_data.dataset import Dataset, open_dataset
 from karnet_data.errors import DatasetError
-from karnet_data.schema import (
+from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.format.schema import (
     GNSS_FIELDS,
     IMU_FIELDS,
     MCAP_DIR,
     STALENESS_FIELDS,
     STATE_FIELDS,
 )
+from karnet_data.stages.actions import class_table
 
 PROFILE = ""  # no ROS profile: self-describing JSON messages
 LIBRARY = f"karnet {__version__}"  # fixed, unlike mcap's default, so the header never varies by run
@@ -341,7 +341,7 @@ def export_dataset_mcap(root: Path, on_episode: Callable[[str], None] | None = N
 
     Refused when the content files no longer match the manifest, so a refresh never blesses damage.
     """
-    from karnet_data.rebuild import check_content, refresh_derived
+    from karnet_data.build.rebuild import check_content, refresh_derived
 
     ds = open_dataset(root)
     check_content(ds)

@@ -17,8 +17,8 @@ from typing import Any
 
 from karnet_data import FORMAT_VERSION, __version__
 from karnet_data.config import canonical_json, digest
+from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH, MCAP_DIR
 from karnet_data.records import sha256_file
-from karnet_data.schema import CARD_PATH, MANIFEST_PATH, MCAP_DIR
 
 # Libraries whose versions can change the bytes written; recorded in provenance and the recipe id.
 RECORDED_LIBRARIES = (

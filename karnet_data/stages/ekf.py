@@ -1,7 +1,7 @@
 """Offline error-state EKF over one drive: the IMU predicts, GNSS position corrects.
 
 Frames. Body: x forward, y left, z up (ROS REP-103). World: east-north-up (ENU) at the drive's
-first GNSS fix (`karnet_data.geo`). Gravity g = (0, 0, -9.80665) m/s² in ENU. The accelerometer
+first GNSS fix (`karnet_data.stages.geo`). Gravity g = (0, 0, -9.80665) m/s² in ENU. The accelerometer
 measures specific force including the gravity reaction: a level car at rest reads f = (0, 0, +9.81).
 
 State. Nominal x = [p (3), v (3), q (4)], q = (w, x, y, z) the Hamilton quaternion that turns body
@@ -34,7 +34,6 @@ from typing import Literal
 import numpy as np
 from filterpy.kalman import update as kalman_update
 
-from karnet_data import geo
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import (
     GNSS_COLUMNS,
@@ -44,6 +43,7 @@ from karnet_data.records import (
     Int64Array,
     Stream,
 )
+from karnet_data.stages import geo
 
 logger = logging.getLogger(__name__)
 

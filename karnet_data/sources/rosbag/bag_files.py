@@ -18,7 +18,7 @@ from pathlib import Path
 
 from karnet_data.errors import SourceError
 from karnet_data.records import SourceFile, sha256_file
-from karnet_data.sources.bag_reader import open_reader
+from karnet_data.sources.rosbag.bag_reader import open_reader
 
 ROS2_SUFFIXES = (".mcap", ".db3")
 

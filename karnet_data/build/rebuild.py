@@ -18,21 +18,21 @@ from pathlib import Path
 from typing import Any
 
 from karnet_data import FORMAT_VERSION
+from karnet_data.build.pipeline import IngestConfig, Progress, build_dataset, write_card_and_manifest
 from karnet_data.config import from_dict
-from karnet_data.dataset import Dataset, open_dataset
-from karnet_data.diff import Change, compare_files, is_derived
 from karnet_data.errors import DatasetError, SourceError
-from karnet_data.pipeline import IngestConfig, Progress, build_dataset, write_card_and_manifest
+from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.format.schema import MANIFEST_PATH, PROVENANCE_PATH
+from karnet_data.lineage.diff import Change, compare_files, is_derived
+from karnet_data.lineage.manifest import build_manifest, library_versions, recipe_id
 from karnet_data.records import sha256_file
-from karnet_data.schema import MANIFEST_PATH, PROVENANCE_PATH
 from karnet_data.sources.base import Source, get_source
-from karnet_data.versioning import build_manifest, library_versions, recipe_id
 
 log = logging.getLogger(__name__)
 
 # Importing a source module registers it; the optional ones may be absent from an installation.
-SOURCE_MODULES = ("karnet_data.sources.highway",)
-OPTIONAL_SOURCE_MODULES = ("karnet_data.sources.udacity", "karnet_data.sources.rosbag")
+SOURCE_MODULES = ("karnet_data.sources.highway.rollout",)
+OPTIONAL_SOURCE_MODULES = ("karnet_data.sources.rosbag.udacity", "karnet_data.sources.rosbag.source")
 
 
 @dataclass(frozen=True)

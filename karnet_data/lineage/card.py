@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from karnet_data.schema import SPLITS
+from karnet_data.format.schema import SPLITS
 
 _SOURCE_TEXT = {
     "highway": (

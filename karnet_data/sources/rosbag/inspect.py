@@ -20,7 +20,7 @@ from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag1 import reader as reader1_module
 from rosbags.rosbag2 import Reader as Reader2
 
-from karnet_data.sources.rosbag import (
+from karnet_data.sources.rosbag.source import (
     CAMERA_TYPES,
     COMPRESSED_TYPE,
     IMU_TYPE,

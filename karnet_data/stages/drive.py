@@ -15,20 +15,27 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from karnet_data import geo
-from karnet_data.actions import discretise
-from karnet_data.align import MISSING_NS, AlignResult, align_drive, monotonic_keep, sort_and_dedupe
-from karnet_data.ekf import EkfResult, run_ekf
 from karnet_data.errors import SourceError
-from karnet_data.images import encode, to_square
+from karnet_data.format.schema import (
+    ALIGNED_SIGNALS,
+    GNSS_FIELDS,
+    IMU_FIELDS,
+    NUM_CLASSES,
+    SPLITS,
+    STATS_COLUMNS,
+)
+from karnet_data.format.shards import ShardWriter
 from karnet_data.records import DriveSignals, FloatArray, Int64Array, SourceFile, Stream
-from karnet_data.schema import ALIGNED_SIGNALS, GNSS_FIELDS, IMU_FIELDS, NUM_CLASSES, SPLITS, STATS_COLUMNS
-from karnet_data.shards import ShardWriter
-from karnet_data.splits import TIME_BLOCKS, time_block_splits
-from karnet_data.stats import Moments, column_moments
+from karnet_data.stages import geo
+from karnet_data.stages.actions import discretise
+from karnet_data.stages.align import MISSING_NS, AlignResult, align_drive, monotonic_keep, sort_and_dedupe
+from karnet_data.stages.ekf import EkfResult, run_ekf
+from karnet_data.stages.images import encode, to_square
+from karnet_data.stages.splits import TIME_BLOCKS, time_block_splits
+from karnet_data.stages.stats import Moments, column_moments
 
 if TYPE_CHECKING:  # the pipeline imports this module
-    from karnet_data.pipeline import IngestConfig
+    from karnet_data.build.pipeline import IngestConfig
 
 log = logging.getLogger(__name__)
 Tick = Callable[[int], None]

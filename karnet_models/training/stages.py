@@ -18,14 +18,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from karnet_data.dataset import Dataset, open_dataset
 from karnet_data.errors import DatasetError
+from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput, in_features
 from karnet_models.errors import RunError
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import reconstruction_loss
-from karnet_models.train import (
+from karnet_models.training.train import (
     CONFIG_FILE,
     DataRef,
     FitResult,

@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from karnet_data.errors import ConfigError
-from karnet_data.schema import FRAME_SCHEMA
+from karnet_data.format.schema import FRAME_SCHEMA
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from karnet_data import geo
 from karnet_data.errors import ConfigError
 from karnet_data.records import (
     ACCEL_COLUMNS,
@@ -26,6 +25,7 @@ from karnet_data.records import (
     StampSource,
     Stream,
 )
+from karnet_data.stages import geo
 
 GRAVITY_MPS2 = 9.80665
 

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from karnet_data.errors import ConfigError
+from karnet_data.format.schema import SPLITS
 from karnet_data.records import Int64Array
-from karnet_data.schema import SPLITS
 
 TIME_BLOCKS = "time_blocks"
 
