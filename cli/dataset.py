@@ -1,69 +1,111 @@
-"""`karnet dataset info | verify`: look at and check a built dataset."""
+"""`karnet dataset diff | rebuild | card`: compare datasets, rerun a recipe, regenerate the card.
+
+Plain command functions; the `dataset` group registers them (`app.command("diff")(diff)`).
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
-from .common import fails_cleanly
+from .common import fails_cleanly, progress_bar
 
-app = typer.Typer(help="Inspect, verify and compare datasets.", no_args_is_help=True)
+if TYPE_CHECKING:
+    from karnet_data.build.rebuild import RebuildResult
 
 DIR = typer.Argument(..., help="A dataset folder written by `karnet ingest`.")
+DIR_A = typer.Argument(..., help="The first dataset folder (A).")
+DIR_B = typer.Argument(..., help="The second dataset folder (B).")
+REBUILD_OUT = typer.Option(None, "--out", "-o", help="Keep the rebuild in this new folder.")
 
 
-@app.command()
 @fails_cleanly
-def info(
-    root: Path = DIR, as_json: bool = typer.Option(False, "--json", help="Print one JSON object.")
+def diff(
+    dir_a: Path = DIR_A,
+    dir_b: Path = DIR_B,
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
-    """Version id, episodes, frames, splits and the class histogram of a dataset."""
-    from karnet_data.format.dataset import open_dataset
+    """Say what differs: recipe settings, episodes, files, summary and statistics.
 
-    data = open_dataset(root).summary()
+    Exit 0 when both have the same version id, 1 otherwise.
+    """
+    from karnet_data.lineage.diff import describe, diff_datasets
+
+    result = diff_datasets(dir_a, dir_b)
     if as_json:
-        typer.echo(json.dumps(data, indent=2, sort_keys=True))
-        return
-    from rich.console import Console
-    from rich.table import Table
-
-    out = Console()
-    out.print(f"[bold]{data['path']}[/]  ({data['source']}, format {data['format_version']})")
-    out.print(f"version id  {data['version_id']}\nrecipe id   {data['recipe_id']}")
-    out.print(
-        f"{data['episodes']} episodes, {data['frames']} frames at {data['fps']} Hz, split by {data['split_method']}"
-    )
-    table = Table("class", *data["splits"].keys(), title="class histogram")
-    for c in range(9):
-        table.add_row(str(c), *(str(data["class_histogram"][s][c]) for s in data["splits"]))
-    table.add_row("frames", *(str(v["frames"]) for v in data["splits"].values()), style="bold")
-    out.print(table)
-    ekf = data["ekf"]
-    if ekf.get("position_rmse_m") is not None:
-        out.print(
-            f"EKF vs truth: position RMSE {ekf['position_rmse_m']:.3f} m, speed RMSE {ekf['speed_rmse_mps']:.3f} m/s"
-        )
-    if data["dropped"]:
-        out.print("dropped: " + ", ".join(f"{k} {v}" for k, v in data["dropped"].items() if v))
-
-
-@app.command()
-@fails_cleanly
-def verify(root: Path = DIR) -> None:
-    """Re-hash every file against the manifest; exit 1 naming each bad or missing file."""
-    from karnet_data.format.dataset import open_dataset
-    from karnet_data.lineage.manifest import verify as verify_files
-
-    ds = open_dataset(root)
-    problems = verify_files(root, ds.manifest)
-    if problems:
-        for line in problems:
-            typer.echo(f"{root / line}", err=True)
-        typer.echo(
-            f"error: {root}: {len(problems)} problem(s); rebuild with `karnet dataset rebuild {root}`",
-            err=True,
-        )
+        typer.echo(json.dumps(result.to_dict(), indent=2, sort_keys=True))
+    else:
+        for line in describe(result):
+            typer.echo(line)
+    if not result.identical:
         raise typer.Exit(1)
-    typer.echo(f"ok: {len(ds.manifest['files'])} files match version {ds.version_id}")
+
+
+@fails_cleanly
+def rebuild(
+    root: Path = DIR,
+    check: bool = typer.Option(
+        False, "--check", help="Rebuild into a scratch folder next to DIR, compare, and remove it."
+    ),
+    out: Path | None = REBUILD_OUT,
+    workers: int = typer.Option(1, "--workers", "-j", min=1, help="Drives processed in parallel."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out folder."),
+) -> None:
+    """Rerun the recipe recorded in meta/provenance.json from its sources.
+
+    Recorded source files are checked by sha256 first. With --check: exit 0 when the rebuilt version id
+    equals the recorded one, 1 otherwise (naming the files that differ).
+    """
+    from karnet_data.build.rebuild import rebuild as run_rebuild
+    from karnet_data.format.dataset import open_dataset
+
+    if check == (out is not None):
+        raise typer.BadParameter("pass exactly one of --check and --out NEW")
+    frames = int(open_dataset(root).info.get("frames", 0)) or None
+    with progress_bar("rebuild", frames) as advance:
+        result = run_rebuild(
+            root,
+            out,
+            workers=workers,
+            overwrite=overwrite,
+            progress=lambda kind, n: advance(n, "") if kind == "frames" else None,
+        )
+    _report(root, result)
+    if check and not result.matches:
+        raise typer.Exit(1)
+
+
+def _report(root: Path, result: RebuildResult) -> None:
+    for line in result.warnings:
+        typer.echo(f"warning: {line}", err=True)
+    if result.path is not None:
+        typer.echo(f"rebuilt:    {result.path}")
+    typer.echo(f"recorded:   version {result.recorded_version_id}, recipe {result.recorded_recipe_id}")
+    typer.echo(f"rebuilt:    version {result.rebuilt_version_id}, recipe {result.rebuilt_recipe_id}")
+    if result.matches:
+        typer.echo(f"ok: the rebuild of {root} gives the recorded version id")
+        return
+    typer.echo(f"error: the rebuild of {root} gives another version id: {result.reason()}", err=True)
+    for change in result.differing_files:
+        typer.echo(f"  {change.key}: {_change_words(change.kind)}", err=True)
+
+
+def _change_words(kind: str) -> str:
+    return {
+        "changed": "differs",
+        "added": "only in the rebuild",
+        "removed": "only in the recorded dataset",
+    }[kind]
+
+
+@fails_cleanly
+def card(root: Path = DIR) -> None:
+    """Regenerate the data card (README.md) from the meta files and print its path."""
+    from karnet_data.build.rebuild import refresh_derived
+    from karnet_data.format.schema import CARD_PATH
+
+    manifest = refresh_derived(root)
+    typer.echo(f"wrote {root / CARD_PATH} (version {manifest['version_id']})")

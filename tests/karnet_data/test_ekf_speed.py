@@ -46,14 +46,12 @@ def test_ekf_against_the_simulators_truth_on_the_default_recipe(tmp_path, speed_
     recipe = highway_ingest_config()
     config = dataclasses.replace(recipe, ekf=dataclasses.replace(recipe.ekf, speed_sigma_mps=speed_sigma))
     result = build_dataset(HighwaySource(HighwayConfig(episodes=2, steps=200)), config, tmp_path / "hw")
-    frames = sum(e.ekf["truth_frames"] or 0 for e in result.episodes)
+    frames = sum(e.ekf.truth_frames for e in result.episodes)
     pos = np.sqrt(
-        sum((e.ekf["position_rmse_m"] or 0) ** 2 * (e.ekf["truth_frames"] or 0) for e in result.episodes)
-        / frames
+        sum((e.ekf.position_rmse_m or 0) ** 2 * e.ekf.truth_frames for e in result.episodes) / frames
     )
     speed = np.sqrt(
-        sum((e.ekf["speed_rmse_mps"] or 0) ** 2 * (e.ekf["truth_frames"] or 0) for e in result.episodes)
-        / frames
+        sum((e.ekf.speed_rmse_mps or 0) ** 2 * e.ekf.truth_frames for e in result.episodes) / frames
     )
     if speed_sigma is not None:
         assert pos == pytest.approx(0.774, abs=0.05) and pos < 1.0

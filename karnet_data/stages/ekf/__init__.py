@@ -1,0 +1,62 @@
+"""Offline error-state EKF over one drive: the IMU predicts, GNSS position (and speed) corrects.
+
+config     EkfConfig, validated once
+rotations  quaternion and rotation helpers
+filter     the pure propagate / predict / update functions, equations in their docstrings
+checks     what the filter needs of its inputs; GNSS gaps and a zero gyro, the one definition
+initial    the first state, from a chord between two fixes
+run        run_ekf: the event loop over one drive, and its EkfResult
+summary    EkfSummary: one episode's EKF figures for the meta files
+"""
+
+from karnet_data.stages.ekf.checks import check_inputs, check_sensors, gnss_gaps, gyro_reads_zero
+from karnet_data.stages.ekf.config import NS_PER_S, EkfConfig
+from karnet_data.stages.ekf.filter import (
+    ERROR_DIM,
+    GRAVITY_Z_MPS2,
+    H_POSITION,
+    MIN_SPEED_UPDATE_MPS,
+    NOMINAL_DIM,
+    predict,
+    propagate,
+    replace_attitude,
+    update,
+    update_speed,
+)
+from karnet_data.stages.ekf.initial import Initial, gnss_covariance, imu_quaternions, initialise
+from karnet_data.stages.ekf.rotations import quat_exp, quat_from_yaw, quat_mul, quat_to_rot, skew
+from karnet_data.stages.ekf.run import OUTPUT_INDEX, EkfResult, run_ekf
+from karnet_data.stages.ekf.summary import EkfSummary, summarise
+
+__all__ = [
+    "ERROR_DIM",
+    "GRAVITY_Z_MPS2",
+    "H_POSITION",
+    "MIN_SPEED_UPDATE_MPS",
+    "NOMINAL_DIM",
+    "NS_PER_S",
+    "OUTPUT_INDEX",
+    "EkfConfig",
+    "EkfResult",
+    "EkfSummary",
+    "Initial",
+    "check_inputs",
+    "check_sensors",
+    "gnss_covariance",
+    "gnss_gaps",
+    "gyro_reads_zero",
+    "imu_quaternions",
+    "initialise",
+    "predict",
+    "propagate",
+    "quat_exp",
+    "quat_from_yaw",
+    "quat_mul",
+    "quat_to_rot",
+    "replace_attitude",
+    "run_ekf",
+    "skew",
+    "summarise",
+    "update",
+    "update_speed",
+]
