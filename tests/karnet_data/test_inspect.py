@@ -8,8 +8,10 @@ from pathlib import Path
 import pytest
 
 from karnet_data.errors import SourceError
+from karnet_data.sources.rosbag.bag_reader import BagSet
 from karnet_data.sources.rosbag.inspect import inspect_bags, starter_topic_map
-from karnet_data.sources.rosbag.source import BagSet, RosbagSource, parse_topic_map
+from karnet_data.sources.rosbag.source import RosbagSource
+from karnet_data.sources.rosbag.topic_map import parse_topic_map
 from karnet_data.sources.rosbag.udacity import udacity_topic_map
 from tests.karnet_data import bag_factory as bf
 

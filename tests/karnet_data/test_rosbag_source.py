@@ -17,23 +17,18 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import Drive, SourceFile, StampSource, sha256_file
 from karnet_data.sources import get_source
-from karnet_data.sources.rosbag.source import (
-    BagFile,
+from karnet_data.sources.rosbag.bag_files import BagFile, drive_ids, find_bag_paths, group_drives
+from karnet_data.sources.rosbag.bag_reader import raw_header_stamp_ns
+from karnet_data.sources.rosbag.camera import decode_compressed
+from karnet_data.sources.rosbag.drive import RosbagDrive
+from karnet_data.sources.rosbag.signals import smoothed_derivative
+from karnet_data.sources.rosbag.source import RosbagSource
+from karnet_data.sources.rosbag.stamps import choose_stamps, clean_stream, strictly_increasing
+from karnet_data.sources.rosbag.topic_map import (
     Clock,
-    RosbagDrive,
-    RosbagSource,
     TopicMap,
-    choose_stamps,
-    clean_stream,
-    decode_compressed,
-    drive_ids,
-    find_bag_paths,
-    group_drives,
     load_topic_map,
     parse_topic_map,
-    raw_header_stamp_ns,
-    smoothed_derivative,
-    strictly_increasing,
     topic_map_to_dict,
 )
 from tests.karnet_data import bag_factory as bf
@@ -387,6 +382,24 @@ def test_a_drive_pickles_and_reads_the_same_frames_in_another_process_state(clea
     assert first == list(drive.read_signals().camera_t_ns)
 
 
+def test_the_camera_plan_is_the_same_from_read_signals_or_from_a_camera_only_pass(tmp_path: Path) -> None:
+    written = bf.write_drive(tmp_path, bf.BagSpec(duration_s=1.0, duplicate_frames=(4,)))
+    alone = only_drive(written.paths, camera_map()).camera_plan  # no read_signals: its own pass
+    drive = only_drive(written.paths, camera_map())
+    signals = drive.read_signals()
+    plan = drive.camera_plan  # filled by read_signals' one pass
+    assert alone is not None and plan is not None and not alone.keep.all()
+    assert np.array_equal(plan.keep, alone.keep) and np.array_equal(plan.t_ns, alone.t_ns)
+    assert [f.t_ns for f in drive.iter_frames()] == list(signals.camera_t_ns) == list(alone.t_ns)
+
+
+def test_a_drive_without_a_camera_has_no_plan_and_no_frames(clean_bag: bf.Written) -> None:
+    speed = {"topics": [{"topic": "/vehicle/steering_report", "fields": {"speed_mps": "speed"}}]}
+    drive = only_drive(clean_bag.paths, signals_only_map(speed=speed))
+    assert drive.camera_plan is None and list(drive.iter_frames()) == []
+    assert len(drive.read_signals().camera_t_ns) == 0 and drive.camera_plan is None
+
+
 def test_bags_with_different_definitions_of_one_type_are_each_read_with_their_own(tmp_path: Path) -> None:
     old = (bf.MSG_DIR / "SteeringReport.msg").read_text()
     new = old.replace("float32 speed", "float32 speed\nfloat32 steering_wheel_angle_velocity")
@@ -514,7 +527,7 @@ def test_real_zero_header_stamp_frame_uses_the_receive_time(real_fixtures: Path)
 def test_prefetch_passes_reader_errors_and_stops_its_thread_when_closed() -> None:
     import threading
 
-    from karnet_data.sources.rosbag.source import prefetched
+    from karnet_data.sources.rosbag.bag_reader import prefetched
 
     def failing() -> Iterator[Any]:
         yield 1
@@ -547,7 +560,7 @@ def _raw_image(encoding: str, pixels: np.ndarray, *, bigendian: int = 0, step: i
 
 
 def test_sixteen_bit_images_honour_is_bigendian() -> None:
-    from karnet_data.sources.rosbag.source import decode_raw
+    from karnet_data.sources.rosbag.camera import decode_raw
 
     value = np.full((2, 3), 0x1234, np.uint16)
     little = decode_raw(_raw_image("mono16", value.astype("<u2")), "test")
@@ -557,7 +570,7 @@ def test_sixteen_bit_images_honour_is_bigendian() -> None:
 
 
 def test_an_unsupported_encoding_names_it_and_a_short_buffer_is_corrupt() -> None:
-    from karnet_data.sources.rosbag.source import decode_raw
+    from karnet_data.sources.rosbag.camera import decode_raw
 
     with pytest.raises(SourceError, match=r"image encoding 'bayer_rggb8' is not supported"):
         decode_raw(_raw_image("bayer_rggb8", np.zeros((2, 2), np.uint8)), "bag x.bag: topic /cam")

@@ -11,7 +11,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import GNSS_COLUMNS, IMU_COLUMNS, IMU_ORIENTATION_COLUMNS, DriveSignals, StampSource
 from karnet_data.sources import get_source
-from karnet_data.sources.rosbag.source import RosbagDrive
+from karnet_data.sources.rosbag.drive import RosbagDrive
 from karnet_data.sources.rosbag.udacity import STEERING_RATIO, UdacitySource, udacity_topic_map
 from tests.karnet_data import bag_factory as bf
 
@@ -206,8 +206,9 @@ def test_describe_records_camera_map_and_digests_and_rebuilds(tmp_path: Path) ->
 
 
 def test_a_udacity_dataset_rebuilds_to_the_same_version_id(tmp_path: Path) -> None:
-    from karnet_data.build.pipeline import IngestConfig, build_dataset
+    from karnet_data.build.pipeline import build_dataset
     from karnet_data.build.rebuild import rebuild
+    from karnet_data.stages.recipe import IngestConfig
 
     bf.write_drive(tmp_path / "bags" / "run", bf.BagSpec(duration_s=2.5, extras=False))
     built = build_dataset(UdacitySource([tmp_path / "bags"]), IngestConfig(), tmp_path / "ds")

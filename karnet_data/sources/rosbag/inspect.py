@@ -20,19 +20,10 @@ from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag1 import reader as reader1_module
 from rosbags.rosbag2 import Reader as Reader2
 
-from karnet_data.sources.rosbag.source import (
-    CAMERA_TYPES,
-    COMPRESSED_TYPE,
-    IMU_TYPE,
-    NAVSATFIX_TYPE,
-    STREAM_NAMES,
-    TopicMap,
-    drive_ids,
-    find_bag_paths,
-    group_drives,
-    open_reader,
-    scan_bag,
-)
+from karnet_data.sources.rosbag.bag_files import drive_ids, find_bag_paths, group_drives, scan_bag
+from karnet_data.sources.rosbag.bag_reader import open_reader
+from karnet_data.sources.rosbag.camera import CAMERA_TYPES, COMPRESSED_TYPE
+from karnet_data.sources.rosbag.topic_map import IMU_TYPE, NAVSATFIX_TYPE, STREAM_NAMES, TopicMap
 
 
 @dataclass(frozen=True)

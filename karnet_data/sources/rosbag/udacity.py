@@ -17,7 +17,8 @@ from typing import Any
 
 from karnet_data.records import Drive
 from karnet_data.sources.base import register_source
-from karnet_data.sources.rosbag.source import RosbagSource, TopicMap, parse_topic_map
+from karnet_data.sources.rosbag.source import RosbagSource
+from karnet_data.sources.rosbag.topic_map import TopicMap, parse_topic_map
 
 CAMERAS = ("center", "left", "right")
 STEERING_RATIO = 14.8  # also in the map; kept here for readers and tests
