@@ -19,11 +19,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from karnet_data.build.pipeline import IngestConfig, build_dataset
+from karnet_data.build.pipeline import build_dataset
 from karnet_data.format import shards
 from karnet_data.sources.highway import rollout as highway
 from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
 from karnet_data.stages import drive as episode
+from karnet_data.stages.recipe import IngestConfig
 
 TIMES: dict[str, float] = defaultdict(float)
 

@@ -32,10 +32,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for the test factory
 
-from karnet_data.build.pipeline import IngestConfig, build_dataset
-from karnet_data.sources.rosbag.source import BagSet, RosbagDrive
+from karnet_data.build.pipeline import build_dataset
+from karnet_data.sources.rosbag.bag_reader import BagSet
+from karnet_data.sources.rosbag.drive import RosbagDrive
 from karnet_data.sources.rosbag.udacity import UdacitySource
 from karnet_data.stages.images import ImageConfig, encode, to_square
+from karnet_data.stages.recipe import IngestConfig
 from tests.karnet_data import bag_factory as bf
 
 TOPIC = "/center_camera/image_color/compressed"

@@ -20,8 +20,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the test factory writes the bags
 
-from karnet_data.build.pipeline import IngestConfig, build_dataset
+from karnet_data.build.pipeline import build_dataset
 from karnet_data.sources.rosbag.udacity import UdacitySource
+from karnet_data.stages.recipe import IngestConfig
 from tests.karnet_data import bag_factory as bf
 
 

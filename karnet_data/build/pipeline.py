@@ -1,4 +1,4 @@
-"""Build a dataset: drives through `episode.process_drive` in a process pool, then the meta files.
+"""Build a dataset: drives through `stages.drive.process_drive` in a process pool, then the meta files.
 
 The output depends only on the sources and the config: episodes are numbered by sorted drive id, each
 worker writes whole shards, and everything global (stats, info, card, manifest) is computed afterwards in
@@ -8,7 +8,6 @@ interrupted run never leaves a folder that looks like a dataset.
 
 from __future__ import annotations
 
-import json
 import logging
 import multiprocessing
 import os
@@ -27,12 +26,11 @@ from karnet_data import FORMAT_VERSION
 from karnet_data.config import canonical_json, to_dict
 from karnet_data.errors import DatasetError, SourceError
 from karnet_data.format.schema import (
-    CARD_PATH,
     DATA_DIR,
+    EPISODE_SCHEMA,
     EPISODES_PATH,
     FRAME_SCHEMA,
     INFO_PATH,
-    MANIFEST_PATH,
     META_DIR,
     NUM_CLASSES,
     PROVENANCE_PATH,
@@ -40,35 +38,20 @@ from karnet_data.format.schema import (
     SPLITS,
     STATS_PATH,
 )
-from karnet_data.format.shards import ShardConfig
-from karnet_data.lineage.card import render_card
-from karnet_data.lineage.manifest import build_manifest, library_versions, recipe_id, with_derived
+from karnet_data.lineage.commit import write_card_and_manifest
+from karnet_data.lineage.manifest import library_versions, recipe_id
 from karnet_data.records import Drive
 from karnet_data.sources.base import Source
-from karnet_data.stages.actions import ActionConfig, class_table
-from karnet_data.stages.align import AlignConfig
+from karnet_data.stages.actions import class_table
 from karnet_data.stages.drive import EpisodeSummary, process_drive
-from karnet_data.stages.ekf import EkfConfig
-from karnet_data.stages.images import ImageConfig
-from karnet_data.stages.splits import SplitConfig, plan_splits
+from karnet_data.stages.recipe import IngestConfig
+from karnet_data.stages.splits import plan_splits
 from karnet_data.stages.stats import merge_all
 
 log = logging.getLogger(__name__)
 
 # progress(kind, n): kind "frames" (n frames written) or "episode" (n episodes finished).
 Progress = Callable[[str, int], None]
-
-
-@dataclass(frozen=True, kw_only=True)
-class IngestConfig:
-    """Everything after the source: recorded whole in provenance.json."""
-
-    align: AlignConfig = AlignConfig()
-    ekf: EkfConfig = EkfConfig()
-    actions: ActionConfig = ActionConfig()
-    image: ImageConfig = ImageConfig()
-    split: SplitConfig = SplitConfig()
-    shards: ShardConfig = ShardConfig()
 
 
 @dataclass(frozen=True)
@@ -117,8 +100,7 @@ def build_dataset(
             (tmp / empty.shard).unlink(missing_ok=True)
             log.warning("episode %s has no frames after alignment; left out", empty.drive_id)
         provenance = _provenance(source, config)
-        _write_meta(tmp, kept, config, provenance)
-        manifest = write_card_and_manifest(tmp)
+        manifest = _write_meta(tmp, kept, config, provenance)
         _replace(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -220,28 +202,19 @@ def _provenance(source: Source, config: IngestConfig) -> dict[str, Any]:
 
 def _write_meta(
     root: Path, episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]
-) -> None:
+) -> dict[str, Any]:
+    """Write the meta files, then the card and the manifest (returned), last as they hash the rest."""
     stats = merge_all([e.moments for e in episodes])
     stats_json = {"split": "train", "columns": {name: m.summary() for name, m in sorted(stats.items())}}
     info = _info(episodes, config, provenance)
+    table = _episodes_table(episodes)
     (root / STATS_PATH).write_text(canonical_json(stats_json))
     (root / INFO_PATH).write_text(canonical_json(info))
     (root / PROVENANCE_PATH).write_text(canonical_json(provenance))
-    pq.write_table(_episodes_table(episodes), root / EPISODES_PATH, compression="zstd")
-
-
-def write_card_and_manifest(root: Path) -> dict[str, Any]:
-    """Write the card (which quotes the version id of the content files) and then the manifest."""
-    content = build_manifest(root, exclude_derived=True)
-    info = json.loads((root / INFO_PATH).read_text())
-    stats = json.loads((root / STATS_PATH).read_text())
-    provenance = json.loads((root / PROVENANCE_PATH).read_text())
-    episodes = pq.read_table(root / EPISODES_PATH).to_pylist()
-    card = render_card(info, episodes, stats, provenance, str(content["version_id"]))
-    (root / CARD_PATH).write_text(card)
-    manifest = with_derived(root, content)  # the content files are hashed once
-    (root / MANIFEST_PATH).write_text(canonical_json(manifest))
-    return manifest
+    pq.write_table(table, root / EPISODES_PATH, compression="zstd")
+    return write_card_and_manifest(
+        root, info=info, episodes=table.to_pylist(), stats=stats_json, provenance=provenance
+    )
 
 
 def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]) -> dict[str, Any]:
@@ -299,18 +272,19 @@ def _sum_counts(dicts: list[dict[str, int]]) -> dict[str, int]:
 
 
 def _ekf_totals(episodes: list[EpisodeSummary]) -> dict[str, Any]:
-    def pooled_rmse(key: str) -> float | None:
-        pairs = [(e.ekf[key], e.ekf["truth_frames"]) for e in episodes if e.ekf[key] is not None]
-        n = sum(int(w or 0) for _, w in pairs)
-        return (sum(float(v or 0) ** 2 * int(w or 0) for v, w in pairs) / n) ** 0.5 if n else None
+    def pooled_rmse(rmses: list[tuple[float | None, int]]) -> float | None:
+        pairs = [(rmse, frames) for rmse, frames in rmses if rmse is not None]
+        n = sum(frames for _, frames in pairs)
+        return (sum(rmse**2 * frames for rmse, frames in pairs) / n) ** 0.5 if n else None
 
+    ekf = [e.ekf for e in episodes]
     return {
-        "position_rmse_m": pooled_rmse("position_rmse_m"),
-        "speed_rmse_mps": pooled_rmse("speed_rmse_mps"),
-        "fixes_used": sum(int(e.ekf["fixes_used"] or 0) for e in episodes),
-        "gnss_gaps": sum(int(e.ekf["gnss_gaps"] or 0) for e in episodes),
-        "longest_gnss_gap_s": max(float(e.ekf["longest_gnss_gap_s"] or 0.0) for e in episodes),
-        "fix_residual_rms_m": max(float(e.ekf["fix_residual_rms_m"] or 0.0) for e in episodes),
+        "position_rmse_m": pooled_rmse([(s.position_rmse_m, s.truth_frames) for s in ekf]),
+        "speed_rmse_mps": pooled_rmse([(s.speed_rmse_mps, s.truth_frames) for s in ekf]),
+        "fixes_used": sum(s.fixes_used for s in ekf),
+        "gnss_gaps": sum(s.gnss_gaps for s in ekf),
+        "longest_gnss_gap_s": max(s.longest_gnss_gap_s for s in ekf),
+        "fix_residual_rms_m": max(s.fix_residual_rms_m for s in ekf),
     }
 
 
@@ -329,40 +303,15 @@ def _episode_row(e: EpisodeSummary) -> dict[str, Any]:
         "source_sha256": [f.sha256 for f in e.source_files],
         "dropped": canonical_json(e.dropped).strip(),
         "notes": canonical_json(e.notes).strip(),
-        "ekf_position_rmse_m": e.ekf["position_rmse_m"],
-        "ekf_speed_rmse_mps": e.ekf["speed_rmse_mps"],
-        "ekf_fix_residual_rms_m": e.ekf["fix_residual_rms_m"],
-        "gnss_gaps": e.ekf["gnss_gaps"],
-        "ekf_origin_lat_deg": e.ekf["origin_lat_deg"],
-        "ekf_origin_lon_deg": e.ekf["origin_lon_deg"],
-        "ekf_origin_alt_m": e.ekf["origin_alt_m"],
+        "ekf_position_rmse_m": e.ekf.position_rmse_m,
+        "ekf_speed_rmse_mps": e.ekf.speed_rmse_mps,
+        "ekf_fix_residual_rms_m": e.ekf.fix_residual_rms_m,
+        "gnss_gaps": e.ekf.gnss_gaps,
+        "ekf_origin_lat_deg": e.ekf.origin_lat_deg,
+        "ekf_origin_lon_deg": e.ekf.origin_lon_deg,
+        "ekf_origin_alt_m": e.ekf.origin_alt_m,
     }
 
 
 def _episodes_table(episodes: list[EpisodeSummary]) -> pa.Table:
-    rows = [_episode_row(e) for e in episodes]
-    schema = pa.schema(
-        [
-            ("episode_id", pa.string()),
-            ("episode_index", pa.int32()),
-            ("shard", pa.string()),
-            ("frames", pa.int64()),
-            ("camera_frames", pa.int64()),
-            ("t_start_ns", pa.int64()),
-            ("t_end_ns", pa.int64()),
-            ("camera_stamp_source", pa.string()),
-            *((f"frames_{s}", pa.int64()) for s in SPLITS),
-            ("source_files", pa.list_(pa.string())),
-            ("source_sha256", pa.list_(pa.string())),
-            ("dropped", pa.string()),
-            ("notes", pa.string()),
-            ("ekf_position_rmse_m", pa.float64()),
-            ("ekf_speed_rmse_mps", pa.float64()),
-            ("ekf_fix_residual_rms_m", pa.float64()),
-            ("gnss_gaps", pa.int64()),
-            ("ekf_origin_lat_deg", pa.float64()),
-            ("ekf_origin_lon_deg", pa.float64()),
-            ("ekf_origin_alt_m", pa.float64()),
-        ]
-    )
-    return pa.Table.from_pylist(rows, schema=schema)
+    return pa.Table.from_pylist([_episode_row(e) for e in episodes], schema=EPISODE_SCHEMA)

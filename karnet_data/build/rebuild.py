@@ -1,4 +1,4 @@
-"""Rerun a dataset's recorded recipe, and regenerate its derived views (card, manifest).
+"""Rerun a dataset's recorded recipe (the derived views, card and manifest, are lineage/commit.py's).
 
 The recipe is meta/provenance.json: the source rebuilt from its description through the source registry,
 and the `IngestConfig` from its recorded dict. Recorded source files are checked by size and sha256
@@ -18,15 +18,17 @@ from pathlib import Path
 from typing import Any
 
 from karnet_data import FORMAT_VERSION
-from karnet_data.build.pipeline import IngestConfig, Progress, build_dataset, write_card_and_manifest
+from karnet_data.build.pipeline import Progress, build_dataset
 from karnet_data.config import from_dict
 from karnet_data.errors import DatasetError, SourceError
 from karnet_data.format.dataset import Dataset, open_dataset
-from karnet_data.format.schema import MANIFEST_PATH, PROVENANCE_PATH
-from karnet_data.lineage.diff import Change, compare_files, is_derived
-from karnet_data.lineage.manifest import build_manifest, library_versions, recipe_id
+from karnet_data.format.schema import PROVENANCE_PATH
+from karnet_data.lineage.commit import content_changes
+from karnet_data.lineage.diff import Change, compare_files
+from karnet_data.lineage.manifest import is_derived, library_versions, recipe_id
 from karnet_data.records import sha256_file
 from karnet_data.sources.base import Source, get_source
+from karnet_data.stages.recipe import IngestConfig
 
 log = logging.getLogger(__name__)
 
@@ -138,38 +140,6 @@ def version_drift(recorded: dict[str, str]) -> list[str]:
     return lines
 
 
-# --- derived views -------------------------------------------------------------------------------
-
-
-def content_changes(ds: Dataset) -> list[Change]:
-    """Content files (data/, meta/) that differ from the manifest; derived files are ignored."""
-    recorded = [f for f in ds.manifest.get("files", []) if not is_derived(str(f["path"]))]
-    current = build_manifest(ds.root, exclude_derived=True)["files"]
-    return compare_files(recorded, current)
-
-
-def check_content(ds: Dataset) -> None:
-    """Raise DatasetError when the content no longer matches the manifest (the fix: verify, rebuild)."""
-    changes = content_changes(ds)
-    if changes:
-        names = ", ".join(f"{c.key} ({c.kind})" for c in changes[:5])
-        raise DatasetError(
-            f"{ds.root}: {len(changes)} file(s) differ from {MANIFEST_PATH}: {names}; see "
-            f"`karnet dataset verify {ds.root}` or rebuild with `karnet dataset rebuild {ds.root} --out NEW`"
-        )
-
-
-def refresh_derived(root: Path, *, check: bool = True) -> dict[str, Any]:
-    """Regenerate the card and the manifest (which then lists the MCAP files); the version id is kept."""
-    ds = open_dataset(root)
-    if check:
-        check_content(ds)
-    manifest = write_card_and_manifest(root)
-    if manifest["version_id"] != ds.version_id:
-        raise DatasetError(f"{root}: version id changed on refresh; run `karnet dataset verify {root}`")
-    return manifest
-
-
 # --- rebuilding ----------------------------------------------------------------------------------
 
 
@@ -231,6 +201,6 @@ def _modified_warning(ds: Dataset) -> list[str]:
 
 def _content_diff(recorded: Dataset, rebuilt: Dataset) -> list[Change]:
     def content(ds: Dataset) -> list[dict[str, Any]]:
-        return [f for f in ds.manifest.get("files", []) if not is_derived(str(f["path"]))]
+        return [f for f in ds.manifest.entries() if not is_derived(str(f["path"]))]
 
     return compare_files(content(recorded), content(rebuilt))

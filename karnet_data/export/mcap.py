@@ -36,6 +36,7 @@ from karnet_data.format.schema import (
     STALENESS_FIELDS,
     STATE_FIELDS,
 )
+from karnet_data.lineage.commit import check_content, refresh_derived
 from karnet_data.stages.actions import class_table
 
 PROFILE = ""  # no ROS profile: self-describing JSON messages
@@ -258,7 +259,7 @@ def _frames(ds: Dataset, episode: Row) -> Iterator[Row]:
 def _metadata(ds: Dataset, episode_id: str) -> dict[str, str]:
     return {
         "episode_id": episode_id,
-        "format_version": str(ds.info["format_version"]),
+        "format_version": ds.info.format_version,
         "version_id": ds.version_id,
         "recipe_id": ds.recipe_id,
         "recipe": canonical_json(ds.provenance),
@@ -285,7 +286,7 @@ def _register(writer: Writer, channels: list[Topic]) -> dict[str, int]:
 def _write(stream: IO[bytes], ds: Dataset, episode: Row) -> int:
     writer = Writer(stream, chunk_size=CHUNK_BYTES, compression=COMPRESSION)
     writer.start(profile=PROFILE, library=LIBRARY)
-    channels = topics(str(ds.info["image"]["codec"]))
+    channels = topics(ds.info.image.codec)
     ids = _register(writer, channels)
     writer.add_metadata(METADATA_NAME, _metadata(ds, str(episode["episode_id"])))
     frames = 0
@@ -341,8 +342,6 @@ def export_dataset_mcap(root: Path, on_episode: Callable[[str], None] | None = N
 
     Refused when the content files no longer match the manifest, so a refresh never blesses damage.
     """
-    from karnet_data.build.rebuild import check_content, refresh_derived
-
     ds = open_dataset(root)
     check_content(ds)
     paths = export_mcap_files(ds, root / MCAP_DIR, on_episode)

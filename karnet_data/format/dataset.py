@@ -1,4 +1,9 @@
-"""Open a dataset folder written by the pipeline: its meta files, shards and version."""
+"""Open a dataset folder written by the pipeline: its meta files (typed), shards and version.
+
+info.json and manifest.json are parsed into records (format/metadata.py); stats.json is read a column at
+a time (`column_stats`); provenance.json is the recipe, kept as recorded JSON for the rebuild to turn back
+into configs.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.errors import DatasetError
+from karnet_data.format.metadata import ColumnStats, DatasetInfo, Manifest
 from karnet_data.format.schema import (
     EPISODES_PATH,
     INFO_PATH,
@@ -30,21 +36,21 @@ SUMMARY_KEYS = (
 @dataclass(frozen=True)
 class Dataset:
     root: Path
-    info: dict[str, Any]
-    stats: dict[str, Any]
-    manifest: dict[str, Any]
-    provenance: dict[str, Any]
+    info: DatasetInfo
+    stats: dict[str, Any]  # stats.json as read; typed per column by `column_stats`
+    manifest: Manifest
+    provenance: dict[str, Any]  # the recipe: source description, config dicts, library versions
 
     @property
     def version_id(self) -> str:
-        return str(self.manifest["version_id"])
+        return self.manifest.version_id
 
     @property
     def recipe_id(self) -> str:
         return str(self.provenance["recipe_id"])
 
     def shard_paths(self) -> list[Path]:
-        return [self.root / name for name in self.info["shards"]]
+        return [self.root / name for name in self.info.shards]
 
     def episodes(self) -> pa.Table:
         path = self.root / EPISODES_PATH
@@ -60,15 +66,17 @@ class Dataset:
             "path": str(self.root),
             "version_id": self.version_id,
             "recipe_id": self.recipe_id,
-            **{key: self.info[key] for key in SUMMARY_KEYS},
+            **{key: self.info.raw[key] for key in SUMMARY_KEYS},
         }
 
-    def column_stats(self, column: str) -> dict[str, float]:
+    def column_stats(self, column: str) -> ColumnStats:
         """Train-split statistics of one scalar column (`ekf_corrected[2]` for list entries)."""
+        path = self.root / STATS_PATH
         try:
-            return dict(self.stats["columns"][column])
-        except KeyError:
-            raise DatasetError(f"{self.root / STATS_PATH}: no statistics for column {column!r}") from None
+            data = self.stats["columns"][column]
+        except (KeyError, TypeError):
+            raise DatasetError(f"{path}: no statistics for column {column!r}") from None
+        return ColumnStats.parse(data, path, column)
 
 
 def _read_json(path: Path, root: Path) -> dict[str, Any]:
@@ -101,8 +109,8 @@ def open_dataset(path: Path | str) -> Dataset:
         )
     return Dataset(
         root=root,
-        info=info,
+        info=DatasetInfo.parse(info, root / INFO_PATH),
         stats=_read_json(root / STATS_PATH, root),
-        manifest=_read_json(root / MANIFEST_PATH, root),
+        manifest=Manifest.parse(_read_json(root / MANIFEST_PATH, root), root / MANIFEST_PATH),
         provenance=_read_json(root / PROVENANCE_PATH, root),
     )

@@ -1,4 +1,4 @@
-"""The on-disk format as named constants: paths, the frame schema, the class table.
+"""The on-disk format as named constants: paths, the frame and episode schemas, the class table.
 
 Readers (the model package, `karnet dataset`, MCAP export) use these names rather than string literals.
 """
@@ -54,6 +54,32 @@ FRAME_SCHEMA = pa.schema(
         pa.field("split", pa.string(), nullable=False),
     ],
     metadata={"karnet.format_version": FORMAT_VERSION},
+)
+
+# meta/episodes.parquet: one row per episode (lists of source files, JSON text for the open-ended dicts).
+EPISODE_SCHEMA = pa.schema(
+    [
+        ("episode_id", pa.string()),
+        ("episode_index", pa.int32()),
+        ("shard", pa.string()),
+        ("frames", pa.int64()),
+        ("camera_frames", pa.int64()),
+        ("t_start_ns", pa.int64()),
+        ("t_end_ns", pa.int64()),
+        ("camera_stamp_source", pa.string()),
+        *((f"frames_{s}", pa.int64()) for s in SPLITS),
+        ("source_files", pa.list_(pa.string())),
+        ("source_sha256", pa.list_(pa.string())),
+        ("dropped", pa.string()),
+        ("notes", pa.string()),
+        ("ekf_position_rmse_m", pa.float64()),
+        ("ekf_speed_rmse_mps", pa.float64()),
+        ("ekf_fix_residual_rms_m", pa.float64()),
+        ("gnss_gaps", pa.int64()),
+        ("ekf_origin_lat_deg", pa.float64()),
+        ("ekf_origin_lon_deg", pa.float64()),
+        ("ekf_origin_alt_m", pa.float64()),
+    ]
 )
 
 # Columns whose train-split statistics go into stats.json (list columns expand to name[i]).

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from karnet_data.format.dataset import Dataset, open_dataset
-from karnet_data.format.schema import CARD_PATH, MCAP_DIR
+from karnet_data.lineage.manifest import is_derived
 
 Kind = Literal["changed", "added", "removed"]
 MAX_LINES = 20
@@ -23,7 +23,7 @@ STAT_WORDS = (
     "count",
     "mean",
     "std",
-)  # the fields spelt out in words; min and max are in the JSON  # per section in the words; the JSON holds everything
+)  # the fields spelt out in words; min and max are in the JSON
 _INFO_SKIPPED = ("schema", "class_table", "shards", "recipe_id")  # fixed tables, or compared elsewhere
 
 
@@ -128,11 +128,6 @@ def compare_files(before: list[dict[str, Any]], after: list[dict[str, Any]]) -> 
     return compare_values(by_path(before), by_path(after))
 
 
-def is_derived(relpath: str) -> bool:
-    """The card and MCAP files: listed in the manifest, left out of the version id."""
-    return relpath == CARD_PATH or relpath.startswith(f"{MCAP_DIR}/")
-
-
 def recipe_of(ds: Dataset) -> dict[str, Any]:
     p = ds.provenance
     recipe = {k: p.get(k) for k in ("source", "config", "versions", "format_version")}
@@ -140,7 +135,7 @@ def recipe_of(ds: Dataset) -> dict[str, Any]:
 
 
 def _episodes(ds: Dataset) -> dict[str, dict[str, Any]]:
-    shas = {str(f["path"]): f["sha256"] for f in ds.manifest.get("files", [])}
+    shas = {f.path: f.sha256 for f in ds.manifest.files}
     return {
         str(e["episode_id"]): {
             "shard": e["shard"],
@@ -174,8 +169,8 @@ def compare_stats(a: Dataset, b: Dataset) -> list[StatChange]:
 def diff_datasets(path_a: Path, path_b: Path) -> DatasetDiff:
     """Compare two dataset folders; raises DatasetError if either is not a dataset."""
     a, b = open_dataset(path_a), open_dataset(path_b)
-    info_a = flatten({k: v for k, v in a.info.items() if k not in _INFO_SKIPPED}, "info")
-    info_b = flatten({k: v for k, v in b.info.items() if k not in _INFO_SKIPPED}, "info")
+    info_a = flatten({k: v for k, v in a.info.raw.items() if k not in _INFO_SKIPPED}, "info")
+    info_b = flatten({k: v for k, v in b.info.raw.items() if k not in _INFO_SKIPPED}, "info")
     return DatasetDiff(
         a=str(path_a),
         b=str(path_b),
@@ -184,7 +179,7 @@ def diff_datasets(path_a: Path, path_b: Path) -> DatasetDiff:
         recipe=compare_values(recipe_of(a), recipe_of(b)),
         info=compare_values(info_a, info_b),
         episodes=compare_episodes(a, b),
-        files=compare_files(a.manifest.get("files", []), b.manifest.get("files", [])),
+        files=compare_files(a.manifest.entries(), b.manifest.entries()),
         stats=compare_stats(a, b),
     )
 

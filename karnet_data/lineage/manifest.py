@@ -17,6 +17,7 @@ from typing import Any
 
 from karnet_data import FORMAT_VERSION, __version__
 from karnet_data.config import canonical_json, digest
+from karnet_data.format.metadata import Manifest
 from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH, MCAP_DIR
 from karnet_data.records import sha256_file
 
@@ -50,7 +51,8 @@ def recipe_id(config: dict[str, Any], source: dict[str, Any], versions: dict[str
     return digest({"config": config, "source": source, "versions": versions, "format": FORMAT_VERSION})
 
 
-def _is_derived(relpath: str) -> bool:
+def is_derived(relpath: str) -> bool:
+    """The card and MCAP files: listed in the manifest, left out of the version id."""
     return relpath == CARD_PATH or relpath.startswith(f"{MCAP_DIR}/")
 
 
@@ -66,26 +68,26 @@ def file_entry(root: Path, relpath: str) -> dict[str, Any]:
 
 
 def version_id_of(files: list[dict[str, Any]]) -> str:
-    content = [f for f in sorted(files, key=lambda f: str(f["path"])) if not _is_derived(str(f["path"]))]
+    content = [f for f in sorted(files, key=lambda f: str(f["path"])) if not is_derived(str(f["path"]))]
     return hashlib.sha256(canonical_json(content).encode()).hexdigest()
 
 
 def build_manifest(root: Path, exclude_derived: bool = False) -> dict[str, Any]:
-    files = [file_entry(root, rel) for rel in list_files(root) if not (exclude_derived and _is_derived(rel))]
+    files = [file_entry(root, rel) for rel in list_files(root) if not (exclude_derived and is_derived(rel))]
     return {"format_version": FORMAT_VERSION, "version_id": version_id_of(files), "files": files}
 
 
 def with_derived(root: Path, content: dict[str, Any]) -> dict[str, Any]:
     """`content` (a manifest of the content files) plus entries for the derived files now present."""
-    derived = [file_entry(root, rel) for rel in list_files(root) if _is_derived(rel)]
+    derived = [file_entry(root, rel) for rel in list_files(root) if is_derived(rel)]
     files = sorted([*content["files"], *derived], key=lambda f: str(f["path"]))
     return {**content, "files": files}
 
 
-def verify(root: Path, manifest: dict[str, Any]) -> list[str]:
+def verify(root: Path, manifest: Manifest) -> list[str]:
     """Problems found, one line each naming the file; empty when the dataset matches its manifest."""
     problems: list[str] = []
-    recorded = {str(f["path"]): f for f in manifest.get("files", [])}
+    recorded = {f.path: f.to_dict() for f in manifest.files}
     present = set(list_files(root))
     for relpath, entry in sorted(recorded.items()):
         if relpath not in present:
@@ -97,6 +99,6 @@ def verify(root: Path, manifest: dict[str, Any]) -> list[str]:
         elif actual["sha256"] != entry["sha256"]:
             problems.append(f"{relpath}: sha256 differs from the manifest (the file was modified)")
     problems += [f"{relpath}: not in the manifest" for relpath in sorted(present - set(recorded))]
-    if version_id_of(list(recorded.values())) != manifest.get("version_id"):
+    if version_id_of(list(recorded.values())) != manifest.version_id:
         problems.append(f"{MANIFEST_PATH}: version_id does not match the files it lists")
     return problems

@@ -11,7 +11,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -29,13 +29,11 @@ from karnet_data.records import DriveSignals, FloatArray, Int64Array, SourceFile
 from karnet_data.stages import geo
 from karnet_data.stages.actions import discretise
 from karnet_data.stages.align import MISSING_NS, AlignResult, align_drive, monotonic_keep, sort_and_dedupe
-from karnet_data.stages.ekf import EkfResult, run_ekf
+from karnet_data.stages.ekf import EkfResult, EkfSummary, check_sensors, run_ekf, summarise
 from karnet_data.stages.images import encode, to_square
+from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import TIME_BLOCKS, time_block_splits
 from karnet_data.stages.stats import Moments, column_moments
-
-if TYPE_CHECKING:  # the pipeline imports this module
-    from karnet_data.build.pipeline import IngestConfig
 
 log = logging.getLogger(__name__)
 Tick = Callable[[int], None]
@@ -59,7 +57,7 @@ class EpisodeSummary:
     null: dict[str, int]
     counts: dict[str, int]
     notes: dict[str, str]
-    ekf: dict[str, float | int | None]
+    ekf: EkfSummary
     source_files: list[SourceFile] = field(default_factory=list)
     moments: dict[str, Moments] = field(default_factory=dict)
 
@@ -113,12 +111,7 @@ def _clean_streams(signals: DriveSignals) -> tuple[dict[str, Stream], dict[str, 
 def _run_ekf(
     drive_id: str, streams: dict[str, Stream], camera_t: Int64Array, config: IngestConfig
 ) -> EkfResult:
-    missing = [name for name in ("imu", "gnss") if name not in streams or len(streams[name]) == 0]
-    if missing:
-        raise SourceError(
-            f"{drive_id}: no {' or '.join(missing).upper()} samples; the EKF needs both. "
-            "Check the topic map with `karnet inspect`"
-        )
+    check_sensors(streams.get("imu"), streams.get("gnss"), drive_id=drive_id)
     if len(camera_t) == 0:
         raise SourceError(f"{drive_id}: no camera frames; check the camera topic with `karnet inspect`")
     return run_ekf(streams["imu"], streams["gnss"], camera_t, config.ekf, speed=streams.get("speed"))
@@ -271,23 +264,6 @@ def _summarise(
     )
 
 
-def _ekf_summary(ekf: EkfResult, rows: _Rows, written: np.ndarray) -> dict[str, float | int | None]:
-    summary: dict[str, float | int | None] = {
-        "fixes_used": ekf.fixes_used,
-        "gnss_gaps": ekf.gnss_gaps,
-        "longest_gnss_gap_s": ekf.longest_gnss_gap_s,
-        "fix_residual_rms_m": ekf.fix_residual_rms_m,
-        "origin_lat_deg": ekf.origin_lla[0],  # the ENU origin of ekf_corrected / ekf_predicted
-        "origin_lon_deg": ekf.origin_lla[1],
-        "origin_alt_m": ekf.origin_lla[2],
-        "position_rmse_m": None,
-        "speed_rmse_mps": None,
-        "truth_frames": 0,
-    }
-    if rows.truth is not None and np.any(written):
-        est, truth = rows.columns["ekf_corrected"][written], rows.truth[written]
-        summary["position_rmse_m"] = float(np.sqrt(np.mean(np.sum((est[:, :2] - truth[:, :2]) ** 2, axis=1))))
-        speed_err = np.linalg.norm(est[:, 2:], axis=1) - np.linalg.norm(truth[:, 2:], axis=1)
-        summary["speed_rmse_mps"] = float(np.sqrt(np.mean(speed_err**2)))
-        summary["truth_frames"] = int(np.count_nonzero(written))
-    return summary
+def _ekf_summary(ekf: EkfResult, rows: _Rows, written: np.ndarray) -> EkfSummary:
+    truth = None if rows.truth is None else rows.truth[written]
+    return summarise(ekf, rows.columns["ekf_corrected"][written], truth)

@@ -2,6 +2,7 @@
 
 Real frames are 4:3; `crop` (the default) takes the centred square so nothing is stretched, `squash`
 resizes the whole frame (what the published code did). PNG is lossless; JPEG is there for size.
+Reading frames back is the format's: `format.images.decode_image`.
 """
 
 from __future__ import annotations
@@ -56,11 +57,3 @@ def encode(image: ImageArray, config: ImageConfig) -> bytes:
     if not ok:
         raise SourceError(f"could not encode a {image.shape} frame as {config.codec}")
     return bytes(buf)
-
-
-def decode(data: bytes) -> ImageArray:
-    """Encoded frame bytes (PNG or JPEG) to a grayscale (H, W) uint8 array."""
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise SourceError("frame bytes are not a decodable PNG/JPEG image")
-    return np.asarray(image, dtype=np.uint8)

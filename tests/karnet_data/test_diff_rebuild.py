@@ -8,14 +8,16 @@ from pathlib import Path
 
 import pytest
 
-from karnet_data.build.pipeline import IngestConfig, build_dataset
-from karnet_data.build.rebuild import check_source_files, rebuild, refresh_derived, version_drift
+from karnet_data.build.pipeline import build_dataset
+from karnet_data.build.rebuild import check_source_files, rebuild, version_drift
 from karnet_data.errors import DatasetError, SourceError
 from karnet_data.format.dataset import open_dataset
 from karnet_data.format.schema import PROVENANCE_PATH
+from karnet_data.lineage.commit import refresh_derived
 from karnet_data.lineage.diff import Change, StatChange, describe, diff_datasets, flatten
 from karnet_data.lineage.manifest import library_versions
 from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
+from karnet_data.stages.recipe import IngestConfig
 
 SMALL = {"episodes": 2, "steps": 8}
 

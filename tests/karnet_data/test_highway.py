@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -20,8 +22,15 @@ def drive() -> HighwayDrive:
     return HighwaySource(SHORT).drives()[0]
 
 
-def test_the_project_chooses_a_rendering_video_driver() -> None:
-    assert os.environ["SDL_VIDEODRIVER"] != "dummy"
+@pytest.mark.parametrize(("given", "chosen"), [(None, "offscreen"), ("dummy", "offscreen"), ("x11", "x11")])
+def test_the_project_chooses_a_rendering_video_driver(given: str | None, chosen: str) -> None:
+    """SDL's `dummy` driver renders black frames; importing the source swaps it (or none) for `offscreen`."""
+    env = {k: v for k, v in os.environ.items() if k != "SDL_VIDEODRIVER"}
+    if given is not None:
+        env["SDL_VIDEODRIVER"] = given
+    code = "import os, karnet_data.sources.highway.rollout; print(os.environ['SDL_VIDEODRIVER'])"
+    shown = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert shown.stdout.strip() == chosen
 
 
 def test_frames_are_heading_up_grayscale_with_a_distinct_ego(drive: HighwayDrive) -> None:

@@ -115,7 +115,7 @@ def test_export_into_a_dataset_keeps_its_version_id(tiny_highway: Path, tmp_path
     ds = open_dataset(copy)
     assert [p.name for p in paths] == [f"{e}.mcap" for e in ds.episodes().column("episode_id").to_pylist()]
     assert ds.version_id == open_dataset(tiny_highway).version_id
-    assert {f"mcap/{p.name}" for p in paths} <= {f["path"] for f in ds.manifest["files"]}
+    assert {f"mcap/{p.name}" for p in paths} <= {f.path for f in ds.manifest.files}
     assert verify(copy, ds.manifest) == []
 
 

@@ -11,11 +11,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from karnet_data.build import pipeline
-from karnet_data.build.pipeline import IngestConfig, build_dataset
+from karnet_data.build.pipeline import build_dataset
 from karnet_data.errors import DatasetError, SourceError
 from karnet_data.format.dataset import open_dataset
+from karnet_data.lineage.commit import refresh_derived
 from karnet_data.lineage.manifest import verify
 from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
+from karnet_data.stages.recipe import IngestConfig
 
 REQUIRED_COLUMNS = {
     "episode_id", "frame_index", "t_ns", "image", "steering_rad", "accel_mps2", "action_class",
@@ -45,12 +47,12 @@ def test_shards_read_with_pyarrow_alone(tiny_highway: Path) -> None:
 def test_meta_files_describe_the_data(tiny_highway: Path) -> None:
     ds = open_dataset(tiny_highway)
     frames = sum(pq.read_metadata(p).num_rows for p in ds.shard_paths())
-    assert ds.info["frames"] == frames == sum(s["frames"] for s in ds.info["splits"].values())
-    assert sum(sum(h) for h in ds.info["class_histogram"].values()) == frames
-    assert ds.info["split_method"] == "time_blocks"
-    assert all(ds.info["splits"][s]["frames"] > 0 for s in ("train", "val", "test"))
+    assert ds.info.frames == frames == sum(s.frames for s in ds.info.splits.values())
+    assert sum(sum(h) for h in ds.info.class_histogram.values()) == frames
+    assert ds.info.split_method == "time_blocks"
+    assert all(ds.info.splits[s].frames > 0 for s in ("train", "val", "test"))
     assert ds.stats["split"] == "train"
-    assert ds.stats["columns"]["ekf_corrected[2]"]["count"] == ds.info["splits"]["train"]["frames"]
+    assert ds.column_stats("ekf_corrected[2]").count == ds.info.splits["train"].frames
     assert len(ds.version_id) == 64 and ds.episodes().num_rows == 3
     card = (tiny_highway / "README.md").read_text()
     assert ds.version_id in card and card.startswith("---\n")
@@ -74,6 +76,13 @@ def test_verify_names_the_shard_with_one_flipped_byte(tmp_path: Path, tiny_highw
     assert verify(copy, open_dataset(copy).manifest) == [
         "data/shard-00001.parquet: sha256 differs from the manifest (the file was modified)"
     ]
+
+
+def test_a_refreshed_card_is_the_built_card(tmp_path: Path, tiny_highway: Path) -> None:
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_highway, copy)
+    refresh_derived(copy)
+    assert files_of(copy) == files_of(tiny_highway)
 
 
 def test_existing_output_is_refused_without_overwrite(tiny_highway: Path) -> None:

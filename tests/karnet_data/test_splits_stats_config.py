@@ -3,9 +3,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from karnet_data.build.pipeline import IngestConfig
 from karnet_data.config import from_dict, to_dict
 from karnet_data.errors import ConfigError
+from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import TIME_BLOCKS, SplitConfig, plan_splits, time_block_splits
 from karnet_data.stages.stats import Moments, merge_all
 

@@ -8,11 +8,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from karnet_data.build.pipeline import IngestConfig, build_dataset
+from karnet_data.build.pipeline import build_dataset
 from karnet_data.format.dataset import open_dataset
 from karnet_data.sources.rosbag.udacity import UdacitySource
 from karnet_data.stages import geo
 from karnet_data.stages.actions import ActionConfig, discretise
+from karnet_data.stages.recipe import IngestConfig
 from tests.karnet_data import bag_factory as bf
 
 DURATION_S = 40.0

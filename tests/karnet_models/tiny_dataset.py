@@ -33,6 +33,7 @@ from karnet_data.format.schema import (
     STATS_COLUMNS,
     STATS_PATH,
 )
+from karnet_data.records import sha256_file
 from karnet_data.stages.actions import class_table
 
 FRAME_INTERVAL_NS = 50_000_000  # 20 Hz
@@ -179,7 +180,8 @@ def write_tiny_dataset(
     digest = hashlib.sha256()
     for name in shards:
         digest.update((root / name).read_bytes())
-    _write_json(root / MANIFEST_PATH, {"version_id": digest.hexdigest(), "files": shards})
+    files = [{"path": n, "size": (root / n).stat().st_size, "sha256": sha256_file(root / n)} for n in shards]
+    _write_json(root / MANIFEST_PATH, {"version_id": digest.hexdigest(), "files": files})
     return root
 
 

@@ -40,6 +40,8 @@ from karnet_data.sources.highway.sensors import (
     imu_stream,
     truth_stream,
 )
+from karnet_data.stages.ekf import EkfConfig
+from karnet_data.stages.recipe import IngestConfig
 
 START_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z: a fixed clock keeps stamps reproducible
 EPISODE_SPACING_NS = 3600 * 10**9
@@ -169,7 +171,7 @@ class HighwaySource:
         return described
 
 
-def highway_ingest_config(gnss_sigma_m: float = 1.0) -> Any:
+def highway_ingest_config(gnss_sigma_m: float = 1.0) -> IngestConfig:
     """The pipeline settings of the highway recipes (an `IngestConfig`).
 
     The EKF's noise differs from the defaults for real cars: highway-env's kinematic bicycle turns its
@@ -178,9 +180,6 @@ def highway_ingest_config(gnss_sigma_m: float = 1.0) -> Any:
     the sideslip, hence 0.3 rad. Measured on the default recipe: 1.15 m position RMSE with the defaults,
     0.80 m with these.
     """
-    from karnet_data.build.pipeline import IngestConfig
-    from karnet_data.stages.ekf import EkfConfig
-
     ekf = EkfConfig(accel_noise_mps2=1.0, init_yaw_sigma_rad=0.3, gnss_sigma_m=gnss_sigma_m)
     return IngestConfig(ekf=ekf)
 
