@@ -30,7 +30,7 @@ from karnet_data.format.dataset import open_dataset
 from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import ms_ssim
-from karnet_models.training.train import loader
+from karnet_models.training.loop import loader
 from karnet_models.windows import Normaliser, WindowBatches, WindowDataset
 
 LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

@@ -1,4 +1,8 @@
-"""`karnet reproduce`: the paper's comparison (no state / late / early fusion) in one command."""
+"""`karnet reproduce`: the paper's comparison (no state / late / early fusion) in one command.
+
+The command chains the two libraries: karnet_data builds (or reuses) the highway dataset, then
+karnet_models trains and scores every model on it; karnet_models never imports ingest.
+"""
 
 from __future__ import annotations
 
@@ -7,11 +11,43 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from .common import console, fails_cleanly
+
+if TYPE_CHECKING:
+    from karnet_data.sources.highway.rollout import HighwayConfig
+
+Notify = Callable[[str], None]
+
+
+def highway_recipe(quick: bool) -> HighwayConfig:
+    """The data of a run: 10 episodes x 120 frames with --quick, else 30 x 400."""
+    from karnet_data.sources.highway.rollout import HighwayConfig  # cv2 and highway-env: load on use
+
+    return HighwayConfig(episodes=10, steps=120) if quick else HighwayConfig(episodes=30, steps=400)
+
+
+def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int) -> Path:
+    """Reuse OUT/dataset when its recipe id is the planned one; otherwise (re)build it."""
+    from karnet_data.build.pipeline import build_dataset, planned_recipe_id
+    from karnet_data.format.dataset import open_dataset
+    from karnet_data.sources.highway.rollout import HighwaySource, highway_ingest_config
+
+    path = out / "dataset"
+    source, ingest = HighwaySource(data), highway_ingest_config()
+    planned = planned_recipe_id(source, ingest)
+    if (path / "meta" / "manifest.json").is_file():
+        if open_dataset(path).recipe_id == planned:
+            notify(f"reusing the dataset in {path} (recipe {planned[:12]})")
+            return path
+        notify(f"{path} has another recipe: rebuilding it")
+    else:
+        notify(f"building the dataset in {path} (recipe {planned[:12]})")
+    build_dataset(source, ingest, path, workers=workers, overwrite=True)
+    return path
 
 
 @contextmanager
@@ -63,11 +99,13 @@ def reproduce(
     A rerun with the same arguments reuses the dataset (same recipe id) and gives the same numbers on
     the CPU.
     """
+    from karnet_data.config import to_dict
     from karnet_models.experiment.report import write_report
     from karnet_models.experiment.reproduce import QUICK, ExperimentConfig, run_experiment
     from karnet_models.training.stages import Runtime
 
     config = QUICK if quick else ExperimentConfig()
+    data_config = highway_recipe(quick)
     if seeds is not None:
         config = dataclasses.replace(config, seeds=seeds)
     if device not in ("auto", "cpu", "cuda"):
@@ -78,10 +116,12 @@ def reproduce(
     def notify(message: str) -> None:
         console.print(f"[bold cyan]reproduce[/] {message}")
 
+    data = dataset_for(data_config, out, notify, workers)
     with stage_bars() as progress:
         results: dict[str, Any] = run_experiment(
-            config, out, runtime=Runtime(device=device), workers=workers, notify=notify, progress=progress
+            config, data, out, runtime=Runtime(device=device), notify=notify, progress=progress
         )
+    results["experiment"]["data"] = to_dict(data_config)  # the whole recipe, data and training, as before
     results["wall_time_s"] = round(time.perf_counter() - start, 1)
     report = write_report(results, out)
     typer.echo(results["conclusion"]["sentence"])

@@ -20,16 +20,10 @@ from karnet_data.format.schema import NUM_CLASSES, SPLITS
 from karnet_data.stages.actions import class_table
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput
 from karnet_models.errors import WindowError
+from karnet_models.training.config import BEST_CHECKPOINT, Stage
+from karnet_models.training.loop import loader, resolve_device
+from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import Runtime
-from karnet_models.training.train import (
-    BEST_CHECKPOINT,
-    Stage,
-    load_checkpoint,
-    load_weights,
-    loader,
-    read_run_config,
-    resolve_device,
-)
 from karnet_models.windows import WindowBatches, WindowDataset
 
 IntArray = npt.NDArray[np.int64]

@@ -18,7 +18,6 @@ from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 import pyarrow.parquet as pq
@@ -29,6 +28,7 @@ from torch.utils.data import Sampler
 
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset
+from karnet_data.format.images import decode_image
 from karnet_data.format.schema import SPLITS, STATE_COLUMNS, STATS_PATH
 from karnet_models.errors import WindowError
 
@@ -53,13 +53,13 @@ class Normaliser:
         for column in STATE_COLUMNS:
             for i in range(STATE_DIM):
                 stats = dataset.column_stats(f"{column}[{i}]")
-                if stats.get("mean") is None or stats.get("std") is None:
+                if stats.mean is None or stats.std is None:
                     raise DatasetError(
                         f"{dataset.root / STATS_PATH}: no train statistics for {column}[{i}] "
                         "(the train split is empty); rebuild the dataset with train episodes"
                     )
-                mean.append(float(stats["mean"]))
-                spread = float(stats["std"])
+                mean.append(stats.mean)
+                spread = stats.std
                 std.append(spread if spread > 1e-9 else 1.0)  # a constant component is only centred
         return Normaliser(mean=tuple(mean), std=tuple(std))
 
@@ -144,13 +144,6 @@ def _list_column(column: object) -> npt.NDArray[np.float64]:
     return np.asarray(values, dtype=np.float64).reshape(-1, STATE_DIM)
 
 
-def decode_png(data: bytes) -> npt.NDArray[np.uint8]:
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise DatasetError("a frame's image bytes do not decode as PNG; rebuild the dataset")
-    return np.asarray(image, dtype=np.uint8)
-
-
 class WindowDataset(TorchDataset[Batch]):
     """Item i: `frames` (T, 1, H, W) uint8, `state_c` / `state_p` (T, 4) float32, `label` () int64.
 
@@ -178,8 +171,7 @@ class WindowDataset(TorchDataset[Batch]):
         self.window = window
         self.index = index if index is not None else FrameIndex(dataset)
         self.states = normaliser.apply(self.index.states)
-        image = dataset.info.get("image", {})
-        self.image_size = (int(image.get("height", 0)), int(image.get("width", 0)))
+        self.image_size = (dataset.info.image.height, dataset.info.image.width)
         index = self.index
         starts = window_starts(segments(index.episode_id, index.t_ns, index.split, gap_factor), window)
         self.starts = starts[index.split[starts] == split]  # first frame of each window
@@ -232,14 +224,15 @@ class WindowDataset(TorchDataset[Batch]):
         return image
 
     def _read_group(self, shard: int, group: int) -> npt.NDArray[np.uint8]:
+        path = self.index.paths[shard]
         parquet = self._files.get(shard)
         if parquet is None:
-            parquet = self._files[shard] = pq.ParquetFile(self.index.paths[shard])
+            parquet = self._files[shard] = pq.ParquetFile(path)
         column = parquet.read_row_group(group, columns=["image"])["image"]
-        frames = np.stack([decode_png(b) for b in column.to_pylist()])  # (rows, H, W)
+        frames = np.stack([decode_image(b, path) for b in column.to_pylist()])  # (rows, H, W)
         if frames.ndim != 3 or (self.image_size[0] and frames.shape[1:] != self.image_size):
             raise DatasetError(
-                f"{self.index.paths[shard]}: frames are {frames.shape[1:]}, meta/info.json says "
+                f"{path}: frames are {frames.shape[1:]}, meta/info.json says "
                 f"{self.image_size} single-channel; rebuild the dataset"
             )
         return frames

@@ -2,8 +2,9 @@
 
 For each seed: pre-train the autoencoder, train KARNet with fusion none / late / early from it, train a
 classifier on each frozen KARNet, and two baselines (the EKF states alone; the autoencoder latent l_t
-alone). Everything is scored on the test split of one dataset, built once (or reused when its recipe id
-matches). The seed varies model initialisation and data order, never the data.
+alone). Everything is scored on the test split of one dataset, which the caller built with karnet_data's
+build API (`karnet reproduce` builds the highway one, or reuses it when its recipe id matches): the model
+library never runs ingest. The seed varies model initialisation and data order, never the data.
 
 `run_experiment` returns the results as plain data; `karnet_models.experiment.report` writes them for people.
 """
@@ -21,26 +22,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from karnet_data.build.pipeline import build_dataset, planned_recipe_id
 from karnet_data.config import to_dict
 from karnet_data.format.dataset import open_dataset
-from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
 from karnet_models.classifier import ClassifierInput
 from karnet_models.evaluate import evaluate_classifier
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import ms_ssim
+from karnet_models.training.config import BEST_CHECKPOINT, Stage, TrainConfig
+from karnet_models.training.loop import ProgressFn, loader, resolve_device
+from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
-from karnet_models.training.train import (
-    BEST_CHECKPOINT,
-    ProgressFn,
-    Stage,
-    TrainConfig,
-    load_checkpoint,
-    load_weights,
-    loader,
-    read_run_config,
-    resolve_device,
-)
 from karnet_models.windows import WindowBatches, WindowDataset
 
 log = logging.getLogger(__name__)
@@ -53,17 +44,15 @@ METRICS = ("accuracy", "balanced_accuracy", "macro_f1")
 @dataclass(frozen=True, kw_only=True)
 class ExperimentConfig:
     seeds: int = 5
-    data: HighwayConfig = HighwayConfig(episodes=30, steps=400)
     ae: TrainConfig = TrainConfig(epochs=10, batch_size=64)
     karnet: TrainConfig = TrainConfig(epochs=10, batch_size=16)
     classifier: TrainConfig = TrainConfig(epochs=10, batch_size=64)
     eval_batch_size: int = 32
 
 
-# Minutes on a 2-core CPU: a small dataset and a few dozen steps per stage, 2 seeds.
+# Minutes on a 2-core CPU (with a small dataset): a few dozen steps per stage, 2 seeds.
 QUICK = ExperimentConfig(
     seeds=2,
-    data=HighwayConfig(episodes=10, steps=120),
     ae=TrainConfig(epochs=None, max_steps=40, batch_size=16, lr=2e-3),
     karnet=TrainConfig(epochs=None, max_steps=25, batch_size=4, lr=1e-3),
     classifier=TrainConfig(epochs=None, max_steps=30, batch_size=16, lr=2e-3),
@@ -75,22 +64,6 @@ Notify = Callable[[str], None]
 
 def with_seed(config: TrainConfig, seed: int) -> TrainConfig:
     return dataclasses.replace(config, seed=seed)
-
-
-def dataset_for(config: ExperimentConfig, out: Path, notify: Notify, workers: int) -> Path:
-    """Reuse OUT/dataset when its recipe id is the planned one; otherwise (re)build it."""
-    path = out / "dataset"
-    source, ingest = HighwaySource(config.data), highway_ingest_config()
-    planned = planned_recipe_id(source, ingest)
-    if (path / "meta" / "manifest.json").is_file():
-        if open_dataset(path).recipe_id == planned:
-            notify(f"reusing the dataset in {path} (recipe {planned[:12]})")
-            return path
-        notify(f"{path} has another recipe: rebuilding it")
-    else:
-        notify(f"building the dataset in {path} (recipe {planned[:12]})")
-    build_dataset(source, ingest, path, workers=workers, overwrite=True)
-    return path
 
 
 @torch.no_grad()
@@ -216,17 +189,17 @@ def conclusion(fusion: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 def run_experiment(
     config: ExperimentConfig,
+    data: Path,
     out: Path,
     *,
     runtime: Runtime,
-    workers: int = 1,
     notify: Notify | None = None,
     progress: Callable[[str], ProgressFn | None] | None = None,
 ) -> dict[str, Any]:
-    """Build or reuse the dataset, train and score every model of every seed; return results.json's data."""
+    """Train and score every model of every seed on the dataset `data` into OUT/runs; results.json's data."""
     say = notify or log.info
     bars = progress or (lambda _: None)
-    data = dataset_for(config, out, say, workers)
+    ds = open_dataset(data)  # a DatasetError names the folder before any training starts
     per_seed = []
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"
@@ -234,7 +207,6 @@ def run_experiment(
         per_seed.append(run_seed(seed, config, data, runs, runtime, say, bars))
     fusion = {str(m): _aggregate(per_seed, "fusion", str(m)) for m in FUSIONS}
     baselines = {name: _aggregate(per_seed, "baselines", name) for name in BASELINES}
-    ds = open_dataset(data)
     return {
         "seeds": config.seeds,
         "experiment": to_dict(config),

@@ -1,110 +1,48 @@
-"""The one training loop the three stages share, its checkpoints and its run folders.
+"""The one training loop the three stages share.
 
 A stage is a `Task`: a model, the parameters to optimise, a step function `(model, batch) -> StepResult`
 and the window datasets. `fit` runs `train_one_epoch` and `evaluate` (the torchvision-references split)
-with Adam and a cosine schedule, and keeps the run folder:
+with Adam and a cosine schedule, and keeps the run folder (see `config` for its files).
 
-    RUN/config.json   stage, the whole RunConfig, dataset version and recipe ids, parent runs
-    RUN/metrics.csv   one row per training step and per evaluation
-    RUN/last.pt       weights, optimiser, scheduler, position (epoch, step), RNG state, config
-    RUN/best.pt       the same at the lowest validation loss
-    RUN/loss.png, RUN/frames.png
-
-Checkpoints hold only tensors and plain containers, so `torch.load(..., weights_only=True)` reads them.
 The batch order is a function of (seed, epoch), and a checkpoint records how far into its epoch it was,
 so a run stopped and resumed ends with the same weights as one that never stopped.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import enum
-import json
 import logging
 import math
 import os
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import Tensor, nn
 from torch.optim.lr_scheduler import LRScheduler
 from torch.utils.data import DataLoader
 
-from karnet_data.config import canonical_json, from_dict, to_dict
-from karnet_data.errors import ConfigError, KarnetError
-from karnet_models.autoencoder import AutoencoderConfig
-from karnet_models.classifier import ClassifierConfig
-from karnet_models.errors import RunError
-from karnet_models.karnet import KARNetConfig
-from karnet_models.losses import Loss
-from karnet_models.windows import Batch, Normaliser, WindowBatches, WindowDataset, collate_windows
+from karnet_data.errors import ConfigError
+from karnet_models.training.config import (
+    BEST_CHECKPOINT,
+    FRAMES_PICTURE,
+    LAST_CHECKPOINT,
+    LOSS_PICTURE,
+    METRICS_FILE,
+    RunConfig,
+    TrainConfig,
+)
+from karnet_models.training.run_folder import (
+    MetricsLog,
+    prepare_run_dir,
+    restore_checkpoint,
+    save_checkpoint,
+)
+from karnet_models.windows import Batch, WindowBatches, WindowDataset, collate_windows
 
 log = logging.getLogger(__name__)
-
-CONFIG_FILE = "config.json"
-METRICS_FILE = "metrics.csv"
-LAST_CHECKPOINT = "last.pt"
-BEST_CHECKPOINT = "best.pt"
-LOSS_PICTURE = "loss.png"
-FRAMES_PICTURE = "frames.png"
-METRICS_COLUMNS = ("step", "epoch", "phase", "loss", "accuracy", "lr")  # epoch: the one being trained
-CHECKPOINT_FORMAT = 1
-
-
-class Stage(enum.StrEnum):
-    AE = "ae"
-    KARNET = "karnet"
-    CLASSIFIER = "classifier"
-
-
-@dataclass(frozen=True, kw_only=True)
-class TrainConfig:
-    epochs: int | None = 10  # training stops at `epochs` or `max_steps`, whichever comes first
-    max_steps: int | None = None
-    batch_size: int = 64
-    lr: float = 1e-3
-    lr_final: float = 1e-5  # cosine decay from lr to lr_final over the planned steps
-    seed: int = 0
-    window: int = 4  # frames per window (the autoencoder trains on single frames)
-    loss: Loss = Loss.MSSSIM  # reconstruction loss of ae and karnet; the classifier uses cross-entropy
-    checkpoint_every: int = 500  # steps between last.pt saves (and at every epoch end)
-    bucket_row_groups: int = 8  # row groups shuffled together (see WindowBatches)
-
-    def __post_init__(self) -> None:
-        if self.epochs is None and self.max_steps is None:
-            raise ConfigError("give --epochs or --max-steps (or both)")
-        for name in ("epochs", "max_steps", "batch_size", "window", "checkpoint_every"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
-        if not self.lr > 0 or self.lr_final < 0:
-            raise ConfigError(
-                f"--lr must be positive and lr_final non-negative, got {self.lr}, {self.lr_final}"
-            )
-
-
-@dataclass(frozen=True, kw_only=True)
-class DataRef:
-    path: str
-    version_id: str
-    recipe_id: str
-    normaliser: Normaliser  # the train-split statistics the EKF states were normalised with
-
-
-@dataclass(frozen=True, kw_only=True)
-class RunConfig:
-    stage: Stage
-    train: TrainConfig
-    data: DataRef
-    autoencoder: AutoencoderConfig | None = None
-    karnet: KARNetConfig | None = None
-    classifier: ClassifierConfig | None = None
-    parents: dict[str, str] = field(default_factory=dict)  # stage -> run folder it started from
 
 
 @dataclass(frozen=True)
@@ -159,158 +97,6 @@ class FitResult:
     epochs: int
     final_loss: float  # validation loss at the end (training loss where there is no validation split)
     best_loss: float
-
-
-# ---- run folders -------------------------------------------------------------------------------------
-
-
-def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "--model") -> RunConfig:
-    """The RunConfig of a run folder; RunError if it is no run, or a run of another stage."""
-    path = run_dir / CONFIG_FILE
-    if not path.is_file():
-        made_by = f"`karnet train {expect}`" if expect is not None else "`karnet train`"
-        raise RunError(
-            f"{run_dir}: not a run folder (no {CONFIG_FILE}); pass to {flag} the --out of {made_by}"
-        )
-    try:
-        data = json.loads(path.read_text())
-        config = from_dict(RunConfig, data["config"], where=str(path))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, KarnetError) as err:
-        raise RunError(f"{path}: unreadable run config ({err}); train the run again") from None
-    if expect is not None and config.stage is not expect:
-        raise RunError(
-            f"{run_dir} holds a `{config.stage}` run, but {flag} needs the --out of `karnet train {expect}`"
-        )
-    return config
-
-
-def load_checkpoint(run_dir: Path, which: str = BEST_CHECKPOINT) -> dict[str, Any]:
-    """A checkpoint of a run (best.pt, falling back to last.pt), loaded with weights_only=True."""
-    for name in (which, LAST_CHECKPOINT):
-        path = run_dir / name
-        if path.is_file():
-            checkpoint: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
-            return checkpoint
-    raise RunError(
-        f"{run_dir}: no checkpoint ({which} or {LAST_CHECKPOINT}); train or --resume the run first"
-    )
-
-
-def load_weights(model: nn.Module, checkpoint: dict[str, Any], source: Path) -> None:
-    """Load a checkpoint's weights, as a RunError (not a long traceback) when the shapes differ."""
-    try:
-        model.load_state_dict(checkpoint["model"])
-    except RuntimeError as err:
-        first = str(err).splitlines()[1].strip() if len(str(err).splitlines()) > 1 else str(err)
-        raise RunError(f"{source}: checkpoint does not fit this model ({first}); train it again") from None
-
-
-def _config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
-    if isinstance(old, dict) and isinstance(new, dict):
-        out: list[str] = []
-        for key in sorted(set(old) | set(new)):
-            out += _config_differences(old.get(key), new.get(key), f"{prefix}{key}.")
-        return out
-    return [] if old == new else [f"{prefix[:-1]} = {old!r} (asked {new!r})"]
-
-
-def _identity(config: RunConfig) -> dict[str, Any]:
-    """What a resumed run must share with its start: all but where the data and parents were found."""
-    data: dict[str, Any] = to_dict(config)
-    data["data"].pop("path")
-    data.pop("parents")
-    return data
-
-
-def _prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
-    """Check a run to resume against `config`, or create a fresh run folder and its config.json."""
-    if resume:
-        if not (run_dir / CONFIG_FILE).is_file():
-            raise RunError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); run without --resume")
-        stored = read_run_config(run_dir, expect=config.stage, flag="--out")
-        differences = _config_differences(_identity(stored), _identity(config))
-        if differences:
-            raise RunError(
-                f"{run_dir}: cannot resume, the run was started with {'; '.join(differences)}; "
-                "resume with the same options (or leave them out), or train into a new --out"
-            )
-        return  # without last.pt (stopped before its first checkpoint) it starts again from step 0
-    if (run_dir / CONFIG_FILE).exists():
-        raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose a new --out")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    record = {
-        "stage": str(config.stage),
-        "config": to_dict(config),
-        "dataset": {
-            "path": config.data.path,
-            "version_id": config.data.version_id,
-            "recipe_id": config.data.recipe_id,
-        },
-        "parents": dict(config.parents),
-    }
-    (run_dir / CONFIG_FILE).write_text(canonical_json(record))
-
-
-def _save_checkpoint(
-    path: Path, task: Task, optimizer: torch.optim.Optimizer, scheduler: LRScheduler, pos: Position
-) -> None:
-    rng: dict[str, Any] = {"torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        rng["cuda"] = torch.cuda.get_rng_state_all()
-    checkpoint = {
-        "format": CHECKPOINT_FORMAT,
-        "stage": str(task.config.stage),
-        "model": task.model.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "position": dataclasses.asdict(pos),
-        "rng": rng,
-        "config": to_dict(task.config),
-    }
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(checkpoint, tmp)
-    os.replace(tmp, path)  # a stop mid-write never leaves a broken checkpoint
-
-
-def _restore(task: Task, optimizer: torch.optim.Optimizer, scheduler: LRScheduler, run_dir: Path) -> Position:
-    checkpoint = torch.load(run_dir / LAST_CHECKPOINT, map_location="cpu", weights_only=True)
-    load_weights(task.model, checkpoint, run_dir / LAST_CHECKPOINT)
-    optimizer.load_state_dict(checkpoint["optimizer"])
-    scheduler.load_state_dict(checkpoint["scheduler"])
-    torch.set_rng_state(checkpoint["rng"]["torch"])
-    if "cuda" in checkpoint["rng"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
-    return Position(**checkpoint["position"])
-
-
-class MetricsLog:
-    """metrics.csv, appended row by row; on resume, the rows logged after the checkpoint are dropped."""
-
-    def __init__(self, path: Path, resumed_at: Position | None) -> None:
-        self.path = path
-        self.rows = []
-        if resumed_at is not None:
-            last = {"train": resumed_at.step, "val": resumed_at.last_eval_step}
-            self.rows = [r for r in self.read() if int(r["step"]) <= last[r["phase"]]]
-        with path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, METRICS_COLUMNS)
-            writer.writeheader()
-            writer.writerows(self.rows)
-
-    def read(self) -> list[dict[str, str]]:
-        if not self.path.is_file():
-            return []
-        with self.path.open(newline="") as f:
-            return list(csv.DictReader(f))
-
-    def append(self, **row: object) -> None:
-        text = {k: ("" if row.get(k) is None else str(row[k])) for k in METRICS_COLUMNS}
-        self.rows.append(text)
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, METRICS_COLUMNS).writerow(text)
-
-
-# ---- the loop ------------------------------------------------------------------------------------------
 
 
 def resolve_device(device: str) -> torch.device:
@@ -422,7 +208,7 @@ def fit(
     """Train `task` into `run_dir` (or continue it from last.pt with resume=True)."""
     config = task.config.train
     task.train_set.require(config.batch_size, f"one training batch (--batch-size {config.batch_size})")
-    _prepare_run_dir(run_dir, task.config, resume)
+    prepare_run_dir(run_dir, task.config, resume)
     deterministic(config.seed)
     task.model.to(device)
     train_batches = WindowBatches(
@@ -436,7 +222,9 @@ def fit(
     optimizer = torch.optim.Adam(task.parameters, lr=config.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total, eta_min=config.lr_final)
     restore = resume and (run_dir / LAST_CHECKPOINT).is_file()
-    pos = _restore(task, optimizer, scheduler, run_dir) if restore else Position()
+    pos = Position()
+    if restore:
+        pos = Position(**restore_checkpoint(task.model, optimizer, scheduler, run_dir))
     metrics = MetricsLog(run_dir / METRICS_FILE, resumed_at=pos if restore else None)
     train_loader = loader(task.train_set, train_batches, workers, device)
     val_loader = None
@@ -447,7 +235,7 @@ def fit(
         log.warning("%s: no validation windows; best.pt follows the training loss", task.config.data.path)
 
     def save_last() -> None:
-        _save_checkpoint(run_dir / LAST_CHECKPOINT, task, optimizer, scheduler, pos)
+        _keep(run_dir / LAST_CHECKPOINT, task, optimizer, scheduler, pos)
 
     final_loss = math.nan
     steps_per_epoch = len(train_batches)
@@ -511,8 +299,14 @@ def _evaluate_and_keep(
     pos.last_eval_step = pos.step
     if result["loss"] < pos.best_loss or not (run_dir / BEST_CHECKPOINT).exists():
         pos.best_loss = min(pos.best_loss, result["loss"])
-        _save_checkpoint(run_dir / BEST_CHECKPOINT, task, optimizer, scheduler, pos)
+        _keep(run_dir / BEST_CHECKPOINT, task, optimizer, scheduler, pos)
     return result["loss"]
+
+
+def _keep(
+    path: Path, task: Task, optimizer: torch.optim.Optimizer, scheduler: LRScheduler, pos: Position
+) -> None:
+    save_checkpoint(path, task.config, task.model, optimizer, scheduler, dataclasses.asdict(pos))
 
 
 def _draw(task: Task, metrics: MetricsLog, run_dir: Path) -> None:

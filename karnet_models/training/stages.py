@@ -25,24 +25,18 @@ from karnet_models.classifier import ActionClassifier, ClassifierConfig, Classif
 from karnet_models.errors import RunError
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import reconstruction_loss
-from karnet_models.training.train import (
-    CONFIG_FILE,
-    DataRef,
+from karnet_models.training.config import CONFIG_FILE, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.loop import (
     FitResult,
     ProgressFn,
-    RunConfig,
-    Stage,
     StepFn,
     StepResult,
     Task,
-    TrainConfig,
     deterministic,
     fit,
-    load_checkpoint,
-    load_weights,
-    read_run_config,
     resolve_device,
 )
+from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.windows import Batch, Normaliser, WindowDataset
 
 log = logging.getLogger(__name__)
@@ -137,8 +131,8 @@ def _data_ref(dataset: Dataset, normaliser: Normaliser | None = None) -> DataRef
 
 
 def _check_images(dataset: Dataset, config: AutoencoderConfig) -> None:
-    image = dataset.info.get("image", {})
-    size = (image.get("height"), image.get("width"), image.get("channels"))
+    image = dataset.info.image
+    size = (image.height, image.width, image.channels)
     wanted = (config.image_size, config.image_size, config.in_channels)
     if size != wanted:
         raise DatasetError(

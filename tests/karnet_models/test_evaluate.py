@@ -13,8 +13,8 @@ from karnet_models.classifier import ClassifierInput
 from karnet_models.errors import RunError, WindowError
 from karnet_models.evaluate import classification_metrics, confusion_matrix, evaluate_classifier
 from karnet_models.losses import Loss
+from karnet_models.training.config import TrainConfig
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier
-from karnet_models.training.train import TrainConfig
 from tests.karnet_models.tiny_dataset import write_tiny_dataset
 
 CPU = Runtime(device="cpu")

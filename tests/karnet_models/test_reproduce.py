@@ -9,15 +9,16 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from karnet_cli import reproduce as command
 from karnet_cli.app import app
 from karnet_data.sources.highway.rollout import HighwayConfig
 from karnet_models.experiment import reproduce
 from karnet_models.experiment.reproduce import ExperimentConfig, conclusion
-from karnet_models.training.train import TrainConfig
+from karnet_models.training.config import TrainConfig
 
+MICRO_DATA = HighwayConfig(episodes=3, steps=40)
 MICRO = ExperimentConfig(
     seeds=2,
-    data=HighwayConfig(episodes=3, steps=40),
     ae=TrainConfig(epochs=None, max_steps=1, batch_size=2),
     karnet=TrainConfig(epochs=None, max_steps=1, batch_size=2),
     classifier=TrainConfig(epochs=None, max_steps=2, batch_size=4),
@@ -30,6 +31,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("reproduce") / "quick"
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(reproduce, "QUICK", MICRO)
+        patch.setattr(command, "highway_recipe", lambda quick: MICRO_DATA)
         result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
     assert result.exit_code == 0, result.output
     return out, result.stdout
@@ -59,6 +61,7 @@ def test_a_rerun_reuses_the_dataset_and_gives_the_same_numbers(quick_run: tuple[
     first = json.loads((out / "results.json").read_text())
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(reproduce, "QUICK", MICRO)
+        patch.setattr(command, "highway_recipe", lambda quick: MICRO_DATA)
         result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
     assert result.exit_code == 0 and "reusing the dataset" in result.output
     second = json.loads((out / "results.json").read_text())

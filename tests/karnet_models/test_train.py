@@ -16,21 +16,15 @@ from karnet_models.classifier import ClassifierInput
 from karnet_models.errors import RunError, WindowError
 from karnet_models.karnet import Fusion
 from karnet_models.losses import Loss
+from karnet_models.training.config import RunConfig, Stage, TrainConfig
+from karnet_models.training.loop import Progress
+from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import (
     Runtime,
     build_model,
     train_autoencoder,
     train_classifier,
     train_karnet,
-)
-from karnet_models.training.train import (
-    Progress,
-    RunConfig,
-    Stage,
-    TrainConfig,
-    load_checkpoint,
-    load_weights,
-    read_run_config,
 )
 from tests.karnet_models.tiny_dataset import EpisodeSpec
 

@@ -1,0 +1,196 @@
+"""A run folder on disk: its config.json, its checkpoints and its metrics.csv (names in `config`).
+
+Checkpoints hold only tensors and plain containers, so `torch.load(..., weights_only=True)` reads them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+from torch.optim.lr_scheduler import LRScheduler
+
+from karnet_data.config import canonical_json, from_dict, to_dict
+from karnet_data.errors import KarnetError
+from karnet_models.errors import RunError
+from karnet_models.training.config import (
+    BEST_CHECKPOINT,
+    CHECKPOINT_FORMAT,
+    CONFIG_FILE,
+    LAST_CHECKPOINT,
+    METRICS_COLUMNS,
+    RunConfig,
+    Stage,
+)
+
+
+def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "--model") -> RunConfig:
+    """The RunConfig of a run folder; RunError if it is no run, or a run of another stage."""
+    path = run_dir / CONFIG_FILE
+    if not path.is_file():
+        made_by = f"`karnet train {expect}`" if expect is not None else "`karnet train`"
+        raise RunError(
+            f"{run_dir}: not a run folder (no {CONFIG_FILE}); pass to {flag} the --out of {made_by}"
+        )
+    try:
+        data = json.loads(path.read_text())
+        config = from_dict(RunConfig, data["config"], where=str(path))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, KarnetError) as err:
+        raise RunError(f"{path}: unreadable run config ({err}); train the run again") from None
+    if expect is not None and config.stage is not expect:
+        raise RunError(
+            f"{run_dir} holds a `{config.stage}` run, but {flag} needs the --out of `karnet train {expect}`"
+        )
+    return config
+
+
+def load_checkpoint(run_dir: Path, which: str = BEST_CHECKPOINT) -> dict[str, Any]:
+    """A checkpoint of a run (best.pt, falling back to last.pt), loaded with weights_only=True."""
+    for name in (which, LAST_CHECKPOINT):
+        path = run_dir / name
+        if path.is_file():
+            checkpoint: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
+            return checkpoint
+    raise RunError(
+        f"{run_dir}: no checkpoint ({which} or {LAST_CHECKPOINT}); train or --resume the run first"
+    )
+
+
+def load_weights(model: nn.Module, checkpoint: dict[str, Any], source: Path) -> None:
+    """Load a checkpoint's weights, as a RunError (not a long traceback) when the shapes differ."""
+    try:
+        model.load_state_dict(checkpoint["model"])
+    except RuntimeError as err:
+        first = str(err).splitlines()[1].strip() if len(str(err).splitlines()) > 1 else str(err)
+        raise RunError(f"{source}: checkpoint does not fit this model ({first}); train it again") from None
+
+
+def _config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out: list[str] = []
+        for key in sorted(set(old) | set(new)):
+            out += _config_differences(old.get(key), new.get(key), f"{prefix}{key}.")
+        return out
+    return [] if old == new else [f"{prefix[:-1]} = {old!r} (asked {new!r})"]
+
+
+def _identity(config: RunConfig) -> dict[str, Any]:
+    """What a resumed run must share with its start: all but where the data and parents were found."""
+    data: dict[str, Any] = to_dict(config)
+    data["data"].pop("path")
+    data.pop("parents")
+    return data
+
+
+def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
+    """Check a run to resume against `config`, or create a fresh run folder and its config.json."""
+    if resume:
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise RunError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); run without --resume")
+        stored = read_run_config(run_dir, expect=config.stage, flag="--out")
+        differences = _config_differences(_identity(stored), _identity(config))
+        if differences:
+            raise RunError(
+                f"{run_dir}: cannot resume, the run was started with {'; '.join(differences)}; "
+                "resume with the same options (or leave them out), or train into a new --out"
+            )
+        return  # without last.pt (stopped before its first checkpoint) it starts again from step 0
+    if (run_dir / CONFIG_FILE).exists():
+        raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose a new --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record = {
+        "stage": str(config.stage),
+        "config": to_dict(config),
+        "dataset": {
+            "path": config.data.path,
+            "version_id": config.data.version_id,
+            "recipe_id": config.data.recipe_id,
+        },
+        "parents": dict(config.parents),
+    }
+    (run_dir / CONFIG_FILE).write_text(canonical_json(record))
+
+
+def save_checkpoint(
+    path: Path,
+    config: RunConfig,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: LRScheduler,
+    position: Mapping[str, Any],
+) -> None:
+    """Everything a resumed run needs, `position` being the loop's counters as plain values."""
+    rng: dict[str, Any] = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        rng["cuda"] = torch.cuda.get_rng_state_all()
+    checkpoint = {
+        "format": CHECKPOINT_FORMAT,
+        "stage": str(config.stage),
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "position": dict(position),
+        "rng": rng,
+        "config": to_dict(config),
+    }
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(checkpoint, tmp)
+    os.replace(tmp, path)  # a stop mid-write never leaves a broken checkpoint
+
+
+def restore_checkpoint(
+    model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: LRScheduler, run_dir: Path
+) -> dict[str, Any]:
+    """Load last.pt into the model, optimiser, scheduler and RNG; returns the saved position."""
+    checkpoint = torch.load(run_dir / LAST_CHECKPOINT, map_location="cpu", weights_only=True)
+    load_weights(model, checkpoint, run_dir / LAST_CHECKPOINT)
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    scheduler.load_state_dict(checkpoint["scheduler"])
+    torch.set_rng_state(checkpoint["rng"]["torch"])
+    if "cuda" in checkpoint["rng"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+    position: dict[str, Any] = checkpoint["position"]
+    return position
+
+
+class Resumed(Protocol):
+    """Where a resumed run stood: its last training step and its last evaluation."""
+
+    @property
+    def step(self) -> int: ...
+
+    @property
+    def last_eval_step(self) -> int: ...
+
+
+class MetricsLog:
+    """metrics.csv, appended row by row; on resume, the rows logged after the checkpoint are dropped."""
+
+    def __init__(self, path: Path, resumed_at: Resumed | None) -> None:
+        self.path = path
+        self.rows = []
+        if resumed_at is not None:
+            last = {"train": resumed_at.step, "val": resumed_at.last_eval_step}
+            self.rows = [r for r in self.read() if int(r["step"]) <= last[r["phase"]]]
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, METRICS_COLUMNS)
+            writer.writeheader()
+            writer.writerows(self.rows)
+
+    def read(self) -> list[dict[str, str]]:
+        if not self.path.is_file():
+            return []
+        with self.path.open(newline="") as f:
+            return list(csv.DictReader(f))
+
+    def append(self, **row: object) -> None:
+        text = {k: ("" if row.get(k) is None else str(row[k])) for k in METRICS_COLUMNS}
+        self.rows.append(text)
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, METRICS_COLUMNS).writerow(text)
