@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+import sys
+from typing import Annotated
+
 import typer
 
-from . import dataset, dataset_extra, evaluate, export, ingest, ingest_ros, reproduce, train
+from . import dataset, evaluate, export, ingest, reproduce, train
 from . import inspect as inspect_cmd
-from .common import setup_logging
 
 app = typer.Typer(
     name="karnet",
@@ -21,15 +24,15 @@ app = typer.Typer(
 
 
 @app.callback()
-def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages.")) -> None:
-    setup_logging(verbose)
+def _root(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False,
+) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
 
-
-ingest.app.command("udacity")(ingest_ros.udacity)
-ingest.app.command("rosbag")(ingest_ros.rosbag)
-dataset.app.command("diff")(dataset_extra.diff)
-dataset.app.command("rebuild")(dataset_extra.rebuild)
-dataset.app.command("card")(dataset_extra.card)
 
 app.add_typer(ingest.app, name="ingest")
 app.add_typer(dataset.app, name="dataset")

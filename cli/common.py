@@ -1,10 +1,8 @@
-"""What every command shares: one-line errors, logging and rich progress bars."""
+"""What every command shares: one-line errors and rich progress bars."""
 
 from __future__ import annotations
 
 import functools
-import logging
-import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import ParamSpec, TypeVar
@@ -26,14 +24,6 @@ P = ParamSpec("P")
 R = TypeVar("R")
 
 console = Console(stderr=True)
-
-
-def setup_logging(verbose: bool) -> None:
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
 
 
 def fails_cleanly(func: Callable[P, R]) -> Callable[P, R]:

@@ -1,32 +1,81 @@
-"""`karnet dataset diff | rebuild | card`: compare datasets, rerun a recipe, regenerate the card.
-
-Plain command functions; the `dataset` group registers them (`app.command("diff")(diff)`).
-"""
+"""`karnet dataset info | verify | diff | rebuild | card`: look at, check, compare and rebuild datasets."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from .common import fails_cleanly, progress_bar
+from .options import AsJson, BuildWorkers, DatasetDir, Overwrite
 
 if TYPE_CHECKING:
     from karnet_data.build.rebuild import RebuildResult
 
-DIR = typer.Argument(..., help="A dataset folder written by `karnet ingest`.")
-DIR_A = typer.Argument(..., help="The first dataset folder (A).")
-DIR_B = typer.Argument(..., help="The second dataset folder (B).")
-REBUILD_OUT = typer.Option(None, "--out", "-o", help="Keep the rebuild in this new folder.")
+app = typer.Typer(help="Inspect, verify and compare datasets.", no_args_is_help=True)
 
 
+@app.command()
+@fails_cleanly
+def info(root: DatasetDir, as_json: AsJson = False) -> None:
+    """Version id, episodes, frames, splits and the class histogram of a dataset."""
+    from karnet_data.format.dataset import open_dataset
+
+    data = open_dataset(root).summary()
+    if as_json:
+        typer.echo(json.dumps(data, indent=2, sort_keys=True))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    out = Console()
+    out.print(f"[bold]{data['path']}[/]  ({data['source']}, format {data['format_version']})")
+    out.print(f"version id  {data['version_id']}\nrecipe id   {data['recipe_id']}")
+    out.print(
+        f"{data['episodes']} episodes, {data['frames']} frames at {data['fps']} Hz, split by {data['split_method']}"
+    )
+    table = Table("class", *data["splits"].keys(), title="class histogram")
+    for c in range(9):
+        table.add_row(str(c), *(str(data["class_histogram"][s][c]) for s in data["splits"]))
+    table.add_row("frames", *(str(v["frames"]) for v in data["splits"].values()), style="bold")
+    out.print(table)
+    ekf = data["ekf"]
+    if ekf.get("position_rmse_m") is not None:
+        out.print(
+            f"EKF vs truth: position RMSE {ekf['position_rmse_m']:.3f} m, speed RMSE {ekf['speed_rmse_mps']:.3f} m/s"
+        )
+    if data["dropped"]:
+        out.print("dropped: " + ", ".join(f"{k} {v}" for k, v in data["dropped"].items() if v))
+
+
+@app.command()
+@fails_cleanly
+def verify(root: DatasetDir) -> None:
+    """Re-hash every file against the manifest; exit 1 naming each bad or missing file."""
+    from karnet_data.format.dataset import open_dataset
+    from karnet_data.lineage.manifest import verify as verify_files
+
+    ds = open_dataset(root)
+    problems = verify_files(root, ds.manifest)
+    if problems:
+        for line in problems:
+            typer.echo(f"{root / line}", err=True)
+        typer.echo(
+            f"error: {root}: {len(problems)} problem(s); rebuild with `karnet dataset rebuild {root}`",
+            err=True,
+        )
+        raise typer.Exit(1)
+    typer.echo(f"ok: {len(ds.manifest.files)} files match version {ds.version_id}")
+
+
+@app.command()
 @fails_cleanly
 def diff(
-    dir_a: Path = DIR_A,
-    dir_b: Path = DIR_B,
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    dir_a: Annotated[Path, typer.Argument(help="The first dataset folder (A).")],
+    dir_b: Annotated[Path, typer.Argument(help="The second dataset folder (B).")],
+    as_json: AsJson = False,
 ) -> None:
     """Say what differs: recipe settings, episodes, files, summary and statistics.
 
@@ -44,15 +93,19 @@ def diff(
         raise typer.Exit(1)
 
 
+@app.command()
 @fails_cleanly
 def rebuild(
-    root: Path = DIR,
-    check: bool = typer.Option(
-        False, "--check", help="Rebuild into a scratch folder next to DIR, compare, and remove it."
-    ),
-    out: Path | None = REBUILD_OUT,
-    workers: int = typer.Option(1, "--workers", "-j", min=1, help="Drives processed in parallel."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out folder."),
+    root: DatasetDir,
+    check: Annotated[
+        bool,
+        typer.Option("--check", help="Rebuild into a scratch folder next to DIR, compare, and remove it."),
+    ] = False,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Keep the rebuild in this new folder.")
+    ] = None,
+    workers: BuildWorkers = 1,
+    overwrite: Overwrite = False,
 ) -> None:
     """Rerun the recipe recorded in meta/provenance.json from its sources.
 
@@ -64,7 +117,7 @@ def rebuild(
 
     if check == (out is not None):
         raise typer.BadParameter("pass exactly one of --check and --out NEW")
-    frames = int(open_dataset(root).info.get("frames", 0)) or None
+    frames = open_dataset(root).info.frames or None
     with progress_bar("rebuild", frames) as advance:
         result = run_rebuild(
             root,
@@ -101,11 +154,12 @@ def _change_words(kind: str) -> str:
     }[kind]
 
 
+@app.command()
 @fails_cleanly
-def card(root: Path = DIR) -> None:
+def card(root: DatasetDir) -> None:
     """Regenerate the data card (README.md) from the meta files and print its path."""
-    from karnet_data.build.rebuild import refresh_derived
     from karnet_data.format.schema import CARD_PATH
+    from karnet_data.lineage.commit import refresh_derived
 
     manifest = refresh_derived(root)
     typer.echo(f"wrote {root / CARD_PATH} (version {manifest['version_id']})")

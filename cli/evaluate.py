@@ -9,18 +9,18 @@ from typing import Annotated
 import typer
 
 from .common import fails_cleanly
-from .train import DeviceName
+from .options import AsJson, Data, Device, DeviceName, LoaderWorkers
 
 
 @fails_cleanly
 def eval_classifier(
-    data: Annotated[Path, typer.Option("--data", help="Dataset folder written by `karnet ingest`.")],
+    data: Data,
     model: Annotated[Path, typer.Option("--model", help="The --out of `karnet train classifier`.")],
     split: Annotated[str, typer.Option(help="train, val or test.")] = "test",
     batch_size: Annotated[int, typer.Option(help="Windows per batch.")] = 64,
-    device: Annotated[DeviceName, typer.Option(help="Where to run the model.")] = DeviceName.AUTO,
-    workers: Annotated[int, typer.Option(help="Data-loader processes that read and decode frames.")] = 0,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the report as one JSON object.")] = False,
+    device: Device = DeviceName.AUTO,
+    workers: LoaderWorkers = 0,
+    as_json: AsJson = False,
 ) -> None:
     """Accuracy, balanced accuracy, macro F1, per-class precision and recall and the confusion matrix.
 

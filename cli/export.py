@@ -3,23 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from .common import fails_cleanly, progress_bar
+from .options import DatasetDir
 
 if TYPE_CHECKING:
     from karnet_data.format.dataset import Dataset
-
-DIR = typer.Argument(..., help="A dataset folder written by `karnet ingest`.")
-OUT = typer.Option(
-    None,
-    "--out",
-    "-o",
-    help="With --episode: the .mcap file; with --all: a folder. Left out: DIR/mcap/, "
-    "listed in the dataset's manifest (its version id does not change).",
-)
 
 app = typer.Typer(help="Export a dataset for viewing in other tools.", no_args_is_help=True)
 
@@ -32,10 +24,20 @@ def _group() -> None:
 @app.command()
 @fails_cleanly
 def mcap(
-    root: Path = DIR,
-    episode: str | None = typer.Option(None, "--episode", "-e", help="Export this episode id only."),
-    all_episodes: bool = typer.Option(False, "--all", help="Export every episode."),
-    out: Path | None = OUT,
+    root: DatasetDir,
+    episode: Annotated[
+        str | None, typer.Option("--episode", "-e", help="Export this episode id only.")
+    ] = None,
+    all_episodes: Annotated[bool, typer.Option("--all", help="Export every episode.")] = False,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="With --episode: the .mcap file; with --all: a folder. Left out: DIR/mcap/, "
+            "listed in the dataset's manifest (its version id does not change).",
+        ),
+    ] = None,
 ) -> None:
     """Camera frames (foxglove.CompressedImage), EKF states, IMU, GNSS, vehicle signals and action classes.
 
@@ -53,9 +55,9 @@ def mcap(
 
 
 def _one(ds: Dataset, episode: str, out: Path | None) -> Path:
-    from karnet_data.build.rebuild import check_content, refresh_derived
     from karnet_data.export.mcap import write_episode_mcap
     from karnet_data.format.schema import MCAP_DIR
+    from karnet_data.lineage.commit import check_content, refresh_derived
 
     if out is not None:
         return write_episode_mcap(ds, episode, out)

@@ -1,53 +1,138 @@
-"""`karnet ingest udacity | rosbag`: datasets from real ROS bags (ROS1 .bag, ROS2 folders, .mcap)."""
+"""`karnet ingest highway | udacity | rosbag`: build a versioned dataset from a source."""
 
 from __future__ import annotations
 
-import enum
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import typer
 
-from .common import fails_cleanly
-from .ingest import MCAP, OUT, OVERWRITE, WORKERS, run_build
-
-PATHS = typer.Argument(..., help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them.")
-ATTITUDE = typer.Option(
-    "gyro",
-    "--attitude",
-    help="EKF attitude: gyro (integrate the angular rate) or imu-orientation (the IMU message's "
-    "quaternion, for IMUs whose gyro reads zero, like the Udacity CH03 drives').",
+from .common import console, fails_cleanly, progress_bar
+from .options import (
+    Attitude,
+    AttitudeOpt,
+    BagPaths,
+    BuildWorkers,
+    Camera,
+    DatasetOut,
+    JoinGap,
+    Mcap,
+    Overwrite,
+    View,
+    choice,
+    metavar,
 )
-SEED = typer.Option(0, "--seed", help="Seed of the train/val/test assignment of drives.")
-JOIN_GAP = typer.Option(5.0, "--join-gap-s", min=0.0, help="Pause (s) that separates two drives in a folder.")
+
+app = typer.Typer(help="Build a versioned dataset from a source.", no_args_is_help=True)
+
+SplitSeed = Annotated[int, typer.Option("--seed", help="Seed of the train/val/test assignment of drives.")]
 
 
-class Camera(enum.StrEnum):
-    CENTER = "center"
-    LEFT = "left"
-    RIGHT = "right"
+def run_build(
+    source: Any,
+    config: Any,
+    out: Path,
+    *,
+    workers: int,
+    overwrite: bool,
+    expected_frames: int | None,
+    mcap: bool = False,
+) -> Any:
+    """Build with a progress bar and print the summary; shared by every `ingest` command."""
+    from karnet_data.build.pipeline import build_dataset, planned_recipe_id
+
+    console.print(f"recipe [bold]{planned_recipe_id(source, config)[:16]}[/] -> {out}")
+    with progress_bar("ingest", expected_frames) as advance:
+        result = build_dataset(
+            source,
+            config,
+            out,
+            workers=workers,
+            overwrite=overwrite,
+            progress=lambda kind, n: advance(n, "") if kind == "frames" else None,
+        )
+    if mcap:
+        from karnet_data.export.mcap import export_dataset_mcap
+
+        with progress_bar("mcap", len(result.episodes)) as advance:
+            export_dataset_mcap(result.path, on_episode=lambda *_: advance(1, ""))
+    typer.echo(f"dataset:    {result.path}")
+    typer.echo(f"version id: {result.version_id}")
+    typer.echo(f"recipe id:  {result.recipe_id}")
+    typer.echo(f"episodes:   {len(result.episodes)}, frames: {result.frames}")
+    return result
 
 
-CAMERA = typer.Option(
-    Camera.CENTER, "--camera", help="Which camera; left/center are swapped back in 2016-10-25* bags."
-)
-TOPIC_MAP = typer.Option(
-    ..., "--topics", help="Topic map (TOML); `karnet inspect BAGS --topic-map` prints a starter."
-)
-CAMERA_CHOICE = typer.Option(None, "--camera", help="A camera choice of the topic map, if it has any.")
+@app.command()
+@fails_cleanly
+def highway(
+    out: DatasetOut,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes (each a separate seeded rollout).")] = 12,
+    steps: Annotated[
+        int, typer.Option(min=1, help="Camera frames per episode at --camera-hz (fewer if the ego crashes).")
+    ] = 300,
+    seed: Annotated[
+        int, typer.Option(help="Seed of the traffic, the autopilot's speed schedule and the sensor noise.")
+    ] = 0,
+    env: Annotated[
+        str, typer.Option("--env", help="highway-env environment id (racetrack-v0 fills the nine classes).")
+    ] = "racetrack-v0",
+    view: Annotated[
+        View,
+        typer.Option(
+            parser=choice(View, "--view"),
+            metavar=metavar(View),
+            help="heading-up (like a forward camera) or world (top-down, north up).",
+        ),
+    ] = View.HEADING_UP,
+    gnss_sigma_m: Annotated[float, typer.Option(help="GNSS horizontal noise std in metres.")] = 1.0,
+    workers: BuildWorkers = 1,
+    overwrite: Overwrite = False,
+    mcap: Mcap = False,
+) -> None:
+    """Simulate highway-env rollouts driven by its IDM/MOBIL autopilot and build a dataset.
+
+    Needs no download. Each episode: a heading-up 256x256 camera at 20 Hz, a 100 Hz IMU, 1 Hz GNSS,
+    steering, acceleration and speed at 50 Hz, all seeded; the first 10 s after reset are dropped.
+    """
+    from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
+    from karnet_data.sources.highway.sensors import SensorConfig
+
+    config = HighwayConfig(
+        env_id=env,
+        episodes=episodes,
+        steps=steps,
+        seed=seed,
+        view="heading_up" if view is View.HEADING_UP else "world",
+        sensors=SensorConfig(gnss_sigma_m=gnss_sigma_m),
+    )
+    ingest = highway_ingest_config(gnss_sigma_m)
+    run_build(
+        HighwaySource(config),
+        ingest,
+        out,
+        workers=workers,
+        overwrite=overwrite,
+        expected_frames=episodes * steps,
+        mcap=mcap,
+    )
 
 
+@app.command()
 @fails_cleanly
 def udacity(
-    paths: list[Path] = PATHS,
-    out: Path = OUT,
-    camera: Camera = CAMERA,
-    join_gap_s: float = JOIN_GAP,
-    workers: int = WORKERS,
-    overwrite: bool = OVERWRITE,
-    seed: int = SEED,
-    mcap: bool = MCAP,
-    attitude: str = ATTITUDE,
+    paths: BagPaths,
+    out: DatasetOut,
+    camera: Annotated[
+        Camera,
+        typer.Option("--camera", help="Which camera; left/center are swapped back in 2016-10-25* bags."),
+    ] = Camera.CENTER,
+    join_gap_s: JoinGap = 5.0,
+    workers: BuildWorkers = 1,
+    overwrite: Overwrite = False,
+    seed: SplitSeed = 0,
+    mcap: Mcap = False,
+    attitude: AttitudeOpt = Attitude.GYRO,
 ) -> None:
     """Build a dataset from Udacity self-driving-car bags with the shipped topic map.
 
@@ -67,18 +152,26 @@ def udacity(
     _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf)
 
 
+@app.command()
 @fails_cleanly
 def rosbag(
-    paths: list[Path] = PATHS,
-    topics: Path = TOPIC_MAP,
-    out: Path = OUT,
-    camera: str | None = CAMERA_CHOICE,
-    join_gap_s: float = JOIN_GAP,
-    workers: int = WORKERS,
-    overwrite: bool = OVERWRITE,
-    seed: int = SEED,
-    mcap: bool = MCAP,
-    attitude: str = ATTITUDE,
+    paths: BagPaths,
+    topics: Annotated[
+        Path,
+        typer.Option(
+            "--topics", help="Topic map (TOML); `karnet inspect BAGS --topic-map` prints a starter."
+        ),
+    ],
+    out: DatasetOut,
+    camera: Annotated[
+        str | None, typer.Option("--camera", help="A camera choice of the topic map, if it has any.")
+    ] = None,
+    join_gap_s: JoinGap = 5.0,
+    workers: BuildWorkers = 1,
+    overwrite: Overwrite = False,
+    seed: SplitSeed = 0,
+    mcap: Mcap = False,
+    attitude: AttitudeOpt = Attitude.GYRO,
 ) -> None:
     """Build a dataset from any ROS bags that rosbags reads, through a topic map.
 
@@ -89,7 +182,8 @@ def rosbag(
     after the previous ones end: recordings split by size or sensor group are merged by time. A
     longer pause, or another folder, starts a new drive. Folders are searched recursively.
     """
-    from karnet_data.sources.rosbag.source import RosbagSource, load_topic_map
+    from karnet_data.sources.rosbag.source import RosbagSource
+    from karnet_data.sources.rosbag.topic_map import load_topic_map
 
     topic_map = load_topic_map(topics)
     if camera is not None:
@@ -99,20 +193,18 @@ def rosbag(
     _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf)
 
 
-def _ekf(attitude: str, *, orientation_frame: str) -> Any:
-    from karnet_data.stages.ekf import EkfConfig
+def _ekf(attitude: Attitude, *, orientation_frame: Literal["body_to_enu", "enu_to_body"]) -> Any:
+    from karnet_data.stages.ekf.config import EkfConfig
 
-    if attitude not in ("gyro", "imu-orientation"):
-        raise typer.BadParameter("--attitude must be gyro or imu-orientation")
-    if attitude == "gyro":
+    if attitude is Attitude.GYRO:
         return EkfConfig()
-    return EkfConfig(attitude="imu_orientation", orientation_frame=orientation_frame)  # type: ignore[arg-type]
+    return EkfConfig(attitude="imu_orientation", orientation_frame=orientation_frame)
 
 
 def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool, ekf: Any) -> None:
     import dataclasses
 
-    from karnet_data.build.pipeline import IngestConfig
+    from karnet_data.stages.recipe import IngestConfig
     from karnet_data.stages.splits import SplitConfig
 
     config = IngestConfig(split=dataclasses.replace(SplitConfig(), seed=seed), ekf=ekf)

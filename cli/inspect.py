@@ -5,31 +5,31 @@ from __future__ import annotations
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from .common import fails_cleanly
+from .options import BagPaths, JoinGap
 
 if TYPE_CHECKING:  # imported lazily so `karnet --help` stays instant
     from karnet_data.sources.rosbag.inspect import BagReport, InspectReport
 
-PATHS = typer.Argument(..., help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them.")
-TOPICS = typer.Option(None, "--topics", help="Check this topic map (TOML) instead of the Udacity preset.")
-STARTER_MAP = typer.Option(
-    False, "--topic-map", help="Print only a starter topic map (TOML) guessed from the topics."
-)
-JOIN_GAP = typer.Option(5.0, "--join-gap-s", min=0.0, help="Pause that separates two drives in a folder.")
-
 
 @fails_cleanly
 def inspect(
-    paths: list[Path] = PATHS,
-    topic_map: bool = STARTER_MAP,
-    topics: Path | None = TOPICS,
-    join_gap_s: float = JOIN_GAP,
+    paths: BagPaths,
+    topic_map: Annotated[
+        bool,
+        typer.Option("--topic-map", help="Print only a starter topic map (TOML) guessed from the topics."),
+    ] = False,
+    topics: Annotated[
+        Path | None,
+        typer.Option("--topics", help="Check this topic map (TOML) instead of the Udacity preset."),
+    ] = None,
+    join_gap_s: JoinGap = 5.0,
 ) -> None:
     """Topics, types, counts, rates and time span of each bag; how the files group into drives;
     which topics of the Udacity preset (or of --topics MAP.toml) were found.
@@ -41,7 +41,7 @@ def inspect(
     `karnet inspect BAGS --topic-map > car.toml` writes a starter map for `karnet ingest rosbag`.
     """
     from karnet_data.sources.rosbag.inspect import inspect_bags, starter_topic_map
-    from karnet_data.sources.rosbag.source import load_topic_map
+    from karnet_data.sources.rosbag.topic_map import load_topic_map
     from karnet_data.sources.rosbag.udacity import udacity_topic_map
 
     chosen = load_topic_map(topics) if topics else udacity_topic_map()

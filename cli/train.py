@@ -17,9 +17,28 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from .common import fails_cleanly, progress_bar
+from .options import (
+    BatchSize,
+    CheckpointEvery,
+    Data,
+    Device,
+    DeviceName,
+    Epochs,
+    FusionName,
+    InputName,
+    LoaderWorkers,
+    LossOpt,
+    Lr,
+    MaxSteps,
+    Resume,
+    RunOut,
+    Seed,
+    Window,
+)
 
 if TYPE_CHECKING:
-    from karnet_models.training.train import FitResult, Progress, RunConfig, Stage, TrainConfig
+    from karnet_models.training.config import RunConfig, Stage, TrainConfig
+    from karnet_models.training.loop import FitResult, Progress
 
 app = typer.Typer(
     help="Train the autoencoder, then KARNet from it, then the action classifier on a frozen KARNet.",
@@ -27,47 +46,10 @@ app = typer.Typer(
 )
 
 
-class LossName(enum.StrEnum):
-    MSSSIM = "msssim"
-    MSE = "mse"
-
-
-class FusionName(enum.StrEnum):
-    NONE = "none"
-    EARLY = "early"
-    LATE = "late"
-
-
-class InputName(enum.StrEnum):
-    KARNET = "karnet"
-    LATENT = "latent"
-    EKF = "ekf"
-
-
-class DeviceName(enum.StrEnum):
-    AUTO = "auto"
-    CPU = "cpu"
-    CUDA = "cuda"
-
-
-Data = Annotated[Path, typer.Option("--data", help="Dataset folder written by `karnet ingest`.")]
-Out = Annotated[Path, typer.Option("--out", help="Run folder to create (or to continue with --resume).")]
-Epochs = Annotated[int | None, typer.Option(help="Epochs to train (default 10, or none with --max-steps).")]
-MaxSteps = Annotated[int | None, typer.Option(help="Stop after this many optimiser steps.")]
-BatchSize = Annotated[int | None, typer.Option(help="Windows per batch (default 64).")]
-Lr = Annotated[float | None, typer.Option(help="Adam learning rate, decayed by a cosine (default 1e-3).")]
-Seed = Annotated[int | None, typer.Option(help="Seed of the weights and the batch order (default 0).")]
-LossOpt = Annotated[LossName | None, typer.Option("--loss", help="Reconstruction loss (default msssim).")]
-Window = Annotated[int | None, typer.Option(help="Frames per window, T (default 4).")]
-CheckpointEvery = Annotated[int | None, typer.Option(help="Steps between last.pt saves (default 500).")]
-Device = Annotated[DeviceName, typer.Option(help="Where to train.")]
-Workers = Annotated[int, typer.Option(help="Data-loader processes that read and decode frames.")]
-Resume = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last.pt.")]
-
-
 def recorded(out: Path, stage: Stage, resume: bool) -> RunConfig | None:
     """With --resume, the config of the run in --out (None for a fresh run)."""
-    from karnet_models.training.train import CONFIG_FILE, read_run_config
+    from karnet_models.training.config import CONFIG_FILE
+    from karnet_models.training.run_folder import read_run_config
 
     if resume and (out / CONFIG_FILE).is_file():
         return read_run_config(out, expect=stage, flag="--out")
@@ -77,7 +59,7 @@ def recorded(out: Path, stage: Stage, resume: bool) -> RunConfig | None:
 def train_config(run: RunConfig | None, **given: Any) -> TrainConfig:
     """Defaults (or the resumed run's recorded config) with the options that were given."""
     from karnet_models.losses import Loss
-    from karnet_models.training.train import TrainConfig
+    from karnet_models.training.config import TrainConfig
 
     options = {k: (v.value if isinstance(v, enum.Enum) else v) for k, v in given.items() if v is not None}
     if "loss" in options:
@@ -121,7 +103,7 @@ def _runtime(device: DeviceName, workers: int) -> Any:
 @fails_cleanly
 def train_ae(
     data: Data,
-    out: Out,
+    out: RunOut,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
     batch_size: BatchSize = None,
@@ -130,12 +112,12 @@ def train_ae(
     loss: LossOpt = None,
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
-    workers: Workers = 0,
+    workers: LoaderWorkers = 0,
     resume: Resume = False,
 ) -> None:
     """Pre-train the autoencoder (1x256x256 <-> 128) on single frames of the train split."""
+    from karnet_models.training.config import Stage
     from karnet_models.training.stages import train_autoencoder
-    from karnet_models.training.train import Stage
 
     config = train_config(
         recorded(out, Stage.AE, resume), epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,
@@ -152,7 +134,7 @@ def train_ae(
 @fails_cleanly
 def train_karnet(
     data: Data,
-    out: Out,
+    out: RunOut,
     ae: Annotated[Path | None, typer.Option("--ae", help="The --out of `karnet train ae`.")] = None,
     fusion: Annotated[
         FusionName | None, typer.Option(help="Where the EKF state enters (default early).")
@@ -166,13 +148,13 @@ def train_karnet(
     window: Window = None,
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
-    workers: Workers = 0,
+    workers: LoaderWorkers = 0,
     resume: Resume = False,
 ) -> None:
     """Train KARNet: the pre-trained autoencoder (not frozen) and the GRU, on windows of T frames."""
     from karnet_models.karnet import Fusion
     from karnet_models.training import stages
-    from karnet_models.training.train import Stage
+    from karnet_models.training.config import Stage
 
     run = recorded(out, Stage.KARNET, resume)
     config = train_config(
@@ -195,7 +177,7 @@ def train_karnet(
 @fails_cleanly
 def train_classifier(
     data: Data,
-    out: Out,
+    out: RunOut,
     karnet: Annotated[
         Path | None,
         typer.Option("--karnet", help="The --out of `karnet train karnet` (not for --input ekf)."),
@@ -204,7 +186,8 @@ def train_classifier(
         InputName | None,
         typer.Option(
             "--input",
-            help="Features: karnet = [predicted next latent, latent]; latent = the autoencoder latent alone; "
+            # the backslash keeps Rich from reading [predicted next latent, latent] as markup and dropping it
+            help="Features: karnet = \\[predicted next latent, latent]; latent = the autoencoder latent alone; "
             "ekf = the window's normalised EKF states alone (default karnet).",
         ),
     ] = None,
@@ -216,13 +199,13 @@ def train_classifier(
     window: Window = None,
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
-    workers: Workers = 0,
+    workers: LoaderWorkers = 0,
     resume: Resume = False,
 ) -> None:
     """Train the 9-class action classifier (MLP 256-128-128-64-9) on a frozen KARNet."""
     from karnet_models.classifier import ClassifierInput
     from karnet_models.training import stages
-    from karnet_models.training.train import Stage
+    from karnet_models.training.config import Stage
 
     run = recorded(out, Stage.CLASSIFIER, resume)
     config = train_config(

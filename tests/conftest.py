@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
-
-# The project sets this itself in karnet_data.sources.highway.rollout; tests that import pygame first need it too.
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 REAL_FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "real"
 
@@ -27,8 +23,9 @@ TINY_HIGHWAY = {"episodes": 3, "steps": 24}
 @pytest.fixture(scope="session")
 def tiny_highway(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real highway-env dataset of 3 short episodes, built once per test session (read-only)."""
-    from karnet_data.build.pipeline import IngestConfig, build_dataset
+    from karnet_data.build.pipeline import build_dataset
     from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
+    from karnet_data.stages.recipe import IngestConfig
 
     out = tmp_path_factory.mktemp("tiny") / "hw"
     build_dataset(HighwaySource(HighwayConfig(**TINY_HIGHWAY)), IngestConfig(), out)

@@ -1,7 +1,7 @@
 """CliRunner over `karnet export mcap` and `karnet dataset diff | rebuild | card`.
 
 The commands are composed here as `karnet_cli.app` composes them (`export.app` under `export`, the
-command functions of `dataset_extra` under `dataset`), so these tests do not depend on that wiring.
+command functions of `dataset` under `dataset`), so these tests do not depend on that wiring.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import pytest
 import typer
 from typer.testing import CliRunner, Result
 
-from karnet_cli import dataset_extra, export
+from karnet_cli import dataset as dataset_cli
+from karnet_cli import export
 from karnet_data.format.dataset import open_dataset
 from karnet_data.format.schema import CARD_PATH, PROVENANCE_PATH
 
@@ -25,7 +26,7 @@ def make_app() -> typer.Typer:
     app = typer.Typer()
     dataset = typer.Typer()
     for name in ("diff", "rebuild", "card"):
-        dataset.command(name)(getattr(dataset_extra, name))
+        dataset.command(name)(getattr(dataset_cli, name))
     app.add_typer(dataset, name="dataset")
     app.add_typer(export.app, name="export")
     return app

@@ -1,7 +1,7 @@
 """CliRunner over `karnet inspect` and `karnet ingest udacity | rosbag`.
 
 The commands are mounted on a local app so these tests do not depend on where `cli/app.py` registers
-them; the last test checks the real app once it does.
+them; tests/cli/test_app.py checks the real app's command tree.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from karnet_cli.ingest_ros import rosbag, udacity
+from karnet_cli.ingest import rosbag, udacity
 from karnet_cli.inspect import inspect
 from tests.karnet_data import bag_factory as bf
 
@@ -123,16 +123,6 @@ def test_bad_input_is_one_line_on_stderr_and_exit_1(
 def test_an_unknown_camera_is_refused_by_the_option(tmp_path: Path, bags: Path) -> None:
     result = runner.invoke(app, ["udacity", str(bags), "--camera", "rear", "--out", str(tmp_path / "o")])
     assert result.exit_code == 2 and "rear" in result.output
-
-
-def test_the_karnet_app_registers_these_commands() -> None:
-    from karnet_cli.app import app as karnet
-
-    names = runner.invoke(karnet, ["ingest", "--help"]).stdout
-    if "udacity" not in names:
-        pytest.skip("karnet ingest udacity is not registered in cli/ingest.py yet")
-    assert "rosbag" in names
-    assert runner.invoke(karnet, ["inspect", "--help"]).exit_code == 0
 
 
 def test_ingest_udacity_records_the_imu_orientation_attitude(tmp_path: Path, bags: Path) -> None:

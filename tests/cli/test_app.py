@@ -1,0 +1,29 @@
+"""The `karnet` app: every command group and command is registered where the README says."""
+
+from __future__ import annotations
+
+import typer
+from typer.core import TyperGroup
+
+from karnet_cli.app import app
+
+EXPECTED = {
+    "ingest": {"highway": None, "udacity": None, "rosbag": None},
+    "dataset": {"info": None, "verify": None, "diff": None, "rebuild": None, "card": None},
+    "export": {"mcap": None},
+    "train": {"ae": None, "karnet": None, "classifier": None},
+    "eval-classifier": None,
+    "inspect": None,
+    "reproduce": None,
+}
+
+
+def tree(command: object) -> dict[str, object] | None:
+    """Command names, nested by group (None for a leaf command)."""
+    if not isinstance(command, TyperGroup):
+        return None
+    return {name: tree(sub) for name, sub in command.commands.items()}
+
+
+def test_the_karnet_app_registers_these_commands() -> None:
+    assert tree(typer.main.get_command(app)) == EXPECTED

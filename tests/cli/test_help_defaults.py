@@ -1,0 +1,196 @@
+"""Help that cannot drift: every default a command shows is the default of the code it runs.
+
+A shown default is an option's `[default: X]` (the click parameter's default) or a "(default X)" in
+its help, for the options that default to None so that `--resume` can fill them. Each is compared with
+the config dataclass field (or library signature) it comes from; an option that shows a default not
+listed here fails until it is.
+"""
+
+from __future__ import annotations
+
+import enum
+import inspect
+import os
+import re
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+import typer
+from typer._click.core import Command
+from typer.core import TyperGroup
+from typer.testing import CliRunner
+
+from karnet_cli import options
+from karnet_cli.app import app
+
+ROOT = typer.main.get_command(app)
+HELP_DEFAULT = re.compile(r"\(default ([^)]*)\)")
+
+
+def default_of(func: Callable[..., Any], name: str) -> Any:
+    return inspect.signature(func).parameters[name].default
+
+
+def expected_defaults() -> dict[tuple[str, str], Any]:
+    """(command, parameter) -> the library default the command must show."""
+    from karnet_data.build.pipeline import build_dataset
+    from karnet_data.build.rebuild import rebuild
+    from karnet_data.sources.highway.rollout import HighwayConfig
+    from karnet_data.sources.highway.sensors import SensorConfig
+    from karnet_data.sources.rosbag.inspect import inspect_bags
+    from karnet_data.sources.rosbag.source import RosbagSource
+    from karnet_data.sources.rosbag.udacity import UdacitySource
+    from karnet_data.stages.ekf.config import EkfConfig
+    from karnet_data.stages.splits import SplitConfig
+    from karnet_models.classifier import ClassifierConfig
+    from karnet_models.evaluate import evaluate_classifier
+    from karnet_models.experiment.reproduce import QUICK, ExperimentConfig
+    from karnet_models.karnet import KARNetConfig
+    from karnet_models.training.config import TrainConfig
+    from karnet_models.training.stages import Runtime
+
+    highway, train, runtime = HighwayConfig(), TrainConfig(), Runtime()
+    build_workers = default_of(build_dataset, "workers")
+    attitude = EkfConfig().attitude.replace("_", "-")
+    expected: dict[tuple[str, str], Any] = {
+        ("ingest highway", "episodes"): highway.episodes,
+        ("ingest highway", "steps"): highway.steps,
+        ("ingest highway", "seed"): highway.seed,
+        ("ingest highway", "env"): highway.env_id,
+        ("ingest highway", "view"): highway.view.replace("_", "-"),
+        ("ingest highway", "gnss_sigma_m"): SensorConfig().gnss_sigma_m,
+        ("ingest highway", "workers"): build_workers,
+        ("ingest udacity", "camera"): default_of(UdacitySource, "camera"),
+        ("ingest udacity", "join_gap_s"): default_of(UdacitySource, "join_gap_s"),
+        ("ingest rosbag", "join_gap_s"): default_of(RosbagSource, "join_gap_s"),
+        ("inspect", "join_gap_s"): default_of(inspect_bags, "join_gap_s"),
+        ("dataset rebuild", "workers"): default_of(rebuild, "workers"),
+        ("eval-classifier", "split"): default_of(evaluate_classifier, "split"),
+        ("eval-classifier", "batch_size"): default_of(evaluate_classifier, "batch_size"),
+        ("eval-classifier", "device"): runtime.device,
+        ("eval-classifier", "workers"): runtime.workers,
+        ("reproduce", "seeds"): f"{QUICK.seeds} with --quick, else {ExperimentConfig().seeds}",
+        ("reproduce", "device"): runtime.device,
+        ("reproduce", "workers"): build_workers,
+        ("train karnet", "fusion"): KARNetConfig().fusion,
+        ("train classifier", "input"): ClassifierConfig().input,
+    }
+    for command in ("ingest udacity", "ingest rosbag"):
+        expected |= {
+            (command, "workers"): build_workers,
+            (command, "seed"): SplitConfig().seed,
+            (command, "attitude"): attitude,
+        }
+    for stage in ("ae", "karnet", "classifier"):
+        command = f"train {stage}"
+        expected |= {
+            (command, "epochs"): f"{train.epochs}, or none with --max-steps",
+            (command, "batch_size"): train.batch_size,
+            (command, "lr"): train.lr,
+            (command, "seed"): train.seed,
+            (command, "checkpoint_every"): train.checkpoint_every,
+            (command, "device"): runtime.device,
+            (command, "workers"): runtime.workers,
+        }
+        if stage != "classifier":
+            expected[(command, "loss")] = train.loss
+        if stage != "ae":
+            expected[(command, "window")] = train.window
+    return expected
+
+
+def commands(group: Command = ROOT, path: str = "") -> Iterator[tuple[str, Command]]:
+    for name, command in getattr(group, "commands", {}).items():
+        full = f"{path} {name}".strip()
+        if isinstance(command, TyperGroup):
+            yield from commands(command, full)
+        else:
+            yield full, command
+
+
+def shown_defaults() -> dict[tuple[str, str], Any]:
+    shown: dict[tuple[str, str], Any] = {}
+    for path, command in commands():
+        for param in command.params:
+            help_text = getattr(param, "help", None) or ""
+            if param.name == "help" or (getattr(param, "is_flag", False) and param.default is False):
+                continue  # off switches show no value
+            if param.default is not None and not param.required:
+                shown[(path, str(param.name))] = param.default
+            elif match := HELP_DEFAULT.search(help_text):
+                shown[(path, str(param.name))] = match.group(1)
+    return shown
+
+
+def same(shown: Any, expected: Any) -> bool:
+    shown = shown.value if isinstance(shown, enum.Enum) else shown
+    expected = expected.value if isinstance(expected, enum.Enum) else expected
+    if isinstance(expected, float):
+        return float(shown) == expected
+    if isinstance(expected, int):
+        return int(shown) == expected
+    return str(shown) == str(expected)
+
+
+def test_every_shown_default_is_the_library_default() -> None:
+    expected, shown = expected_defaults(), shown_defaults()
+    unknown = sorted(set(shown) - set(expected))
+    assert not unknown, f"defaults shown but not tied to a library default (add them above): {unknown}"
+    assert sorted(set(expected) - set(shown)) == [], "options listed above that no command shows"
+    wrong = {key: (shown[key], expected[key]) for key in expected if not same(shown[key], expected[key])}
+    assert wrong == {}, "(command, option): (shown, library default)"
+
+
+def test_the_highway_help_states_the_recipe_it_runs() -> None:
+    from karnet_data.sources.highway.rollout import HighwayConfig
+
+    config, text = HighwayConfig(), " ".join((ROOT.commands["ingest"].commands["highway"].help or "").split())  # type: ignore[attr-defined]
+    sensors = config.sensors
+    for phrase in (
+        f"{config.image_px}x{config.image_px} camera at {config.camera_hz} Hz",
+        f"a {config.sim_hz} Hz IMU",
+        f"{sensors.gnss_hz:g} Hz GNSS",
+        f"speed at {sensors.can_hz} Hz",
+        f"the first {config.warmup_s:g} s after reset are dropped",
+    ):
+        assert phrase in text
+
+
+@pytest.mark.parametrize(
+    ("mirror", "library"),
+    [
+        (options.FusionName, "karnet_models.karnet:Fusion"),
+        (options.InputName, "karnet_models.classifier:ClassifierInput"),
+        (options.LossName, "karnet_models.losses:Loss"),
+    ],
+)
+def test_the_option_enums_hold_the_library_values(mirror: type[enum.Enum], library: str) -> None:
+    import importlib
+
+    module, name = library.split(":")
+    original: type[enum.Enum] = getattr(importlib.import_module(module), name)
+    assert [m.value for m in mirror] == [m.value for m in original]
+
+
+@pytest.mark.parametrize("path", [path for path, _ in commands()])
+def test_the_rendered_help_keeps_every_bracket(path: str) -> None:
+    """Rich reads `[text]` as markup and drops it: `karnet = [a, b];` once showed as `karnet = ;`."""
+    result = CliRunner().invoke(app, [*path.split(), "--help"], env={"COLUMNS": "400"})
+    assert result.exit_code == 0, result.output
+    assert "karnet = ;" not in result.stdout
+    command = dict(commands())[path]
+    texts = [command.help or "", *(getattr(p, "help", None) or "" for p in command.params)]
+    for bracket in re.findall(r"\[[^\]]*\]", " ".join(texts)):
+        assert bracket.replace("\\[", "[") in result.stdout.replace("\\[", "["), bracket
+
+
+def test_the_cli_imports_no_library_config_so_help_stays_instant() -> None:
+    """Why the defaults above are literals tied by this test, not read from the dataclasses at import."""
+    code = "import sys, karnet_cli.app; print(sorted({'torch', 'pyarrow'} & set(sys.modules)))"
+    shown = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=os.environ
+    )
+    assert shown.stdout.strip() == "[]"
