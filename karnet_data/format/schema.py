@@ -24,6 +24,11 @@ SPLITS = ("train", "val", "test")
 NUM_CLASSES = 9
 STATE_COLUMNS = ("ekf_corrected", "ekf_predicted")  # [east m, north m, v_east m/s, v_north m/s]
 STATE_FIELDS = ("east_m", "north_m", "v_east_mps", "v_north_mps")
+# The same EKF state in the vehicle's own frame: independent of where the car is and which way it heads.
+EGO_COLUMNS = ("ego_corrected", "ego_predicted")
+EGO_FIELDS = ("speed_mps", "accel_long_mps2", "accel_lat_mps2", "yaw_rate_radps")
+# State representations a model can read: "paper" is the paper's [p, v], "ego" the vehicle-frame one.
+STATE_FORMS = {"paper": STATE_COLUMNS, "ego": EGO_COLUMNS}
 
 # Aligned sensor values, one column each, so a shard reads with pyarrow alone.
 IMU_FIELDS = ("imu_ax_mps2", "imu_ay_mps2", "imu_az_mps2", "imu_wx_radps", "imu_wy_radps", "imu_wz_radps")
