@@ -20,6 +20,13 @@ PROVENANCE_PATH = "meta/provenance.json"
 MANIFEST_PATH = "meta/manifest.json"
 CARD_PATH = "README.md"
 
+
+def is_derived(relpath: str) -> bool:
+    """The card and MCAP files: views regenerated from the content, listed in the manifest and checked,
+    but never read as data and left out of the version id."""
+    return relpath == CARD_PATH or relpath.startswith(f"{MCAP_DIR}/")
+
+
 SPLITS = ("train", "val", "test")
 NUM_CLASSES = 9
 STATE_COLUMNS = ("ekf_corrected", "ekf_predicted")  # [east m, north m, v_east m/s, v_north m/s]
@@ -33,6 +40,7 @@ STATE_FORMS = {"paper": STATE_COLUMNS, "ego": EGO_COLUMNS}
 # Aligned sensor values, one column each, so a shard reads with pyarrow alone.
 IMU_FIELDS = ("imu_ax_mps2", "imu_ay_mps2", "imu_az_mps2", "imu_wx_radps", "imu_wy_radps", "imu_wz_radps")
 GNSS_FIELDS = ("gnss_lat_deg", "gnss_lon_deg", "gnss_alt_m")  # null where the fix is staler than tolerance
+TARGET_COLUMNS = ("waypoints", "speed_ahead_mps", "command")  # stages.targets defines them
 ALIGNED_SIGNALS = ("imu", "gnss", "steering", "accel", "speed")
 STALENESS_FIELDS = tuple(f"stale_{name}_ns" for name in ALIGNED_SIGNALS)
 
@@ -52,10 +60,16 @@ FRAME_SCHEMA = pa.schema(
         *(pa.field(name, pa.float64(), nullable=True) for name in GNSS_FIELDS),
         pa.field("ekf_corrected", _state, nullable=False),
         pa.field("ekf_predicted", _state, nullable=False),
+        pa.field("ego_corrected", _state, nullable=False),  # EGO_FIELDS; stages.ego defines them
+        pa.field("ego_predicted", _state, nullable=False),
         pa.field(
             "truth_state", _state, nullable=True
         ),  # simulator truth in the EKF frame; null for real drives
         *(pa.field(name, pa.int64(), nullable=True) for name in STALENESS_FIELDS),
+        # Driving targets (stages.targets); null where the horizon runs past the episode's end.
+        pa.field("waypoints", pa.list_(pa.float64(), 4), nullable=True),
+        pa.field("speed_ahead_mps", pa.float64(), nullable=True),
+        pa.field("command", pa.int8(), nullable=True),
         pa.field("split", pa.string(), nullable=False),
     ],
     metadata={"karnet.format_version": FORMAT_VERSION},
@@ -95,4 +109,5 @@ STATS_COLUMNS = (
     *IMU_FIELDS,
     "ekf_corrected",
     "ekf_predicted",
+    *EGO_COLUMNS,
 )

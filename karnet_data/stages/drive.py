@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from karnet_data.errors import SourceError
 from karnet_data.format.schema import (
@@ -29,11 +30,13 @@ from karnet_data.records import DriveSignals, FloatArray, Int64Array, SourceFile
 from karnet_data.stages import geo
 from karnet_data.stages.actions import discretise
 from karnet_data.stages.align import MISSING_NS, AlignResult, align_drive, monotonic_keep, sort_and_dedupe
-from karnet_data.stages.ekf import EkfResult, EkfSummary, check_sensors, run_ekf, summarise
+from karnet_data.stages.ego import ego_states
+from karnet_data.stages.ekf import EkfResult, EkfSummary, check_sensors, gyro_reads_zero, run_ekf, summarise
 from karnet_data.stages.images import encode, to_square
 from karnet_data.stages.recipe import IngestConfig
-from karnet_data.stages.splits import TIME_BLOCKS, time_block_splits
+from karnet_data.stages.splits import PROVISIONAL, TIME_BLOCKS, assign_episodes, time_block_splits
 from karnet_data.stages.stats import Moments, column_moments
+from karnet_data.stages.targets import Targets, driving_targets
 
 log = logging.getLogger(__name__)
 Tick = Callable[[int], None]
@@ -72,6 +75,22 @@ class _Rows:
     classes: np.ndarray
     staleness: dict[str, Int64Array]
     truth: FloatArray | None
+    targets: Targets
+
+
+def describe_drops(summaries: list[EpisodeSummary]) -> str:
+    """Frames dropped per reason over the episodes, largest first: what `no frame survived` prints.
+
+    A frame may count under several reasons (steering and speed both stale, say).
+    """
+    camera = sum(s.camera_frames for s in summaries)
+    total: dict[str, int] = {}
+    for summary in summaries:
+        for reason, n in summary.dropped.items():
+            total[reason] = total.get(reason, 0) + n
+    reasons = sorted(((n, r) for r, n in total.items() if n), key=lambda nr: (-nr[0], nr[1]))
+    listed = ", ".join(f"{r} {n}" for n, r in reasons) or "none"
+    return f"{camera} camera frame(s); dropped because of: {listed}"
 
 
 def process_drive(
@@ -140,12 +159,37 @@ def _rows(
         **{name: gnss[:, i] for i, name in enumerate(GNSS_FIELDS)},
         "ekf_corrected": ekf.corrected[keep],
         "ekf_predicted": ekf.predicted[keep],
+        **_ego_columns(camera_t, keep, aligned, ekf, signals, config),
     }
     split = time_block_splits(t, span, config.split) if split_plan == TIME_BLOCKS else [split_plan] * len(t)
     staleness = {name: aligned.signals[name].staleness_ns[keep] for name in ALIGNED_SIGNALS}
     return _Rows(
-        t, split, columns, discretise(steering, accel, config.actions), staleness, _truth(t, signals, ekf)
+        t,
+        split,
+        columns,
+        discretise(steering, accel, config.actions),
+        staleness,
+        _truth(t, signals, ekf),
+        driving_targets(t, ekf.corrected[keep]),
     )
+
+
+def _ego_columns(
+    camera_t: Int64Array,
+    keep: np.ndarray,
+    aligned: AlignResult,
+    ekf: EkfResult,
+    signals: DriveSignals,
+    config: IngestConfig,
+) -> dict[str, FloatArray]:
+    """ego_corrected / ego_predicted (stages.ego), computed over every camera frame so that a frame
+    dropped by alignment still serves as its neighbour's previous state, then kept like the rest."""
+    imu = signals.streams["imu"]
+    gyro_usable = config.ekf.attitude == "gyro" and not gyro_reads_zero(imu)
+    corrected, predicted = ego_states(
+        camera_t, ekf.corrected, ekf.predicted, aligned.signals["imu"].values[:, :6], gyro_usable=gyro_usable
+    )
+    return {"ego_corrected": corrected[keep], "ego_predicted": predicted[keep]}
 
 
 def _truth(t: Int64Array, signals: DriveSignals, ekf: EkfResult) -> FloatArray | None:
@@ -215,6 +259,7 @@ def _frame_row(
         "action_class": int(rows.classes[row]),
         "truth_state": None if rows.truth is None else rows.truth[row].tolist(),
         "split": rows.split[row],
+        **rows.targets.row(row),
     }
     for name, values in rows.columns.items():
         value = values[row]
@@ -267,3 +312,44 @@ def _summarise(
 def _ekf_summary(ekf: EkfResult, rows: _Rows, written: np.ndarray) -> EkfSummary:
     truth = None if rows.truth is None else rows.truth[written]
     return summarise(ekf, rows.columns["ekf_corrected"][written], truth)
+
+
+def assign_splits(
+    summaries: list[EpisodeSummary], plan: list[str], config: IngestConfig, root: Path
+) -> list[EpisodeSummary]:
+    """The episode splits, once every episode's classes are known (`splits.assign_episodes`).
+
+    Episodes planned PROVISIONAL were written as train; the shards of those that move to val or test
+    are rewritten with their split (the same bytes as a direct write: a shard's bytes depend only on
+    its rows) and their summaries follow. Episodes without frames take no part; a time-block plan
+    passes through unchanged.
+    """
+    if any(p != PROVISIONAL for p in plan):
+        return summaries
+    kept = [i for i, s in enumerate(summaries) if s.frames > 0]
+    names = assign_episodes([summaries[i].class_histogram[PROVISIONAL] for i in kept], config.split)
+    out = list(summaries)
+    for i, name in zip(kept, names, strict=True):
+        if name != PROVISIONAL:
+            _relabel_shard(root / summaries[i].shard, name, config)
+            out[i] = _moved(summaries[i], name)
+    return out
+
+
+def _moved(summary: EpisodeSummary, split: str) -> EpisodeSummary:
+    histogram = summary.class_histogram[PROVISIONAL]
+    return replace(
+        summary,
+        split_frames={s: summary.frames if s == split else 0 for s in SPLITS},
+        class_histogram={s: list(histogram) if s == split else [0] * NUM_CLASSES for s in SPLITS},
+        moments={},  # stats.json holds the train split only
+    )
+
+
+def _relabel_shard(path: Path, split: str, config: IngestConfig) -> None:
+    table = pq.read_table(path)
+    relabelled = path.with_name(f".{path.name}.relabel")
+    with ShardWriter(relabelled, config.shards) as writer:
+        for row in table.to_pylist():
+            writer.append({**row, "split": split})
+    relabelled.replace(path)
