@@ -5,7 +5,8 @@ rotations  quaternion and rotation helpers
 filter     the pure propagate / predict / update functions, equations in their docstrings
 checks     what the filter needs of its inputs; GNSS gaps and a zero gyro, the one definition
 initial    the first state, from a chord between two fixes
-run        run_ekf: the event loop over one drive, and its EkfResult
+online     OnlineEkf: the filter one sample at a time (the only implementation)
+run        run_ekf: a recorded drive fed to OnlineEkf in event order, and its EkfResult
 summary    EkfSummary: one episode's EKF figures for the meta files
 """
 
@@ -24,8 +25,9 @@ from karnet_data.stages.ekf.filter import (
     update_speed,
 )
 from karnet_data.stages.ekf.initial import Initial, gnss_covariance, imu_quaternions, initialise
+from karnet_data.stages.ekf.online import OUTPUT_INDEX, OnlineEkf
 from karnet_data.stages.ekf.rotations import quat_exp, quat_from_yaw, quat_mul, quat_to_rot, skew
-from karnet_data.stages.ekf.run import OUTPUT_INDEX, EkfResult, run_ekf
+from karnet_data.stages.ekf.run import EkfResult, run_ekf
 from karnet_data.stages.ekf.summary import EkfSummary, summarise
 
 __all__ = [
@@ -40,6 +42,7 @@ __all__ = [
     "EkfResult",
     "EkfSummary",
     "Initial",
+    "OnlineEkf",
     "check_inputs",
     "check_sensors",
     "gnss_covariance",

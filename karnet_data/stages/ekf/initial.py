@@ -48,26 +48,40 @@ def initialise(
     rad in roll, while roads rarely tilt more than 0.05 rad. imu_orientation mode: the held
     sample's orientation, std `orientation_sigma_rad`.
     """
-    baseline_ns = round(config.init_baseline_s * NS_PER_S)
-    chord_start = np.searchsorted(gnss_t_ns, gnss_t_ns - baseline_ns, side="right") - 1
     for j in range(1, len(gnss_t_ns)):
-        i = int(chord_start[j])
-        if i < 0 or int(gnss_t_ns[j]) < int(imu.t_ns[0]):
-            continue
-        T_s = (int(gnss_t_ns[j]) - int(gnss_t_ns[i])) / NS_PER_S
-        v = (fixes[j] - fixes[i]) / T_s
-        if config.attitude == "gyro" and math.hypot(v[0], v[1]) < config.init_min_speed_mps:
-            continue
-        held = int(np.searchsorted(imu.t_ns, gnss_t_ns[j], side="right")) - 1
-        q, att_var = _initial_attitude(imu_q, held, v, config)
-        P = np.zeros((ERROR_DIM, ERROR_DIM))
-        V = gnss_covariance(config)
-        P[0:3, 0:3] = V
-        P[0:3, 3:6] = P[3:6, 0:3] = V / T_s
-        P[3:6, 3:6] = 2.0 * V / T_s**2 + config.init_velocity_sigma_mps**2 * np.eye(3)
-        P[6:9, 6:9] = np.diag(att_var)
-        return Initial(fix_index=j, chord_start_index=i, x=np.concatenate([fixes[j], v, q]), P=P)
+        init = start_at(j, imu.t_ns, imu_q, gnss_t_ns, fixes, config)
+        if init is not None:
+            return init
     raise SourceError(_no_start_message(imu, gnss_t_ns, config))
+
+
+def start_at(
+    j: int,
+    imu_t_ns: Int64Array,
+    imu_q: FloatArray | None,
+    gnss_t_ns: Int64Array,
+    fixes: FloatArray,
+    config: EkfConfig,
+) -> Initial | None:
+    """The first state at fix j if fix j meets `initialise`'s conditions, else None. Reads fixes
+    up to j and IMU samples up to fix j's stamp only, so the online filter can call it per fix."""
+    baseline_ns = round(config.init_baseline_s * NS_PER_S)
+    i = int(np.searchsorted(gnss_t_ns, int(gnss_t_ns[j]) - baseline_ns, side="right")) - 1
+    if j < 1 or i < 0 or len(imu_t_ns) == 0 or int(gnss_t_ns[j]) < int(imu_t_ns[0]):
+        return None
+    T_s = (int(gnss_t_ns[j]) - int(gnss_t_ns[i])) / NS_PER_S
+    v = (fixes[j] - fixes[i]) / T_s
+    if config.attitude == "gyro" and math.hypot(v[0], v[1]) < config.init_min_speed_mps:
+        return None
+    held = int(np.searchsorted(imu_t_ns, gnss_t_ns[j], side="right")) - 1
+    q, att_var = _initial_attitude(imu_q, held, v, config)
+    P = np.zeros((ERROR_DIM, ERROR_DIM))
+    V = gnss_covariance(config)
+    P[0:3, 0:3] = V
+    P[0:3, 3:6] = P[3:6, 0:3] = V / T_s
+    P[3:6, 3:6] = 2.0 * V / T_s**2 + config.init_velocity_sigma_mps**2 * np.eye(3)
+    P[6:9, 6:9] = np.diag(att_var)
+    return Initial(fix_index=j, chord_start_index=i, x=np.concatenate([fixes[j], v, q]), P=P)
 
 
 def _initial_attitude(

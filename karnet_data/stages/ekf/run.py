@@ -1,4 +1,5 @@
-"""Offline error-state EKF over one drive: the IMU predicts, GNSS position corrects.
+"""Offline error-state EKF over one drive: the IMU predicts, GNSS position corrects. The filter
+itself is `online.OnlineEkf`; this module feeds it a recorded drive in event order.
 
 Frames and state: see `karnet_data.stages.ekf.filter`.
 
@@ -21,7 +22,6 @@ the pipeline drops them and counts them.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,12 +30,11 @@ from karnet_data.records import FloatArray, Int64Array, Stream
 from karnet_data.stages import geo
 from karnet_data.stages.ekf.checks import check_inputs, gnss_gaps
 from karnet_data.stages.ekf.config import NS_PER_S, EkfConfig
-from karnet_data.stages.ekf.filter import predict, propagate, replace_attitude, update, update_speed
-from karnet_data.stages.ekf.initial import Initial, gnss_covariance, imu_quaternions, initialise
+from karnet_data.stages.ekf.initial import imu_quaternions, initialise
+from karnet_data.stages.ekf.online import OnlineEkf
 
 logger = logging.getLogger(__name__)
 
-OUTPUT_INDEX = [0, 1, 3, 4]  # [east_m, north_m, v_east_mps, v_north_mps] of the nominal state
 _IMU, _GNSS, _SPEED, _FRAME = 0, 1, 2, 3  # event kinds, in their order at equal stamps
 
 
@@ -64,12 +63,11 @@ def run_ekf(
     origin = (float(gnss.values[0, 0]), float(gnss.values[0, 1]), float(gnss.values[0, 2]))
     fixes = geo.geodetic_to_enu(gnss.values[:, 0], gnss.values[:, 1], gnss.values[:, 2], origin)
     imu_q = imu_quaternions(imu, config) if config.attitude == "imu_orientation" else None
-    init = initialise(imu, imu_q, gnss.t_ns, fixes, config)
     corrected = np.full((len(frame_t_ns), 4), np.nan)
     predicted = np.full((len(frame_t_ns), 4), np.nan)
     if speed is None or config.speed_sigma_mps is None:
         speed = Stream("speed", np.zeros(0, np.int64), np.zeros((0, 1)), ("speed_mps",))
-    residuals = _filter(imu, imu_q, gnss.t_ns, fixes, speed, frame_t_ns, init, config, corrected, predicted)
+    residuals = _filter(imu, imu_q, gnss.t_ns, fixes, speed, frame_t_ns, origin, config, corrected, predicted)
     gaps, longest_s = gnss_gaps(gnss.t_ns, config.gnss_gap_s)
     result = EkfResult(
         corrected=corrected,
@@ -91,58 +89,40 @@ def _filter(
     fixes: FloatArray,
     speed: Stream,
     frame_t_ns: Int64Array,
-    init: Initial,
+    origin: tuple[float, float, float],
     config: EkfConfig,
     corrected: FloatArray,
     predicted: FloatArray,
 ) -> list[float]:
-    """The event loop: fills `corrected` and `predicted` in place; returns the update residuals."""
-    start_ns = int(gnss_t_ns[init.fix_index])
-    x, P = init.x, init.P
-    V = gnss_covariance(config)
-    sa, sw, so = config.accel_noise_mps2, config.gyro_noise_radps, config.orientation_sigma_rad
-    f_all = imu.values[:, 0:3]
-    w_all = np.zeros_like(f_all) if imu_q is not None else imu.values[:, 3:6]  # gyro unused
-    held = int(np.searchsorted(imu.t_ns, start_ns, side="right")) - 1
-    f, w = f_all[held], w_all[held]
+    """Feed every sample to one `OnlineEkf` in event order; fills `corrected` and `predicted` in
+    place (frames before the start stay NaN); returns the update residuals."""
+    ekf = OnlineEkf(config, origin)
+    f_all, w_all, speeds = imu.values[:, 0:3], imu.values[:, 3:6], speed.values[:, 0]
     next_dt_s = _frame_intervals_s(frame_t_ns)
-    residuals: list[float] = []
-    t_state = start_ns
-    speeds = speed.values[:, 0]
-    for t, kind, k in zip(*_events(imu.t_ns, gnss_t_ns, speed.t_ns, frame_t_ns, start_ns), strict=True):
-        if kind == _FRAME:
-            x_frame = propagate(x, f, w, (t - t_state) / NS_PER_S) if t > t_state else x
-            corrected[k] = x_frame[OUTPUT_INDEX]
-            predicted[k] = propagate(x_frame, f, w, next_dt_s[k])[OUTPUT_INDEX]
-            continue
-        if t > t_state:
-            x, P = predict(x, P, f, w, (t - t_state) / NS_PER_S, sa, sw)
-            t_state = t
+    for t, kind, k in zip(*_events(imu.t_ns, gnss_t_ns, speed.t_ns, frame_t_ns), strict=True):
         if kind == _IMU:
-            f, w = f_all[k], w_all[k]
-            if imu_q is not None:
-                x, P = replace_attitude(x, P, imu_q[k], so)
+            ekf.imu_sample(t, f_all[k], w_all[k], None if imu_q is None else imu_q[k])
+        elif kind == _GNSS:
+            ekf.gnss_enu(t, fixes[k])
         elif kind == _SPEED:
-            x, P = update_speed(x, P, float(speeds[k]), float(config.speed_sigma_mps or 0.0))
+            ekf.speed(t, float(speeds[k]))
         else:
-            x, P = update(x, P, fixes[k], V)
-            residuals.append(math.hypot(fixes[k, 0] - x[0], fixes[k, 1] - x[1]))
-    return residuals
+            state = ekf.state_at(t, next_dt_s[k])
+            if state is not None:
+                corrected[k], predicted[k] = state
+    if not ekf.started:
+        initialise(imu, imu_q, gnss_t_ns, fixes, config)  # raises the error that says why
+    return ekf.residuals
 
 
 def _events(
-    imu_t_ns: Int64Array, gnss_t_ns: Int64Array, speed_t_ns: Int64Array, frame_t_ns: Int64Array, start_ns: int
+    imu_t_ns: Int64Array, gnss_t_ns: Int64Array, speed_t_ns: Int64Array, frame_t_ns: Int64Array
 ) -> tuple[list[int], list[int], list[int]]:
-    """Stamps, kinds and indices of the IMU, GNSS and speed events after the start and the frames
-    at or after it, sorted by (stamp, kind)."""
-    streams = [(imu_t_ns, _IMU), (gnss_t_ns, _GNSS), (speed_t_ns, _SPEED)]
-    indices = [np.flatnonzero(t_ns > start_ns) for t_ns, _ in streams]
-    frame_idx = np.flatnonzero(frame_t_ns >= start_ns)
-    t = np.concatenate(
-        [t_ns[i] for (t_ns, _), i in zip(streams, indices, strict=True)] + [frame_t_ns[frame_idx]]
-    )
-    kind = np.repeat([k for _, k in streams] + [_FRAME], [len(i) for i in indices] + [len(frame_idx)])
-    index = np.concatenate([*indices, frame_idx])
+    """Stamps, kinds and indices of every IMU, GNSS, speed and frame event, sorted by (stamp, kind)."""
+    streams = [(imu_t_ns, _IMU), (gnss_t_ns, _GNSS), (speed_t_ns, _SPEED), (frame_t_ns, _FRAME)]
+    t = np.concatenate([t_ns for t_ns, _ in streams])
+    kind = np.repeat([k for _, k in streams], [len(t_ns) for t_ns, _ in streams])
+    index = np.concatenate([np.arange(len(t_ns)) for t_ns, _ in streams])
     order = np.lexsort((kind, t))
     return t[order].tolist(), kind[order].tolist(), index[order].tolist()
 

@@ -1,0 +1,102 @@
+"""Driving targets per frame: future waypoints in the car's own frame, the speed ahead, a command.
+
+Definitions (recorded in the data card):
+- pose at frame k: the EKF position p_k and heading ψ_k = atan2(v_north, v_east) of the EKF velocity
+  (the direction of motion, as the authors' "moving_direction"; the filter's orientation is not kept
+  per frame).
+- `waypoints`: [x1, y1, x2, y2], the EKF position at t_k + h for h in WAYPOINT_HORIZONS_S, linearly
+  interpolated between frames and expressed in the frame of pose k (x forward, y left, metres).
+  Two waypoints like the authors' n_waypoints: 2; 0.5 s and 1.0 s span 2-12 m at highway-env's
+  4-12 m/s, about the authors' CARLA waypoint spacing at 20 km/h.
+- `speed_ahead_mps`: |v| of the EKF at t_k + SPEED_HORIZON_S.
+- `command`: the conditional-imitation-learning command from the heading change over
+  COMMAND_HORIZON_S: Δψ = wrap(ψ(t_k + H) - ψ_k) > COMMAND_TURN_RAD -> LEFT, < -COMMAND_TURN_RAD ->
+  RIGHT, else FOLLOW. STRAIGHT (through a junction) needs a map and is never derived from heading.
+Frames whose horizon runs past the last frame of the episode get NaN (null in the shard): never zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from karnet_data.records import FloatArray, Int64Array
+
+WAYPOINT_HORIZONS_S = (0.5, 1.0)
+SPEED_HORIZON_S = 0.5
+COMMAND_HORIZON_S = 1.0
+COMMAND_TURN_RAD = 0.2  # ~11°: a racetrack curve turns 0.3-0.8 rad per second, a lane change < 0.15
+NO_COMMAND = -1  # in memory only: the horizon runs past the episode; stored as null
+
+
+class Command(IntEnum):
+    """The four branches of the waypoint network (the authors' CARLA commands, renumbered)."""
+
+    FOLLOW = 0
+    LEFT = 1
+    RIGHT = 2
+    STRAIGHT = 3
+
+
+@dataclass(frozen=True)
+class Targets:
+    waypoints: FloatArray  # (N, 2 * len(WAYPOINT_HORIZONS_S)); NaN rows past the end
+    speed_ahead_mps: FloatArray  # (N,)
+    command: np.ndarray  # (N,) int8, NO_COMMAND past the end
+
+    def row(self, k: int) -> dict[str, Any]:
+        """Frame k's shard values; null where the horizon runs past the episode."""
+        wp = self.waypoints[k]
+        speed = float(self.speed_ahead_mps[k])
+        command = int(self.command[k])
+        return {
+            "waypoints": None if np.isnan(wp).any() else wp.tolist(),
+            "speed_ahead_mps": None if np.isnan(speed) else speed,
+            "command": None if command == NO_COMMAND else command,
+        }
+
+
+def to_ego_frame(points_enu: FloatArray, origin_enu: FloatArray, heading_rad: FloatArray) -> FloatArray:
+    """(N, 2) ENU points into the frames at `origin_enu` (N, 2) heading `heading_rad` (N,)."""
+    d = points_enu - origin_enu
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    out: FloatArray = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+    return out
+
+
+def command_from_heading_change(delta_rad: FloatArray) -> np.ndarray:
+    """Δψ (rad, left positive) -> Command; NaN -> NO_COMMAND."""
+    out = np.full(len(delta_rad), int(Command.FOLLOW), np.int8)
+    out[delta_rad > COMMAND_TURN_RAD] = Command.LEFT
+    out[delta_rad < -COMMAND_TURN_RAD] = Command.RIGHT
+    out[np.isnan(delta_rad)] = NO_COMMAND
+    return out
+
+
+def driving_targets(t_ns: Int64Array, state: FloatArray) -> Targets:
+    """Targets of one episode's frames from their EKF state (N, 4) [east, north, v_east, v_north]."""
+    t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) / 1e9 if len(t_ns) else np.zeros(0)
+    heading = np.arctan2(state[:, 3], state[:, 2])
+    unwrapped = np.unwrap(heading)  # frames are 50 ms apart: no turn of pi between two of them
+    columns = []
+    for h in WAYPOINT_HORIZONS_S:
+        future = np.column_stack([_ahead(t_s, state[:, i], h) for i in (0, 1)])
+        columns.append(to_ego_frame(future, state[:, :2], heading))
+    waypoints = np.hstack(columns)
+    waypoints[np.isnan(waypoints).any(axis=1)] = np.nan  # a target is whole or null
+    speed = np.hypot(_ahead(t_s, state[:, 2], SPEED_HORIZON_S), _ahead(t_s, state[:, 3], SPEED_HORIZON_S))
+    delta = _ahead(t_s, unwrapped, COMMAND_HORIZON_S) - unwrapped
+    return Targets(waypoints, speed, command_from_heading_change(delta))
+
+
+def _ahead(t_s: FloatArray, values: FloatArray, horizon_s: float) -> FloatArray:
+    """values at t + horizon, linear between frames; NaN past the last frame."""
+    if len(t_s) == 0:
+        return np.zeros(0)
+    target = t_s + horizon_s
+    out: FloatArray = np.interp(target, t_s, values)
+    out[target > t_s[-1] + 1e-9] = np.nan
+    return out
