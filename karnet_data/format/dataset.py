@@ -2,13 +2,15 @@
 
 info.json and manifest.json are parsed into records (format/metadata.py); stats.json is read a column at
 a time (`column_stats`); provenance.json is the recipe, kept as recorded JSON for the rebuild to turn back
-into configs.
+into configs. Opening checks the manifest cheaply and reading a shard checks its sha256 the first time
+(format/integrity.py), so no command reads a damaged dataset without saying which file is damaged.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +19,7 @@ import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.errors import DatasetError
+from karnet_data.format import integrity
 from karnet_data.format.metadata import ColumnStats, DatasetInfo, Manifest
 from karnet_data.format.schema import (
     EPISODES_PATH,
@@ -40,6 +43,8 @@ class Dataset:
     stats: dict[str, Any]  # stats.json as read; typed per column by `column_stats`
     manifest: Manifest
     provenance: dict[str, Any]  # the recipe: source description, config dicts, library versions
+    # shards whose sha256 this process has checked (read_shard); a worker's copy starts from the parent's
+    verified: set[str] = field(default_factory=set, compare=False, repr=False)
 
     @property
     def version_id(self) -> str:
@@ -52,13 +57,22 @@ class Dataset:
     def shard_paths(self) -> list[Path]:
         return [self.root / name for name in self.info.shards]
 
+    def read_shard(self, relpath: str, columns: Sequence[str] | None = None) -> integrity.Shard:
+        """A shard (`data/shard-00000.parquet`), its sha256 checked on the first read in this process."""
+        return integrity.read_shard(self.root, self.manifest, relpath, self.verified, columns)
+
     def episodes(self) -> pa.Table:
-        path = self.root / EPISODES_PATH
+        path = integrity.inside(self.root, EPISODES_PATH)
         if not path.is_file():
             raise DatasetError(
                 f"{path}: missing; the dataset is incomplete, rebuild it with `karnet dataset rebuild`"
             )
-        return pq.read_table(path)
+        try:
+            return pq.read_table(path)
+        except (pa.ArrowException, OSError) as err:
+            raise DatasetError(
+                f"{path}: unreadable ({err}); run `karnet dataset verify {self.root}`"
+            ) from None
 
     def summary(self) -> dict[str, Any]:
         """What `karnet dataset info` shows and reports quote: ids, sizes, splits, classes, EKF error."""
@@ -80,6 +94,7 @@ class Dataset:
 
 
 def _read_json(path: Path, root: Path) -> dict[str, Any]:
+    integrity.inside(root, path.relative_to(root).as_posix())
     if not path.is_file():
         raise DatasetError(
             f"{root}: not a karnet dataset ({path.relative_to(root)} is missing); "
@@ -94,8 +109,13 @@ def _read_json(path: Path, root: Path) -> dict[str, Any]:
     return data
 
 
-def open_dataset(path: Path | str) -> Dataset:
-    """Read a dataset's meta files; raise DatasetError naming what is missing and how to fix it."""
+def open_dataset(path: Path | str, *, check: bool = True) -> Dataset:
+    """Read a dataset's meta files; raise DatasetError naming what is missing and how to fix it.
+
+    check: every file the manifest lists is present, inside the dataset and of its size, and the meta
+    files hash to their recorded sha256. Only `karnet dataset verify` and a rebuild (whose purpose is to
+    replace a damaged dataset) open without it.
+    """
     root = Path(path)
     if not root.is_dir():
         raise DatasetError(
@@ -107,10 +127,14 @@ def open_dataset(path: Path | str) -> Dataset:
             f"{root}: format version {info.get('format_version')!r}, this karnet reads {FORMAT_VERSION}; "
             "rebuild it with `karnet dataset rebuild`"
         )
-    return Dataset(
+    ds = Dataset(
         root=root,
         info=DatasetInfo.parse(info, root / INFO_PATH),
         stats=_read_json(root / STATS_PATH, root),
         manifest=Manifest.parse(_read_json(root / MANIFEST_PATH, root), root / MANIFEST_PATH),
         provenance=_read_json(root / PROVENANCE_PATH, root),
     )
+    if check:
+        meta = (INFO_PATH, STATS_PATH, MANIFEST_PATH, PROVENANCE_PATH, EPISODES_PATH)
+        integrity.check_manifest(root, ds.manifest, ds.info.shards, meta)
+    return ds

@@ -29,7 +29,20 @@ def _fmt(value: Any, digits: int = 3) -> str:
     return str(value)
 
 
-def _yaml_header(info: dict[str, Any], provenance: dict[str, Any]) -> str:
+def rebuild_command(provenance: dict[str, Any]) -> str:
+    """What rebuilds the dataset: its `karnet ingest` command where flags say the whole recipe (highway),
+    else `karnet dataset rebuild` of the dataset, which reads the recipe from provenance.json."""
+    described = provenance["source"]
+    if described.get("name") == "highway":
+        from karnet_data.sources.highway.command import ingest_command  # lazy: the simulator's imports
+
+        command = ingest_command(described, provenance["config"])
+        if command is not None:
+            return command
+    return "karnet dataset rebuild DIR --out NEW" + (" --sources FOLDER" if described.get("files") else "")
+
+
+def _yaml_header(info: dict[str, Any], provenance: dict[str, Any], version_id: str) -> str:
     source = info["source"]
     return "\n".join(
         [
@@ -51,6 +64,8 @@ def _yaml_header(info: dict[str, Any], provenance: dict[str, Any]) -> str:
             "    path: data/*.parquet",
             f"karnet_format_version: '{info['format_version']}'",
             f"karnet_recipe_id: {provenance['recipe_id']}",
+            f"karnet_version_id: {version_id}",
+            f"karnet_recipe: '{rebuild_command(provenance)}'",
             "---",
             "",
         ]
@@ -121,6 +136,33 @@ def _episode_table(episodes: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+_EGO_TEXT = (
+    "Vehicle-frame state (`karnet_data.stages.ego`), `ego_corrected` and `ego_predicted`: [speed m/s,",
+    "longitudinal and lateral acceleration m/s², yaw rate rad/s] (x forward, y left), not normalised.",
+    "`ego_corrected`: |EKF velocity|, the aligned IMU specific force x and y (body frame; the EKF output",
+    "has no attitude), and the IMU z rate, or where the gyro is unused or reads 0 the rate of the EKF",
+    "velocity's heading (backward difference; the first frame after the EKF starts takes the predicted",
+    "step's rate). `ego_predicted`: the EKF's predicted step to the next frame: |predicted velocity|,",
+    "(predicted - corrected velocity) / dt along and across the step's mean heading, and the heading",
+    "change / dt. Below 0.5 m/s the heading of a velocity is held from the last defined one.",
+)
+_SPLIT_TEXT = {
+    "time_blocks": "each episode cut by time into contiguous train / val / test blocks.",
+    "episodes_stratified": "whole episodes, assigned greedily from the rarest action class up so that "
+    "val and test hold the classes the data has, then filled to the frame fractions in a seeded order.",
+    "episodes_random": "whole episodes in a seeded shuffle.",
+}
+
+
+def _stats_names(stats: dict[str, Any]) -> str:
+    """`name`, or `name[0..k]` for a list column, per column of stats.json in its order."""
+    widths: dict[str, int] = {}
+    for key in stats["columns"]:
+        base = key.split("[")[0]
+        widths[base] = widths.get(base, 0) + int("[" in key)
+    return ", ".join(f"`{b}[0..{n - 1}]`" if n else f"`{b}`" for b, n in widths.items())
+
+
 def render_card(
     info: dict[str, Any],
     episodes: list[dict[str, Any]],
@@ -131,7 +173,7 @@ def render_card(
     source = info["source"]
     described = provenance["source"]
     sections = [
-        _yaml_header(info, provenance),
+        _yaml_header(info, provenance, version_id),
         f"# karnet dataset: {source}",
         "",
         f"- version id: `{version_id}`",
@@ -151,7 +193,16 @@ def render_card(
         "`ekf_predicted` ([east m, north m, v_east m/s, v_north m/s], not normalised), `truth_state`",
         "(simulator only), the staleness of each aligned signal in ns, and `split`.",
         "",
-        f"Splits ({info['split_method']}):",
+        *_EGO_TEXT,
+        "",
+        "Driving targets (`karnet_data.stages.targets`), from the EKF: `waypoints` [x1, y1, x2, y2], the",
+        "car's EKF position 0.5 s and 1.0 s ahead in the frame of the frame's own EKF pose (x forward, y",
+        "left, m; heading = direction of the EKF velocity); `speed_ahead_mps`, the EKF speed 0.5 s ahead;",
+        "`command` (0 follow, 1 left, 2 right, 3 straight), from the heading change over the next 1.0 s",
+        "(left / right beyond ±0.2 rad, else follow; straight needs a map and is not derived). Null, never",
+        "zero, where the horizon runs past the episode's last frame.",
+        "",
+        f"Splits ({info['split_method']}): {_SPLIT_TEXT.get(info['split_method'], '')}",
         "",
         *_split_table(info),
         "",
@@ -196,7 +247,8 @@ def render_card(
         "## Uses",
         "Pre-training the autoencoder, training KARNet with fusion none / early / late, and the nine-class",
         "action classifier (`karnet train`, `karnet eval-classifier`, `karnet reproduce`). Normalisation",
-        f"constants are in `meta/stats.json` (train split only, {len(stats['columns'])} columns).",
+        f"constants are in `meta/stats.json` (train split only, {len(stats['columns'])} columns: "
+        f"{_stats_names(stats)}).",
         "Synthetic data is not a substitute for real driving in any safety argument.",
         "",
         "## Distribution",
@@ -204,8 +256,10 @@ def render_card(
         "(info, episodes, stats, provenance, manifest). `karnet dataset verify` re-hashes every file.",
         "",
         "## Maintenance",
-        "Rebuild from the recorded recipe with `karnet dataset rebuild DIR --check`; the same sources, config",
-        "and library versions give the same version id. Library versions: "
+        f"Build it again with `{rebuild_command(provenance)}` (the header's `karnet_recipe`), or check a copy",
+        "with `karnet dataset rebuild DIR --check`, which finds source files by name and sha256 next to DIR",
+        "or under `--sources FOLDER`; the same sources, config and library versions give the same version",
+        "id, wherever the sources lie. Library versions: "
         + ", ".join(f"{k} {v}" for k, v in sorted(provenance["versions"].items()))
         + ".",
         "",

@@ -15,10 +15,10 @@ from typing import Any
 from karnet_data.config import canonical_json
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset, open_dataset
-from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH
+from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH, is_derived
 from karnet_data.lineage.card import render_card
 from karnet_data.lineage.diff import Change, compare_files
-from karnet_data.lineage.manifest import build_manifest, is_derived, with_derived
+from karnet_data.lineage.manifest import build_manifest, with_derived
 
 
 def write_card_and_manifest(

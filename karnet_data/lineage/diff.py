@@ -4,7 +4,8 @@ The recipe (provenance.json: source description, config, library versions) is fl
 (`source.seed`, `config.ekf.gnss_sigma_m`; list entries that carry a `path` are keyed by it), so a
 difference reads as one line: `source.seed: 4 -> 5`. Episodes are matched by id and compared by the
 sha256 of their shard; files by the manifests; statistics per column of stats.json with relative change.
-Two datasets are identical when their version ids are equal.
+Two datasets are identical when their version ids are equal, and only datasets that pass verification
+are compared: a version id read from a manifest says nothing about files changed since.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from karnet_data.format.dataset import Dataset, open_dataset
-from karnet_data.lineage.manifest import is_derived
+from karnet_data.format.integrity import IntegrityError
+from karnet_data.format.schema import is_derived
+from karnet_data.lineage.manifest import verify
 
 Kind = Literal["changed", "added", "removed"]
 MAX_LINES = 20
@@ -166,9 +169,34 @@ def compare_stats(a: Dataset, b: Dataset) -> list[StatChange]:
     return changes
 
 
+def content_problems(ds: Dataset) -> list[str]:
+    """`verify`'s problems with the content files (data/, meta/): those the version id stands for."""
+    return [line for line in verify(ds.root, ds.manifest) if not is_derived(line.split(": ", 1)[0])]
+
+
+def open_comparable(path: Path) -> Dataset:
+    """Open a dataset to compare it: the checks at open, then every content file hashed.
+
+    Raises IntegrityError ("cannot compare: ...") naming the first bad file, so a comparison never
+    calls a damaged dataset equal to anything.
+    """
+    try:
+        ds = open_dataset(path)
+    except IntegrityError as err:
+        raise IntegrityError(f"cannot compare: {path} fails verification: {err}") from None
+    problems = content_problems(ds)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise IntegrityError(
+            f"cannot compare: {path} fails verification: {path / problems[0]}{more}; "
+            f"run `karnet dataset verify {path}`"
+        )
+    return ds
+
+
 def diff_datasets(path_a: Path, path_b: Path) -> DatasetDiff:
-    """Compare two dataset folders; raises DatasetError if either is not a dataset."""
-    a, b = open_dataset(path_a), open_dataset(path_b)
+    """Compare two dataset folders; raises DatasetError if either is not a dataset or fails verification."""
+    a, b = open_comparable(path_a), open_comparable(path_b)
     info_a = flatten({k: v for k, v in a.info.raw.items() if k not in _INFO_SKIPPED}, "info")
     info_b = flatten({k: v for k, v in b.info.raw.items() if k not in _INFO_SKIPPED}, "info")
     return DatasetDiff(

@@ -18,7 +18,7 @@ from typing import Any
 from karnet_data import FORMAT_VERSION, __version__
 from karnet_data.config import canonical_json, digest
 from karnet_data.format.metadata import Manifest
-from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH, MCAP_DIR
+from karnet_data.format.schema import MANIFEST_PATH, is_derived
 from karnet_data.records import sha256_file
 
 # Libraries whose versions can change the bytes written; recorded in provenance and the recipe id.
@@ -50,10 +50,6 @@ def library_versions() -> dict[str, str]:
 def recipe_id(config: dict[str, Any], source: dict[str, Any], versions: dict[str, str]) -> str:
     return digest({"config": config, "source": source, "versions": versions, "format": FORMAT_VERSION})
 
-
-def is_derived(relpath: str) -> bool:
-    """The card and MCAP files: listed in the manifest, left out of the version id."""
-    return relpath == CARD_PATH or relpath.startswith(f"{MCAP_DIR}/")
 
 
 def list_files(root: Path) -> list[str]:

@@ -131,6 +131,6 @@ def test_export_refuses_a_dataset_whose_shard_was_changed(tiny_highway: Path, tm
     shutil.copytree(tiny_highway, copy)
     shard = copy / "data" / "shard-00001.parquet"
     shard.write_bytes(shard.read_bytes() + b"x")
-    with pytest.raises(DatasetError, match=r"data/shard-00001.parquet \(changed\).*karnet dataset verify"):
+    with pytest.raises(DatasetError, match=r"data/shard-00001.parquet: .* bytes, .*karnet dataset verify"):
         export_dataset_mcap(copy)
     assert not (copy / "mcap").exists()
