@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
-import os
 import queue
 import shutil
-from collections.abc import Callable
+import signal
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,15 +23,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
+from karnet_data.build.destination import check_destination, remove_stale, replace, temp_folder
 from karnet_data.config import canonical_json, to_dict
-from karnet_data.errors import DatasetError, SourceError
+from karnet_data.errors import SourceError
 from karnet_data.format.schema import (
-    DATA_DIR,
     EPISODE_SCHEMA,
     EPISODES_PATH,
     FRAME_SCHEMA,
     INFO_PATH,
-    META_DIR,
     NUM_CLASSES,
     PROVENANCE_PATH,
     SHARD_PATTERN,
@@ -43,9 +42,9 @@ from karnet_data.lineage.manifest import library_versions, recipe_id
 from karnet_data.records import Drive
 from karnet_data.sources.base import Source
 from karnet_data.stages.actions import class_table
-from karnet_data.stages.drive import EpisodeSummary, process_drive
+from karnet_data.stages.drive import EpisodeSummary, assign_splits, describe_drops, process_drive
 from karnet_data.stages.recipe import IngestConfig
-from karnet_data.stages.splits import plan_splits
+from karnet_data.stages.splits import plan_splits, split_method
 from karnet_data.stages.stats import merge_all
 
 log = logging.getLogger(__name__)
@@ -79,48 +78,40 @@ def build_dataset(
     workers: int = 1,
     overwrite: bool = False,
     progress: Progress | None = None,
+    inputs: Sequence[Path] = (),
 ) -> BuildResult:
-    _check_destination(out, overwrite)
-    drives = list(source.drives())
-    if not drives:
-        raise SourceError(f"source {source.name!r} has no drives to ingest")
-    ids = [d.drive_id for d in drives]
-    if ids != sorted(ids) or len(set(ids)) != len(ids):
-        raise SourceError(f"source {source.name!r} must yield unique drives sorted by id, got {ids}")
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / DATA_DIR).mkdir(parents=True)
-    (tmp / META_DIR).mkdir()
+    """Build `source` into `out`; `inputs` are the files and folders read, which `out` must not touch.
+
+    `out` is checked and its temporary folder made before any drive is read (`destination`).
+    """
+    target = check_destination(out, overwrite=overwrite, inputs=inputs)
+    remove_stale(target)
+    tmp = temp_folder(target)
     try:
-        summaries = _run_episodes(drives, plan_splits(ids, config.split), config, tmp, workers, progress)
+        drives = list(source.drives())
+        if not drives:
+            raise SourceError(f"source {source.name!r} has no drives to ingest")
+        ids = [d.drive_id for d in drives]
+        if ids != sorted(ids) or len(set(ids)) != len(ids):
+            raise SourceError(f"source {source.name!r} must yield unique drives sorted by id, got {ids}")
+        plan = plan_splits(ids, config.split)  # episode splits are assigned once the classes are known
+        summaries = _run_episodes(drives, plan, config, tmp, workers, progress)
+        summaries = assign_splits(summaries, plan, config, tmp)
         kept = [s for s in summaries if s.frames > 0]
         if not kept:
-            raise SourceError(f"source {source.name!r}: no frame survived alignment; see `karnet inspect`")
+            raise SourceError(
+                f"source {source.name!r}: no frame survived alignment ({describe_drops(summaries)}); "
+                "see `karnet inspect`"
+            )
         for empty in (s for s in summaries if s.frames == 0):
             (tmp / empty.shard).unlink(missing_ok=True)
             log.warning("episode %s has no frames after alignment; left out", empty.drive_id)
         provenance = _provenance(source, config)
         manifest = _write_meta(tmp, kept, config, provenance)
-        _replace(tmp, out)
-    finally:
+        replace(tmp, target)
+    finally:  # also on SIGTERM/SIGINT, which the CLI turns into exceptions
         shutil.rmtree(tmp, ignore_errors=True)
     return BuildResult(out, str(manifest["version_id"]), str(provenance["recipe_id"]), kept)
-
-
-def _check_destination(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise DatasetError(f"{out}: exists and is not a folder; choose another --out")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise DatasetError(f"{out}: already exists and is not empty; pass --overwrite to replace it")
-
-
-def _replace(tmp: Path, out: Path) -> None:
-    """Swap the finished build into place; the old dataset is removed only after the rename."""
-    old = out.parent / f".{out.name}.old-{os.getpid()}"
-    if out.exists():
-        out.rename(old)
-    tmp.rename(out)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _shard_path(root: Path, index: int) -> Path:
@@ -156,21 +147,40 @@ def _run_pool(
     context.set_forkserver_preload(
         ["karnet_data.stages.drive", "karnet_data.sources.highway.rollout", "karnet_data.sources.rosbag.source"]
     )
-    with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
-        ticks: Any = manager.Queue()
-        futures: list[Future[EpisodeSummary]] = [
-            pool.submit(_worker, drive, i, plan[i], config, _shard_path(tmp, i), ticks)
-            for i, drive in enumerate(drives)
-        ]
-        pending = set(futures)
-        while pending:
-            _drain(ticks, report)
-            for future in [f for f in pending if f.done()]:
-                pending.discard(future)
-                future.result()  # re-raise a worker's error here, in the parent
-                report("episode", 1)
-        _drain(ticks, report, timeout_s=0.0)
-        return [f.result() for f in futures]  # episode order, never completion order
+    with context.Manager() as manager:  # its server process ignores SIGINT itself
+        pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_ignore_sigint)
+        try:
+            ticks: Any = manager.Queue()
+            futures: list[Future[EpisodeSummary]] = [
+                pool.submit(_worker, drive, i, plan[i], config, _shard_path(tmp, i), ticks)
+                for i, drive in enumerate(drives)
+            ]
+            pending = set(futures)
+            while pending:
+                _drain(ticks, report)
+                for future in [f for f in pending if f.done()]:
+                    pending.discard(future)
+                    future.result()  # re-raise a worker's error here, in the parent
+                    report("episode", 1)
+            _drain(ticks, report, timeout_s=0.0)
+            return [f.result() for f in futures]  # episode order, never completion order
+        except BaseException:
+            _kill_workers(pool)  # an error, SIGTERM or Ctrl-C: stop now, not after the running drives
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _ignore_sigint() -> None:
+    """In a worker: Ctrl-C reaches the whole process group; the parent alone handles it (and kills us)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _kill_workers(pool: ProcessPoolExecutor) -> None:
+    # SIGKILL, since a worker's libraries may handle SIGTERM; its half-written shard lies in the
+    # temporary folder, removed next. (Python 3.14 has `pool.kill_workers()`.)
+    for process in list(pool._processes.values()):
+        process.kill()
 
 
 def _drain(ticks: Any, report: Progress, timeout_s: float = 0.1) -> None:
@@ -244,9 +254,7 @@ def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict
             "resize": config.image.resize,
         },
         "schema": [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_SCHEMA],
-        "split_method": "time_blocks"
-        if len(episodes) < config.split.min_episodes_for_episode_split
-        else "episodes",
+        "split_method": split_method(len(episodes), config.split),
         "splits": splits,
         "class_table": class_table(),
         "class_histogram": histogram,
@@ -299,7 +307,7 @@ def _episode_row(e: EpisodeSummary) -> dict[str, Any]:
         "t_end_ns": e.t_end_ns,
         "camera_stamp_source": e.camera_stamp_source,
         **{f"frames_{s}": e.split_frames[s] for s in SPLITS},
-        "source_files": [f.path for f in e.source_files],
+        "source_files": [f.name for f in e.source_files],  # own names, never paths (SourceFile)
         "source_sha256": [f.sha256 for f in e.source_files],
         "dropped": canonical_json(e.dropped).strip(),
         "notes": canonical_json(e.notes).strip(),

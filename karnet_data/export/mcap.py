@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import pyarrow.parquet as pq
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -250,7 +249,8 @@ def _frames(ds: Dataset, episode: Row) -> Iterator[Row]:
             f"{shard}: missing shard of episode {episode['episode_id']!r}; "
             f"check with `karnet dataset verify {ds.root}`"
         )
-    for batch in pq.ParquetFile(shard).iter_batches(batch_size=FRAME_BATCH):
+    table = ds.read_shard(str(episode["shard"])).table  # sha256 checked on this first read
+    for batch in table.to_batches(max_chunksize=FRAME_BATCH):
         for row in batch.to_pylist():
             if row["episode_id"] == episode["episode_id"]:
                 yield row
@@ -307,11 +307,12 @@ def _write(stream: IO[bytes], ds: Dataset, episode: Row) -> int:
     return frames
 
 
-def write_episode_mcap(ds: Dataset, episode_id: str, out: Path) -> Path:
-    """Write one episode to `out` (replaced only once complete); return `out`."""
+def write_episode_mcap(ds: Dataset, episode_id: str, out: Path, *, overwrite: bool = False) -> Path:
+    """Write one episode to `out` (replaced only once complete, and only with `overwrite`); return `out`."""
     episode = _episode(ds, episode_id)
     if out.is_dir():
         raise DatasetError(f"{out}: is a folder; pass a file name such as {out / (episode_id + '.mcap')}")
+    _refuse_existing([out], overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
@@ -323,15 +324,28 @@ def write_episode_mcap(ds: Dataset, episode_id: str, out: Path) -> Path:
     return out
 
 
+def _refuse_existing(paths: list[Path], overwrite: bool) -> None:
+    existing = [p for p in paths if p.exists()]
+    if existing and not overwrite:
+        more = f" and {len(existing) - 1} more" if len(existing) > 1 else ""
+        raise DatasetError(f"{existing[0]}{more}: already exists; pass --overwrite to replace it")
+
+
 def export_mcap_files(
-    ds: Dataset, folder: Path, on_episode: Callable[[str], None] | None = None
+    ds: Dataset, folder: Path, on_episode: Callable[[str], None] | None = None, *, overwrite: bool = False
 ) -> list[Path]:
-    """Write `folder/<episode_id>.mcap` for every episode, in episode order."""
+    """Write `folder/<episode_id>.mcap` for every episode, in episode order.
+
+    Existing files of those names are replaced only with `overwrite` (checked before writing any);
+    other files in `folder` are never touched.
+    """
     if folder.exists() and not folder.is_dir():
         raise DatasetError(f"{folder}: exists and is not a folder; pass a folder to --out with --all")
+    ids = episode_ids(ds)
+    _refuse_existing([folder / f"{e}.mcap" for e in ids], overwrite)
     paths = []
-    for episode_id in episode_ids(ds):
-        paths.append(write_episode_mcap(ds, episode_id, folder / f"{episode_id}.mcap"))
+    for episode_id in ids:
+        paths.append(write_episode_mcap(ds, episode_id, folder / f"{episode_id}.mcap", overwrite=True))
         if on_episode is not None:
             on_episode(episode_id)
     return paths
@@ -344,6 +358,6 @@ def export_dataset_mcap(root: Path, on_episode: Callable[[str], None] | None = N
     """
     ds = open_dataset(root)
     check_content(ds)
-    paths = export_mcap_files(ds, root / MCAP_DIR, on_episode)
+    paths = export_mcap_files(ds, root / MCAP_DIR, on_episode, overwrite=True)  # the dataset's own views
     refresh_derived(root, check=False)
     return paths
