@@ -60,9 +60,14 @@ class Stream:
 
 @dataclass(frozen=True)
 class SourceFile:
-    """A file a drive was read from, with its digest for provenance and rebuild checks."""
+    """A file a drive was read from, identified by content and its own name, never by where it lay.
 
-    path: str
+    `name` is the file's name, or for a file inside a bag folder (ROS2) `FOLDER/FILE` of that bag's own
+    folder: no parent folder and no absolute path, so the same bytes give the same record (and the same
+    version id) wherever they lie. `karnet dataset rebuild` finds a file again by name and sha256.
+    """
+
+    name: str
     sha256: str
     size: int
 

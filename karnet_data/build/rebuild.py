@@ -1,8 +1,8 @@
 """Rerun a dataset's recorded recipe (the derived views, card and manifest, are lineage/commit.py's).
 
 The recipe is meta/provenance.json: the source rebuilt from its description through the source registry,
-and the `IngestConfig` from its recorded dict. Recorded source files are checked by size and sha256
-before anything is built. The same sources, config and library versions give the same version id;
+and the `IngestConfig` from its recorded dict. Recorded source files are found by name and sha256 under
+`--sources DIR` or next to the dataset (`locate.py`) before anything is built. The same sources, config and library versions give the same version id;
 library versions that differ from the recorded ones are reported, since they alone can change bytes.
 """
 
@@ -18,15 +18,15 @@ from pathlib import Path
 from typing import Any
 
 from karnet_data import FORMAT_VERSION
+from karnet_data.build.locate import locate_sources
 from karnet_data.build.pipeline import Progress, build_dataset
 from karnet_data.config import from_dict
-from karnet_data.errors import DatasetError, SourceError
+from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset, open_dataset
-from karnet_data.format.schema import PROVENANCE_PATH
+from karnet_data.format.schema import PROVENANCE_PATH, is_derived
 from karnet_data.lineage.commit import content_changes
-from karnet_data.lineage.diff import Change, compare_files
-from karnet_data.lineage.manifest import is_derived, library_versions, recipe_id
-from karnet_data.records import sha256_file
+from karnet_data.lineage.diff import Change, compare_files, open_comparable
+from karnet_data.lineage.manifest import library_versions, recipe_id
 from karnet_data.sources.base import Source, get_source
 from karnet_data.stages.recipe import IngestConfig
 
@@ -83,42 +83,26 @@ def _register_sources() -> None:
             importlib.import_module(name)
 
 
-def recorded_recipe(ds: Dataset) -> tuple[Source, IngestConfig]:
-    """The source and config a dataset was built with, from meta/provenance.json."""
+def recorded_recipe(ds: Dataset, located: dict[str, Path] | None = None) -> tuple[Source, IngestConfig]:
+    """The source and config a dataset was built with, from meta/provenance.json.
+
+    `located` ({sha256: path}, from `check_source_files`) says where the recorded source files are now.
+    """
     where = str(ds.root / PROVENANCE_PATH)
     described = ds.provenance.get("source")
     if not isinstance(described, dict) or "name" not in described:
         raise DatasetError(f"{where}: no recorded source (key 'source.name'); rebuild with `karnet ingest`")
     _register_sources()
     config = from_dict(IngestConfig, ds.provenance.get("config"), f"{where}: config")
-    return get_source(str(described["name"]), described), config
+    return get_source(str(described["name"]), described, located or {}), config
 
 
-def recorded_source_files(ds: Dataset) -> dict[str, str]:
-    """{path: sha256} of every source file the provenance or episodes.parquet names."""
-    files = {str(f["path"]): str(f["sha256"]) for f in ds.provenance.get("source", {}).get("files", [])}
-    for row in ds.episodes().select(["source_files", "source_sha256"]).to_pylist():
-        files.update(zip(row["source_files"] or [], row["source_sha256"] or [], strict=True))
-    return dict(sorted(files.items()))
+def check_source_files(ds: Dataset, sources: Path | None = None) -> dict[str, Path]:
+    """{sha256: path} of the recorded source files, found under `sources` or next to the dataset.
 
-
-def check_source_files(ds: Dataset) -> None:
-    """Raise SourceError naming the first recorded source file that is missing or changed."""
-    sizes = {str(f["path"]): f.get("size") for f in ds.provenance.get("source", {}).get("files", [])}
-    for path, sha in recorded_source_files(ds).items():
-        file = Path(path)
-        if not file.is_file():
-            raise SourceError(
-                f"{ds.root / PROVENANCE_PATH}: source file {path} (sha256 {sha[:12]}) is missing; "
-                "restore it to rebuild this dataset"
-            )
-        size = sizes.get(path)
-        changed = size is not None and file.stat().st_size != size
-        if changed or sha256_file(file) != sha:
-            raise SourceError(
-                f"source file {path} changed since {ds.root} was built (recorded sha256 {sha[:12]}); "
-                "restore the original to rebuild, or ingest the new file as a new dataset"
-            )
+    Raises SourceError naming the first file that is missing or changed, and how to pass `--sources`.
+    """
+    return locate_sources(ds, sources)
 
 
 def provenance_edited(provenance: dict[str, Any]) -> bool:
@@ -154,15 +138,26 @@ def rebuild(
     workers: int = 1,
     overwrite: bool = False,
     progress: Progress | None = None,
+    sources: Path | None = None,
 ) -> RebuildResult:
-    """Rerun the recipe of `root` into `out`, or into a scratch folder removed afterwards (out=None)."""
-    ds = open_dataset(root)
+    """Rerun the recipe of `root` into `out`, or into a scratch folder removed afterwards (out=None).
+
+    Source files are looked up under `sources` (recursively), else next to the dataset: never relative
+    to the working directory.
+
+    A check (out=None) first verifies `root` whole and refuses a damaged dataset: its manifest's version
+    id no longer stands for its files, so an equal version id would prove nothing. A rebuild into `out`
+    is how a damaged dataset is replaced, so it only warns.
+    """
     if out is not None and out.resolve() == root.resolve():
         raise DatasetError(f"{out}: is the dataset being rebuilt; pass another --out (or --check)")
+    ds = open_comparable(root) if out is None else open_dataset(root, check=False)
     drift = version_drift(ds.provenance.get("versions", {}))
-    warnings = [f"library version differs: {line}" for line in drift] + _modified_warning(ds)
-    check_source_files(ds)
-    source, config = recorded_recipe(ds)
+    warnings = [f"library version differs: {line}" for line in drift]
+    if out is not None:
+        warnings += _modified_warning(ds)
+    located = check_source_files(ds, sources)
+    source, config = recorded_recipe(ds, located)
     target = out if out is not None else _scratch(root)
     same_format = ds.provenance.get("format_version") == FORMAT_VERSION
     log.info("rebuilding %s from its recorded %s source into %s", root, source.name, target)
@@ -170,8 +165,9 @@ def rebuild(
         shutil.rmtree(target, ignore_errors=True)
     try:
         result = build_dataset(
-            source, config, target, workers=workers, overwrite=overwrite, progress=progress
-        )
+            source, config, target, workers=workers, overwrite=overwrite, progress=progress,
+            inputs=[root, *located.values()],  # --out must not replace the dataset or its sources
+        )  # fmt: skip
         rebuilt = open_dataset(target)
         differing = _content_diff(ds, rebuilt)
     finally:

@@ -6,7 +6,8 @@ that (alignment, EKF, classes, images, shards) is shared, so a new source is a n
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from karnet_data.errors import ConfigError
@@ -24,16 +25,23 @@ class Source(Protocol):
         ...
 
     def describe(self) -> dict[str, Any]:
-        """The source's full configuration as JSON values: recorded in provenance.json."""
+        """The source's full configuration as JSON values: recorded in provenance.json.
+
+        Source files appear as `{"name", "sha256", "size"}` (their own names, `SourceFile`), never as
+        paths: the description is part of the recipe and version ids, which must not depend on where
+        the files lie or how their path was spelt.
+        """
         ...
 
 
-SourceFactory = Callable[[dict[str, Any]], Source]
+# factory(described, located): `described` is what `describe()` recorded; `located` maps the sha256 of
+# each recorded source file to where `karnet dataset rebuild` found it on this machine.
+SourceFactory = Callable[[dict[str, Any], Mapping[str, Path]], Source]
 _REGISTRY: dict[str, SourceFactory] = {}
 
 
 def register_source(name: str, factory: SourceFactory) -> None:
-    """Register `factory(described_config) -> Source`, used by `karnet dataset rebuild`."""
+    """Register `factory(described, located) -> Source`, used by `karnet dataset rebuild`."""
     _REGISTRY[name] = factory
 
 
@@ -41,8 +49,8 @@ def source_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_source(name: str, described: dict[str, Any]) -> Source:
-    """Rebuild a source from what its `describe()` recorded."""
+def get_source(name: str, described: dict[str, Any], located: Mapping[str, Path] | None = None) -> Source:
+    """Rebuild a source from what its `describe()` recorded and where its files were found."""
     if name not in _REGISTRY:
         raise ConfigError(f"unknown source {name!r}; known sources: {', '.join(source_names())}")
-    return _REGISTRY[name](described)
+    return _REGISTRY[name](described, located or {})

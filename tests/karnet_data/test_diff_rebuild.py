@@ -12,6 +12,7 @@ from karnet_data.build.pipeline import build_dataset
 from karnet_data.build.rebuild import check_source_files, rebuild, version_drift
 from karnet_data.errors import DatasetError, SourceError
 from karnet_data.format.dataset import open_dataset
+from karnet_data.format.integrity import IntegrityError
 from karnet_data.format.schema import PROVENANCE_PATH
 from karnet_data.lineage.commit import refresh_derived
 from karnet_data.lineage.diff import Change, StatChange, describe, diff_datasets, flatten
@@ -92,10 +93,22 @@ def test_rebuild_of_a_fresh_dataset_gives_its_version_id_and_leaves_nothing(seed
     assert not list(seeds[0].parent.glob(".*rebuild*"))
 
 
-def test_rebuild_after_a_source_setting_was_edited_says_why(seeds: tuple[Path, Path], tmp_path: Path) -> None:
+def test_rebuild_check_refuses_a_dataset_whose_recipe_was_edited(
+    seeds: tuple[Path, Path], tmp_path: Path
+) -> None:
     copy = copy_of(seeds[0], tmp_path)
     edit_provenance(copy, steps=6)
-    result = rebuild(copy)
+    with pytest.raises(
+        IntegrityError,
+        match=rf"cannot compare: {copy} fails verification: .*meta/provenance.json: .*modified",
+    ):
+        rebuild(copy)
+
+
+def test_a_rebuild_into_a_new_folder_after_an_edit_says_why(seeds: tuple[Path, Path], tmp_path: Path) -> None:
+    copy = copy_of(seeds[0], tmp_path)
+    edit_provenance(copy, steps=6)
+    result = rebuild(copy, tmp_path / "edited")
     assert not result.matches
     assert "meta/provenance.json was changed after the build" in result.reason()
     assert {"data/shard-00000.parquet", "meta/provenance.json"} <= {c.key for c in result.differing_files}
@@ -116,18 +129,18 @@ def test_rebuild_refuses_to_write_over_its_own_dataset(seeds: tuple[Path, Path])
 def test_a_missing_source_file_is_named_before_building(seeds: tuple[Path, Path], tmp_path: Path) -> None:
     copy = copy_of(seeds[0], tmp_path)
     gone = tmp_path / "drive.bag"
-    edit_provenance(copy, files=[{"path": str(gone), "sha256": "ab" * 32, "size": 3}])
-    with pytest.raises(SourceError, match=rf"source file {gone} \(sha256 abababababab\) is missing"):
-        check_source_files(open_dataset(copy))
+    edit_provenance(copy, files=[{"name": gone.name, "sha256": "ab" * 32, "size": 3}])
+    with pytest.raises(SourceError, match=r"drive\.bag \(sha256 abababababab\) is missing.*--sources"):
+        check_source_files(open_dataset(copy, check=False))
 
 
 def test_a_changed_source_file_is_named_before_building(seeds: tuple[Path, Path], tmp_path: Path) -> None:
     copy = copy_of(seeds[0], tmp_path)
     bag = tmp_path / "drive.bag"
     bag.write_bytes(b"new")
-    edit_provenance(copy, files=[{"path": str(bag), "sha256": "ab" * 32, "size": 3}])
+    edit_provenance(copy, files=[{"name": bag.name, "sha256": "ab" * 32, "size": 3}])  # found next to it
     with pytest.raises(SourceError, match=rf"source file {bag} changed since .* restore the original"):
-        rebuild(copy)
+        rebuild(copy, tmp_path / "out")
 
 
 def test_version_drift_names_each_library_that_differs() -> None:
@@ -141,5 +154,5 @@ def test_card_refresh_refuses_a_dataset_whose_content_changed(
 ) -> None:
     copy = copy_of(seeds[0], tmp_path)
     (copy / "meta" / "stats.json").write_text("{}\n")
-    with pytest.raises(DatasetError, match=r"meta/stats.json \(changed\)"):
+    with pytest.raises(DatasetError, match=r"meta/stats.json: 3 bytes, .*karnet dataset verify"):
         refresh_derived(copy)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from karnet_data.errors import SourceError
+from karnet_data.errors import ConfigError, SourceError
 from karnet_data.sources.rosbag.bag_reader import BagSet
 from karnet_data.sources.rosbag.inspect import inspect_bags, starter_topic_map
 from karnet_data.sources.rosbag.source import RosbagSource
@@ -37,7 +37,7 @@ def test_report_lists_topics_types_counts_rates_and_span(udacity_bags: bf.Writte
 def test_report_groups_the_split_bags_into_one_drive(udacity_bags: bf.Written) -> None:
     report = inspect_bags([udacity_bags.paths[0].parent], udacity_topic_map())
     ((drive_id, files),) = report.drives
-    assert drive_id == "drive-2016-11-18-10-00-00_camera"  # folder and first bag name
+    assert drive_id == "2016-11-18-10-00-00_camera"  # the first bag's own name, not its folder's
     assert sorted(files) == sorted(str(p) for p in udacity_bags.paths)
 
 
@@ -63,9 +63,16 @@ def test_starter_map_parses_and_picks_what_the_preset_picks(udacity_bags: bf.Wri
 
 def test_starter_map_for_bags_without_vehicle_topics_comments_them_out() -> None:
     text = starter_topic_map({"/cam/image": "sensor_msgs/msg/Image", "/gps": "sensor_msgs/msg/NavSatFix"})
-    topic_map = parse_topic_map(tomllib.loads(text))
+    topic_map = parse_topic_map(tomllib.loads(text), partial=True)
     assert topic_map.camera.topics == ("/cam/image",) and set(topic_map.streams) == {"gnss"}
-    assert "# [[steering.topics]]" in text
+    assert "# [[steering.topics]]  # nothing found; required, as the action class" in text
+    assert "# [[accel.topics]]  # nothing found; optional: leave out to derive it from speed" in text
+
+
+def test_a_starter_map_left_incomplete_is_refused_naming_the_missing_table() -> None:
+    text = starter_topic_map({"/cam/image": "sensor_msgs/msg/Image", "/gps": "sensor_msgs/msg/NavSatFix"})
+    with pytest.raises(ConfigError, match=r"a \[imu\] table is required: the EKF predicts with the IMU"):
+        parse_topic_map(tomllib.loads(text))
 
 
 def test_inspecting_a_missing_path_is_a_source_error(tmp_path: Path) -> None:
@@ -97,3 +104,30 @@ def test_real_compression_is_named(real_fixtures: Path) -> None:
         udacity_topic_map(),
     )
     assert [b.compression for b in report.bags] == ["bz2", "lz4"]
+
+
+def write_json_mcap(path: Path, messages: int = 3) -> Path:
+    """An MCAP as karnet exports it: profile "" and JSON messages (no ROS profile)."""
+    from mcap.writer import Writer
+
+    with path.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="test")
+        schema = writer.register_schema(name="karnet.Frame", encoding="jsonschema", data=b"{}")
+        channel = writer.register_channel(topic="/karnet/frame", message_encoding="json", schema_id=schema)
+        for i in range(messages):
+            t_ns = 1_000_000_000 + i * 50_000_000
+            writer.add_message(channel, log_time=t_ns, data=b"{}", publish_time=t_ns)
+        writer.finish()  # type: ignore[no-untyped-call]
+    return path
+
+
+def test_a_karnet_mcap_export_is_listed_from_its_summary_not_refused(tmp_path: Path) -> None:
+    export = write_json_mcap(tmp_path / "episode.mcap")
+    report = inspect_bags([export], udacity_topic_map())
+    assert report.bags == [] and report.drives == []
+    (listed,) = report.not_ros
+    assert listed.kind == "mcap, profile ''" and listed.message_count == 3
+    (topic,) = listed.topics
+    assert (topic.topic, topic.msgtype, topic.count) == ("/karnet/frame", "karnet.Frame (json)", 3)
+    assert topic.rate_hz is not None and abs(topic.rate_hz - 20.0) < 1e-9

@@ -18,30 +18,42 @@ from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import Drive, SourceFile, StampSource, sha256_file
 from karnet_data.sources import get_source
 from karnet_data.sources.rosbag.bag_files import BagFile, drive_ids, find_bag_paths, group_drives
-from karnet_data.sources.rosbag.bag_reader import raw_header_stamp_ns
+from karnet_data.sources.rosbag.bag_reader import BagSet, raw_header_stamp_ns
 from karnet_data.sources.rosbag.camera import decode_compressed
 from karnet_data.sources.rosbag.drive import RosbagDrive
 from karnet_data.sources.rosbag.signals import smoothed_derivative
 from karnet_data.sources.rosbag.source import RosbagSource
 from karnet_data.sources.rosbag.stamps import choose_stamps, clean_stream, strictly_increasing
 from karnet_data.sources.rosbag.topic_map import (
+    STREAM_NAMES,
     Clock,
     TopicMap,
     load_topic_map,
     parse_topic_map,
     topic_map_to_dict,
 )
+from karnet_data.sources.rosbag.udacity import udacity_topic_map
 from tests.karnet_data import bag_factory as bf
 
 CENTER = "/center_camera/image_color/compressed"
 
 
-def camera_map(topic: str = CENTER, **streams: object) -> TopicMap:
-    return parse_topic_map({"name": "test", "camera": {"topics": [topic]}, **streams})
+def _optional(streams: dict[str, Any]) -> dict[str, Any]:
+    return {
+        name: {"required": False, **spec} if name in STREAM_NAMES else spec for name, spec in streams.items()
+    }
 
 
-def signals_only_map(**streams: object) -> TopicMap:
-    return parse_topic_map({"name": "test", "camera": {"topics": ["/none"], "required": False}, **streams})
+def camera_map(topic: str = CENTER, **streams: Any) -> TopicMap:
+    """A partial map: the camera and the given streams, optional unless they say required = true."""
+    return parse_topic_map(
+        {"name": "test", "camera": {"topics": [topic]}, **_optional(streams)}, partial=True
+    )
+
+
+def signals_only_map(**streams: Any) -> TopicMap:
+    data = {"name": "test", "camera": {"topics": ["/none"], "required": False}, **_optional(streams)}
+    return parse_topic_map(data, partial=True)
 
 
 def only_drive(inputs: list[Path], topic_map: TopicMap) -> RosbagDrive:
@@ -66,24 +78,27 @@ def test_topic_map_round_trips_through_its_dict() -> None:
         steering={"topics": [{"topic": "/s", "fields": {"steering_rad": "angle"}}]},
         options={"steering_ratio": 16.0, "imu_axes": ["x", "-y", "-z"]},
     )
-    assert parse_topic_map(topic_map_to_dict(topic_map)) == topic_map
+    assert parse_topic_map(topic_map_to_dict(topic_map), partial=True) == topic_map
 
 
 @pytest.mark.parametrize(
     ("data", "match"),
     [
-        ({"camera": {"topics": ["/c"]}, "lidar": {}}, r"unknown key\(s\) \['lidar'\]"),
+        ({"camera": {"topics": ["/c"]}, "lidar": {}}, r"unknown key\(s\) lidar; the keys of the top level"),
         ({"imu": {"topics": ["/i"]}}, r"\[camera\] table is required"),
         ({"camera": {"topics": ["/c"]}, "imu": {"topics": []}}, "at least one topic"),
         ({"camera": {"topics": ["/c"]}, "options": {"imu_axes": ["x", "x", "z"]}}, "imu_axes"),
         ({"camera": {"topics": ["/c"]}, "options": {"steering_ratio": 0}}, "steering_ratio"),
         ({"camera": {"topics": ["/c"]}, "imu": {"topics": ["/i"], "clock": "gps"}}, "clock 'gps'"),
-        ({"camera": {"topics": ["/c"]}, "speed": {"topics": [{"topic": "/v", "fields": {"v": "x"}}]}}, "'v'"),
+        (
+            {"camera": {"topics": ["/c"]}, "speed": {"topics": [{"topic": "/v", "fields": {"v": "x"}}]}},
+            r"unknown key\(s\) speed\.topics\.fields\.v; the keys of \[speed\.topics\.fields\] are: speed_mps",
+        ),
     ],
 )
 def test_bad_topic_maps_are_config_errors_naming_the_key(data: dict[str, object], match: str) -> None:
     with pytest.raises(ConfigError, match=match):
-        parse_topic_map(data)
+        parse_topic_map(data, partial=True)
 
 
 def test_load_topic_map_names_a_missing_file_and_bad_toml(tmp_path: Path) -> None:
@@ -162,7 +177,7 @@ def test_raw_header_stamp_matches_deserialised_header(clean_bag: bf.Written) -> 
 
 
 def _bag(path: str, start_s: float, end_s: float) -> BagFile:
-    files = (SourceFile(path=path, sha256="x", size=1),)
+    files = (SourceFile(name=Path(path).name, sha256=path, size=1),)  # a distinct digest per bag
     return BagFile(
         path=path, start_ns=int(start_s * 1e9), end_ns=int(end_s * 1e9), message_count=1, files=files
     )
@@ -183,13 +198,13 @@ def test_bags_group_by_folder_then_by_time_overlap_or_adjacency() -> None:
         ["x_0.bag"],
     ]
     ids = drive_ids(groups)
-    assert ids[:2] == ["a-x_0", "a-y_0"] and len(set(ids)) == 3
+    assert ids[0].startswith("x_0-") and ids[1] == "y_0" and len(set(ids)) == 3  # own names only
 
 
 def test_same_folder_names_get_unique_drive_ids() -> None:
     groups = [[_bag("/p/run/d.bag", 0, 1)], [_bag("/q/run/d.bag", 0, 1)]]
     first, second = drive_ids(groups)
-    assert first != second and first.startswith("run-d-")
+    assert first != second and first.startswith("d-")  # made unique by content, not by folder
 
 
 def test_a_path_that_does_not_exist_is_a_source_error(tmp_path: Path) -> None:
@@ -237,6 +252,18 @@ def test_a_truncated_bag_is_a_source_error_naming_the_file(tmp_path: Path, clean
         RosbagSource([bag], camera_map()).drives()
 
 
+def test_open_errors_say_each_fix_once_and_hold_no_python_repr(tmp_path: Path) -> None:
+    real = bf.write_drive(tmp_path / "src", bf.BagSpec(duration_s=0.5, extras=False)).paths[0]
+    (tmp_path / "cut.bag").write_bytes(real.read_bytes()[:200])  # the index is never reached
+    (tmp_path / "empty.bag").write_bytes(b"")
+    for name in ("cut.bag", "empty.bag"):
+        with pytest.raises(SourceError) as caught:
+            RosbagSource([tmp_path / name], camera_map()).drives()
+        message = str(caught.value)
+        assert message.count("leave it out") == 1, message
+        assert "('" not in message and ",)" not in message, message
+
+
 def test_an_empty_file_is_a_source_error(tmp_path: Path) -> None:
     (tmp_path / "empty.bag").write_bytes(b"")
     with pytest.raises(SourceError, match=r"empty\.bag.*seems to be empty"):
@@ -255,15 +282,26 @@ def test_a_bag_without_messages_is_left_out_and_alone_is_an_error(
 
 def test_missing_required_stream_names_the_drive_bags_and_topics(clean_bag: bf.Written) -> None:
     topic_map = camera_map(gnss={"topics": ["/fix"], "required": True})
-    drive = only_drive(clean_bag.paths, topic_map)
     with pytest.raises(SourceError, match=r"no gnss topic \(/fix\); topics found: .*/vehicle/gps/fix"):
-        drive.read_signals()
+        RosbagSource(clean_bag.paths, topic_map).drives()
+
+
+def test_a_drive_without_a_required_topic_fails_before_any_message_is_read(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    written = bf.write_drive(tmp_path / "no_gnss", bf.BagSpec(duration_s=0.5, gnss_topics=(), extras=False))
+
+    def no_reading(*args: object) -> Iterator[object]:
+        raise AssertionError("a message was read before the topics were checked")
+
+    monkeypatch.setattr(BagSet, "messages", no_reading)
+    with pytest.raises(SourceError, match=r"no_gnss/.*\.bag\): no gnss topic \(/fix or /vehicle/gps/fix\)"):
+        RosbagSource(written.paths, udacity_topic_map()).drives()
 
 
 def test_missing_camera_is_a_source_error(clean_bag: bf.Written) -> None:
-    drive = only_drive(clean_bag.paths, camera_map("/front/image"))
     with pytest.raises(SourceError, match=r"no camera topic \(/front/image\)"):
-        drive.read_signals()
+        RosbagSource(clean_bag.paths, camera_map("/front/image")).drives()
 
 
 def test_optional_streams_that_are_absent_are_noted_not_filled(clean_bag: bf.Written) -> None:
@@ -427,7 +465,7 @@ def test_ros2_bag_folder_mcap_file_and_sqlite_read_through_a_topic_map(tmp_path:
     sqlite = bf.write_ros2_drive(tmp_path / "db_bag", "sqlite3")
     for path in (mcap, next(mcap.glob("*.mcap")), sqlite):
         drive = only_drive([path], topic_map)
-        assert all(Path(f.path).is_file() and len(f.sha256) == 64 for f in drive.source_files())
+        assert all(not Path(f.name).is_absolute() and len(f.sha256) == 64 for f in drive.source_files())
         signals = drive.read_signals()
         assert len(signals.camera_t_ns) == 20 and len(signals.streams["imu"]) == 100
         assert [bf.frame_index_of(f.image) for f in drive.iter_frames() if f.image is not None] == list(
@@ -440,11 +478,12 @@ def test_describe_rebuilds_the_source_and_detects_a_changed_file(tmp_path: Path)
     source = RosbagSource([tmp_path / "d"], camera_map())
     described = source.describe()
     assert described["files"][0]["sha256"] == sha256_file(written.paths[0])
-    rebuilt = get_source("rosbag", described)
+    located = {sha256_file(p): p for p in written.paths}
+    rebuilt = get_source("rosbag", described, located)
     assert [d.drive_id for d in rebuilt.drives()] == [d.drive_id for d in source.drives()]
     written.paths[0].write_bytes(written.paths[0].read_bytes() + b"\0")
-    with pytest.raises(SourceError, match=r"changed since the dataset was built"):
-        get_source("rosbag", described).drives()
+    with pytest.raises(SourceError, match=r"is not among the bags read \(changed or missing\)"):
+        get_source("rosbag", described, located).drives()
 
 
 # --- real recordings ----------------------------------------------------------------------------

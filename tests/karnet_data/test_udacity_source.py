@@ -9,7 +9,14 @@ import pytest
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from karnet_data.errors import ConfigError, SourceError
-from karnet_data.records import GNSS_COLUMNS, IMU_COLUMNS, IMU_ORIENTATION_COLUMNS, DriveSignals, StampSource
+from karnet_data.records import (
+    GNSS_COLUMNS,
+    IMU_COLUMNS,
+    IMU_ORIENTATION_COLUMNS,
+    DriveSignals,
+    StampSource,
+    sha256_file,
+)
 from karnet_data.sources import get_source
 from karnet_data.sources.rosbag.drive import RosbagDrive
 from karnet_data.sources.rosbag.udacity import STEERING_RATIO, UdacitySource, udacity_topic_map
@@ -174,7 +181,8 @@ def test_separate_folders_and_pauses_become_separate_sorted_drives(tmp_path: Pat
         stem="y",
     )
     drives = UdacitySource([tmp_path]).drives()
-    assert [d.drive_id for d in drives] == ["a_run-x", "a_run-y", "b_run-x"]
+    first, copy, y = (d.drive_id for d in drives)  # ids from the bags' own names, never the folders'
+    assert first.startswith("x-") and copy == f"{first}-copy" and y == "y"  # x twice: the same bytes
 
 
 def test_a_gnss_gap_longer_than_the_tolerance_is_counted_not_filled(tmp_path: Path) -> None:
@@ -200,7 +208,7 @@ def test_describe_records_camera_map_and_digests_and_rebuilds(tmp_path: Path) ->
     described = source.describe()
     assert described["camera"] == "right" and described["topic_map"]["camera"]["choice"] == "right"
     assert described["topic_map"]["options"]["steering_ratio"] == 14.8
-    rebuilt = get_source("udacity", described)
+    rebuilt = get_source("udacity", described, {sha256_file(p): p for p in tmp_path.rglob("*.bag")})
     assert rebuilt.describe() == described
     assert rebuilt.drives()[0].read_signals().notes["camera_topic"] == "/right_camera/image_color/compressed"
 

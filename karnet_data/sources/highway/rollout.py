@@ -14,21 +14,24 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 # pygame must not pick the "dummy" video driver: it renders all-black frames. Set before any import.
 if os.environ.get("SDL_VIDEODRIVER", "dummy") == "dummy":
     os.environ["SDL_VIDEODRIVER"] = "offscreen"
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+os.environ["SDL_NO_SIGNAL_HANDLERS"] = "1"  # SDL's own SIGINT/SIGTERM handlers swallowed both signals
 
 import cv2
 import numpy as np
 
 from karnet_data.config import from_dict, to_dict
 from karnet_data.errors import ConfigError, SourceError
+from karnet_data.format.schema import SPLITS
 from karnet_data.records import CameraFrame, DriveSignals, ImageArray, SourceFile, StampSource
 from karnet_data.sources.base import Source, register_source
 from karnet_data.sources.highway.sensors import (
@@ -42,6 +45,7 @@ from karnet_data.sources.highway.sensors import (
 )
 from karnet_data.stages.ekf import EkfConfig
 from karnet_data.stages.recipe import IngestConfig
+from karnet_data.stages.splits import TIME_BLOCKS, SplitConfig, split_method, time_block_splits
 
 START_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z: a fixed clock keeps stamps reproducible
 EPISODE_SPACING_NS = 3600 * 10**9
@@ -171,6 +175,27 @@ class HighwaySource:
         return described
 
 
+WINDOW_FRAMES = 5  # one training window: T = 4 frames in, the next one predicted
+
+
+def min_trainable_steps(config: HighwayConfig, split: SplitConfig) -> int:
+    """Fewest `steps` per episode that give every split one window of WINDOW_FRAMES frames.
+
+    Split by episode, an episode needs one window; split by time blocks (fewer episodes than
+    `split.min_episodes_for_episode_split`), its smallest block (15 % by default) needs one.
+    """
+    if split_method(config.episodes, split) != TIME_BLOCKS:
+        return WINDOW_FRAMES
+    wanted = [s for s, f in zip(SPLITS, split.fractions, strict=True) if f > 0]
+    dt_ns = 10**9 // config.camera_hz
+    for steps in range(WINDOW_FRAMES, 100_000):
+        t_ns = np.arange(steps, dtype=np.int64) * dt_ns
+        names = time_block_splits(t_ns, (0, int(t_ns[-1])), split)
+        if all(names.count(s) >= WINDOW_FRAMES for s in wanted):
+            return steps
+    raise ConfigError(f"split fractions {split.fractions} leave a split too small for any episode length")
+
+
 def highway_ingest_config(gnss_sigma_m: float = 1.0) -> IngestConfig:
     """The pipeline settings of the highway recipes (an `IngestConfig`).
 
@@ -184,7 +209,7 @@ def highway_ingest_config(gnss_sigma_m: float = 1.0) -> IngestConfig:
     return IngestConfig(ekf=ekf)
 
 
-def _from_described(described: dict[str, Any]) -> Source:
+def _from_described(described: dict[str, Any], _located: Mapping[str, Path]) -> Source:
     fields = {k: v for k, v in described.items() if k != "name"}
     return HighwaySource(from_dict(HighwayConfig, fields, "provenance.source"))
 

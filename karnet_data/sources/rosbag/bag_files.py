@@ -4,8 +4,9 @@ Inputs (files and folders) expand into bag paths, with an unfinished `.bag.activ
 non-bag file refused by name. Each bag is scanned from its index for its span and message count,
 with the size and sha256 of its file(s). Files become drives by folder, and within a folder by
 time: bags sorted by start time join the current drive while they start no later than `join_gap_s`
-after its end (overlap or adjacency); a longer pause starts a new drive. Drive ids are
-`FOLDER-STEM`, made unique with a hash of the folder where needed.
+after its end (overlap or adjacency); a longer pause starts a new drive. A drive's id is the stem
+of its first bag's own name (never a parent folder's name), made unique with a digest of the drive's
+content where two drives share a stem: where the bags lie never changes an id.
 """
 
 from __future__ import annotations
@@ -27,21 +28,27 @@ ROS2_SUFFIXES = (".mcap", ".db3")
 class BagFile:
     """One bag (a ROS1 file, a ROS2 folder or storage file) with its span from the index."""
 
-    path: str
+    path: str  # where the bag lies on this machine: for reading only, never recorded
     start_ns: int
     end_ns: int
     message_count: int
     files: tuple[SourceFile, ...]  # the file itself; for a ROS2 folder, metadata.yaml and storage files
+
+    @property
+    def name(self) -> str:
+        """The bag's own name: its file name, or its folder's name for a ROS2 bag folder."""
+        return Path(self.path).name
 
 
 def find_bag_paths(inputs: Sequence[Path]) -> list[Path]:
     """Expand files and folders into bag paths, sorted; bad paths are a SourceError naming them."""
     if not inputs:
         raise SourceError("no input given; pass one or more .bag files, ROS2 bag folders or folders of bags")
-    found: list[Path] = []
+    found: dict[Path, Path] = {}  # one entry per file however its path is spelt (relative, absolute)
     for path in inputs:
-        found.extend(_expand(path))
-    return sorted(set(found))
+        for bag in _expand(path):
+            found.setdefault(bag.resolve(), bag)
+    return sorted(found.values(), key=lambda p: (str(p.resolve().parent), p.name))
 
 
 def _expand(path: Path) -> list[Path]:
@@ -92,7 +99,11 @@ def scan_bag(path: Path, *, digest: bool = True) -> BagFile:
         end_ns=end if count else 0,
         message_count=count,
         files=tuple(
-            SourceFile(path=str(f), sha256=sha256_file(f) if digest else "", size=f.stat().st_size)
+            SourceFile(
+                name=f.relative_to(path.parent).as_posix(),  # the bag's own name (and folder), no parent
+                sha256=sha256_file(f) if digest else "",
+                size=f.stat().st_size,
+            )
             for f in files
         ),
     )
@@ -102,13 +113,13 @@ def group_drives(bags: Sequence[BagFile], join_gap_s: float) -> list[list[BagFil
     """Bags by folder, then by time: a bag joins while it starts <= join_gap_s after the end."""
     by_folder: dict[str, list[BagFile]] = {}
     for bag in bags:
-        by_folder.setdefault(str(Path(bag.path).parent), []).append(bag)
+        by_folder.setdefault(str(Path(bag.path).resolve().parent), []).append(bag)
     gap_ns = round(join_gap_s * 1e9)
     groups: list[list[BagFile]] = []
     for folder in sorted(by_folder):
         current: list[BagFile] = []
         end_ns = 0
-        for bag in sorted(by_folder[folder], key=lambda b: (b.start_ns, b.path)):
+        for bag in sorted(by_folder[folder], key=lambda b: (b.start_ns, b.name)):
             if current and bag.start_ns > end_ns + gap_ns:
                 groups.append(current)
                 current = []
@@ -119,20 +130,26 @@ def group_drives(bags: Sequence[BagFile], join_gap_s: float) -> list[list[BagFil
 
 
 def drive_ids(groups: Sequence[Sequence[BagFile]]) -> list[str]:
-    """`FOLDER-STEM` per drive (the first bag name in sorted order), unique with a hash if needed."""
+    """The stem of each drive's first bag name (sorted), unique with a content digest if needed.
 
-    def base(group: Sequence[BagFile]) -> str:
-        first = min(Path(b.path) for b in group)
-        stem = first.name.removesuffix(first.suffix) if first.suffix else first.name
-        return _safe_id(f"{first.parent.name}-{stem}" if first.parent.name else stem)
-
-    bases = [base(g) for g in groups]
-    ids = []
+    Only the bags' own names and bytes count, so copying bags elsewhere or naming them by another
+    path keeps every id (the parent folder's name once made `..-sample` of `../sample.bag`).
+    """
+    bases = [_safe_id(_stem(min(b.name for b in g))) for g in groups]
+    ids: list[str] = []
     for name, group in zip(bases, groups, strict=True):
         if bases.count(name) > 1:
-            name += "-" + hashlib.sha256(str(Path(group[0].path).parent).encode()).hexdigest()[:8]
+            shas = sorted(f.sha256 for b in group for f in b.files)
+            name += "-" + hashlib.sha256(",".join(shas).encode()).hexdigest()[:8]
+        while name in ids:  # the same bytes twice (copies of one bag): number the copies in order
+            name += "-copy"
         ids.append(name)
     return ids
+
+
+def _stem(name: str) -> str:
+    suffix = Path(name).suffix
+    return name.removesuffix(suffix) if suffix else name
 
 
 def _safe_id(text: str) -> str:

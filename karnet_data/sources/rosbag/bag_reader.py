@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import queue
+import re
 import struct
 import threading
 from collections.abc import Generator, Iterator, Sequence
@@ -44,14 +45,23 @@ def open_reader(path: Path) -> Reader1 | Reader2:
 
 
 def _open_error(path: Path, err: Exception) -> str:
-    text = str(err) or type(err).__name__
+    text = _plain(err)
     if "not indexed" in text or "damaged" in text or "Could not read" in text or "Got only" in text:
-        fix = f"the recording was interrupted or cut short: `rosbag reindex {path}` (ROS1)"
+        fix = f"the recording was interrupted or cut short: `rosbag reindex {path}` (ROS1), or leave it out"
     elif "empty" in text:
         fix = "the file is empty: leave it out"
     else:
-        fix = "check that it is a complete ROS1 bag (format 2.0), ROS2 bag folder or MCAP file"
-    return f"cannot open bag {path}: {text}; {fix}, or leave it out"
+        fix = (
+            "check that it is a complete ROS1 bag (format 2.0), ROS2 bag folder or MCAP file, or leave it out"
+        )
+    return f"cannot open bag {path}: {text}; {fix}"
+
+
+def _plain(err: Exception) -> str:
+    """The error's text without the Python tuple repr rosbags puts in some ("damaged: ('...',)")."""
+    text = str(err) or type(err).__name__
+    text = re.sub(r"""\((['"])(.*?)\1,\)""", r"\2", text)  # ('Header could not be read.',)
+    return text.rstrip(". ")  # the caller goes on after a semicolon
 
 
 @dataclass(frozen=True)

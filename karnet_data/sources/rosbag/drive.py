@@ -73,6 +73,19 @@ class RosbagDrive:
                 receive.append(msg.receive_ns)
         return self._plan(topic, header, receive)
 
+    def check_topics(self) -> None:
+        """Fail now, before any message is read, if a required topic is missing or unreadable.
+
+        Uses only the bags' connection records, so a bag without GNSS is refused in a moment
+        instead of after a pass over every message; the error names the stream, the bags and the
+        topics they hold.
+        """
+        with BagSet([f.path for f in self.files]) as bags:
+            topics = bags.topics()
+            self._camera_selection(topics, bags)
+            for name, (spec, conns) in self._stream_selection(topics, bags).items():
+                self._fields(name, spec, conns[0][1])
+
     # -- signals -------------------------------------------------------------------------------
 
     def read_signals(self) -> DriveSignals:

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.reader import make_reader
 from rosbags.interfaces import Connection
 from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag1 import reader as reader1_module
@@ -23,7 +24,7 @@ from rosbags.rosbag2 import Reader as Reader2
 from karnet_data.sources.rosbag.bag_files import drive_ids, find_bag_paths, group_drives, scan_bag
 from karnet_data.sources.rosbag.bag_reader import open_reader
 from karnet_data.sources.rosbag.camera import CAMERA_TYPES, COMPRESSED_TYPE
-from karnet_data.sources.rosbag.topic_map import IMU_TYPE, NAVSATFIX_TYPE, STREAM_NAMES, TopicMap
+from karnet_data.sources.rosbag.topic_map import IMU_TYPE, MANDATORY, NAVSATFIX_TYPE, STREAM_NAMES, TopicMap
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class TopicReport:
 @dataclass(frozen=True)
 class BagReport:
     path: str
-    kind: str  # "ros1" or "ros2"
+    kind: str  # "ros1", "ros2", or "mcap, profile '...'" for an MCAP file that is not a ROS bag
     compression: str  # ROS1 chunk compression(s): "none", "lz4", "bz2"; ROS2: its format or "none"
     start_ns: int
     end_ns: int
@@ -68,6 +69,7 @@ class InspectReport:
     drives: list[tuple[str, list[str]]]  # drive id and its bag paths, as the source groups them
     topic_map: str
     matches: list[StreamMatch]
+    not_ros: list[BagReport] = field(default_factory=list)  # MCAP files of another profile (karnet's export)
 
     def topic_types(self) -> dict[str, str]:
         return {t.topic: t.msgtype for bag in self.bags for t in bag.topics}
@@ -75,13 +77,58 @@ class InspectReport:
 
 def inspect_bags(paths: Sequence[Path], topic_map: TopicMap, *, join_gap_s: float = 5.0) -> InspectReport:
     """Report on the bags found under `paths`; errors are SourceErrors naming the bad file."""
-    bag_paths = find_bag_paths(paths)
+    found = find_bag_paths(paths)
+    not_ros = [r for r in map(_mcap_report, found) if r is not None]
+    bag_paths = [p for p in found if str(p) not in {r.path for r in not_ros}]
+    if not bag_paths:
+        return InspectReport([], [], topic_map.name, _matches(topic_map, set()), not_ros)
     bags = [_report(p) for p in bag_paths]
     spans = [scan_bag(p, digest=False) for p in bag_paths]
     groups = group_drives([s for s in spans if s.message_count], join_gap_s)
     drives = sorted((i, [b.path for b in g]) for i, g in zip(drive_ids(groups), groups, strict=True))
     present = {t.topic for bag in bags for t in bag.topics if t.count}
-    return InspectReport(bags, drives, topic_map.name, _matches(topic_map, present))
+    return InspectReport(bags, drives, topic_map.name, _matches(topic_map, present), not_ros)
+
+
+def _mcap_report(path: Path) -> BagReport | None:
+    """Channels, schemas and counts of an MCAP file whose profile is not ROS (None: a ROS bag).
+
+    karnet's own exports are such files (profile "", JSON messages): listed here from the MCAP
+    summary, since rosbags refuses them ("Profile is not ros2").
+    """
+    if path.suffix != ".mcap" or not path.is_file():
+        return None
+    try:
+        with path.open("rb") as stream:
+            reader = make_reader(stream)
+            profile = reader.get_header().profile
+            if profile in ("ros1", "ros2"):
+                return None
+            summary = reader.get_summary()
+    except Exception:  # not readable as MCAP: the bag reader names the problem
+        return None
+    if summary is None or summary.statistics is None:
+        return BagReport(str(path), f"mcap, profile {profile!r}", "unknown", 0, 0, 0, [])
+    stats = summary.statistics
+    compression = sorted({c.compression or "none" for c in summary.chunk_indexes}) or ["none"]
+    span_s = max(stats.message_end_time - stats.message_start_time, 0) / 1e9
+    topics = []
+    for channel_id, channel in summary.channels.items():
+        count = stats.channel_message_counts.get(channel_id, 0)
+        schema = summary.schemas.get(channel.schema_id)
+        name = f"{schema.name if schema else '(no schema)'} ({channel.message_encoding})"
+        rate = (count - 1) / span_s if count > 1 and span_s > 0 else None
+        encoding = schema.encoding if schema else "none"
+        topics.append(TopicReport(channel.topic, name, count, rate, None, None, encoding))
+    return BagReport(
+        path=str(path),
+        kind=f"mcap, profile {profile!r}",
+        compression=", ".join(compression),
+        start_ns=stats.message_start_time,
+        end_ns=stats.message_end_time,
+        message_count=stats.message_count,
+        topics=sorted(topics, key=lambda t: t.topic),
+    )
 
 
 def _report(path: Path) -> BagReport:
@@ -188,7 +235,7 @@ def starter_topic_map(topic_types: dict[str, str], name: str = "my_car") -> str:
         "[options]",
         "steering_ratio = 1.0  # steering-wheel angle / road-wheel angle (14.8 on the Lincoln MKZ)",
         "",
-        "[camera]  # the first topic present in a drive is used; keep only the front camera(s)",
+        "[camera]  # required: the first topic present in a drive is used; keep only the front camera(s)",
         f"topics = {_toml_list(_camera_topics(topic_types))}",
     ]
     for stream in STREAM_NAMES:
@@ -216,12 +263,20 @@ def _stream_lines(stream: str, topic_types: dict[str, str]) -> list[str]:
         elif (stream, msgtype) in _KNOWN_FIELDS:
             found.append((topic, _KNOWN_FIELDS[(stream, msgtype)]))
     if not found:
+        need = (
+            f"required, as {MANDATORY[stream]}: fill in, or the map is refused"
+            if stream in MANDATORY
+            else "optional: leave out to derive it from speed"
+        )
         return [
-            f"# [[{stream}.topics]]  # nothing found: fill in or leave out",
+            f"# [[{stream}.topics]]  # nothing found; {need}",
             '# topic = "/TOPIC"',
             f"# {_PLACEHOLDERS[stream]}",
         ]
-    lines = [f"[{stream}]", f"required = {'true' if stream in ('imu', 'gnss') else 'false'}"]
+    if stream in MANDATORY:
+        lines = [f"[{stream}]  # required: {MANDATORY[stream]}", "required = true  # false is refused"]
+    else:
+        lines = [f"[{stream}]", "required = false  # a drive without it derives accel from speed"]
     for topic, fields in found:
         lines += ["", f"[[{stream}.topics]]", f"topic = {json.dumps(topic)}  # {topic_types[topic]}"]
         if fields:

@@ -33,7 +33,7 @@ choice, outliers, order, duplicates) and `camera` (frame decoding). Import each 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -58,13 +58,18 @@ class RosbagSource:
         topic_map: TopicMap,
         *,
         join_gap_s: float = 5.0,
+        recorded_drives: Mapping[str, Sequence[Path]] | None = None,
         expected_sha256: dict[str, str] | None = None,
     ) -> None:
+        """`recorded_drives` ({drive id: bag paths}, from a rebuild) replaces the grouping by folder and
+        time, so a rebuild gives the recorded drives however the bags are laid out now;
+        `expected_sha256` ({sha256: file name}) are the recorded files, each of which must be read."""
         if not join_gap_s >= 0:
             raise ConfigError(f"join_gap_s must be >= 0, got {join_gap_s}")
         self.inputs = [Path(p) for p in inputs]
         self.topic_map = topic_map
         self.join_gap_s = float(join_gap_s)
+        self._recorded = recorded_drives
         self._expected = expected_sha256
         self._drives: list[RosbagDrive] | None = None
 
@@ -72,13 +77,14 @@ class RosbagSource:
         return list(self._scan())
 
     def describe(self) -> dict[str, Any]:
-        files = [f for d in self._scan() for f in d.source_files()]
+        """Files by own name, sha256, size and drive: no path, so where the bags lie never counts."""
+        files = [
+            {"drive": d.drive_id, "name": f.name, "sha256": f.sha256, "size": f.size}
+            for d in self._scan()
+            for f in d.source_files()
+        ]
         return {
-            "inputs": [str(p) for p in self.inputs],
-            "files": sorted(
-                ({"path": f.path, "sha256": f.sha256, "size": f.size} for f in files),
-                key=lambda f: f["path"],
-            ),
+            "files": sorted(files, key=lambda f: (f["drive"], f["name"], f["sha256"])),
             "join_gap_s": self.join_gap_s,
             "topic_map": topic_map_to_dict(self.topic_map),
         }
@@ -98,34 +104,75 @@ class RosbagSource:
         if not bags:
             names = ", ".join(b.path for b in empty)
             raise SourceError(f"no messages in any input bag ({names}); pass bags that hold recordings")
-        groups = group_drives(bags, self.join_gap_s)
+        if self._recorded is not None:
+            ids, groups = _recorded_groups(bags, self._recorded)
+        else:
+            groups = group_drives(bags, self.join_gap_s)
+            ids = drive_ids(groups)
         drives = [
             RosbagDrive(drive_id=i, files=g, topic_map=self.topic_map)
-            for i, g in zip(drive_ids(groups), groups, strict=True)
+            for i, g in zip(ids, groups, strict=True)
         ]
+        for drive in drives:
+            drive.check_topics()  # a missing required topic fails here, not after reading the bags
         return sorted(drives, key=lambda d: d.drive_id)
 
     def _check_expected(self, bags: Iterable[BagFile]) -> None:
         if self._expected is None:
             return
-        have = {f.path: f.sha256 for b in bags for f in b.files}
-        for path, sha in sorted(self._expected.items()):
-            if path not in have:
-                raise SourceError(f"recorded input {path} is missing; restore it to rebuild this dataset")
-            if have[path] != sha:
+        have = {f.sha256 for b in bags for f in b.files}
+        for sha, name in sorted(self._expected.items(), key=lambda item: item[1]):
+            if sha not in have:
                 raise SourceError(
-                    f"input {path} changed since the dataset was built (sha256 "
-                    f"{have[path][:12]}..., recorded {sha[:12]}...); restore it to rebuild"
+                    f"recorded source file {name} (sha256 {sha[:12]}) is not among the bags read (changed or "
+                    "missing); restore it to rebuild"
                 )
 
 
-def source_from_description(described: dict[str, Any]) -> RosbagSource:
-    """Rebuild a RosbagSource from its `describe()` output, checking the input digests."""
+def _recorded_groups(
+    bags: list[BagFile], recorded: Mapping[str, Sequence[Path]]
+) -> tuple[list[str], list[list[BagFile]]]:
+    """The recorded drives (ids and bags) of a rebuild; bags left out as empty stay out."""
+    by_path = {Path(b.path).resolve(): b for b in bags}
+    ids = sorted(recorded)
+    groups = [
+        sorted(
+            (by_path[p.resolve()] for p in recorded[i] if p.resolve() in by_path),
+            key=lambda b: (b.start_ns, b.name),
+        )
+        for i in ids
+    ]
+    return ids, groups
+
+
+def bag_inputs(described: dict[str, Any], located: Mapping[str, Path]) -> dict[str, list[Path]]:
+    """{drive id: bag paths} from the recorded files and where a rebuild found each (by sha256).
+
+    A recorded name `FOLDER/FILE` lies inside a ROS2 bag folder: the bag is that folder.
+    """
+    drives: dict[str, list[Path]] = {}
+    for f in described["files"]:
+        path = located[str(f["sha256"])]
+        bag = path.parents[len(Path(str(f["name"])).parts) - 2] if "/" in str(f["name"]) else path
+        if bag not in drives.setdefault(str(f["drive"]), []):
+            drives[str(f["drive"])].append(bag)
+    return drives
+
+
+def expected_files(described: dict[str, Any]) -> dict[str, str]:
+    return {str(f["sha256"]): str(f["name"]) for f in described["files"]}
+
+
+def source_from_description(described: dict[str, Any], located: Mapping[str, Path]) -> RosbagSource:
+    """Rebuild a RosbagSource from its `describe()` output and the files a rebuild found."""
+    drives = bag_inputs(described, located)
     return RosbagSource(
-        described["inputs"],
-        parse_topic_map(described["topic_map"], "recorded topic map"),
+        [p for paths in drives.values() for p in paths],
+        # partial: a recorded map is rebuilt as it was, even if today's checks would refuse it
+        parse_topic_map(described["topic_map"], "recorded topic map", partial=True),
         join_gap_s=float(described["join_gap_s"]),
-        expected_sha256={f["path"]: f["sha256"] for f in described["files"]},
+        recorded_drives=drives,
+        expected_sha256=expected_files(described),
     )
 
 

@@ -4,8 +4,13 @@ A topic map (TOML, parsed with tomllib) names, per canonical stream, the topics 
 and the message field paths that fill that stream's columns, plus the camera topics (plain or per
 named choice, with per-bag swaps) and a few options (steering ratio, IMU axes, tolerances). This
 module holds the frozen dataclasses of a map, the default field paths of well-known message types,
-and the parsing and validation of the TOML, whose errors name the file and the bad key; it reads no
-bags.
+and the parsing and validation of the TOML (values read by type in `toml_values`), whose errors
+name the file, the key, the expected type and the value; it reads no bags.
+
+What an ingest needs decides what a map may leave out (`MANDATORY`): the camera (the frames' clock),
+IMU and GNSS (the EKF), steering (the action class) and speed (a column of every frame) are required,
+and `required = false` on them is refused when the map is read. Only [accel] is optional: without its
+topic the acceleration is derived from speed (`options.accel_from_speed`).
 """
 
 from __future__ import annotations
@@ -29,6 +34,15 @@ from karnet_data.records import (
     SPEED_COLUMNS,
     STEERING_COLUMNS,
 )
+from karnet_data.sources.rosbag.toml_values import (
+    boolean,
+    no_unknown,
+    number,
+    str_list,
+    string,
+    table,
+    type_error,
+)
 
 STREAM_COLUMNS: dict[str, tuple[str, ...]] = {
     "imu": IMU_COLUMNS + IMU_ORIENTATION_COLUMNS,
@@ -40,6 +54,15 @@ STREAM_COLUMNS: dict[str, tuple[str, ...]] = {
 STREAM_NAMES = tuple(STREAM_COLUMNS)
 # Columns a sample must have finite; IMU orientation may be unknown (NaN) and the sample kept.
 REQUIRED_COLUMNS: dict[str, tuple[str, ...]] = {**STREAM_COLUMNS, "imu": IMU_COLUMNS}
+
+# Why an ingest cannot do without each of these; quoted by the errors that refuse leaving one out.
+MANDATORY: dict[str, str] = {
+    "camera": "the camera stamps are the clock of the frames",
+    "imu": "the EKF predicts with the IMU",
+    "gnss": "the EKF corrects with the GNSS fixes",
+    "steering": "the action class of every frame is made from steering and acceleration",
+    "speed": "speed_mps is a column of every frame, and accel is derived from it without [accel]",
+}
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 NAVSATFIX_TYPE = "sensor_msgs/msg/NavSatFix"
@@ -83,7 +106,9 @@ class TopicSpec:
 @dataclass(frozen=True, kw_only=True)
 class StreamSpec:
     topics: tuple[TopicSpec, ...]
-    required: bool = False
+    required: bool = (
+        True  # a drive without any of its topics is an error (read from TOML: accel only may be false)
+    )
     clock: Clock = Clock.HEADER
 
 
@@ -155,25 +180,59 @@ def load_topic_map(path: Path) -> TopicMap:
         raise ConfigError(
             f"topic map {path} does not exist; `karnet inspect BAG --topic-map` prints a starter"
         ) from None
+    except IsADirectoryError:
+        raise ConfigError(f"topic map {path} is a folder; pass the .toml file to --topics") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"topic map {path} is not UTF-8 text (byte {err.start}); save it as UTF-8 TOML"
+        ) from None
+    except OSError as err:
+        raise ConfigError(f"topic map {path} cannot be read ({err.strerror})") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"topic map {path} is not valid TOML: {err}") from None
-    return parse_topic_map(data, where=str(path))
+    return parse_topic_map(data, where=f"topic map {path}")
 
 
-def parse_topic_map(data: dict[str, Any], where: str = "topic map") -> TopicMap:
-    """A topic map from TOML tables (or from `topic_map_to_dict` output)."""
-    known = {"name", "description", "camera", "options", *STREAM_NAMES}
-    _no_unknown(data, known, where)
+def parse_topic_map(data: dict[str, Any], where: str = "topic map", *, partial: bool = False) -> TopicMap:
+    """A topic map from TOML tables (or from `topic_map_to_dict` output), every value type-checked.
+
+    A map is complete unless `partial`: it has every stream an ingest needs (`MANDATORY`), none of
+    them marked `required = false`, and an acceleration (an [accel] table or `accel_from_speed`).
+    A partial map (tests, tools reading a few streams) may leave streams out or make them optional.
+    """
+    no_unknown(data, {"name", "description", "camera", "options", *STREAM_NAMES}, where, "")
     if "camera" not in data:
-        raise ConfigError(f"{where}: a [camera] table is required")
-    streams = {n: _parse_stream(n, data[n], f"{where}: [{n}]") for n in STREAM_NAMES if n in data}
-    return TopicMap(
-        name=str(data.get("name", "custom")),
-        description=str(data.get("description", "")),
-        camera=_parse_camera(data["camera"], f"{where}: [camera]"),
-        streams=streams,
-        options=_parse_options(data.get("options", {}), f"{where}: [options]"),
+        raise ConfigError(f"{where}: a [camera] table is required (the camera is the clock of the frames)")
+    topic_map = TopicMap(
+        name=string(data, "name", where, "custom"),
+        description=string(data, "description", where, ""),
+        camera=_parse_camera(table(data, "camera", where), where),
+        streams={n: _parse_stream(n, table(data, n, where), where) for n in STREAM_NAMES if n in data},
+        options=_parse_options(table(data, "options", where), where),
     )
+    if not partial:
+        _check_complete(topic_map, where)
+    return topic_map
+
+
+def _check_complete(topic_map: TopicMap, where: str) -> None:
+    """Refuse, naming the key, a map that leaves out or makes optional a stream an ingest needs."""
+    if not topic_map.camera.required:
+        raise ConfigError(f"{where}: camera.required = false is not allowed: {MANDATORY['camera']}")
+    for name in STREAM_NAMES:
+        if name not in MANDATORY:
+            continue
+        if name not in topic_map.streams:
+            raise ConfigError(f"{where}: a [{name}] table is required: {MANDATORY[name]}; add its topics")
+        if not topic_map.streams[name].required:
+            raise ConfigError(f"{where}: {name}.required = false is not allowed: {MANDATORY[name]}")
+    if not topic_map.options.accel_from_speed:
+        accel = topic_map.streams.get("accel")
+        if accel is None or not accel.required:
+            raise ConfigError(
+                f"{where}: options.accel_from_speed = false needs an [accel] table with required = true "
+                "(the action class needs an acceleration on every frame)"
+            )
 
 
 def topic_map_to_dict(topic_map: TopicMap) -> dict[str, Any]:
@@ -184,97 +243,105 @@ def topic_map_to_dict(topic_map: TopicMap) -> dict[str, Any]:
     return out
 
 
-def _no_unknown(data: Any, known: set[str], where: str) -> None:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a table, got {data!r}")
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-
-
-def _parse_clock(value: Any, where: str) -> Clock:
+def _parse_clock(data: dict[str, Any], where: str, prefix: str) -> Clock:
+    value = string(data, "clock", where, Clock.HEADER.value, prefix)
     try:
         return Clock(value)
     except ValueError:
-        raise ConfigError(f"{where}: clock {value!r} must be 'header' or 'receive'") from None
+        raise ConfigError(f"{where}: {prefix}.clock {value!r} must be 'header' or 'receive'") from None
 
 
-def _str_tuple(value: Any, where: str) -> tuple[str, ...]:
-    if isinstance(value, str) or not all(isinstance(v, str) for v in value):
-        raise ConfigError(f"{where}: expected a list of topic names, got {value!r}")
-    return tuple(value)
+# --- the tables -----------------------------------------------------------------------------------
 
 
-def _parse_stream(name: str, data: Any, where: str) -> StreamSpec:
-    _no_unknown(data, {"topics", "required", "clock"}, where)
-    topics = []
-    for item in data.get("topics", []):
-        if isinstance(item, str):
-            item = {"topic": item}
-        _no_unknown(item, {"topic", "fields"}, f"{where} topic")
-        if "topic" not in item:
-            raise ConfigError(f"{where}: every entry of topics needs topic = '/name', got {item!r}")
-        fields = item.get("fields", {})
-        _no_unknown(fields, set(STREAM_COLUMNS[name]), f"{where} fields")
-        topics.append(TopicSpec(topic=str(item["topic"]), fields={str(k): str(v) for k, v in fields.items()}))
+def _parse_stream(name: str, data: dict[str, Any], where: str) -> StreamSpec:
+    no_unknown(data, {"topics", "required", "clock"}, where, name)
+    items = data.get("topics", [])
+    if not isinstance(items, list | tuple):
+        raise type_error(where, f"{name}.topics", "a list of topic names or of {topic, fields} tables", items)
+    topics = tuple(_parse_topic(name, item, where) for item in items)
     if not topics:
-        raise ConfigError(f"{where}: list at least one topic, e.g. topics = ['/imu/data']")
+        raise ConfigError(f"{where}: {name}.topics: list at least one topic, e.g. topics = ['/imu/data']")
     return StreamSpec(
-        topics=tuple(topics),
-        required=bool(data.get("required", False)),
-        clock=_parse_clock(data.get("clock", "header"), where),
+        topics=topics,
+        required=boolean(data, "required", where, name != "accel", name),
+        clock=_parse_clock(data, where, name),
     )
 
 
-def _parse_camera(data: Any, where: str) -> CameraSpec:
-    _no_unknown(data, {"topics", "choices", "choice", "swaps", "required", "clock"}, where)
-    choices = {str(k): _str_tuple(v, f"{where} choices.{k}") for k, v in data.get("choices", {}).items()}
-    topics = _str_tuple(data.get("topics", []), f"{where} topics")
+def _parse_topic(name: str, item: Any, where: str) -> TopicSpec:
+    key = f"{name}.topics"
+    if isinstance(item, str):
+        return TopicSpec(topic=item)
+    if not isinstance(item, dict):
+        raise type_error(where, key, "a list of topic names or of {topic, fields} tables", item)
+    no_unknown(item, {"topic", "fields"}, where, key)
+    if "topic" not in item:
+        raise ConfigError(f"{where}: every entry of {key} needs topic = '/name', got {item!r}")
+    fields = table(item, "fields", where, key)
+    no_unknown(fields, set(STREAM_COLUMNS[name]), where, f"{key}.fields")
+    return TopicSpec(
+        topic=string(item, "topic", where, "", key),
+        fields={k: string(fields, k, where, "", f"{key}.fields") for k in fields},
+    )
+
+
+def _parse_camera(data: dict[str, Any], where: str) -> CameraSpec:
+    no_unknown(data, {"topics", "choices", "choice", "swaps", "required", "clock"}, where, "camera")
+    choices_table = table(data, "choices", where, "camera")
+    choices = {k: str_list(v, where, f"camera.choices.{k}") for k, v in choices_table.items()}
+    topics = str_list(data.get("topics", []), where, "camera.topics")
     if not choices and not topics:
-        raise ConfigError(f"{where}: give topics = [...] or a [camera.choices] table")
-    choice = str(data.get("choice", next(iter(sorted(choices)), "")))
+        raise ConfigError(f"{where}: [camera] needs topics = [...] or a [camera.choices] table")
+    choice = string(data, "choice", where, next(iter(sorted(choices)), ""), "camera")
     if choices and choice not in choices:
-        raise ConfigError(f"{where}: choice {choice!r} is not one of {sorted(choices)}")
-    swaps = []
-    for item in data.get("swaps", []):
-        _no_unknown(item, {"glob", "choices"}, f"{where} swaps")
-        pair = _str_tuple(item["choices"], f"{where} swaps.choices")
-        if len(pair) != 2 or not set(pair) <= set(choices):
-            raise ConfigError(f"{where}: a swap names two of {sorted(choices)}, got {list(pair)}")
-        swaps.append(CameraSwap(glob=str(item["glob"]), choices=(pair[0], pair[1])))
+        raise ConfigError(f"{where}: camera.choice {choice!r} is not one of {sorted(choices)}")
+    swaps = data.get("swaps", [])
+    if not isinstance(swaps, list | tuple):
+        raise type_error(where, "camera.swaps", "a list of {glob, choices} tables", swaps)
     return CameraSpec(
         topics=topics,
         choices=choices,
         choice=choice,
-        swaps=tuple(swaps),
-        required=bool(data.get("required", True)),
-        clock=_parse_clock(data.get("clock", "header"), where),
+        swaps=tuple(_parse_swap(item, sorted(choices), where) for item in swaps),
+        required=boolean(data, "required", where, True, "camera"),
+        clock=_parse_clock(data, where, "camera"),
     )
 
 
-def _parse_options(data: Any, where: str) -> MapOptions:
+def _parse_swap(item: Any, choices: list[str], where: str) -> CameraSwap:
+    key = "camera.swaps"
+    if not isinstance(item, dict):
+        raise type_error(where, key, "a list of {glob, choices} tables", item)
+    no_unknown(item, {"glob", "choices"}, where, key)
+    missing = [k for k in ("glob", "choices") if k not in item]
+    if missing:
+        raise ConfigError(f"{where}: every entry of {key} needs glob = '...' and choices = [A, B]")
+    pair = str_list(item["choices"], where, f"{key}.choices")
+    if len(pair) != 2 or not set(pair) <= set(choices):
+        raise ConfigError(f"{where}: {key}.choices names two of {choices}, got {list(pair)}")
+    return CameraSwap(glob=string(item, "glob", where, "", key), choices=(pair[0], pair[1]))
+
+
+def _parse_options(data: dict[str, Any], where: str) -> MapOptions:
     defaults = MapOptions()
-    _no_unknown(data, set(to_dict(defaults)), where)
-    axes = tuple(str(a) for a in data.get("imu_axes", defaults.imu_axes))
+    no_unknown(data, set(to_dict(defaults)), where, "options")
+    axes = str_list(data.get("imu_axes", defaults.imu_axes), where, "options.imu_axes")
     if len(axes) != 3 or not set(axes) <= set(_AXES) or len({a[-1] for a in axes}) != 3:
-        raise ConfigError(f"{where}: imu_axes {list(axes)} must permute x, y, z with optional '-'")
+        raise ConfigError(f"{where}: options.imu_axes {list(axes)} must permute x, y, z with optional '-'")
     numbers = {
-        k: _number(v, f"{where} {k}") for k, v in data.items() if k not in ("imu_axes", "accel_from_speed")
+        k: number(data, k, where, getattr(defaults, k), "options")
+        for k in data
+        if k not in ("imu_axes", "accel_from_speed")
     }
     for key, value in numbers.items():
         if not math.isfinite(value) or (key != "steering_sign" and value <= 0):
-            raise ConfigError(f"{where}: {key} = {value} must be a positive number")
+            raise ConfigError(f"{where}: options.{key} = {value} must be a positive number")
     if numbers.get("steering_sign", 1.0) not in (1.0, -1.0):
-        raise ConfigError(f"{where}: steering_sign must be 1 or -1")
+        raise ConfigError(f"{where}: options.steering_sign must be 1 or -1")
     return replace(
         defaults,
         **numbers,
         imu_axes=(axes[0], axes[1], axes[2]),
-        accel_from_speed=bool(data.get("accel_from_speed", defaults.accel_from_speed)),
+        accel_from_speed=boolean(data, "accel_from_speed", where, defaults.accel_from_speed, "options"),
     )
-
-
-def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{where}: expected a number, got {value!r}")
-    return float(value)

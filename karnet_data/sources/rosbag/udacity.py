@@ -10,14 +10,14 @@ smoothed derivative of the speed (`/vehicle/twist`, else `steering_report.speed`
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from karnet_data.records import Drive
 from karnet_data.sources.base import register_source
-from karnet_data.sources.rosbag.source import RosbagSource
+from karnet_data.sources.rosbag.source import RosbagSource, bag_inputs, expected_files
 from karnet_data.sources.rosbag.topic_map import TopicMap, parse_topic_map
 
 CAMERAS = ("center", "left", "right")
@@ -44,6 +44,7 @@ class UdacitySource:
         camera: str = "center",
         join_gap_s: float = 5.0,
         topic_map: TopicMap | None = None,
+        recorded_drives: Mapping[str, Sequence[Path]] | None = None,
         expected_sha256: dict[str, str] | None = None,
     ) -> None:
         self.camera = camera
@@ -51,6 +52,7 @@ class UdacitySource:
             inputs,
             topic_map.with_camera(camera) if topic_map else udacity_topic_map(camera),
             join_gap_s=join_gap_s,
+            recorded_drives=recorded_drives,
             expected_sha256=expected_sha256,
         )
 
@@ -65,14 +67,17 @@ class UdacitySource:
         return {"camera": self.camera, **self._bags.describe()}
 
 
-def source_from_description(described: dict[str, Any]) -> UdacitySource:
-    """Rebuild from `describe()`: the recorded map (not today's preset) and the recorded digests."""
+def source_from_description(described: dict[str, Any], located: Mapping[str, Path]) -> UdacitySource:
+    """Rebuild from `describe()`: the recorded map (not today's preset), drives and digests."""
+    drives = bag_inputs(described, located)
     return UdacitySource(
-        described["inputs"],
+        [p for paths in drives.values() for p in paths],
         camera=str(described["camera"]),
         join_gap_s=float(described["join_gap_s"]),
-        topic_map=parse_topic_map(described["topic_map"], "recorded topic map"),
-        expected_sha256={f["path"]: f["sha256"] for f in described["files"]},
+        # partial: a recorded map is rebuilt as it was, even if today's checks would refuse it
+        topic_map=parse_topic_map(described["topic_map"], "recorded topic map", partial=True),
+        recorded_drives=drives,
+        expected_sha256=expected_files(described),
     )
 
 

@@ -1,0 +1,295 @@
+"""Closed-loop driving in highway-env: the ingest camera, sensors and EKF, online, under a policy.
+
+One episode: reset with a seed, warm up under highway-env's IDM autopilot (traffic settles, the online
+EKF starts), then hand the ego to the policy at the camera rate (the control is held between frames).
+The policy sees what a car would: the last `window` heading-up frames (rendered as ingest renders
+them), the online EKF's corrected and predicted state at those frames, the CAN speed and a command
+(`stages.targets.Command`, from the lane's heading change over the next second at the current
+speed, the route planner's view). Sensors are `sensors.py`'s, drawn one sample at a time.
+
+Metrics (from the hand-over): distance_m (path length), route_completion = min(distance / route_m,
+1) until a collision, leaving the road or the time limit, mean_speed_mps, collision, offroad.
+Axes: controls are ROS-convention (steering positive left); highway-env's are flipped here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from karnet_data.records import FloatArray, ImageArray
+from karnet_data.sources.highway.rollout import (
+    START_NS,
+    HighwayConfig,
+    _autopilot,
+    _make_env,
+    _render,
+    _restored_vehicle_classes,
+    _trajectory,
+    highway_ingest_config,
+)
+from karnet_data.sources.highway.sensors import can_streams, gnss_stream, imu_stream
+from karnet_data.stages.ekf import EkfConfig, OnlineEkf
+from karnet_data.stages.targets import COMMAND_HORIZON_S, Command, command_from_heading_change
+
+EVAL_EPISODES = 10  # `karnet eval-drive` defaults
+EVAL_SEED = 0
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriveConfig:
+    highway: HighwayConfig = HighwayConfig(warmup_s=3.0)
+    route_m: float = 150.0  # the fixed route length of an episode
+    time_limit_s: float = 40.0  # after the hand-over
+    window: int = 4  # frames per observation (KARNet's T)
+    expert_speed_mps: float = 8.0  # the IDM target speed (the middle of ingest's 4-12 m/s)
+    ekf: EkfConfig = field(default_factory=lambda: highway_ingest_config().ekf)
+
+
+@dataclass(frozen=True)
+class Observation:
+    frames: list[ImageArray]  # the last `window` frames, oldest first (fewer at the start)
+    corrected: FloatArray  # (len(frames), 4) online EKF [east, north, v_east, v_north]; NaN before start
+    predicted: FloatArray  # (len(frames), 4)
+    speed_mps: float  # CAN
+    command: int  # stages.targets.Command
+    dt_s: float  # control period
+
+
+@dataclass(frozen=True)
+class Control:
+    steering_rad: float  # road-wheel angle, positive left
+    accel_mps2: float
+
+
+class Controls(Protocol):
+    """What a policy returns: `Control`, or any object with these (karnet_models.driving.policy)."""
+
+    @property
+    def steering_rad(self) -> float: ...
+
+    @property
+    def accel_mps2(self) -> float: ...
+
+
+class Policy(Protocol):
+    """Maps an observation to a control. `autopilot` policies leave the ego to highway-env's IDM."""
+
+    name: str
+    autopilot: bool
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: Observation) -> Controls: ...
+
+
+@dataclass(frozen=True)
+class Step:
+    """One control decision, for a recorder (`eval-drive --mcap`)."""
+
+    t_ns: int
+    frame: ImageArray  # the newest camera frame
+    corrected: FloatArray  # (4,) the online EKF at the frame; NaN before it started
+    control: Controls
+    speed_mps: float
+    command: int
+
+
+Recorder = Callable[[Step], None]
+
+
+class ExpertPolicy:
+    """highway-env's IDM/MOBIL autopilot, the driver of the dataset."""
+
+    name, autopilot = "expert", True
+
+    def reset(self) -> None:
+        return None
+
+    def act(self, obs: Observation) -> Control:
+        return Control(0.0, 0.0)  # unused: the IDM vehicle drives itself
+
+
+class StraightPolicy:
+    """The wheel held at zero, the speed held by a proportional throttle."""
+
+    name, autopilot = "straight", False
+
+    def __init__(self, speed_mps: float = 8.0) -> None:
+        self.speed_mps = speed_mps
+
+    def reset(self) -> None:
+        return None
+
+    def act(self, obs: Observation) -> Control:
+        return Control(0.0, float(np.clip(self.speed_mps - obs.speed_mps, -3.0, 3.0)))
+
+
+BUILTIN_POLICIES = {"expert": ExpertPolicy, "straight": StraightPolicy}
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    seed: int
+    route_completion: float
+    distance_m: float
+    mean_speed_mps: float
+    collision: bool
+    offroad: bool
+    duration_s: float
+
+
+def run_episode(
+    policy: Policy, config: DriveConfig, seed: int, record: Recorder | None = None
+) -> EpisodeResult:
+    """One seeded episode; the same seed gives the same result. `record` sees every decision."""
+    policy.reset()
+    with _restored_vehicle_classes():
+        env = _make_env(config.highway)
+        try:
+            return _Episode(env.unwrapped, policy, config, seed, record).run()
+        finally:
+            env.close()
+
+
+class _Episode:
+    def __init__(
+        self, env: Any, policy: Policy, config: DriveConfig, seed: int, record: Recorder | None = None
+    ) -> None:
+        hw = config.highway
+        self.env, self.policy, self.config, self.seed, self.record = env, policy, config, seed, record
+        env.reset(seed=seed % 2**31)
+        self.ego = _autopilot(env, np.random.default_rng([seed, 0]), hw)
+        self.ego.target_speed = config.expert_speed_mps
+        self.rng = np.random.default_rng([seed, 1])  # sensor noise
+        self.ekf = OnlineEkf(config.ekf)
+        self.dt_s = 1.0 / hw.sim_hz
+        self.dt_ns = round(self.dt_s * 1e9)
+        self.every = hw.sim_hz // hw.camera_hz
+        self.gnss_every = max(1, round(hw.sim_hz / hw.sensors.gnss_hz))
+        self.can_every = max(1, round(hw.sim_hz / hw.sensors.can_hz))
+        self.log: list[list[float]] = []  # rollout._run's columns, sim axes
+        self.frames: deque[tuple[int, ImageArray]] = deque(maxlen=config.window)
+
+    def run(self) -> EpisodeResult:
+        warmup = round(self.config.highway.warmup_s / self.dt_s)
+        limit = warmup + round(self.config.time_limit_s / self.dt_s)
+        distance = 0.0
+        control: Controls = Control(0.0, 0.0)
+        k = 0
+        for k in range(limit):
+            if k == warmup and not self.policy.autopilot:
+                self.ego = _plain_vehicle(self.env, self.ego)
+            frame_due = k >= warmup and (k - warmup) % self.every == 0
+            if frame_due and not self.policy.autopilot:  # the autopilot needs no camera
+                control = self._decide(k)
+            ego = self.ego
+            state = [*ego.position, ego.heading, ego.speed]
+            self.env.road.act()
+            if k >= warmup and not self.policy.autopilot:
+                ego.action = {"steering": -control.steering_rad, "acceleration": control.accel_mps2}
+            steering = float(ego.action["steering"])
+            self.log.append(
+                [*state, steering, float(ego.action["acceleration"]), math.atan(0.5 * math.tan(steering))]
+            )
+            self._sense(k)
+            self.env.road.step(self.dt_s)
+            if k >= warmup:
+                distance += float(np.hypot(*(ego.position - state[:2])))
+            if ego.crashed or not ego.on_road or distance >= self.config.route_m:
+                break
+        driven_s = max(k + 1 - warmup, 0) * self.dt_s
+        return EpisodeResult(
+            seed=self.seed,
+            route_completion=min(distance / self.config.route_m, 1.0),
+            distance_m=distance,
+            mean_speed_mps=distance / driven_s if driven_s else 0.0,
+            collision=bool(self.ego.crashed),
+            offroad=bool(not self.ego.on_road),
+            duration_s=driven_s,
+        )
+
+    def _decide(self, k: int) -> Controls:
+        t_ns = START_NS + k * self.dt_ns
+        self.frames.append((t_ns, _render(self.env, self.ego, self.config.highway)))
+        states = [self.ekf.state_at(t, self.every * self.dt_s) for t, _ in self.frames]
+        nan = np.full(4, np.nan)
+        obs = Observation(
+            frames=[image for _, image in self.frames],
+            corrected=np.array([nan if s is None else s[0] for s in states]),
+            predicted=np.array([nan if s is None else s[1] for s in states]),
+            speed_mps=float(self.ego.speed),
+            command=self._command(),
+            dt_s=self.every * self.dt_s,
+        )
+        control = self.policy.act(obs)
+        if self.record is not None:
+            step = Step(t_ns, obs.frames[-1], obs.corrected[-1], control, obs.speed_mps, obs.command)
+            self.record(step)
+        return control
+
+    def _sense(self, k: int) -> None:
+        """Sample k-1's sensors, complete once step k's action is known (IMU: velocity k-1 -> k)."""
+        if k == 0:
+            return
+        traj = _trajectory(np.array(self.log[-2:]), self.config.highway, self.dt_s)
+        t_ns = START_NS + (k - 1) * self.dt_ns
+        sensors = self.config.highway.sensors
+        self.ekf.imu(t_ns, imu_stream(traj, self.config.highway.sim_hz, sensors, self.rng).values[0])
+        if (k - 1) % self.gnss_every == 0:
+            lla = gnss_stream(traj, self.config.highway.sim_hz, sensors, self.rng).values[0]
+            self.ekf.gnss(t_ns, (float(lla[0]), float(lla[1]), float(lla[2])))
+        if (k - 1) % self.can_every == 0:
+            speed = can_streams(traj, self.config.highway.sim_hz, sensors)["speed"].values[0, 0]
+            self.ekf.speed(t_ns, float(speed))
+
+    def _command(self) -> int:
+        """The lane's heading change over the distance of the next COMMAND_HORIZON_S at the current speed."""
+        network = self.env.road.network
+        index = self.ego.lane_index
+        lane = network.get_lane(index)
+        s, _ = lane.local_coordinates(self.ego.position)
+        ahead = s + max(float(self.ego.speed), 0.0) * COMMAND_HORIZON_S
+        if ahead > lane.length:
+            next_index = network.next_lane(
+                index, route=getattr(self.ego, "route", None), position=self.ego.position
+            )
+            ahead -= lane.length
+            lane = network.get_lane(next_index)
+        delta_sim = _wrap(lane.heading_at(ahead) - network.get_lane(index).heading_at(s))
+        return int(command_from_heading_change(np.array([-delta_sim]))[0])  # sim y is down: flip
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _plain_vehicle(env: Any, ego: Any) -> Any:
+    """Swap the IDM ego for a plain kinematic vehicle at the same state: it does what it is told."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    plain = Vehicle(env.road, ego.position.copy(), heading=ego.heading, speed=ego.speed)
+    plain.color = ego.color
+    plain.action = dict(ego.action)
+    env.road.vehicles[env.road.vehicles.index(ego)] = plain
+    env.controlled_vehicles = [plain]
+    return plain
+
+
+def summarise_episodes(results: list[EpisodeResult]) -> dict[str, Any]:
+    """The eval-drive metrics: means over episodes, infractions per km over the total distance."""
+    km = sum(r.distance_m for r in results) / 1000.0
+    return {
+        "episodes": len(results),
+        "route_completion": float(np.mean([r.route_completion for r in results])),
+        "collisions_per_km": sum(r.collision for r in results) / km if km else math.inf,
+        "offroad_per_km": sum(r.offroad for r in results) / km if km else math.inf,
+        "distance_m": float(np.mean([r.distance_m for r in results])),
+        "mean_speed_mps": float(np.mean([r.mean_speed_mps for r in results])),
+        "command_names": {c.value: c.name.lower() for c in Command},
+    }
