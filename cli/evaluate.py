@@ -22,10 +22,11 @@ def eval_classifier(
     workers: LoaderWorkers = 0,
     as_json: AsJson = False,
 ) -> None:
-    """Accuracy, balanced accuracy, macro F1, per-class precision and recall and the confusion matrix.
+    """Balanced accuracy, macro F1, accuracy, per-class precision and recall and the confusion matrix,
+    beside the majority class of the train split.
 
-    Writes eval-SPLIT.json and confusion-SPLIT.png into the model's run folder; warns when the dataset
-    is not the version the classifier was trained on.
+    Writes eval-SPLIT.json (with each window's true and predicted class) and confusion-SPLIT.png into the
+    model's run folder; warns when the dataset is not the version the classifier was trained on.
     """
     from karnet_models.evaluate import evaluate_classifier
     from karnet_models.training.stages import Runtime
@@ -38,9 +39,14 @@ def eval_classifier(
     if as_json:
         typer.echo(json.dumps(report, sort_keys=True))
         return
+    majority = report["majority_class"]
     typer.echo(
-        f"{split}: {report['windows']} windows, accuracy {report['accuracy']:.4f}, "
-        f"balanced accuracy {report['balanced_accuracy']:.4f}, macro F1 {report['macro_f1']:.4f}"
+        f"{split}: {report['windows']} windows, balanced accuracy {report['balanced_accuracy']:.4f}, "
+        f"macro F1 {report['macro_f1']:.4f}, accuracy {report['accuracy']:.4f}"
+    )
+    typer.echo(
+        f"majority class ({majority['class']}): balanced accuracy {majority['balanced_accuracy']:.4f}, "
+        f"macro F1 {majority['macro_f1']:.4f}, accuracy {majority['accuracy']:.4f}"
     )
     typer.echo(
         f"report: {model / f'eval-{split}.json'}, confusion matrix: {model / f'confusion-{split}.png'}"

@@ -2,7 +2,13 @@
 
 Inputs (`ClassifierInput`): `karnet`, the paper's `[l̂_{t+1}, l_t]` from a frozen KARNet (the prediction
 after the window's last frame, and that frame's latent); `latent`, the autoencoder latent l_t alone;
-`ekf`, the normalised EKF states of the window alone (T x [s^c, s^p]). The last two are baselines.
+`ekf`, the normalised EKF states of the window alone (T x [s^c, s^p], in the run's state form). The last
+two are baselines.
+
+The features are z-scored with the train split's mean and std (buffers, so a checkpoint carries them)
+before the head: latents and states come in very different scales. Training and evaluation compute the
+features once per split (`karnet_models.features`) and call `classify`; `forward` is the same on a batch
+of windows.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from torch import Tensor, nn
 
 from karnet_data.format.schema import NUM_CLASSES
 from karnet_models.karnet import KARNet, KARNetConfig
+from karnet_models.metrics import ClassWeights
 
 
 class ClassifierInput(enum.StrEnum):
@@ -31,6 +38,7 @@ class ClassifierConfig:
     hidden: tuple[int, ...] = (128, 128, 64)
     num_classes: int = NUM_CLASSES
     karnet: KARNetConfig | None = None  # the frozen feature network; None for `ekf`
+    class_weights: ClassWeights = ClassWeights.BALANCED  # of the cross-entropy, from the train split
 
 
 def in_features(kind: ClassifierInput, karnet: KARNetConfig | None, window: int, state_dim: int = 4) -> int:
@@ -54,6 +62,15 @@ class ActionClassifier(nn.Module):
         for w_in, w_out in itertools.pairwise(widths):
             layers += [nn.Linear(w_in, w_out), nn.ReLU(inplace=True)]
         self.head = nn.Sequential(*layers, nn.Linear(widths[-1], config.num_classes))
+        self.feature_mean: Tensor
+        self.feature_std: Tensor
+        self.register_buffer("feature_mean", torch.zeros(config.in_features))
+        self.register_buffer("feature_std", torch.ones(config.in_features))
+
+    def set_scaling(self, features: Tensor) -> None:
+        """Z-score the head's input with the mean and std of (N, F) train features."""
+        self.feature_mean.copy_(features.mean(dim=0))
+        self.feature_std.copy_(features.std(dim=0).clamp_min(1e-6))  # a constant feature is only centred
 
     def train(self, mode: bool = True) -> ActionClassifier:
         super().train(mode)
@@ -75,6 +92,10 @@ class ActionClassifier(nn.Module):
         predicted = self.features.predict_latents(latents, state_c, state_p)
         return torch.cat([predicted[:, -1], latents[:, -1]], dim=-1)  # (B, 2L): [l̂_{t+1}, l_t]
 
+    def classify(self, features: Tensor) -> Tensor:
+        """(B, F) features from `extract` -> (B, classes) logits."""
+        logits: Tensor = self.head((features - self.feature_mean) / self.feature_std)
+        return logits
+
     def forward(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
-        logits: Tensor = self.head(self.extract(frames, state_c, state_p))
-        return logits  # (B, classes)
+        return self.classify(self.extract(frames, state_c, state_p))  # (B, classes)

@@ -1,7 +1,9 @@
 """Scoring a trained classifier on a dataset split.
 
-`evaluate_classifier` writes `eval-<split>.json` and `confusion-<split>.png` into the classifier's run
-folder and returns the same report. It checks the dataset's version id against the one the classifier
+`evaluate_classifier` writes `eval-<split>.json` (scores, the per-window true and predicted classes, and the
+majority-class row: always the train split's commonest class) and `confusion-<split>.png` into the
+classifier's run folder and returns the same report. It scores best.pt on features computed once per
+split from the checkpoint's own frozen network (cached there as features-<split>.pt). It checks the dataset's version id against the one the classifier
 was trained on and records a mismatch (the CLI also warns on stderr); it never refuses to score.
 """
 
@@ -11,77 +13,40 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import torch
 
 from karnet_data.config import canonical_json
 from karnet_data.format.dataset import open_dataset
-from karnet_data.format.schema import NUM_CLASSES, SPLITS
+from karnet_data.format.schema import SPLITS
 from karnet_data.stages.actions import class_table
-from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput
+from karnet_models.classifier import ActionClassifier, ClassifierConfig
 from karnet_models.errors import WindowError
+from karnet_models.features import SplitFeatures, split_features, window_labels
+from karnet_models.metrics import (
+    IntArray,
+    classification_metrics,
+    confusion_matrix,
+    majority_class_metrics,
+)
 from karnet_models.training.config import BEST_CHECKPOINT, Stage
-from karnet_models.training.loop import loader, resolve_device
+from karnet_models.training.loop import resolve_device
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import Runtime
-from karnet_models.windows import WindowBatches, WindowDataset
+from karnet_models.windows import FrameIndex, WindowDataset
 
-IntArray = npt.NDArray[np.int64]
-
-
-def confusion_matrix(true: IntArray, predicted: IntArray, num_classes: int = NUM_CLASSES) -> IntArray:
-    """Counts: rows are true classes, columns predicted classes."""
-    matrix = np.zeros((num_classes, num_classes), dtype=np.int64)
-    np.add.at(matrix, (true, predicted), 1)
-    return matrix
-
-
-def classification_metrics(matrix: IntArray) -> dict[str, Any]:
-    """Accuracy, balanced accuracy, macro F1 and per-class precision and recall of a confusion matrix.
-
-    As scikit-learn defines them: balanced accuracy is the mean recall over classes that occur; macro F1
-    averages over classes that occur or are predicted, a class never predicted has precision 0 there.
-    Per-class precision (recall) is None for a class never predicted (never present).
-    """
-    tp = np.diag(matrix).astype(np.float64)
-    support = matrix.sum(axis=1)
-    predicted = matrix.sum(axis=0)
-    total = int(matrix.sum())
-    precision = [float(tp[k] / predicted[k]) if predicted[k] else None for k in range(len(tp))]
-    recall = [float(tp[k] / support[k]) if support[k] else None for k in range(len(tp))]
-    f1 = []
-    for k in range(len(tp)):
-        if support[k] or predicted[k]:
-            p, r = precision[k] or 0.0, recall[k] or 0.0
-            f1.append(2 * p * r / (p + r) if p + r else 0.0)
-    present = [r for r in recall if r is not None]
-    return {
-        "accuracy": float(tp.sum() / total) if total else 0.0,
-        "balanced_accuracy": float(np.mean(present)) if present else 0.0,
-        "macro_f1": float(np.mean(f1)) if f1 else 0.0,
-        "precision": precision,
-        "recall": recall,
-        "support": support.tolist(),
-        "confusion_matrix": matrix.tolist(),
-        "windows": total,
-    }
+__all__ = ["classification_metrics", "confusion_matrix", "evaluate_classifier", "predict"]
 
 
 @torch.no_grad()
-def predict(
-    model: ActionClassifier, windows: WindowDataset, *, batch_size: int, workers: int
-) -> tuple[IntArray, IntArray]:
-    """(true, predicted) class of every window, in order."""
+def predict(model: ActionClassifier, features: SplitFeatures, *, batch_size: int) -> IntArray:
+    """The predicted class of every window of precomputed features, in order."""
     device = next(model.parameters()).device
-    batches = WindowBatches(windows.groups(), batch_size, seed=0, shuffle=False)
-    true, predicted = [], []
     model.eval()
-    for batch in loader(windows, batches, workers, device):
-        frames = batch["frames"].to(device).float().div_(255.0)
-        logits = model(frames, batch["state_c"].to(device), batch["state_p"].to(device))
-        true.append(batch["label"].numpy())
-        predicted.append(logits.argmax(dim=1).cpu().numpy())
-    return np.concatenate(true).astype(np.int64), np.concatenate(predicted).astype(np.int64)
+    out = [
+        model.classify(features.features[i : i + batch_size].to(device)).argmax(dim=1).cpu()
+        for i in range(0, len(features.labels), batch_size)
+    ]
+    return torch.cat(out).numpy().astype(np.int64) if out else np.zeros(0, dtype=np.int64)
 
 
 def evaluate_classifier(
@@ -102,16 +67,22 @@ def evaluate_classifier(
     model = ActionClassifier(classifier)
     load_weights(model, load_checkpoint(model_dir, BEST_CHECKPOINT), model_dir)
     model.to(resolve_device(runtime.device))
-    windows = WindowDataset(
-        dataset,
-        split,
-        window=config.train.window,
-        normaliser=config.data.normaliser,
-        images=classifier.input is not ClassifierInput.EKF,
+    normaliser, window = config.data.normaliser, config.train.window
+    index = FrameIndex(dataset, normaliser.state)
+    features = split_features(
+        model, dataset, split, window=window, normaliser=normaliser, cache_dir=model_dir, index=index
     )
-    windows.require(1, "evaluation")
-    true, predicted = predict(model, windows, batch_size=batch_size, workers=runtime.workers)
+    if len(features.labels) == 0:
+        WindowDataset(
+            dataset, split, window=window, normaliser=normaliser, images=False, index=index
+        ).require(1, "evaluation")
+    true = features.labels.numpy().astype(np.int64)
+    predicted = predict(model, features, batch_size=batch_size)
     matrix = confusion_matrix(true, predicted, classifier.num_classes)
+    train_windows = WindowDataset(
+        dataset, "train", window=window, normaliser=normaliser, images=False, index=index
+    )
+    majority = majority_class_metrics(window_labels(train_windows), true, classifier.num_classes)
     warnings = []
     mismatch = dataset.version_id != config.data.version_id
     if mismatch:
@@ -124,16 +95,23 @@ def evaluate_classifier(
         "model": str(model_dir),
         "checkpoint": BEST_CHECKPOINT,
         "input": str(classifier.input),
+        "state": str(normaliser.state),
         "dataset": {"path": str(data), "version_id": dataset.version_id, "recipe_id": dataset.recipe_id},
         "trained_on": {"version_id": config.data.version_id, "recipe_id": config.data.recipe_id},
         "dataset_version_mismatch": mismatch,
         "warnings": warnings,
         "class_labels": [str(row["label"]) for row in class_table()],
         **classification_metrics(matrix),
+        "majority_class": {k: majority[k] for k in ("class", "accuracy", "balanced_accuracy", "macro_f1")},
+        "true": true.tolist(),
+        "predicted": predicted.tolist(),
     }
     (model_dir / f"eval-{split}.json").write_text(canonical_json(report))
     from karnet_models.plots import confusion
 
-    title = f"{split}: accuracy {report['accuracy']:.3f}, balanced {report['balanced_accuracy']:.3f}"
+    title = (
+        f"{split}: balanced accuracy {report['balanced_accuracy']:.3f}, macro F1 {report['macro_f1']:.3f}, "
+        f"accuracy {report['accuracy']:.3f}"
+    )
     confusion(matrix, report["class_labels"], model_dir / f"confusion-{split}.png", title=title)
     return report

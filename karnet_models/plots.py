@@ -1,4 +1,4 @@
-"""PNG pictures of a run: loss curves, frame strips, a confusion matrix.
+"""PNG pictures of a run: loss curves, frame strips, a confusion matrix; and learning curves of several.
 
 matplotlib's object API (Figure + Agg canvas), never pyplot: no global backend, no windows, safe in
 worker processes and tests.
@@ -6,7 +6,7 @@ worker processes and tests.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +20,13 @@ def _save(fig: Figure, path: Path) -> None:
     fig.savefig(path, dpi=100)
 
 
+def _column(rows: Sequence[Mapping[str, str]], phase: str, key: str) -> list[tuple[int, float]]:
+    return [(int(r["step"]), float(r[key])) for r in rows if r["phase"] == phase and r.get(key)]
+
+
 def loss_curves(rows: Sequence[dict[str, str]], path: Path, *, title: str) -> None:
-    """Training loss per step (and its running mean) and validation loss per evaluation."""
+    """Training loss per step (and its running mean) and validation loss per evaluation; for a classifier
+    also its validation balanced accuracy (right axis), the score best.pt is chosen by."""
     fig = Figure(figsize=(7, 4), layout="constrained")
     ax = fig.add_subplot()
     for phase, style in (("train", "-"), ("val", "o-")):
@@ -39,7 +44,34 @@ def loss_curves(rows: Sequence[dict[str, str]], path: Path, *, title: str) -> No
     ax.set_title(title)
     ax.grid(alpha=0.3)
     if ax.lines:
-        ax.legend()
+        ax.legend(loc="upper left")
+    scores = _column(rows, "val", "balanced_accuracy")
+    if scores:
+        right = ax.twinx()
+        steps, values = np.array(scores).T
+        right.plot(steps, values, "s-", color="tab:purple", label="val balanced accuracy")
+        right.set_ylim(0.0, 1.0)
+        right.set_ylabel("balanced accuracy")
+        right.legend(loc="upper right")
+    _save(fig, path)
+
+
+def learning_curves(
+    series: Mapping[str, Sequence[tuple[int, float]]], path: Path, *, title: str, ylabel: str
+) -> None:
+    """One line per run: (step, value) points, e.g. the validation loss or balanced accuracy of each."""
+    fig = Figure(figsize=(7, 4), layout="constrained")
+    ax = fig.add_subplot()
+    for label, points in series.items():
+        if points:
+            steps, values = np.array(points).T
+            ax.plot(steps, values, ".-", label=label)
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if ax.lines:
+        ax.legend(fontsize=7)
     _save(fig, path)
 
 

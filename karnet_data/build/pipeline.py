@@ -145,7 +145,11 @@ def _run_pool(
     # Workers fork from a clean server that has imported the libraries once (spawn paid ~3 s each).
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(
-        ["karnet_data.stages.drive", "karnet_data.sources.highway.rollout", "karnet_data.sources.rosbag.source"]
+        [
+            "karnet_data.stages.drive",
+            "karnet_data.sources.highway.rollout",
+            "karnet_data.sources.rosbag.source",
+        ]
     )
     with context.Manager() as manager:  # its server process ignores SIGINT itself
         pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_ignore_sigint)

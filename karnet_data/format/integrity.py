@@ -79,7 +79,6 @@ def check_digest(root: Path, path: Path, actual: str, entry: FileEntry) -> None:
         )
 
 
-
 def check_manifest(root: Path, manifest: Manifest, shards: Iterable[str], meta: Iterable[str]) -> None:
     """The cheap check at open; `shards` (from info.json) must be listed, `meta` read files inside.
 

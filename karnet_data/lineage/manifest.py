@@ -51,7 +51,6 @@ def recipe_id(config: dict[str, Any], source: dict[str, Any], versions: dict[str
     return digest({"config": config, "source": source, "versions": versions, "format": FORMAT_VERSION})
 
 
-
 def list_files(root: Path) -> list[str]:
     """Every file below `root` except the manifest itself, as sorted POSIX relative paths."""
     paths = (p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())

@@ -6,11 +6,15 @@ with Adam and a cosine schedule, and keeps the run folder (see `config` for its 
 
 The batch order is a function of (seed, epoch), and a checkpoint records how far into its epoch it was,
 so a run stopped and resumed ends with the same weights as one that never stopped.
+
+Validation runs at the end of every epoch, or every `eval_every` steps; best.pt keeps the best validation
+score by the task's `select`: the lowest loss, or (classifiers) the highest balanced accuracy.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import logging
 import math
 import os
@@ -18,13 +22,18 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol, cast
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 from torch.optim.lr_scheduler import LRScheduler
 from torch.utils.data import DataLoader
+from torch.utils.data import Dataset as TorchDataset
 
 from karnet_data.errors import ConfigError
+from karnet_models.metrics import classification_metrics, confusion_matrix
 from karnet_models.training.config import (
     BEST_CHECKPOINT,
     FRAMES_PICTURE,
@@ -40,7 +49,7 @@ from karnet_models.training.run_folder import (
     restore_checkpoint,
     save_checkpoint,
 )
-from karnet_models.windows import Batch, WindowBatches, WindowDataset, collate_windows
+from karnet_models.windows import Batch, WindowBatches, collate_windows
 
 log = logging.getLogger(__name__)
 
@@ -50,10 +59,31 @@ class StepResult:
     loss: Tensor  # scalar; differentiable in training
     count: int  # samples in the batch
     correct: int | None = None  # classifier only
+    predicted: Tensor | None = None  # classifier only: (B,) predicted classes ...
+    labels: Tensor | None = None  # ... and (B,) true ones, for balanced accuracy and macro F1
 
 
 StepFn = Callable[[nn.Module, Batch], StepResult]
 PictureFn = Callable[[nn.Module, Batch, Path], None]
+
+
+class Samples(Protocol):
+    """What the loop reads from a split: windows (`WindowDataset`) or precomputed features (`FeatureSet`)."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, i: int) -> Batch: ...
+
+    def groups(self) -> npt.NDArray[np.int64]: ...
+
+    def require(self, count: int, what: str) -> None: ...
+
+
+class Select(enum.StrEnum):
+    """Which validation score best.pt keeps."""
+
+    LOSS = "loss"  # the lowest
+    BALANCED_ACCURACY = "balanced_accuracy"  # the highest
 
 
 @dataclass
@@ -62,9 +92,10 @@ class Task:
     model: nn.Module
     parameters: list[nn.Parameter]
     step: StepFn
-    train_set: WindowDataset
-    val_set: WindowDataset | None
+    train_set: Samples
+    val_set: Samples | None
     picture: PictureFn | None = None
+    select: Select = Select.LOSS
 
 
 @dataclass(frozen=True)
@@ -88,6 +119,7 @@ class Position:
     step_in_epoch: int = 0
     best_loss: float = math.inf
     last_eval_step: int = -1
+    best_score: float = -math.inf  # balanced accuracy of best.pt where the task selects by it
 
 
 @dataclass(frozen=True)
@@ -97,6 +129,7 @@ class FitResult:
     epochs: int
     final_loss: float  # validation loss at the end (training loss where there is no validation split)
     best_loss: float
+    best_score: float | None = None  # validation balanced accuracy of best.pt (classifiers)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -117,12 +150,10 @@ def deterministic(seed: int) -> None:
     torch.backends.cudnn.benchmark = False
 
 
-def loader(
-    dataset: WindowDataset, batches: WindowBatches, workers: int, device: torch.device
-) -> DataLoader[Batch]:
+def loader(dataset: Samples, batches: WindowBatches, workers: int, device: torch.device) -> DataLoader[Batch]:
     """Batches in the sampler's order; `workers` processes decode row groups in parallel."""
     return DataLoader(
-        dataset,
+        cast(TorchDataset[Batch], dataset),
         batch_sampler=batches,
         collate_fn=collate_windows,
         num_workers=workers,
@@ -139,11 +170,12 @@ def train_one_epoch(
     pos: Position,
     *,
     total: int,
+    stop: int,
     metrics: MetricsLog,
     save: Callable[[], None],
     on_progress: ProgressFn | None,
 ) -> None:
-    """Steps until the epoch's batches run out or `total` steps are done."""
+    """Steps until the epoch's batches run out or `stop` (<= `total`) steps are done."""
     task.model.train()
     for batch in batches:
         result = task.step(task.model, batch)
@@ -167,25 +199,35 @@ def train_one_epoch(
             on_progress(Progress(pos.step, total, pos.epoch, loss))
         if pos.step % task.config.train.checkpoint_every == 0:
             save()
-        if pos.step >= total:
+        if pos.step >= stop:
             break
 
 
 @torch.no_grad()
 def evaluate(model: nn.Module, step: StepFn, batches: Iterable[Batch]) -> dict[str, float]:
-    """Mean loss (and accuracy, for the classifier) over every batch, model in eval mode."""
+    """Mean loss over every batch, model in eval mode; for the classifier also accuracy, balanced
+    accuracy and macro F1 over all the windows."""
     model.eval()
     loss_sum, count = 0.0, 0
     correct: int | None = None
+    true: list[Tensor] = []
+    predicted: list[Tensor] = []
     for batch in batches:
         result = step(model, batch)
         loss_sum += float(result.loss) * result.count
         count += result.count
         if result.correct is not None:
             correct = (correct or 0) + result.correct
+        if result.predicted is not None and result.labels is not None:
+            predicted.append(result.predicted.cpu())
+            true.append(result.labels.cpu())
     out = {"loss": loss_sum / max(count, 1)}
     if correct is not None:
         out["accuracy"] = correct / max(count, 1)
+    if predicted:
+        matrix = confusion_matrix(torch.cat(true).numpy(), torch.cat(predicted).numpy())
+        scores = classification_metrics(matrix)
+        out |= {k: float(scores[k]) for k in ("accuracy", "balanced_accuracy", "macro_f1")}
     return out
 
 
@@ -239,9 +281,11 @@ def fit(
 
     final_loss = math.nan
     steps_per_epoch = len(train_batches)
+    every = config.eval_every
     started = time.perf_counter()
     while pos.step < total:
         train_batches.set_epoch(pos.epoch, start=pos.step_in_epoch)
+        stop = total if every is None else min(total, (pos.step // every + 1) * every)
         train_one_epoch(
             task,
             optimizer,
@@ -249,24 +293,27 @@ def fit(
             train_loader,
             pos,
             total=total,
+            stop=stop,
             metrics=metrics,
             save=save_last,
             on_progress=on_progress,
         )
         epoch_done = pos.step_in_epoch >= steps_per_epoch
-        if epoch_done or pos.step >= total:
+        due = pos.step >= total or (epoch_done if every is None else pos.step % every == 0)
+        if due:
             final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
         if epoch_done:
             pos.epoch += 1
             pos.step_in_epoch = 0
-        if epoch_done or pos.step >= total:
+        if epoch_done or due:
             save_last()
     if pos.last_eval_step != pos.step:  # stopped between the last step and its evaluation
         final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
         save_last()
     _draw(task, metrics, run_dir)
     log.info("%s: %d steps in %.1f s", run_dir, pos.step, time.perf_counter() - started)
-    return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss)
+    best_score = pos.best_score if task.select is Select.BALANCED_ACCURACY and val_loader else None
+    return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss, best_score)
 
 
 def _evaluate_and_keep(
@@ -278,7 +325,8 @@ def _evaluate_and_keep(
     optimizer: torch.optim.Optimizer,
     scheduler: LRScheduler,
 ) -> float:
-    """Validation loss (or the training loss since the last evaluation), and best.pt when it improved."""
+    """Validation loss (or the training loss since the last evaluation), and best.pt when the task's
+    score improved (the loss where there is no validation split)."""
     if val_loader is not None:
         result = evaluate(task.model, task.step, val_loader)
     else:  # the training steps since the last evaluation, read back so a resumed run agrees
@@ -294,11 +342,19 @@ def _evaluate_and_keep(
         phase="val",
         loss=result["loss"],
         accuracy=result.get("accuracy"),
+        balanced_accuracy=result.get("balanced_accuracy"),
+        macro_f1=result.get("macro_f1"),
         lr=optimizer.param_groups[0]["lr"],
     )
     pos.last_eval_step = pos.step
-    if result["loss"] < pos.best_loss or not (run_dir / BEST_CHECKPOINT).exists():
-        pos.best_loss = min(pos.best_loss, result["loss"])
+    first = not (run_dir / BEST_CHECKPOINT).exists()
+    if task.select is Select.BALANCED_ACCURACY and "balanced_accuracy" in result:
+        better = result["balanced_accuracy"] > pos.best_score  # ties keep the earlier, less trained one
+    else:
+        better = result["loss"] < pos.best_loss
+    pos.best_loss = min(pos.best_loss, result["loss"])
+    if better or first:
+        pos.best_score = max(pos.best_score, result.get("balanced_accuracy", -math.inf))
         _keep(run_dir / BEST_CHECKPOINT, task, optimizer, scheduler, pos)
     return result["loss"]
 

@@ -7,14 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from karnet_models.autoencoder import AutoencoderConfig
 from karnet_models.classifier import ClassifierInput
 from karnet_models.errors import RunError, WindowError
 from karnet_models.evaluate import classification_metrics, confusion_matrix, evaluate_classifier
+from karnet_models.features import FeatureSet, SplitFeatures
 from karnet_models.losses import Loss
-from karnet_models.training.config import TrainConfig
+from karnet_models.training.config import DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.loop import Select, StepResult, Task, fit
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier
+from karnet_models.windows import Normaliser
 from tests.karnet_models.tiny_dataset import write_tiny_dataset
 
 CPU = Runtime(device="cpu")
@@ -92,3 +96,66 @@ def test_evaluation_refuses_runs_of_other_stages_and_unknown_splits(
         RunError, match="holds a `ae` run, but --model needs the --out of `karnet train classifier`"
     ):
         evaluate_classifier(tmp_path / "ae", data)
+
+
+def test_the_report_has_the_headline_scores_the_majority_row_and_each_windows_prediction(
+    ekf_classifier: tuple[Path, Path],
+) -> None:
+    data, run = ekf_classifier
+    report = evaluate_classifier(run, data, split="test", runtime=CPU)
+    assert report["state"] == "paper"
+    assert len(report["true"]) == len(report["predicted"]) == report["windows"]
+    matrix = confusion_matrix(np.array(report["true"]), np.array(report["predicted"]))
+    assert classification_metrics(matrix)["balanced_accuracy"] == report["balanced_accuracy"]
+    majority = report["majority_class"]
+    true = np.array(report["true"])
+    assert majority["accuracy"] == pytest.approx(float(np.mean(true == majority["class"])))
+    assert majority["balanced_accuracy"] == pytest.approx(1 / len(set(report["true"])))
+    assert (run / "features-test.pt").is_file() and (run / "features-train.pt").is_file()
+    record = json.loads((run / "config.json").read_text())["config"]
+    assert record["classifier"]["class_weights"] == "balanced"
+
+
+class _Scripted(torch.nn.Module):
+    """A model whose validations return scripted (loss, predictions): selection is all that is tested."""
+
+    def __init__(self, script: list[tuple[float, list[int]]]) -> None:
+        super().__init__()
+        self.weight = torch.nn.Parameter(torch.zeros(1))
+        self.script = iter(script)
+
+
+def _scripted_step(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> StepResult:
+    labels = batch["label"]
+    assert isinstance(model, _Scripted)
+    if model.training:
+        return StepResult((model.weight**2).sum() + 1.0, len(labels))
+    loss, predicted = next(model.script)
+    return StepResult(torch.tensor(loss), len(labels), None, torch.tensor(predicted), labels)
+
+
+@pytest.mark.parametrize(("select", "best_step"), [(Select.BALANCED_ACCURACY, 3), (Select.LOSS, 2)])
+def test_best_checkpoint_follows_the_tasks_validation_score(
+    tmp_path: Path, select: Select, best_step: int
+) -> None:
+    labels = torch.tensor([0, 0, 1, 1])
+    script = [(1.0, [0, 0, 0, 0]), (0.5, [1, 1, 1, 1]), (0.8, [0, 0, 1, 1])]  # BA 0.5, 0.5, 1.0
+    features = SplitFeatures("val", torch.zeros(4, 1), labels)
+    normaliser = Normaliser(mean=(0.0,) * 8, std=(1.0,) * 8)
+    train = TrainConfig(epochs=None, max_steps=3, batch_size=4, eval_every=1)
+    config = RunConfig(
+        stage=Stage.CLASSIFIER,
+        train=train,
+        data=DataRef(path="x", version_id="v", recipe_id="r", normaliser=normaliser),
+    )
+    model = _Scripted(script)
+    task = Task(
+        config, model, list(model.parameters()), _scripted_step, FeatureSet(features, where="t"),
+        FeatureSet(features, where="v"), select=select,
+    )  # fmt: skip
+    result = fit(task, tmp_path / "run", device=torch.device("cpu"))
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert best["position"]["step"] == best_step
+    assert result.best_score == (1.0 if select is Select.BALANCED_ACCURACY else None)
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    assert sum(",val," in row for row in rows) == 3  # every step (eval_every 1), not once per epoch
