@@ -3,6 +3,7 @@
     python benchmarks/train_speed.py                      # CPU, a synthetic dataset in a temp folder
     python benchmarks/train_speed.py --data data/hw       # a dataset from `karnet ingest`
     python benchmarks/train_speed.py --device cuda        # the same on a GPU
+    python benchmarks/train_speed.py --image-size 64 --widths 16,32,64,64 --latent spatial   # --quick's AE
 
 A step is forward, loss, backward and an Adam update on random frames (the speed does not depend on the
 pixels). Steps are interleaved (MSE, MS-SSIM, MSE, ...) and each is compared with the MSE step just before
@@ -27,7 +28,7 @@ import torch.nn.functional as F
 from pytorch_msssim import ms_ssim as reference_ms_ssim
 
 from karnet_data.format.dataset import open_dataset
-from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
+from karnet_models.autoencoder import Autoencoder, AutoencoderConfig, Latent, widths_for
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import ms_ssim
 from karnet_models.training.loop import loader
@@ -72,20 +73,22 @@ def step_times(
 
 
 def autoencoder_steps(
-    batch: int, reps: int, device: torch.device, losses: list[str]
+    config: AutoencoderConfig, batch: int, reps: int, device: torch.device, losses: list[str]
 ) -> dict[str, list[float]]:
     torch.manual_seed(0)
-    model = Autoencoder(AutoencoderConfig()).to(device)
-    frames = torch.rand(batch, 1, 256, 256, device=device)
+    model = Autoencoder(config).to(device)
+    side = config.image_size
+    frames = torch.rand(batch, 1, side, side, device=device)
     return step_times(model, lambda fn: fn(model(frames), frames), losses, reps, device)
 
 
 def karnet_steps(
-    batch: int, window: int, reps: int, device: torch.device, losses: list[str]
+    config: AutoencoderConfig, batch: int, window: int, reps: int, device: torch.device, losses: list[str]
 ) -> dict[str, list[float]]:
     torch.manual_seed(0)
-    model = KARNet(KARNetConfig(fusion=Fusion.EARLY)).to(device)
-    frames = torch.rand(batch, window, 1, 256, 256, device=device)
+    model = KARNet(KARNetConfig(autoencoder=config, fusion=Fusion.EARLY)).to(device)
+    side = config.image_size
+    frames = torch.rand(batch, window, 1, side, side, device=device)
     states = torch.randn(batch, window, 4, device=device)
 
     def loss(fn: LossFn) -> torch.Tensor:
@@ -96,11 +99,13 @@ def karnet_steps(
 
 
 def loader_rate(
-    data: Path, window: int, batch: int, workers: int, batches: int, device: torch.device
+    data: Path, window: int, batch: int, workers: int, batches: int, device: torch.device, side: int
 ) -> float:
     """Windows per second from a cold cache at the start of an epoch (the slowest part of an epoch)."""
     dataset = open_dataset(data)
-    windows = WindowDataset(dataset, "train", window=window, normaliser=Normaliser.from_dataset(dataset))
+    windows = WindowDataset(
+        dataset, "train", window=window, normaliser=Normaliser.from_dataset(dataset), image_size=side
+    )
     order = WindowBatches(windows.groups(), batch, seed=0, shuffle=True)
     batches = min(batches, len(order))
     start = time.perf_counter()
@@ -144,8 +149,9 @@ def steps_table(
     args: argparse.Namespace, names: tuple[str, str], device: torch.device, losses: list[str]
 ) -> dict[str, float]:
     """Print the step table; return the images/s each MS-SSIM step consumes."""
-    ae = autoencoder_steps(args.ae_batch, args.reps, device, losses)
-    km = karnet_steps(args.karnet_batch, args.window, args.reps, device, losses)
+    config = _autoencoder(args)
+    ae = autoencoder_steps(config, args.ae_batch, args.reps, device, losses)
+    km = karnet_steps(config, args.karnet_batch, args.window, args.reps, device, losses)
     print(f"load average after the steps: {_load()}\n")
     print("| step | loss | median s/step | min s/step | images/s (median) | vs MSE step (paired median) |")
     print("|---|---|---|---|---|---|")
@@ -159,6 +165,11 @@ def steps_table(
             print(f"| {name} | {loss} | {med:.3f} | {min(values):.3f} | {images / med:.0f} | {paired:.2f}x |")
         consumed[name] = images / statistics.median(times["msssim"])
     return consumed
+
+
+def _autoencoder(args: argparse.Namespace) -> AutoencoderConfig:
+    widths = tuple(int(w) for w in args.widths.split(",")) if args.widths else None
+    return AutoencoderConfig(widths=widths_for(args.image_size, widths), latent=Latent(args.latent))
 
 
 def _load() -> str:
@@ -184,6 +195,9 @@ def main() -> None:
     parser.add_argument("--loader-batches", type=int, default=12)
     parser.add_argument("--no-reference", action="store_true", help="skip the pytorch_msssim step")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--image-size", type=int, default=256, choices=[256, 128, 64])
+    parser.add_argument("--widths", help="autoencoder widths, e.g. 16,32,64,64 (default the paper's)")
+    parser.add_argument("--latent", default="vector", choices=[m.value for m in Latent])
     parser.add_argument("--consumed", type=float, nargs=2, metavar=("AE", "KARNET"),
                         help="skip the steps: training's images/s (MS-SSIM) of the AE and KARNet steps")  # fmt: skip
     args = parser.parse_args()
@@ -192,11 +206,14 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
-    losses = ["mse", "msssim"] + ([] if args.no_reference else ["pytorch_msssim"])
+    # pytorch_msssim asserts frames larger than 160 px
+    reference = not args.no_reference and args.image_size > 160
+    losses = ["mse", "msssim"] + (["pytorch_msssim"] if reference else [])
 
     print(f"## Training speed, {datetime.date.today()}, {args.device}\n\nMachine: {machine()}\n")
+    config = _autoencoder(args)
     names = (
-        f"autoencoder, batch {args.ae_batch}",
+        f"autoencoder {config.image_size} px {config.latent}, batch {args.ae_batch}",
         f"KARNet early, {args.karnet_batch} windows x T={args.window}",
     )
     if args.consumed:
@@ -216,7 +233,7 @@ def main() -> None:
         ):
             needed = rate_needed / window  # windows/s
             for workers in args.workers:
-                rate = loader_rate(data, window, batch, workers, args.loader_batches, device)
+                rate = loader_rate(data, window, batch, workers, args.loader_batches, device, args.image_size)
                 print(f"| T={window}, batch {batch} | {workers} | {rate:.0f} | {rate * window:.0f} | "
                       f"{needed:.0f} windows/s ({name}) | {rate / needed:.1f}x |")  # fmt: skip
 

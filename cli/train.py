@@ -37,8 +37,71 @@ from .options import (
 )
 
 if TYPE_CHECKING:
+    from karnet_models.autoencoder import AutoencoderConfig
     from karnet_models.training.config import RunConfig, Stage, TrainConfig
     from karnet_models.training.loop import FitResult, Progress
+
+
+class StateName(enum.StrEnum):
+    """karnet_models.windows.StateForm."""
+
+    PAPER = "paper"
+    EGO = "ego"
+
+
+class ClassWeightsName(enum.StrEnum):
+    """karnet_models.metrics.ClassWeights."""
+
+    BALANCED = "balanced"
+    NONE = "none"
+
+
+class LatentName(enum.StrEnum):
+    """karnet_models.autoencoder.Latent."""
+
+    VECTOR = "vector"
+    SPATIAL = "spatial"
+
+
+StateOpt = Annotated[
+    StateName | None,
+    typer.Option(
+        "--state",
+        help="EKF state form: paper = world-frame \\[p, v] as in the paper (keep it where fidelity matters); "
+        "ego = vehicle-frame \\[speed, a_long, a_lat, yaw rate] (default paper).",
+    ),
+]
+ImageSizeOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--image-size",
+        help="Frame side: 256, 128 or 64, resized at load; the encoder's depth follows (default 256).",
+    ),
+]
+WidthsOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--widths",
+        help="Encoder widths, one per halving down to 4x4, e.g. 16,32,64,64 at 64 px "
+        "(default the paper's 2,4,8,16,32,64, its last ones at smaller sizes).",
+    ),
+]
+LatentOpt = Annotated[
+    LatentName | None,
+    typer.Option(
+        "--latent",
+        help="vector = the paper's 128x1x1; spatial = the 4x4 map squeezed to 8x4x4 (default vector).",
+    ),
+]
+MeanOffsetOpt = Annotated[
+    bool | None,
+    typer.Option(
+        "--mean-offset/--no-mean-offset",
+        help="Decoder output = sigmoid(out + logit(mean training frame)), so it starts at the mean frame "
+        "(default on).",
+        show_default=False,
+    ),
+]
 
 app = typer.Typer(
     help="Train the autoencoder, then KARNet from it, then the action classifier on a frozen KARNet.",
@@ -90,7 +153,40 @@ def _summary(result: FitResult) -> None:
     typer.echo(
         f"{result.run_dir}: {result.steps} steps, {result.epochs} epochs, "
         f"final loss {result.final_loss:.4f}, best {result.best_loss:.4f}"
+        + ("" if result.best_score is None else f", best val balanced accuracy {result.best_score:.4f}")
     )
+
+
+def autoencoder_config(
+    run: RunConfig | None,
+    *,
+    image_size: int | None,
+    widths: str | None,
+    latent: LatentName | None,
+    mean_offset: bool | None,
+) -> AutoencoderConfig:
+    """The paper's autoencoder (or the resumed run's) with the options that were given."""
+    from karnet_data.errors import ConfigError
+    from karnet_models.autoencoder import AutoencoderConfig, Latent, widths_for
+
+    base = run.autoencoder if run is not None and run.autoencoder is not None else AutoencoderConfig()
+    given: tuple[int, ...] | None = None
+    if widths is not None:
+        try:
+            given = tuple(int(w) for w in widths.split(","))
+        except ValueError:
+            raise ConfigError(
+                f"--widths {widths!r}: give integers separated by commas, e.g. 16,32,64,64"
+            ) from None
+    size = image_size if image_size is not None else (4 << len(given) if given else base.image_size)
+    changes: dict[str, Any] = {
+        "widths": widths_for(size, given or (base.widths if size == base.image_size else None))
+    }
+    if latent is not None:
+        changes["latent"] = Latent(latent.value)
+    if mean_offset is not None:
+        changes["mean_offset"] = mean_offset
+    return dataclasses.replace(base, image_size=0, **changes)
 
 
 def _runtime(device: DeviceName, workers: int) -> Any:
@@ -110,23 +206,37 @@ def train_ae(
     lr: Lr = None,
     seed: Seed = None,
     loss: LossOpt = None,
+    image_size: ImageSizeOpt = None,
+    widths: WidthsOpt = None,
+    latent: LatentOpt = None,
+    mean_offset: MeanOffsetOpt = None,
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
     resume: Resume = False,
 ) -> None:
-    """Pre-train the autoencoder (1x256x256 <-> 128) on single frames of the train split."""
+    """Pre-train the autoencoder (1x256x256 <-> 128, or smaller frames) on single frames of the train split.
+
+    MS-SSIM uses as many scales as the frame size allows: 5 at 256 px, 4 at 128, 3 at 64.
+    """
+    from karnet_models.losses import msssim_scales
     from karnet_models.training.config import Stage
     from karnet_models.training.stages import train_autoencoder
 
+    run = recorded(out, Stage.AE, resume)
     config = train_config(
-        recorded(out, Stage.AE, resume), epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,
+        run, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,
         loss=loss, checkpoint_every=checkpoint_every,
     )  # fmt: skip
-    with _progress("train ae") as report:
+    model = autoencoder_config(
+        run, image_size=image_size, widths=widths, latent=latent, mean_offset=mean_offset
+    )
+    side = model.image_size
+    with _progress(f"train ae ({side} px, MS-SSIM {msssim_scales(side)} scales)") as report:
         result = train_autoencoder(
-            data, out, train=config, runtime=_runtime(device, workers), resume=resume, on_progress=report
-        )
+            data, out, train=config, model=model, runtime=_runtime(device, workers), resume=resume,
+            on_progress=report,
+        )  # fmt: skip
     _summary(result)
 
 
@@ -139,6 +249,7 @@ def train_karnet(
     fusion: Annotated[
         FusionName | None, typer.Option(help="Where the EKF state enters (default early).")
     ] = None,
+    state: StateOpt = None,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
     batch_size: BatchSize = None,
@@ -152,9 +263,10 @@ def train_karnet(
     resume: Resume = False,
 ) -> None:
     """Train KARNet: the pre-trained autoencoder (not frozen) and the GRU, on windows of T frames."""
-    from karnet_models.karnet import Fusion
+    from karnet_models.karnet import Fusion, KARNetConfig
     from karnet_models.training import stages
     from karnet_models.training.config import Stage
+    from karnet_models.windows import StateForm
 
     run = recorded(out, Stage.KARNET, resume)
     config = train_config(
@@ -165,10 +277,12 @@ def train_karnet(
         chosen = Fusion(fusion.value)
     else:
         chosen = run.karnet.fusion if run is not None and run.karnet is not None else Fusion.EARLY
-    with _progress(f"train karnet ({chosen})") as report:
+    recorded_state = (run.karnet if run is not None and run.karnet is not None else KARNetConfig()).state
+    form = StateForm(state.value) if state is not None else recorded_state
+    with _progress(f"train karnet ({chosen}, {form} state)") as report:
         result = stages.train_karnet(
-            data, out, ae=ae, fusion=chosen, train=config, runtime=_runtime(device, workers), resume=resume,
-            on_progress=report,
+            data, out, ae=ae, fusion=chosen, state=form, train=config, runtime=_runtime(device, workers),
+            resume=resume, on_progress=report,
         )  # fmt: skip
     _summary(result)
 
@@ -182,6 +296,12 @@ def train_classifier(
         Path | None,
         typer.Option("--karnet", help="The --out of `karnet train karnet` (not for --input ekf)."),
     ] = None,
+    ae: Annotated[
+        Path | None,
+        typer.Option(
+            "--ae", help="For --input latent: the --out of `karnet train ae` (instead of --karnet)."
+        ),
+    ] = None,
     input: Annotated[
         InputName | None,
         typer.Option(
@@ -189,6 +309,28 @@ def train_classifier(
             # the backslash keeps Rich from reading [predicted next latent, latent] as markup and dropping it
             help="Features: karnet = \\[predicted next latent, latent]; latent = the autoencoder latent alone; "
             "ekf = the window's normalised EKF states alone (default karnet).",
+        ),
+    ] = None,
+    state: Annotated[
+        StateName | None,
+        typer.Option(
+            "--state",
+            help="EKF state form of --input ekf: paper = world-frame \\[p, v], ego = vehicle-frame. Left out: "
+            "paper for ekf; karnet and latent read the state form their KARNet was trained with.",
+        ),
+    ] = None,
+    class_weights: Annotated[
+        ClassWeightsName | None,
+        typer.Option(
+            "--class-weights",
+            help="Cross-entropy weights: balanced = N / (K n_c) from the train split (0 for a class it lacks), "
+            "none = all 1 (default balanced).",
+        ),
+    ] = None,
+    eval_every: Annotated[
+        int | None,
+        typer.Option(
+            "--eval-every", min=1, help="Steps between validations; left out, one at the end of every epoch."
         ),
     ] = None,
     epochs: Epochs = None,
@@ -202,25 +344,36 @@ def train_classifier(
     workers: LoaderWorkers = 0,
     resume: Resume = False,
 ) -> None:
-    """Train the 9-class action classifier (MLP 256-128-128-64-9) on a frozen KARNet."""
+    """Train the 9-class action classifier (MLP 256-128-128-64-9) on a frozen KARNet.
+
+    Its features are computed once per split from the frozen network and cached in --out
+    (features-SPLIT.pt), so each step trains only the head; best.pt keeps the best validation balanced
+    accuracy.
+    """
     from karnet_models.classifier import ClassifierInput
+    from karnet_models.metrics import ClassWeights
     from karnet_models.training import stages
     from karnet_models.training.config import Stage
+    from karnet_models.windows import StateForm
 
     run = recorded(out, Stage.CLASSIFIER, resume)
     config = train_config(
         run, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
-        checkpoint_every=checkpoint_every,
+        checkpoint_every=checkpoint_every, eval_every=eval_every,
     )  # fmt: skip
+    recorded_model = run.classifier if run is not None else None
     if input is not None:
         chosen = ClassifierInput(input.value)
     else:
-        chosen = (
-            run.classifier.input if run is not None and run.classifier is not None else ClassifierInput.KARNET
-        )
+        chosen = recorded_model.input if recorded_model is not None else ClassifierInput.KARNET
+    if class_weights is not None:
+        weights = ClassWeights(class_weights.value)
+    else:
+        weights = recorded_model.class_weights if recorded_model is not None else ClassWeights.BALANCED
     with _progress(f"train classifier ({chosen})") as report:
         result = stages.train_classifier(
-            data, out, karnet=karnet, input=chosen, train=config, runtime=_runtime(device, workers),
-            resume=resume, on_progress=report,
+            data, out, karnet=karnet, ae=ae, input=chosen, state=StateForm(state.value) if state else None,
+            class_weights=weights, train=config, runtime=_runtime(device, workers), resume=resume,
+            on_progress=report,
         )  # fmt: skip
     _summary(result)

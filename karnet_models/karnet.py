@@ -6,6 +6,7 @@
 
 Fusion says where the EKF states enter: `none` (images only), `early` (s^c_t and s^p_t beside e_t,
 before the GRU) or `late` (s^c_t before the GRU, s^p_t beside h_t before the FC that feeds the decoder).
+`state` says which EKF state that is (`paper`: world-frame [p, v]; `ego`: vehicle-frame, see windows).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
+from karnet_models.windows import StateForm
 
 
 class Fusion(enum.StrEnum):
@@ -29,8 +31,9 @@ class Fusion(enum.StrEnum):
 class KARNetConfig:
     autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
     hidden_dim: int = 128  # GRU
-    state_dim: int = 4  # [east m, north m, v_east m/s, v_north m/s], normalised
+    state_dim: int = 4  # paper: [east m, north m, v_east m/s, v_north m/s]; ego: EGO_FIELDS; normalised
     fusion: Fusion = Fusion.EARLY
+    state: StateForm = StateForm.PAPER
 
 
 class KARNet(nn.Module):

@@ -12,7 +12,9 @@ CPU, where the reference spends most of a training step in 1x11 depthwise convol
   would keep and revisit some twenty full-size maps. The variances only enter as s_xx + s_yy, so
   E[x^2] + E[y^2] is one blur: four blurs forward instead of five.
 
-The test suite pins the value and the gradient against pytorch_msssim.
+Smaller frames get fewer scales (`msssim_scales`: as many as keep the coarsest scale larger than the
+window, 3 at 64 px, 4 at 128 px, 5 at 256 px), with the first weights renormalised to sum to one
+(`msssim_weights`). The test suite pins the value and the gradient against pytorch_msssim.
 """
 
 from __future__ import annotations
@@ -151,13 +153,38 @@ def _ssim(x: Tensor, y: Tensor, c1: float, c2: float) -> Tensor:
     return (luminance * cs).mean((-2, -1))
 
 
-def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0) -> Tensor:
-    """Mean MS-SSIM of (N, C, H, W) predictions `x` against targets `y` (no gradient to `y`)."""
+def msssim_scales(side: int) -> int:
+    """Scales MS-SSIM can use on frames of this (smaller) side: the most, up to the paper's 5, whose
+    coarsest scale (side / 2**(scales-1)) is still larger than the 11-px window's 10 px of padding."""
+    scales = len(MS_SSIM_WEIGHTS)
+    while scales > 1 and side <= _PAD * 2 ** (scales - 1):
+        scales -= 1
+    if side <= _PAD:
+        raise ValueError(f"ms_ssim needs images larger than {_PAD} px, got a side of {side}")
+    return scales
+
+
+def msssim_weights(scales: int) -> tuple[float, ...]:
+    """The paper's weights, the first `scales` of them renormalised to sum to one (all 5: as published)."""
+    if not 1 <= scales <= len(MS_SSIM_WEIGHTS):
+        raise ValueError(f"ms_ssim has 1 to {len(MS_SSIM_WEIGHTS)} scales, got {scales}")
+    if scales == len(MS_SSIM_WEIGHTS):
+        return MS_SSIM_WEIGHTS
+    first = MS_SSIM_WEIGHTS[:scales]
+    return tuple(w / sum(first) for w in first)
+
+
+def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0, scales: int | None = None) -> Tensor:
+    """Mean MS-SSIM of (N, C, H, W) predictions `x` against targets `y` (no gradient to `y`), over
+    `scales` scales (None: as many as the size allows, see `msssim_scales`)."""
     if x.shape != y.shape or x.ndim != 4:
         raise ValueError(f"ms_ssim needs two (N, C, H, W) tensors of one shape, got {x.shape}, {y.shape}")
-    levels = len(MS_SSIM_WEIGHTS)
+    levels = msssim_scales(min(x.shape[-2:])) if scales is None else scales
+    weights_used = msssim_weights(levels)
     if min(x.shape[-2:]) <= _PAD * 2 ** (levels - 1):
-        raise ValueError(f"ms_ssim needs images larger than {_PAD * 2 ** (levels - 1)} px, got {x.shape}")
+        raise ValueError(
+            f"ms_ssim with {levels} scales needs images larger than {_PAD * 2 ** (levels - 1)} px, got {x.shape}"
+        )
     c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
     y = y.detach()
     terms: list[Tensor] = []
@@ -168,12 +195,12 @@ def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0) -> Tensor:
         x = F.avg_pool2d(x, kernel_size=2, padding=padding)
         y = F.avg_pool2d(y, kernel_size=2, padding=padding)
     terms.append(torch.relu(_ssim(x, y, c1, c2)))
-    weights = x.new_tensor(MS_SSIM_WEIGHTS)
+    weights = x.new_tensor(weights_used)
     return torch.prod(torch.stack(terms) ** weights[:, None, None], dim=0).mean()  # (levels, N, C) -> ()
 
 
 def reconstruction_loss(kind: Loss, predicted: Tensor, target: Tensor) -> Tensor:
-    """1 - MS-SSIM or the mean squared error, of frames in [0, 1]."""
+    """1 - MS-SSIM (as many scales as the size allows) or the mean squared error, of frames in [0, 1]."""
     if kind is Loss.MSSSIM:
         return 1.0 - ms_ssim(predicted, target, data_range=1.0)
     return F.mse_loss(predicted, target)

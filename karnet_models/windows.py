@@ -4,7 +4,8 @@ The index is built once from the small columns (episode, time, split, label, EKF
 read a row group at a time when a window first needs them, decoded, and kept in a small LRU. A window
 never crosses an episode, a split change (long real drives are split into contiguous time blocks) or a
 gap in `t_ns` larger than `gap_factor` times the episode's median frame interval. Its label is the
-action class of its last frame; its EKF states are normalised with the training statistics.
+action class of its last frame; its EKF states, in the chosen `StateForm`, are normalised with the
+training statistics; its frames can be resized at load (`image_size`, cv2.INTER_AREA).
 
 `WindowBatches` orders the windows for one epoch from (seed, epoch) alone and groups them by row group
 (shuffled groups, shuffled windows within a bucket of groups), so the LRU holds what the next batches
@@ -13,11 +14,13 @@ read; it can start part-way into an epoch, which is how a resumed run sees the b
 
 from __future__ import annotations
 
+import enum
 import logging
 from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 import pyarrow.parquet as pq
@@ -29,39 +32,59 @@ from torch.utils.data import Sampler
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset
 from karnet_data.format.images import decode_image
-from karnet_data.format.schema import SPLITS, STATE_COLUMNS, STATS_PATH
+from karnet_data.format.schema import SPLITS, STATE_FORMS, STATS_PATH, TARGET_COLUMNS
+from karnet_models.driving.frame_targets import WindowTargets
 from karnet_models.errors import WindowError
 
 log = logging.getLogger(__name__)
 
-SMALL_COLUMNS = ("episode_id", "t_ns", "split", "action_class", *STATE_COLUMNS)
+INDEX_COLUMNS = ("episode_id", "t_ns", "split", "action_class")
 STATE_DIM = 4
 Batch = dict[str, Tensor]
 
 
+class StateForm(enum.StrEnum):
+    """Which EKF state a model reads (columns in karnet_data.format.schema.STATE_FORMS).
+
+    paper: the paper's world-frame [east, north, v_east, v_north] (fidelity); ego: the vehicle-frame
+    [speed, a_long, a_lat, yaw rate], which does not depend on where the car is or which way it heads.
+    """
+
+    PAPER = "paper"
+    EGO = "ego"
+
+    @property
+    def columns(self) -> tuple[str, str]:
+        corrected, predicted = STATE_FORMS[self.value]
+        return corrected, predicted
+
+
 @dataclass(frozen=True, kw_only=True)
 class Normaliser:
-    """Per-component mean and std of `[s^c (4), s^p (4)]`, from the train split's stats.json."""
+    """Per-component mean and std of `[s^c (4), s^p (4)]` of one state form, from the train split's
+    stats.json. The form travels with the statistics, so a run's recorded normaliser says both."""
 
     mean: tuple[float, ...]
     std: tuple[float, ...]
+    state: StateForm = StateForm.PAPER
 
     @staticmethod
-    def from_dataset(dataset: Dataset) -> Normaliser:
+    def from_dataset(dataset: Dataset, state: StateForm = StateForm.PAPER) -> Normaliser:
         mean: list[float] = []
         std: list[float] = []
-        for column in STATE_COLUMNS:
+        for column in state.columns:
             for i in range(STATE_DIM):
                 stats = dataset.column_stats(f"{column}[{i}]")
                 if stats.mean is None or stats.std is None:
                     raise DatasetError(
                         f"{dataset.root / STATS_PATH}: no train statistics for {column}[{i}] "
-                        "(the train split is empty); rebuild the dataset with train episodes"
+                        "(the train split is empty, or the dataset predates this state form); "
+                        "rebuild the dataset with train episodes and the current `karnet ingest`"
                     )
                 mean.append(stats.mean)
                 spread = stats.std
                 std.append(spread if spread > 1e-9 else 1.0)  # a constant component is only centred
-        return Normaliser(mean=tuple(mean), std=tuple(std))
+        return Normaliser(mean=tuple(mean), std=tuple(std), state=state)
 
     def apply(self, states: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
         """(N, 8) raw states -> (N, 8) normalised float32."""
@@ -71,22 +94,29 @@ class Normaliser:
 class FrameIndex:
     """Per-frame small columns of every shard, in shard order, and where each frame's image lives."""
 
-    def __init__(self, dataset: Dataset) -> None:
+    def __init__(
+        self, dataset: Dataset, state: StateForm = StateForm.PAPER, *, targets: bool = False
+    ) -> None:
         self.paths = dataset.shard_paths()
+        self.state = state
+        self.targets: WindowTargets | None = None  # the driving targets, read where `targets`
+        columns = [*INDEX_COLUMNS, *state.columns, *(TARGET_COLUMNS if targets else ())]
+        read: list[WindowTargets] = []
         episodes, t_ns, splits, labels, states = [], [], [], [], []
         shard_of, group_of, offset_of = [], [], []
         for shard, path in enumerate(self.paths):
-            if not path.is_file():
-                raise DatasetError(f"{path}: shard listed in meta/info.json is missing; rebuild the dataset")
-            parquet = pq.ParquetFile(path)
-            table = parquet.read(columns=list(SMALL_COLUMNS))
+            # the whole file read, its sha256 checked on this first read, the small columns parsed
+            loaded = dataset.read_shard(dataset.info.shards[shard], columns)
+            _require_columns(list(loaded.names), columns, path)
+            table = loaded.table
             episodes.append(np.asarray(table["episode_id"].to_numpy(zero_copy_only=False)))
             t_ns.append(table["t_ns"].to_numpy())
             splits.append(np.asarray(table["split"].to_numpy(zero_copy_only=False)))
             labels.append(table["action_class"].to_numpy().astype(np.int64))
-            states.append(np.hstack([_list_column(table[c].combine_chunks()) for c in STATE_COLUMNS]))
-            for group in range(parquet.metadata.num_row_groups):
-                rows = parquet.metadata.row_group(group).num_rows
+            states.append(np.hstack([_list_column(table[c].combine_chunks()) for c in state.columns]))
+            if targets:
+                read.append(WindowTargets.from_table(table))
+            for group, rows in enumerate(loaded.group_rows):
                 shard_of.append(np.full(rows, shard, np.int32))
                 group_of.append(np.full(rows, group, np.int32))
                 offset_of.append(np.arange(rows, dtype=np.int32))
@@ -103,9 +133,27 @@ class FrameIndex:
         # a row group's global id: consecutive (shard, row group) pairs numbered in order
         change = np.r_[True, (np.diff(self.shard) != 0) | (np.diff(self.row_group) != 0)]
         self.group_id = np.cumsum(change) - 1
+        if targets:
+            self.targets = WindowTargets.concatenate(read)
 
     def __len__(self) -> int:
         return len(self.t_ns)
+
+
+def _require_columns(names: list[str], columns: list[str], path: object) -> None:
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise DatasetError(
+            f"{path}: no column(s) {', '.join(missing)}; rebuild the dataset with the current "
+            "`karnet ingest` (or use --state paper)"
+        )
+
+
+def resize_frames(frames: npt.NDArray[np.uint8], size: int) -> npt.NDArray[np.uint8]:
+    """(N, H, W) uint8 -> (N, size, size) by area averaging (what a lower-resolution camera would see)."""
+    if frames.shape[1:] == (size, size):
+        return frames
+    return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
 
 
 def segments(
@@ -147,7 +195,10 @@ def _list_column(column: object) -> npt.NDArray[np.float64]:
 class WindowDataset(TorchDataset[Batch]):
     """Item i: `frames` (T, 1, H, W) uint8, `state_c` / `state_p` (T, 4) float32, `label` () int64.
 
-    `index` shares one FrameIndex between the splits of a dataset (it is built from the whole dataset).
+    The states are those of `normaliser.state`. `image_size` resizes the frames to that side at load
+    (None: as stored). `index` shares one FrameIndex between the splits of a dataset (it is built from
+    the whole dataset, for one state form). `targets=True` adds the driving targets of the window's last
+    frame, `waypoints` (4,) float32, `speed_ahead` () and `command` () int64, and skips windows without.
     """
 
     def __init__(
@@ -161,6 +212,8 @@ class WindowDataset(TorchDataset[Batch]):
         cache_row_groups: int = 16,
         images: bool = True,
         index: FrameIndex | None = None,
+        image_size: int | None = None,
+        targets: bool = False,
     ) -> None:
         if split not in SPLITS:
             raise WindowError(f"unknown split {split!r}; use one of {', '.join(SPLITS)}")
@@ -169,12 +222,28 @@ class WindowDataset(TorchDataset[Batch]):
         self.root = dataset.root
         self.split = split
         self.window = window
-        self.index = index if index is not None else FrameIndex(dataset)
+        if index is not None and index.state is not normaliser.state:
+            raise WindowError(
+                f"the shared frame index holds {index.state} states, the normaliser {normaliser.state}"
+            )
+        self.index = index if index is not None else FrameIndex(dataset, normaliser.state, targets=targets)
+        if targets and self.index.targets is None:
+            raise WindowError("the shared frame index was built without targets; build it with targets=True")
         self.states = normaliser.apply(self.index.states)
         self.image_size = (dataset.info.image.height, dataset.info.image.width)
+        stored = min(self.image_size)
+        if image_size is not None and (image_size < 1 or (stored and image_size > stored)):
+            raise WindowError(
+                f"{self.root}: --image-size {image_size} needs frames of at least that side, the dataset's are "
+                f"{self.image_size[0]}x{self.image_size[1]}; pass a smaller --image-size"
+            )
+        self.resize_to = image_size
         index = self.index
         starts = window_starts(segments(index.episode_id, index.t_ns, index.split, gap_factor), window)
         self.starts = starts[index.split[starts] == split]  # first frame of each window
+        self.targets = index.targets if targets else None  # items carry their last frame's targets
+        if self.targets is not None:  # windows whose last frame has no target (the episode's end) go
+            self.starts = self.starts[self.targets.valid()[self.starts + window - 1]]
         self.cache_row_groups = cache_row_groups
         self.images = images  # False: items carry an empty `frames` (inputs that need no pictures)
         self._cache: OrderedDict[tuple[int, int], npt.NDArray[np.uint8]] = OrderedDict()
@@ -203,12 +272,18 @@ class WindowDataset(TorchDataset[Batch]):
         else:
             frames = torch.zeros(0, dtype=torch.uint8)
         states = self.states[rows.start : rows.stop]  # (T, 8)
-        return {
+        item = {
             "frames": frames,
             "state_c": torch.from_numpy(states[:, :STATE_DIM].copy()),
             "state_p": torch.from_numpy(states[:, STATE_DIM:].copy()),
             "label": torch.tensor(int(self.index.label[rows.stop - 1])),
         }
+        if self.targets is not None:
+            last = rows.stop - 1
+            item["waypoints"] = torch.tensor(self.targets.waypoints[last], dtype=torch.float32)  # (4,)
+            item["speed_ahead"] = torch.tensor(float(self.targets.speed_ahead_mps[last]))
+            item["command"] = torch.tensor(int(self.targets.command[last]))
+        return item
 
     def _image(self, row: int) -> npt.NDArray[np.uint8]:
         key = (int(self.index.shard[row]), int(self.index.row_group[row]))
@@ -235,7 +310,7 @@ class WindowDataset(TorchDataset[Batch]):
                 f"{path}: frames are {frames.shape[1:]}, meta/info.json says "
                 f"{self.image_size} single-channel; rebuild the dataset"
             )
-        return frames
+        return frames if self.resize_to is None else resize_frames(frames, self.resize_to)
 
     def __getstate__(self) -> dict[str, object]:
         # workers start with an empty cache and open their own files

@@ -5,7 +5,9 @@ A run folder holds:
     RUN/config.json   stage, the whole RunConfig, dataset version and recipe ids, parent runs
     RUN/metrics.csv   one row per training step and per evaluation
     RUN/last.pt       weights, optimiser, scheduler, position (epoch, step), RNG state, config
-    RUN/best.pt       the same at the lowest validation loss
+    RUN/best.pt       the same at the best validation score: the lowest loss (ae, karnet), the highest
+                      balanced accuracy (classifier)
+    RUN/features-<split>.pt  the classifier's frozen features (karnet_models.features)
     RUN/loss.png, RUN/frames.png
 """
 
@@ -17,6 +19,7 @@ from dataclasses import dataclass, field
 from karnet_data.errors import ConfigError
 from karnet_models.autoencoder import AutoencoderConfig
 from karnet_models.classifier import ClassifierConfig
+from karnet_models.driving.waypoints import WaypointConfig
 from karnet_models.karnet import KARNetConfig
 from karnet_models.losses import Loss
 from karnet_models.windows import Normaliser
@@ -27,7 +30,8 @@ LAST_CHECKPOINT = "last.pt"
 BEST_CHECKPOINT = "best.pt"
 LOSS_PICTURE = "loss.png"
 FRAMES_PICTURE = "frames.png"
-METRICS_COLUMNS = ("step", "epoch", "phase", "loss", "accuracy", "lr")  # epoch: the one being trained
+# epoch: the one being trained; balanced_accuracy and macro_f1: classifier evaluations
+METRICS_COLUMNS = ("step", "epoch", "phase", "loss", "accuracy", "balanced_accuracy", "macro_f1", "lr")
 CHECKPOINT_FORMAT = 1
 
 
@@ -35,6 +39,7 @@ class Stage(enum.StrEnum):
     AE = "ae"
     KARNET = "karnet"
     CLASSIFIER = "classifier"
+    WAYPOINTS = "waypoints"  # karnet_models.training.waypoints
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -48,12 +53,13 @@ class TrainConfig:
     window: int = 4  # frames per window (the autoencoder trains on single frames)
     loss: Loss = Loss.MSSSIM  # reconstruction loss of ae and karnet; the classifier uses cross-entropy
     checkpoint_every: int = 500  # steps between last.pt saves (and at every epoch end)
+    eval_every: int | None = None  # steps between validations; None: at the end of every epoch
     bucket_row_groups: int = 8  # row groups shuffled together (see WindowBatches)
 
     def __post_init__(self) -> None:
         if self.epochs is None and self.max_steps is None:
             raise ConfigError("give --epochs or --max-steps (or both)")
-        for name in ("epochs", "max_steps", "batch_size", "window", "checkpoint_every"):
+        for name in ("epochs", "max_steps", "batch_size", "window", "checkpoint_every", "eval_every"):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
@@ -79,4 +85,5 @@ class RunConfig:
     autoencoder: AutoencoderConfig | None = None
     karnet: KARNetConfig | None = None
     classifier: ClassifierConfig | None = None
+    waypoints: WaypointConfig | None = None
     parents: dict[str, str] = field(default_factory=dict)  # stage -> run folder it started from

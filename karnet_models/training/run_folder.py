@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import pickle
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Protocol
@@ -50,13 +51,38 @@ def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "
     return config
 
 
+# What torch.load raises on a file that is no checkpoint: truncated, garbage, or a pickle of other objects
+# (weights_only refuses those; its message advises weights_only=False, which must never reach a user).
+UNREADABLE = (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, TypeError, KeyError, IndexError,
+              AttributeError, OSError)  # fmt: skip
+RESUME_KEYS = ("model", "optimizer", "scheduler", "position", "rng")
+
+
+def read_checkpoint(path: Path, keys: tuple[str, ...] = ("model",)) -> dict[str, Any]:
+    """torch.load with weights_only=True; a RunError in one line for a file that is no such checkpoint."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except UNREADABLE as err:
+        raise RunError(
+            f"{path}: not a readable karnet checkpoint ({type(err).__name__}); it is damaged or another "
+            "file; train the run again (or --resume from its other checkpoint)"
+        ) from None
+    missing = [k for k in keys if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get(k), dict)]
+    if missing:
+        raise RunError(
+            f"{path}: not a karnet checkpoint (no {', '.join(repr(k) for k in missing)} table); "
+            "train the run again"
+        )
+    result: dict[str, Any] = checkpoint
+    return result
+
+
 def load_checkpoint(run_dir: Path, which: str = BEST_CHECKPOINT) -> dict[str, Any]:
     """A checkpoint of a run (best.pt, falling back to last.pt), loaded with weights_only=True."""
     for name in (which, LAST_CHECKPOINT):
         path = run_dir / name
         if path.is_file():
-            checkpoint: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
-            return checkpoint
+            return read_checkpoint(path)
     raise RunError(
         f"{run_dir}: no checkpoint ({which} or {LAST_CHECKPOINT}); train or --resume the run first"
     )
@@ -148,7 +174,7 @@ def restore_checkpoint(
     model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: LRScheduler, run_dir: Path
 ) -> dict[str, Any]:
     """Load last.pt into the model, optimiser, scheduler and RNG; returns the saved position."""
-    checkpoint = torch.load(run_dir / LAST_CHECKPOINT, map_location="cpu", weights_only=True)
+    checkpoint = read_checkpoint(run_dir / LAST_CHECKPOINT, RESUME_KEYS)
     load_weights(model, checkpoint, run_dir / LAST_CHECKPOINT)
     optimizer.load_state_dict(checkpoint["optimizer"])
     scheduler.load_state_dict(checkpoint["scheduler"])

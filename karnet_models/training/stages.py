@@ -1,9 +1,14 @@
 """The three training stages as Tasks for the shared loop, and their entry points.
 
-train_autoencoder   single frames, reconstruction loss (MS-SSIM or MSE)
-train_karnet        windows of T frames; the AE from an `ae` run (not frozen) plus the GRU; loss on
-                    every predicted frame 2..T
-train_classifier    windows of T frames; a frozen KARNet (or none, for `--input ekf`) and the MLP
+train_autoencoder   single frames, reconstruction loss (MS-SSIM or MSE); the decoder's mean-frame offset
+                    is set from the train split before the first step
+train_karnet        windows of T frames; the AE from an `ae` run (not frozen) plus the GRU, fed the EKF
+                    state in the chosen form (paper or ego); loss on every predicted frame 2..T
+train_classifier    the MLP on features of windows of T frames, computed once per split from a frozen
+                    KARNet (or autoencoder, for `--input latent`; none for `--input ekf`) and cached in
+                    the run folder; class-weighted cross-entropy, best.pt at the best val balanced accuracy
+
+Frames are read at the autoencoder's size (resized at load when the dataset's are larger).
 """
 
 from __future__ import annotations
@@ -20,15 +25,21 @@ from torch import Tensor, nn
 
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_models import metrics
 from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput, in_features
 from karnet_models.errors import RunError
+from karnet_models.features import FeatureSet, split_features
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import reconstruction_loss
-from karnet_models.training.config import CONFIG_FILE, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.metrics import ClassWeights
+from karnet_models.quality import mean_train_frame
+from karnet_models.training.config import CONFIG_FILE, LAST_CHECKPOINT, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.frozen import feature_network
 from karnet_models.training.loop import (
     FitResult,
     ProgressFn,
+    Select,
     StepFn,
     StepResult,
     Task,
@@ -37,7 +48,7 @@ from karnet_models.training.loop import (
     resolve_device,
 )
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
-from karnet_models.windows import Batch, Normaliser, WindowDataset
+from karnet_models.windows import Batch, FrameIndex, Normaliser, StateForm, WindowDataset
 
 log = logging.getLogger(__name__)
 
@@ -83,12 +94,22 @@ def karnet_step(config: TrainConfig) -> StepFn:
     return step
 
 
-def classifier_step(model: nn.Module, batch: Batch) -> StepResult:
-    frames, state_c, state_p = _inputs(batch, _device(model))
-    labels = batch["label"].to(_device(model))
-    logits = model(frames, state_c, state_p)  # (B, 9)
-    correct = int((logits.argmax(dim=1) == labels).sum())
-    return StepResult(F.cross_entropy(logits, labels), len(labels), correct)
+def classifier_step(weights: Tensor) -> StepFn:
+    """Cross-entropy weighted per class, summed and divided by the batch size (not by the summed weights:
+    a validation batch of classes the train split lacks, weight 0, must not divide by zero)."""
+
+    def step(model: nn.Module, batch: Batch) -> StepResult:
+        if not isinstance(model, ActionClassifier):
+            raise TypeError("classifier_step needs an ActionClassifier")
+        device = _device(model)
+        features, labels = batch["features"].to(device), batch["label"].to(device)
+        logits = model.classify(features)  # (B, 9)
+        loss = F.cross_entropy(logits, labels, weight=weights.to(device), reduction="sum") / len(labels)
+        predicted = logits.argmax(dim=1)
+        correct = int((predicted == labels).sum())
+        return StepResult(loss, len(labels), correct, predicted, labels)
+
+    return step
 
 
 # ---- pictures --------------------------------------------------------------------------------------------
@@ -121,32 +142,56 @@ def _karnet_picture(model: nn.Module, batch: Batch, path: Path) -> None:
 # ---- building runs -------------------------------------------------------------------------------------
 
 
-def _data_ref(dataset: Dataset, normaliser: Normaliser | None = None) -> DataRef:
+def _data_ref(
+    dataset: Dataset, normaliser: Normaliser | None = None, state: StateForm = StateForm.PAPER
+) -> DataRef:
     return DataRef(
         path=str(dataset.root.resolve()),
         version_id=dataset.version_id,
         recipe_id=dataset.recipe_id,
-        normaliser=normaliser or Normaliser.from_dataset(dataset),
+        normaliser=normaliser or Normaliser.from_dataset(dataset, state),
     )
 
 
 def _check_images(dataset: Dataset, config: AutoencoderConfig) -> None:
+    """The frames must have the autoencoder's channels and at least its side (larger ones are resized)."""
     image = dataset.info.image
-    size = (image.height, image.width, image.channels)
-    wanted = (config.image_size, config.image_size, config.in_channels)
-    if size != wanted:
+    side = config.image_size
+    if image.channels != config.in_channels or min(image.height, image.width) < side:
         raise DatasetError(
-            f"{dataset.root}: frames are {size[0]}x{size[1]} with {size[2]} channel(s), the autoencoder takes "
-            f"{wanted[0]}x{wanted[1]} with {wanted[2]}; build the dataset with 256x256 grayscale images"
+            f"{dataset.root}: frames are {image.height}x{image.width} with {image.channels} channel(s), the "
+            f"autoencoder takes {side}x{side} with {config.in_channels}; pass a smaller --image-size or "
+            "build the dataset with larger grayscale images"
         )
+
+
+def _image_size(config: RunConfig) -> int | None:
+    """The side the run's model reads frames at (None: a run that reads no frames)."""
+    if config.autoencoder is not None:
+        return config.autoencoder.image_size
+    if config.karnet is not None:
+        return config.karnet.autoencoder.image_size
+    if config.classifier is not None and config.classifier.karnet is not None:
+        return config.classifier.karnet.autoencoder.image_size
+    return None
 
 
 def _splits(
     dataset: Dataset, config: RunConfig, *, window: int, images: bool = True
 ) -> tuple[WindowDataset, WindowDataset]:
-    train = WindowDataset(dataset, "train", window=window, normaliser=config.data.normaliser, images=images)
+    """Train and val windows, states as the run's normaliser says, frames at the model's size."""
+    normaliser, size = config.data.normaliser, _image_size(config)
+    train = WindowDataset(
+        dataset, "train", window=window, normaliser=normaliser, images=images, image_size=size
+    )
     val = WindowDataset(
-        dataset, "val", window=window, normaliser=config.data.normaliser, images=images, index=train.index
+        dataset,
+        "val",
+        window=window,
+        normaliser=normaliser,
+        images=images,
+        image_size=size,
+        index=train.index,
     )
     return train, val
 
@@ -178,6 +223,8 @@ def train_autoencoder(
     deterministic(train.seed)  # the initial weights follow the seed
     net = Autoencoder(model)
     train_set, val_set = _splits(dataset, config, window=1)
+    if model.mean_offset and len(train_set):  # a resume from last.pt then restores the same values
+        net.set_mean_frame(mean_train_frame(dataset, model.image_size))
     task = Task(
         config, net, list(net.parameters()), autoencoder_step(train), train_set, val_set, _autoencoder_picture
     )
@@ -191,11 +238,13 @@ def train_karnet(
     ae: Path | None,
     fusion: Fusion,
     train: TrainConfig,
+    state: StateForm = StateForm.PAPER,
     runtime: Runtime | None = None,
     resume: bool = False,
     on_progress: ProgressFn | None = None,
 ) -> FitResult:
-    """Train the autoencoder of an `ae` run together with the GRU (the autoencoder is not frozen)."""
+    """Train the autoencoder of an `ae` run together with the GRU (the autoencoder is not frozen),
+    the EKF state entering in `state` form."""
     dataset = open_dataset(data)
     if ae is not None:
         parent = read_run_config(ae, expect=Stage.AE, flag="--ae")
@@ -208,9 +257,9 @@ def train_karnet(
     _check_images(dataset, ae_config)
     if train.window < 2:
         raise RunError(f"--window {train.window}: KARNet predicts the next frame, give at least 2 frames")
-    model = KARNetConfig(autoencoder=ae_config, fusion=fusion)
+    model = KARNetConfig(autoencoder=ae_config, fusion=fusion, state=state)
     config = RunConfig(
-        stage=Stage.KARNET, train=train, data=_data_ref(dataset), karnet=model, parents=parents
+        stage=Stage.KARNET, train=train, data=_data_ref(dataset, state=state), karnet=model, parents=parents
     )
     deterministic(train.seed)
     net = KARNet(model)
@@ -226,59 +275,63 @@ def train_classifier(
     out: Path,
     *,
     karnet: Path | None,
+    ae: Path | None = None,
     input: ClassifierInput = ClassifierInput.KARNET,
+    state: StateForm | None = None,
+    class_weights: ClassWeights = ClassWeights.BALANCED,
     train: TrainConfig,
     runtime: Runtime | None = None,
     resume: bool = False,
     on_progress: ProgressFn | None = None,
 ) -> FitResult:
-    """Train the MLP on features of a frozen KARNet (`karnet`, `latent`) or on the EKF states (`ekf`)."""
+    """Train the MLP on features of a frozen KARNet (`karnet`), of an autoencoder (`latent`, from an ae or
+    a karnet run) or on the window's EKF states (`ekf`, in `state`); features once per split, cached."""
     dataset = open_dataset(data)
-    karnet_config: KARNetConfig | None = None
-    normaliser: Normaliser | None = None
-    parents: dict[str, str] = {}
-    if input is not ClassifierInput.EKF:
-        if karnet is not None:
-            # the frozen KARNet sees states normalised as in its own training: keep its normaliser
-            parent = read_run_config(karnet, expect=Stage.KARNET, flag="--karnet")
-            karnet_config, normaliser, parents = (
-                parent.karnet,
-                parent.data.normaliser,
-                {"karnet": str(karnet)},
-            )
-            if parent.data.version_id != dataset.version_id:
-                log.warning(
-                    "%s was trained on dataset %s, the classifier trains on %s",
-                    karnet,
-                    parent.data.version_id[:12],
-                    dataset.version_id[:12],
-                )
-        elif resume:
-            stored = _stored(out, Stage.CLASSIFIER, "--karnet")
-            karnet_config = (stored.classifier or ClassifierConfig()).karnet
-            normaliser, parents = stored.data.normaliser, stored.parents
-        else:
-            raise RunError(f"--input {input} needs --karnet: pass the --out of `karnet train karnet`")
-        _check_images(dataset, (karnet_config or KARNetConfig()).autoencoder)
+    runtime = runtime or Runtime()
+    stored = _stored(out, Stage.CLASSIFIER, "--karnet") if resume else None
+    if not resume and (out / CONFIG_FILE).exists():  # before extracting anything into it
+        raise RunError(f"{out} already holds a run; pass --resume to continue it, or choose a new --out")
+    source = feature_network(dataset, input, karnet=karnet, ae=ae, state=state, stored=stored)
     model = ClassifierConfig(
-        input=input, in_features=in_features(input, karnet_config, train.window), karnet=karnet_config
+        input=input,
+        in_features=in_features(input, source.karnet, train.window),
+        karnet=source.karnet,
+        class_weights=class_weights,
     )
     config = RunConfig(
         stage=Stage.CLASSIFIER,
         train=train,
-        data=_data_ref(dataset, normaliser),
+        data=_data_ref(dataset, source.normaliser),
         classifier=model,
-        parents=parents,
+        parents=source.parents,
     )
     deterministic(train.seed)
     net = ActionClassifier(model)
-    if net.features is not None and karnet is not None and not resume:
-        load_weights(net.features, load_checkpoint(karnet), karnet)
-    train_set, val_set = _splits(
-        dataset, config, window=train.window, images=input is not ClassifierInput.EKF
+    if resume and (out / LAST_CHECKPOINT).is_file():
+        load_weights(net, load_checkpoint(out, LAST_CHECKPOINT), out)  # the frozen weights it trained on
+    elif source.weights is not None:
+        source.weights(net)
+    elif net.features is not None:
+        raise RunError(f"{out}: no checkpoint to resume the frozen network from; pass --karnet again")
+    net.to(resolve_device(runtime.device))
+    index = FrameIndex(dataset, source.normaliser.state)
+    splits = [
+        split_features(
+            net, dataset, split, window=train.window, normaliser=source.normaliser, cache_dir=out, index=index
+        )
+        for split in ("train", "val")
+    ]
+    net.set_scaling(splits[0].features.to(_device(net)))
+    weights = torch.tensor(
+        metrics.class_weights(splits[0].labels.numpy(), class_weights), dtype=torch.float32
     )
-    task = Task(config, net, list(net.head.parameters()), classifier_step, train_set, val_set)
-    return _fit(task, out, runtime or Runtime(), resume, on_progress)
+    log.info("%s: class weights %s", out, [round(float(w), 3) for w in weights])
+    train_set, val_set = (FeatureSet(f, where=f"{data} ({f.split})") for f in splits)
+    task = Task(
+        config, net, list(net.head.parameters()), classifier_step(weights), train_set, val_set,
+        select=Select.BALANCED_ACCURACY,
+    )  # fmt: skip
+    return _fit(task, out, runtime, resume, on_progress)
 
 
 def _fit(task: Task, out: Path, runtime: Runtime, resume: bool, on_progress: ProgressFn | None) -> FitResult:

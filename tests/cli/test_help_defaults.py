@@ -24,6 +24,7 @@ from typer.core import TyperGroup
 from typer.testing import CliRunner
 
 from karnet_cli import options
+from karnet_cli import train as train_cli
 from karnet_cli.app import app
 
 ROOT = typer.main.get_command(app)
@@ -38,6 +39,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     """(command, parameter) -> the library default the command must show."""
     from karnet_data.build.pipeline import build_dataset
     from karnet_data.build.rebuild import rebuild
+    from karnet_data.sources.highway.closed_loop import EVAL_EPISODES, EVAL_SEED, DriveConfig
     from karnet_data.sources.highway.rollout import HighwayConfig
     from karnet_data.sources.highway.sensors import SensorConfig
     from karnet_data.sources.rosbag.inspect import inspect_bags
@@ -45,9 +47,11 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_data.sources.rosbag.udacity import UdacitySource
     from karnet_data.stages.ekf.config import EkfConfig
     from karnet_data.stages.splits import SplitConfig
+    from karnet_models.autoencoder import PAPER_WIDTHS, AutoencoderConfig
     from karnet_models.classifier import ClassifierConfig
     from karnet_models.evaluate import evaluate_classifier
-    from karnet_models.experiment.reproduce import QUICK, ExperimentConfig
+    from karnet_models.experiment.profiles import THREADS
+    from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig
     from karnet_models.training.config import TrainConfig
     from karnet_models.training.stages import Runtime
@@ -72,11 +76,28 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("eval-classifier", "batch_size"): default_of(evaluate_classifier, "batch_size"),
         ("eval-classifier", "device"): runtime.device,
         ("eval-classifier", "workers"): runtime.workers,
-        ("reproduce", "seeds"): f"{QUICK.seeds} with --quick, else {ExperimentConfig().seeds}",
+        ("reproduce", "seeds"): (
+            f"{QUICK.seeds} with --quick, {STANDARD.seeds} with --standard, else {ExperimentConfig().seeds}"
+        ),
         ("reproduce", "device"): runtime.device,
         ("reproduce", "workers"): build_workers,
+        ("reproduce", "threads"): THREADS,
         ("train karnet", "fusion"): KARNetConfig().fusion,
+        ("train karnet", "state"): KARNetConfig().state,
+        ("train ae", "image_size"): AutoencoderConfig().image_size,
+        (
+            "train ae",
+            "widths",
+        ): f"the paper's {','.join(map(str, PAPER_WIDTHS))}, its last ones at smaller sizes",
+        ("train ae", "latent"): AutoencoderConfig().latent,
+        ("train ae", "mean_offset"): "on" if AutoencoderConfig().mean_offset else "off",
         ("train classifier", "input"): ClassifierConfig().input,
+        ("train classifier", "class_weights"): ClassifierConfig().class_weights,
+        ("eval-drive", "episodes"): EVAL_EPISODES,
+        ("eval-drive", "seed"): EVAL_SEED,
+        ("eval-drive", "env"): DriveConfig().highway.env_id,
+        ("eval-drive", "route_m"): DriveConfig().route_m,
+        ("eval-drive", "time_limit_s"): DriveConfig().time_limit_s,
     }
     for command in ("ingest udacity", "ingest rosbag"):
         expected |= {
@@ -99,6 +120,11 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
             expected[(command, "loss")] = train.loss
         if stage != "ae":
             expected[(command, "window")] = train.window
+    expected |= {
+        ("train waypoints", option): value
+        for (command, option), value in expected.items()
+        if command == "train classifier" and option not in ("workers", "input", "class_weights")
+    }  # the waypoint stage: the classifier's training options, without its loader workers and inputs
     return expected
 
 
@@ -164,6 +190,7 @@ def test_the_highway_help_states_the_recipe_it_runs() -> None:
     [
         (options.FusionName, "karnet_models.karnet:Fusion"),
         (options.InputName, "karnet_models.classifier:ClassifierInput"),
+        (train_cli.ClassWeightsName, "karnet_models.metrics:ClassWeights"),
         (options.LossName, "karnet_models.losses:Loss"),
     ],
 )

@@ -128,3 +128,21 @@ def test_bad_input_is_one_line_on_stderr_and_exit_1(
     assert code == 1
     assert err.startswith("error: ") and err.count("\n") == 1
     assert message in err
+
+
+def test_an_ekf_classifier_takes_its_state_form_class_weights_and_validation_interval(
+    runs: dict[str, Path], tmp_path: Path
+) -> None:
+    out = tmp_path / "c-ekf"
+    code, stdout, err = _invoke(
+        "train", "classifier", "--data", str(runs["data"]), "--input", "ekf", "--state", "ego",
+        "--class-weights", "none", "--eval-every", "1", "--out", str(out), *COMMON,
+    )  # fmt: skip
+    assert code == 0, stdout + err
+    assert "best val balanced accuracy" in stdout
+    config = json.loads((out / "config.json").read_text())["config"]
+    assert config["classifier"]["class_weights"] == "none" and config["data"]["normaliser"]["state"] == "ego"
+    assert sum(",val," in row for row in (out / "metrics.csv").read_text().splitlines()) == 3
+    code, _, err = _invoke("train", "classifier", "--data", str(runs["data"]), "--karnet", str(runs["karnet"]),
+                           "--state", "ego", "--out", str(tmp_path / "c-bad"), *COMMON)  # fmt: skip
+    assert code == 1 and "reads paper states" in err

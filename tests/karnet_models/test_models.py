@@ -8,7 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from karnet_models.autoencoder import Autoencoder, AutoencoderConfig, count_parameters
+from karnet_data.errors import ConfigError
+from karnet_models.autoencoder import Autoencoder, AutoencoderConfig, Latent, count_parameters
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput, in_features
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 
@@ -149,3 +150,56 @@ def test_autoencoder_overfits_a_handful_of_frames(tiny_dataset: Path) -> None:
         losses.append(float(loss.detach()))
     assert losses[0] > 0.75  # an untrained decoder is far from the frames
     assert losses[-1] < 0.6 * losses[0]  # ten steps: 1 - MS-SSIM about 0.84 -> 0.46
+
+
+def test_smaller_frames_take_fewer_pairs_and_the_paper_s_last_widths() -> None:
+    from karnet_models.autoencoder import widths_for
+
+    assert widths_for(256) == (2, 4, 8, 16, 32, 64)
+    assert widths_for(128) == (4, 8, 16, 32, 64)
+    assert widths_for(64, (16, 32, 64, 64)) == (16, 32, 64, 64)
+    with pytest.raises(ConfigError, match="--widths 16,32,64: 64 px frames take 4 widths"):
+        widths_for(64, (16, 32, 64))
+    with pytest.raises(ConfigError, match="--image-size 100: use a power of two"):
+        widths_for(100)
+    with pytest.raises(ConfigError, match="4 widths take 64 px frames, not image_size 128"):
+        AutoencoderConfig(widths=(16, 32, 64, 64), image_size=128)
+
+
+def test_a_spatial_latent_keeps_the_4x4_map_in_128_values() -> None:
+    config = AutoencoderConfig(widths=(16, 32, 64, 64), latent=Latent.SPATIAL)
+    model = Autoencoder(config).eval()
+    with torch.no_grad():
+        latent = model.encode(torch.rand(2, 1, 64, 64))
+        assert model.encoder(torch.rand(2, 1, 64, 64)).shape == (2, 8, 4, 4)
+        assert latent.shape == (2, 128) and model.decode(latent).shape == (2, 1, 64, 64)
+    assert config.image_size == 64
+    with pytest.raises(ConfigError, match="latent_dim 100 must be a multiple of 16"):
+        AutoencoderConfig(latent=Latent.SPATIAL, latent_dim=100)
+
+
+def test_the_mean_offset_starts_the_decoder_at_the_mean_frame() -> None:
+    model = Autoencoder(AutoencoderConfig(widths=(2, 4))).eval()
+    last_conv = model.decoder[-1][0]
+    nn.init.zeros_(last_conv.weight)
+    nn.init.zeros_(last_conv.bias)  # the decoder adds nothing: its output is sigmoid(offset)
+    x = torch.rand(3, 1, 16, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), torch.full_like(x, 0.5))  # zero offset until it is set
+        mean = torch.linspace(0.0, 1.0, 256).view(1, 16, 16)
+        model.set_mean_frame(mean)
+        torch.testing.assert_close(model(x), mean.clamp(0.01, 0.99).expand_as(x))
+    assert "mean_logit" in model.state_dict()  # saved with the weights
+    off = Autoencoder(AutoencoderConfig(widths=(2, 4), mean_offset=False))
+    assert "mean_logit" not in off.state_dict()
+    with pytest.raises(ConfigError, match="set_mean_frame needs mean_offset=True"):
+        off.set_mean_frame(mean)
+
+
+def test_karnet_records_its_state_form() -> None:
+    from karnet_data.config import from_dict, to_dict
+    from karnet_models.windows import StateForm
+
+    config = KARNetConfig(state=StateForm.EGO)
+    assert to_dict(config)["state"] == "ego" and KARNetConfig().state is StateForm.PAPER
+    assert from_dict(KARNetConfig, to_dict(config)) == config

@@ -267,3 +267,34 @@ def test_not_a_dataset_and_bad_options_are_errors(tmp_path: Path, small_dataset:
         TrainConfig(epochs=None, max_steps=None)
     with pytest.raises(ConfigError, match="--batch-size must be at least 1"):
         TrainConfig(batch_size=0)
+
+
+def test_an_autoencoder_for_smaller_frames_reads_resized_frames_and_starts_at_their_mean(
+    small_dataset: Path, tmp_path: Path
+) -> None:
+    from karnet_data.format.dataset import open_dataset
+    from karnet_models.autoencoder import Latent
+    from karnet_models.quality import mean_train_frame
+
+    model = AutoencoderConfig(widths=(4, 8), latent=Latent.SPATIAL, latent_dim=32)  # 16 px from 32 px frames
+    train_autoencoder(small_dataset, tmp_path / "ae", train=_config(max_steps=1), model=model, runtime=CPU)
+    recorded = json.loads((tmp_path / "ae/config.json").read_text())["config"]["autoencoder"]
+    assert (recorded["image_size"], recorded["latent"], recorded["mean_offset"]) == (16, "spatial", True)
+    mean = mean_train_frame(open_dataset(small_dataset), 16).clamp(0.01, 0.99)
+    stored = load_checkpoint(tmp_path / "ae", "last.pt")["model"]["mean_logit"]
+    torch.testing.assert_close(stored[0], torch.log(mean / (1 - mean)))  # buffers do not train
+
+
+def test_karnet_records_the_state_form_it_was_fed(small_dataset: Path, tmp_path: Path) -> None:
+    from karnet_models.windows import StateForm
+
+    train_autoencoder(small_dataset, tmp_path / "ae", train=_config(max_steps=1), model=SMALL_AE, runtime=CPU)
+    kwargs = {"ae": tmp_path / "ae", "fusion": Fusion.LATE, "runtime": CPU}
+    train_karnet(small_dataset, tmp_path / "k", state=StateForm.EGO, train=_config(max_steps=1, batch_size=4),
+                 **kwargs)  # type: ignore[arg-type]  # fmt: skip
+    config = read_run_config(tmp_path / "k", expect=Stage.KARNET)
+    assert config.karnet is not None and config.karnet.state is StateForm.EGO
+    assert config.data.normaliser.state is StateForm.EGO
+    with pytest.raises(RunError, match=r"karnet.state = 'ego' \(asked 'paper'\)"):
+        train_karnet(small_dataset, tmp_path / "k", train=_config(max_steps=1, batch_size=4), resume=True,
+                     **kwargs)  # type: ignore[arg-type]  # fmt: skip

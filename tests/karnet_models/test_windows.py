@@ -195,6 +195,6 @@ def test_frame_index_rejects_a_missing_shard(make_dataset: Callable[..., Path]) 
     path = make_dataset(image_size=32)
     (path / "data/shard-00001.parquet").unlink()
     with pytest.raises(
-        DatasetError, match=r"shard-00001\.parquet: shard listed in meta/info\.json is missing"
+        DatasetError, match=r"shard-00001\.parquet: listed in meta/manifest\.json but missing"
     ):
         FrameIndex(open_dataset(path))

@@ -2,8 +2,8 @@
 
 It keeps the model tests independent of the simulator: a few episodes of 256x256 grayscale PNG frames
 (a bright bar that moves across a textured background, so consecutive frames are predictable), EKF
-states that follow a straight drive, seeded action classes, all three splits, one episode split into
-train and val time blocks, and one gap in `t_ns`.
+states that follow a straight drive (world frame, and the vehicle-frame `ego_*` columns), seeded action
+classes, all three splits, one episode split into train and val time blocks, and one gap in `t_ns`.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.format.schema import (
+    EGO_COLUMNS,
     FRAME_SCHEMA,
     GNSS_FIELDS,
     IMU_FIELDS,
@@ -35,6 +36,7 @@ from karnet_data.format.schema import (
 )
 from karnet_data.records import sha256_file
 from karnet_data.stages.actions import class_table
+from karnet_data.stages.targets import driving_targets
 
 FRAME_INTERVAL_NS = 50_000_000  # 20 Hz
 
@@ -70,7 +72,9 @@ def frame_image(episode: int, k: int, size: int, rng: np.random.Generator) -> np
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
-def _episode_rows(index: int, spec: EpisodeSpec, size: int, seed: int) -> dict[str, list[object]]:
+def _episode_rows(
+    index: int, spec: EpisodeSpec, size: int, seed: int, ego: bool, targets: bool = False
+) -> dict[str, list[object]]:
     rng = np.random.default_rng([seed, index])
     n = spec.frames
     t = np.arange(n, dtype=np.int64) * FRAME_INTERVAL_NS + 1_000_000_000 * (index + 1)
@@ -97,8 +101,18 @@ def _episode_rows(index: int, spec: EpisodeSpec, size: int, seed: int) -> dict[s
         "ekf_corrected": corrected.tolist(),
         "ekf_predicted": predicted.tolist(),
         "truth_state": corrected.tolist(),
+        # the ego columns draw from their own stream, so the other columns keep their values
+        **(_ego_rows(speed, n, np.random.default_rng([seed, index, 1])) if ego else {}),
         "split": splits,
     }
+    if targets:  # the driving targets of the straight drive (stages.targets), null past its end
+        found = driving_targets(t, corrected)
+        for name, values in zip(
+            ("waypoints", "speed_ahead_mps", "command"),
+            zip(*(found.row(k).values() for k in range(n)), strict=True),
+            strict=True,
+        ):
+            rows[name] = list(values)
     for name in IMU_FIELDS:
         rows[name] = rng.normal(0, 1, n).tolist()
     for name in GNSS_FIELDS:
@@ -108,11 +122,34 @@ def _episode_rows(index: int, spec: EpisodeSpec, size: int, seed: int) -> dict[s
     return rows
 
 
+def _ego_rows(speed: float, n: int, rng: np.random.Generator) -> dict[str, list[object]]:
+    """[speed, a_long, a_lat, yaw rate]: a near-constant speed with noisy accelerations."""
+    ego_c = np.stack(
+        [np.full(n, speed), rng.normal(0, 0.5, n), rng.normal(0, 0.3, n), rng.normal(0, 0.05, n)], 1
+    )
+    ego_p = ego_c + rng.normal(0, 0.05, ego_c.shape)
+    corrected, predicted = EGO_COLUMNS
+    return {corrected: ego_c.tolist(), predicted: ego_p.tolist()}
+
+
+def _frame_schema(ego: bool) -> pa.Schema:
+    """FRAME_SCHEMA with the ego columns (whether or not the format module lists them yet), or without."""
+    schema = FRAME_SCHEMA
+    for name in EGO_COLUMNS:
+        if ego and name not in schema.names:
+            schema = schema.append(pa.field(name, pa.list_(pa.float64(), 4), nullable=False))
+        if not ego and name in schema.names:
+            schema = schema.remove(schema.get_field_index(name))
+    return schema
+
+
 def _stats(tables: list[pa.Table]) -> dict[str, object]:
     frames = pa.concat_tables(tables)
     train = frames.filter(pc.equal(frames["split"], "train"))
     columns: dict[str, object] = {}
-    for name in STATS_COLUMNS:
+    for name in dict.fromkeys((*STATS_COLUMNS, *EGO_COLUMNS)):
+        if name not in train.column_names:
+            continue
         values = np.asarray(train[name].to_pylist(), dtype=np.float64)
         for i, column in enumerate(values.T if values.ndim == 2 else [values]):
             key = f"{name}[{i}]" if values.ndim == 2 else name
@@ -133,13 +170,21 @@ def write_tiny_dataset(
     row_group_frames: int = 8,
     image_size: int = 256,
     seed: int = 0,
+    ego: bool = True,
+    targets: bool = False,
 ) -> Path:
-    """Write the dataset under `root` (created) and return `root`."""
+    """Write the dataset under `root` (created) and return `root`; `ego=False`: one from before the
+    ego columns; `targets=True`: with the driving targets (else null)."""
     (root / "data").mkdir(parents=True, exist_ok=True)
     (root / "meta").mkdir(exist_ok=True)
     tables, shards = [], []
     for index, spec in enumerate(episodes):
-        table = pa.Table.from_pydict(_episode_rows(index, spec, image_size, seed), schema=FRAME_SCHEMA)
+        schema = _frame_schema(ego)
+        rows = _episode_rows(index, spec, image_size, seed, ego, targets)
+        for field in schema:  # columns the format gained that these tests do not use: null
+            if field.name not in rows and field.nullable:
+                rows[field.name] = [None] * spec.frames
+        table = pa.Table.from_pydict(rows, schema=schema)
         name = SHARD_PATTERN.format(index=index)
         pq.write_table(table, root / name, row_group_size=row_group_frames, compression="zstd")
         tables.append(table)
