@@ -23,11 +23,12 @@ if TYPE_CHECKING:
 Notify = Callable[[str], None]
 
 
-def highway_recipe(quick: bool) -> HighwayConfig:
-    """The data of a run: 10 episodes x 120 frames with --quick, else 30 x 400."""
+def highway_recipe(profile: str) -> HighwayConfig:
+    """The data of a run: the default recipe (12 episodes x 300 frames) for --quick and --standard, else
+    30 x 400 (the paper profile, for a GPU)."""
     from karnet_data.sources.highway.rollout import HighwayConfig  # cv2 and highway-env: load on use
 
-    return HighwayConfig(episodes=10, steps=120) if quick else HighwayConfig(episodes=30, steps=400)
+    return HighwayConfig() if profile in ("quick", "standard") else HighwayConfig(episodes=30, steps=400)
 
 
 def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int) -> Path:
@@ -84,32 +85,56 @@ def reproduce(
         ..., "--out", "-o", help="Folder for the dataset, the runs, report.md and results.json."
     ),
     quick: bool = typer.Option(
-        False, "--quick", help="Minutes on a laptop CPU: small data, few steps, 2 seeds."
+        False, "--quick", help="At most 15 minutes on a 2-core CPU: 64 px frames, short training, 1 seed."
     ),
-    seeds: int | None = typer.Option(None, min=1, help="Seeds (default 2 with --quick, else 5)."),
+    standard: bool = typer.Option(
+        False,
+        "--standard",
+        help="At most 90 minutes on a 2-core CPU: the --quick sizes trained longer, 3 seeds.",
+    ),
+    seeds: int | None = typer.Option(
+        None, min=1, help="Seeds (default 1 with --quick, 3 with --standard, else 5)."
+    ),
     device: str = typer.Option("auto", help="auto, cpu or cuda."),
     workers: int = typer.Option(1, "--workers", "-j", min=1, help="Processes for the dataset build."),
+    threads: int = typer.Option(
+        1,
+        "--threads",
+        min=1,
+        help="CPU threads for torch. One is fastest for these small models on a 2-core machine: with two,"
+        " every op waits for a thread another process holds (17x slower per step measured under load).",
+    ),
 ) -> None:
     """The paper's comparison in one command: no EKF state, late fusion, early fusion.
 
     Builds (or reuses) the highway dataset, trains the autoencoder, KARNet with fusion none / late /
-    early and a classifier on each, plus two baselines (EKF states alone, autoencoder latent alone),
-    for every seed; score all on the test split and write OUT/report.md and OUT/results.json.
+    early for both state forms (ego, paper) and a classifier on each, plus the baselines (EKF states
+    alone per form, autoencoder latent alone, majority class), for every seed; scores all on the test
+    split (balanced accuracy first) with paired bootstrap intervals between the modes, and writes
+    OUT/report.md and OUT/results.json. Without --quick or --standard it runs the paper's settings
+    (256 px, 10 epochs per stage, 5 seeds): sized for a GPU.
 
     A rerun with the same arguments reuses the dataset (same recipe id) and gives the same numbers on
     the CPU.
     """
+    import torch
+
     from karnet_data.config import to_dict
+    from karnet_models.experiment.profiles import PROFILES
     from karnet_models.experiment.report import write_report
-    from karnet_models.experiment.reproduce import QUICK, ExperimentConfig, run_experiment
+    from karnet_models.experiment.reproduce import run_experiment
     from karnet_models.training.stages import Runtime
 
-    config = QUICK if quick else ExperimentConfig()
-    data_config = highway_recipe(quick)
+    if quick and standard:
+        raise typer.BadParameter("give --quick or --standard, not both")
+    profile = "quick" if quick else "standard" if standard else "paper"
+    config = PROFILES[profile]
+    data_config = highway_recipe(profile)
     if seeds is not None:
         config = dataclasses.replace(config, seeds=seeds)
     if device not in ("auto", "cpu", "cuda"):
         raise typer.BadParameter("--device must be auto, cpu or cuda")
+    torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
 
@@ -122,8 +147,11 @@ def reproduce(
             config, data, out, runtime=Runtime(device=device), notify=notify, progress=progress
         )
     results["experiment"]["data"] = to_dict(data_config)  # the whole recipe, data and training, as before
+    results["profile"] = profile
+    results["threads"] = threads
     results["wall_time_s"] = round(time.perf_counter() - start, 1)
     report = write_report(results, out)
-    typer.echo(results["conclusion"]["sentence"])
+    for comparison in results["comparison"].values():
+        typer.echo(comparison["sentence"])
     typer.echo(f"report: {report}")
     typer.echo(f"results: {out / 'results.json'} ({results['wall_time_s']} s)")

@@ -1,11 +1,13 @@
 """The report of `karnet reproduce`: OUT/results.json, OUT/report.md and the pictures it links.
 
 Every picture lives in OUT/figures/, and report.md links them by relative path, so the folder can be
-moved or shared whole.
+moved or shared whole. The headline is test balanced accuracy (the classes are far from balanced), with
+macro F1 and accuracy beside it and the majority class as the floor.
 """
 
 from __future__ import annotations
 
+import csv
 import shutil
 from pathlib import Path
 from typing import Any
@@ -17,30 +19,53 @@ from matplotlib.figure import Figure
 from karnet_data.config import canonical_json
 from karnet_data.format.schema import SPLITS
 from karnet_data.stages.actions import class_table
-from karnet_models.plots import confusion
+from karnet_models.plots import confusion, learning_curves
 
 FIGURES = "figures"
-ROWS = {"none": "KARNet, no EKF state", "late": "KARNet, late fusion", "early": "KARNet, early fusion"}
-BASELINE_ROWS = {"ekf_only": "EKF states alone", "latent_only": "autoencoder latent l_t alone"}
+MODES = {"none": "no EKF state", "late": "late fusion", "early": "early fusion"}
+BASELINE_ROWS = {
+    "ekf_only_ego": "EKF states alone (ego)",
+    "ekf_only_paper": "EKF states alone (paper)",
+    "latent_only": "autoencoder latent l_t alone",
+    "majority_class": "majority class of the train split",
+}
+METRICS = ("balanced_accuracy", "macro_f1", "accuracy")
 
 
 def _pct(values: dict[str, Any], key: str) -> str:
     return f"{100 * values[f'{key}_mean']:.1f} ± {100 * values[f'{key}_std']:.1f}"
 
 
+def _rows(results: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(short name, label, scores) of every model, the default state form first."""
+    states = [
+        results["default_state"],
+        *(s for s in results["fusion_by_state"] if s != results["default_state"]),
+    ]
+    rows = []
+    for state in states:
+        for mode, values in results["fusion_by_state"][state].items():
+            if mode == "none" and state != results["default_state"]:
+                continue  # reads no state: the same run as in the default form
+            label = f"KARNet, {MODES[mode]}" + ("" if mode == "none" else f" ({state})")
+            rows.append((f"{mode}" if mode == "none" else f"{mode}-{state}", label, values))
+    for name, values in results["baselines"].items():
+        rows.append((name, f"baseline: {BASELINE_ROWS.get(name, name)}", values))
+    return rows
+
+
 def _bar_chart(results: dict[str, Any], path: Path) -> None:
-    names = [*results["fusion"], *results["baselines"]]
-    groups = [*results["fusion"].values(), *results["baselines"].values()]
-    fig = Figure(figsize=(7, 3.8), layout="constrained")
+    rows = _rows(results)
+    fig = Figure(figsize=(9, 4), layout="constrained")
     ax = fig.add_subplot()
-    x = np.arange(len(names))
-    for i, key in enumerate(("accuracy", "balanced_accuracy", "macro_f1")):
-        means = [100 * g[f"{key}_mean"] for g in groups]
-        stds = [100 * g[f"{key}_std"] for g in groups]
+    x = np.arange(len(rows))
+    for i, key in enumerate(METRICS):
+        means = [100 * v[f"{key}_mean"] for _, _, v in rows]
+        stds = [100 * v[f"{key}_std"] for _, _, v in rows]
         ax.bar(x + (i - 1) * 0.27, means, 0.27, yerr=stds, capsize=3, label=key.replace("_", " "))
-    ax.set_xticks(x, names)
+    ax.set_xticks(x, [name for name, _, _ in rows], rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("test split, %")
-    ax.set_title(f"mean ± std over {results['seeds']} seeds")
+    ax.set_title(f"mean ± std over {results['seeds']} seed(s)")
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     FigureCanvasAgg(fig)
@@ -62,51 +87,114 @@ def _class_histogram(histogram: dict[str, list[int]], path: Path) -> None:
     fig.savefig(path, dpi=100)
 
 
-def _copy_run_pictures(out: Path, figures: Path) -> list[tuple[str, str]]:
-    """Loss curves and frame strips of seed 0's runs, copied next to the report."""
-    copied = []
+def _metrics(run: Path) -> list[dict[str, str]]:
+    path = run / "metrics.csv"
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _points(rows: list[dict[str, str]], phase: str, key: str) -> list[tuple[int, float]]:
+    return [(int(r["step"]), float(r[key])) for r in rows if r["phase"] == phase and r.get(key)]
+
+
+def _learning_curves(out: Path, figures: Path) -> list[str]:
+    """Three figures from seed 0's metrics.csv files: the autoencoder, the KARNets, the classifiers."""
     runs = out / "runs" / "seed-0"
-    for run in ["ae", *(f"karnet-{m}" for m in ROWS), *(f"classifier-{m}" for m in ROWS)]:
+    found = sorted(p for p in runs.iterdir() if (p / "metrics.csv").is_file()) if runs.is_dir() else []
+    ae = _metrics(runs / "ae")
+    groups = {
+        "curves-ae.png": ({"train": _points(ae, "train", "loss"), "val": _points(ae, "val", "loss")}, "loss"),
+        "curves-karnet.png": (
+            {p.name: _points(_metrics(p), "val", "loss") for p in found if p.name.startswith("karnet-")},
+            "validation loss",
+        ),
+        "curves-classifiers.png": (
+            {
+                p.name: _points(_metrics(p), "val", "balanced_accuracy")
+                for p in found
+                if p.name.startswith("classifier-")
+            },
+            "validation balanced accuracy",
+        ),
+    }
+    lines = []
+    for file, (series, ylabel) in groups.items():
+        stage = file.removeprefix("curves-").removesuffix(".png")
+        learning_curves(series, figures / file, title=f"{stage}: learning curves (seed 0)", ylabel=ylabel)
+        lines.append(f"![learning curves {stage}]({FIGURES}/{file})")
+    for run in found:  # the per-run pictures: loss (and balanced accuracy), predicted frames
         for picture in ("loss.png", "frames.png"):
-            source = runs / run / picture
-            if source.is_file():
-                name = f"{run}-{picture}"
-                shutil.copyfile(source, figures / name)
-                copied.append((run, name))
-    return copied
+            if (run / picture).is_file():
+                shutil.copyfile(run / picture, figures / f"{run.name}-{picture}")
+                lines.append(f"![{run.name} {picture}]({FIGURES}/{run.name}-{picture})")
+    return lines
 
 
 def _table(results: dict[str, Any]) -> list[str]:
     lines = [
-        "| model | accuracy % | balanced accuracy % | macro F1 % | next-frame MS-SSIM |",
+        "| model | balanced accuracy % | macro F1 % | accuracy % | next-frame MS-SSIM |",
         "|---|---:|---:|---:|---:|",
     ]
-    for mode, values in results["fusion"].items():
-        msssim = f"{values['msssim_mean']:.3f} ± {values['msssim_std']:.3f}"
-        lines.append(
-            f"| {ROWS[mode]} | {_pct(values, 'accuracy')} | {_pct(values, 'balanced_accuracy')} "
-            f"| {_pct(values, 'macro_f1')} | {msssim} |"
+    for _, label, values in _rows(results):
+        msssim = (
+            f"{values['msssim_mean']:.3f} ± {values['msssim_std']:.3f}" if "msssim_mean" in values else ""
         )
-    for name, values in results["baselines"].items():
-        lines.append(
-            f"| baseline: {BASELINE_ROWS[name]} | {_pct(values, 'accuracy')} "
-            f"| {_pct(values, 'balanced_accuracy')} | {_pct(values, 'macro_f1')} | |"
-        )
+        scores = " | ".join(_pct(values, m) for m in METRICS)
+        lines.append(f"| {label} | {scores} | {msssim} |")
     return lines
 
 
-def _figure_lines(figures: Path, results: dict[str, Any], copied: list[tuple[str, str]]) -> list[str]:
+def _quality(results: dict[str, Any]) -> list[str]:
+    ae = results["autoencoder"]
+    return [
+        "## The world model against what needs no learning (test split, MS-SSIM)",
+        "",
+        "| frames | MS-SSIM |",
+        "|---|---:|",
+        f"| autoencoder reconstruction | {ae['msssim_mean']:.3f} ± {ae['msssim_std']:.3f} |",
+        f"| the mean train frame | {results['mean_frame_msssim']:.3f} |",
+        *(
+            f"| KARNet next frame, {name} | {v['msssim_mean']:.3f} ± {v['msssim_std']:.3f} |"
+            for name, _, v in _rows(results)
+            if "msssim_mean" in v
+        ),
+        f"| copy the last frame | {results['copy_last_msssim']:.3f} |",
+        "",
+    ]
+
+
+def _differences(results: dict[str, Any]) -> list[str]:
+    lines = [
+        "## Paired differences (test balanced accuracy)",
+        "",
+        "Mean over seeds of the difference between two models scored on the same test windows; 95 % interval",
+        "from a bootstrap over seeds and blocks of consecutive test windows (fixed generator seed). An interval",
+        "that holds 0 is a tie. `ekf_only` is the EKF-states-alone baseline of the same state form.",
+        "",
+        "| state | difference | estimate | 95 % interval |",
+        "|---|---|---:|---|",
+    ]
+    for state, comparison in results["comparison"].items():
+        for pair, d in comparison["differences"].items():
+            a, b = pair.split("-", 1)
+            lines.append(
+                f"| {state} | {a} − {b} | {d['difference']:+.3f} | [{d['low']:+.3f}, {d['high']:+.3f}] |"
+            )
+    return [*lines, ""]
+
+
+def _confusions(figures: Path, results: dict[str, Any]) -> list[str]:
     lines = ["## Confusion matrices (test split, summed over seeds)", ""]
     labels = [str(row["label"]) for row in class_table()]
-    groups = {**{f"karnet-{m}": v for m, v in results["fusion"].items()}, **results["baselines"]}
-    for name, values in groups.items():
+    for name, _, values in _rows(results):
+        if "confusion_matrix_sum" not in values:
+            continue
         file = f"confusion-{name}.png"
         matrix = np.asarray(values["confusion_matrix_sum"], dtype=np.int64)
         confusion(matrix, labels, figures / file, title=f"{name}: test split, all seeds")
         lines.append(f"![confusion {name}]({FIGURES}/{file})")
-    lines += ["", "## Loss curves and predicted frames (seed 0)", ""]
-    for run, file in copied:
-        lines.append(f"![{run}]({FIGURES}/{file})")
     return lines
 
 
@@ -116,22 +204,27 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
     figures.mkdir(parents=True, exist_ok=True)
     _bar_chart(results, figures / "scores.png")
     _class_histogram(results["dataset"]["class_histogram"], figures / "classes.png")
-    copied = _copy_run_pictures(out, figures)
     (out / "results.json").write_text(canonical_json(results))
     data, ekf = results["dataset"], results["dataset"]["ekf"]
+    profile = results.get("profile", "custom")
     lines = [
         "# karnet reproduce: does the EKF state help KARNet, and where?",
         "",
-        results["conclusion"]["sentence"],
+        *(f"- {c['sentence']}" for c in results["comparison"].values()),
         "",
-        f"Test split of one highway-env dataset, {results['seeds']} seeds (model initialisation and data",
-        "order vary, the data does not). Every figure is the mean ± standard deviation over seeds; each",
-        "seed's figure is in `results.json`.",
+        f"Profile `{profile}`: test split of one highway-env dataset, {results['seeds']} seed(s) (model",
+        "initialisation and data order vary, the data do not). Every figure is the mean ± standard deviation",
+        f"over seeds (each seed's is in `results.json`). `fusion` in results.json is the `{results['default_state']}`",
+        "state form, the one that carries the signal: the paper's world-frame [p, v] depends on where a drive",
+        "starts and which way it heads, which does not generalise across drives. KARNet without EKF state reads",
+        "no state, so one run serves both forms.",
         "",
         *_table(results),
         "",
         f"![scores]({FIGURES}/scores.png)",
         "",
+        *_differences(results),
+        *_quality(results),
         "## The data",
         "",
         f"- dataset version id `{data['version_id']}`, recipe id `{data['recipe_id']}`, {data['frames']} frames",
@@ -141,7 +234,11 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
         "",
         f"![classes]({FIGURES}/classes.png)",
         "",
-        *_figure_lines(figures, results, copied),
+        "## Learning curves (seed 0)",
+        "",
+        *_learning_curves(out, figures),
+        "",
+        *_confusions(figures, results),
         "",
         "## To rerun",
         "",

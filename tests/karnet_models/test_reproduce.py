@@ -12,17 +12,22 @@ from typer.testing import CliRunner
 from karnet_cli import reproduce as command
 from karnet_cli.app import app
 from karnet_data.sources.highway.rollout import HighwayConfig
-from karnet_models.experiment import reproduce
-from karnet_models.experiment.reproduce import ExperimentConfig, conclusion
+from karnet_models.autoencoder import AutoencoderConfig, Latent
+from karnet_models.experiment import profiles
+from karnet_models.experiment.profiles import QUICK, STANDARD, ExperimentConfig
+from karnet_models.losses import Loss
 from karnet_models.training.config import TrainConfig
 
 MICRO_DATA = HighwayConfig(episodes=3, steps=40)
 MICRO = ExperimentConfig(
     seeds=2,
-    ae=TrainConfig(epochs=None, max_steps=1, batch_size=2),
-    karnet=TrainConfig(epochs=None, max_steps=1, batch_size=2),
-    classifier=TrainConfig(epochs=None, max_steps=2, batch_size=4),
+    autoencoder=AutoencoderConfig(widths=(4, 8, 8), latent=Latent.SPATIAL),  # 32 px
+    ae=TrainConfig(epochs=None, max_steps=1, batch_size=2, loss=Loss.MSE),
+    karnet=TrainConfig(epochs=None, max_steps=1, batch_size=2, loss=Loss.MSE),
+    classifier=TrainConfig(epochs=None, max_steps=4, batch_size=4, eval_every=2),
     eval_batch_size=8,
+    quality_windows=8,
+    bootstrap=50,
 )
 
 
@@ -30,23 +35,45 @@ MICRO = ExperimentConfig(
 def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("reproduce") / "quick"
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(reproduce, "QUICK", MICRO)
-        patch.setattr(command, "highway_recipe", lambda quick: MICRO_DATA)
+        patch.setitem(profiles.PROFILES, "quick", MICRO)
+        patch.setattr(command, "highway_recipe", lambda profile: MICRO_DATA)
         result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
     assert result.exit_code == 0, result.output
     return out, result.stdout
 
 
-def test_results_hold_every_mode_and_baseline_for_each_seed(quick_run: tuple[Path, str]) -> None:
+def test_results_hold_every_mode_state_and_baseline_for_each_seed(quick_run: tuple[Path, str]) -> None:
     out, _ = quick_run
     results = json.loads((out / "results.json").read_text())
+    assert results["default_state"] == "ego" and results["profile"] == "quick"
+    assert set(results["fusion_by_state"]) == {"ego", "paper"}
+    assert results["fusion"] == results["fusion_by_state"]["ego"]
     assert set(results["fusion"]) == {"none", "late", "early"}
-    assert set(results["baselines"]) == {"ekf_only", "latent_only"}
+    assert set(results["baselines"]) == {"ekf_only_ego", "ekf_only_paper", "latent_only", "majority_class"}
     for mode in results["fusion"].values():
-        assert len(mode["accuracy_per_seed"]) == 2
-        assert mode["accuracy_mean"] == pytest.approx(sum(mode["accuracy_per_seed"]) / 2)
+        assert len(mode["balanced_accuracy_per_seed"]) == 2
+        assert mode["balanced_accuracy_mean"] == pytest.approx(sum(mode["balanced_accuracy_per_seed"]) / 2)
+        assert {"macro_f1_mean", "accuracy_std", "copy_last_msssim_mean"} <= set(mode)
         assert 0.0 < mode["msssim_mean"] <= 1.0
+    assert 0.0 < results["autoencoder"]["msssim_mean"] <= 1.0
+    assert 0.0 < results["autoencoder"]["mean_frame_msssim"] <= 1.0
+    assert 0.0 < results["copy_last_msssim"] <= 1.0
+    # none reads no state: one run serves both forms
+    assert results["fusion_by_state"]["paper"]["none"] == results["fusion"]["none"]
     assert results["dataset"]["version_id"] in (out / "report.md").read_text()
+
+
+def test_the_report_states_a_verdict_with_intervals_for_each_state_form(quick_run: tuple[Path, str]) -> None:
+    out, stdout = quick_run
+    results = json.loads((out / "results.json").read_text())
+    report = (out / "report.md").read_text()
+    for state in ("ego", "paper"):
+        comparison = results["comparison"][state]
+        for pair in ("late-none", "early-late", "early-none", "late-ekf_only"):
+            d = comparison["differences"][pair]
+            assert d["low"] <= d["high"] and d["seeds"] == 2
+        assert comparison["sentence"] in report and comparison["sentence"] in " ".join(stdout.split())
+        assert f"State `{state}`: early > late > none" in comparison["sentence"]
 
 
 def test_every_picture_the_report_links_exists(quick_run: tuple[Path, str]) -> None:
@@ -54,27 +81,33 @@ def test_every_picture_the_report_links_exists(quick_run: tuple[Path, str]) -> N
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", (out / "report.md").read_text())
     assert len(links) >= 8
     assert all((out / link).is_file() for link in links)
+    for stage in ("ae", "karnet", "classifiers"):  # learning curves of every stage
+        assert f"figures/curves-{stage}.png" in links
 
 
 def test_a_rerun_reuses_the_dataset_and_gives_the_same_numbers(quick_run: tuple[Path, str]) -> None:
     out, _ = quick_run
     first = json.loads((out / "results.json").read_text())
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(reproduce, "QUICK", MICRO)
-        patch.setattr(command, "highway_recipe", lambda quick: MICRO_DATA)
+        patch.setitem(profiles.PROFILES, "quick", MICRO)
+        patch.setattr(command, "highway_recipe", lambda profile: MICRO_DATA)
         result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
     assert result.exit_code == 0 and "reusing the dataset" in result.output
     second = json.loads((out / "results.json").read_text())
-    assert second["fusion"] == first["fusion"] and second["baselines"] == first["baselines"]
+    for key in ("fusion_by_state", "baselines", "autoencoder", "comparison"):
+        assert second[key] == first[key], key
 
 
-def test_conclusion_states_the_order_and_the_spread() -> None:
-    def mode(mean: float, std: float) -> dict[str, float]:
-        return {"accuracy_mean": mean, "accuracy_std": std}
+def test_the_profiles_fit_their_budgets_and_keep_the_paper_head() -> None:
+    assert QUICK.seeds == 1 and STANDARD.seeds >= 3 and ExperimentConfig().seeds == 5
+    for profile in (QUICK, STANDARD, ExperimentConfig()):
+        assert profile.states[0] == "ego"  # the form `fusion.<mode>` reports
+        assert profile.classifier.max_steps == 3000 and profile.classifier.eval_every == 100
+        assert profile.classifier.batch_size == 64 and profile.classifier.lr == 1e-3
+    assert QUICK.autoencoder.image_size == STANDARD.autoencoder.image_size == 64
+    assert ExperimentConfig().autoencoder == AutoencoderConfig()  # the paper's, for a GPU
 
-    held = conclusion({"none": mode(0.4, 0.01), "late": mode(0.5, 0.01), "early": mode(0.6, 0.01)})
-    assert held["order_early_late_none_held"] and "held" in held["sentence"]
-    assert held["gaps"]["early-late"]["exceeds_spread"]
-    noisy = conclusion({"none": mode(0.5, 0.2), "late": mode(0.45, 0.2), "early": mode(0.52, 0.2)})
-    assert not noisy["order_early_late_none_held"]
-    assert "No gap between modes exceeds the spread" in noisy["sentence"]
+
+def test_quick_and_standard_together_are_refused(tmp_path: Path) -> None:
+    result = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path), "--quick", "--standard"])
+    assert result.exit_code != 0 and "not both" in result.output

@@ -1,0 +1,68 @@
+"""What `karnet reproduce` trains: the experiment's settings, and its three profiles.
+
+- `PAPER` (the default, for a GPU): the paper's autoencoder (256 px, widths 2..64, a 128-vector latent,
+  MS-SSIM), 10 epochs per stage, 5 seeds.
+- `STANDARD` (<= 90 min on a 2-core CPU, 3 seeds) and `QUICK` (<= 15 min, 1 seed): 64 px frames, a wider
+  encoder (16, 32, 64, 64) with a spatial 8x4x4 latent and MSE, the sizes issue 11 measured to learn on
+  a CPU; KARNet and the classifiers as in the paper otherwise.
+
+Every profile trains the classifier head as the paper does (MLP 128-128-64-9, Adam 1e-3, batches of 64)
+for 3,000 steps on frozen features, validating every 100 and keeping the best validation balanced
+accuracy, with class-balanced cross-entropy. The fusion comparison runs with both state forms; `ego`
+comes first and is the one `fusion.<mode>` reports, because it is the form that carries the signal
+(the paper's world-frame [p, v] does not generalise across drives that start at different places).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from karnet_models.autoencoder import AutoencoderConfig, Latent
+from karnet_models.losses import Loss
+from karnet_models.metrics import ClassWeights
+from karnet_models.training.config import TrainConfig
+from karnet_models.windows import StateForm
+
+# torch threads of `karnet reproduce`: these models are small, and on a 2-core machine shared with anything
+# else two threads wait at every op for the one that was descheduled (an AE step: 2.5 s with 2, 0.15 s with 1).
+THREADS = 1
+CLASSIFIER = TrainConfig(epochs=None, max_steps=3000, batch_size=64, lr=1e-3, eval_every=100)
+CPU_AUTOENCODER = AutoencoderConfig(widths=(16, 32, 64, 64), latent=Latent.SPATIAL)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExperimentConfig:
+    seeds: int = 5
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
+    ae: TrainConfig = TrainConfig(epochs=10, batch_size=64)
+    karnet: TrainConfig = TrainConfig(epochs=10, batch_size=16)
+    classifier: TrainConfig = CLASSIFIER
+    states: tuple[StateForm, ...] = (StateForm.EGO, StateForm.PAPER)  # the first is `fusion.<mode>`
+    class_weights: ClassWeights = ClassWeights.BALANCED
+    eval_batch_size: int = 32
+    quality_windows: int | None = None  # test windows scored for MS-SSIM (None: all of them)
+    bootstrap: int = 2000  # resamples of the paired differences
+    bootstrap_block: int = 20  # consecutive test windows resampled together (1 s at 20 fps)
+
+
+PAPER = ExperimentConfig()
+
+QUICK = ExperimentConfig(
+    seeds=1,
+    autoencoder=CPU_AUTOENCODER,
+    ae=TrainConfig(epochs=None, max_steps=2000, batch_size=32, lr=2e-3, loss=Loss.MSE, eval_every=250),
+    karnet=TrainConfig(epochs=None, max_steps=200, batch_size=16, lr=1e-3, loss=Loss.MSE, eval_every=50),
+    classifier=CLASSIFIER,
+    quality_windows=300,
+)
+
+STANDARD = ExperimentConfig(
+    seeds=3,
+    autoencoder=CPU_AUTOENCODER,
+    ae=TrainConfig(epochs=None, max_steps=4000, batch_size=32, lr=2e-3, loss=Loss.MSE, eval_every=250),
+    karnet=TrainConfig(epochs=None, max_steps=500, batch_size=16, lr=1e-3, loss=Loss.MSE, eval_every=50),
+    classifier=CLASSIFIER,
+    quality_windows=None,
+)
+
+PROFILES = {"quick": QUICK, "standard": STANDARD, "paper": PAPER}
