@@ -8,8 +8,9 @@ from typing import Annotated
 
 import typer
 
-from . import dataset, evaluate, export, ingest, reproduce, train
+from . import dataset, drive, evaluate, export, ingest, reproduce, train, train_waypoints
 from . import inspect as inspect_cmd
+from .common import OneLineUsageGroup
 
 app = typer.Typer(
     name="karnet",
@@ -20,6 +21,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=OneLineUsageGroup,  # usage errors as one line, exit 2 (see common.py for every exit code)
 )
 
 
@@ -37,8 +39,10 @@ def _root(
 app.add_typer(ingest.app, name="ingest")
 app.add_typer(dataset.app, name="dataset")
 app.add_typer(export.app, name="export")
+train.app.command("waypoints")(train_waypoints.train_waypoints)  # its own module: train.py is full
 app.add_typer(train.app, name="train")
 app.command("eval-classifier")(evaluate.eval_classifier)
+app.command("eval-drive")(drive.eval_drive)
 app.command("inspect")(inspect_cmd.inspect)
 app.command("reproduce")(reproduce.reproduce)
 

@@ -11,8 +11,9 @@ EXPECTED = {
     "ingest": {"highway": None, "udacity": None, "rosbag": None},
     "dataset": {"info": None, "verify": None, "diff": None, "rebuild": None, "card": None},
     "export": {"mcap": None},
-    "train": {"ae": None, "karnet": None, "classifier": None},
+    "train": {"ae": None, "karnet": None, "classifier": None, "waypoints": None},
     "eval-classifier": None,
+    "eval-drive": None,
     "inspect": None,
     "reproduce": None,
 }

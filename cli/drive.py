@@ -1,0 +1,122 @@
+"""`karnet eval-drive`: closed-loop episodes in highway-env under a built-in policy or a trained model.
+
+The CLI chains the two libraries: the environment comes from karnet_data (sources.highway.closed_loop),
+a trained policy from karnet_models.driving (torch imported lazily, only for --model).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from .common import fails_cleanly
+from .options import AsJson
+
+if TYPE_CHECKING:
+    from karnet_data.sources.highway.closed_loop import DriveConfig, EpisodeResult, Policy
+
+
+@fails_cleanly
+def eval_drive(
+    policy: Annotated[str | None, typer.Option(help="A built-in policy: expert or straight.")] = None,
+    model: Annotated[Path | None, typer.Option(help="The --out of `karnet train waypoints`.")] = None,
+    episodes: Annotated[int, typer.Option(help="Episodes to drive.")] = 10,  # closed_loop.EVAL_EPISODES
+    seed: Annotated[int, typer.Option(help="Seed of the episodes' traffic and sensor noise.")] = 0,
+    env: Annotated[str, typer.Option("--env", help="highway-env environment id.")] = "racetrack-v0",
+    route_m: Annotated[float, typer.Option(help="Route length of an episode, m.")] = 150.0,
+    time_limit_s: Annotated[
+        float, typer.Option(help="Time limit of an episode after the hand-over, s.")
+    ] = 40.0,
+    mcap: Annotated[
+        Path | None,
+        typer.Option(
+            "--mcap", help="Write each episode to DIR/episode-K.mcap for Foxglove (not --policy expert)."
+        ),
+    ] = None,
+    as_json: AsJson = False,
+) -> None:
+    """Route completion, collisions and offroad per km, distance and speed: the same seed, the same numbers."""
+    import numpy as np
+
+    from karnet_data.errors import ConfigError
+    from karnet_data.sources.highway.closed_loop import (
+        BUILTIN_POLICIES,
+        DriveConfig,
+        summarise_episodes,
+    )
+
+    if (policy is None) == (model is None):
+        raise ConfigError("give exactly one of --policy expert|straight and --model RUN_FOLDER")
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+    chosen: Policy
+    if policy is not None:
+        if policy not in BUILTIN_POLICIES:
+            raise ConfigError(f"unknown --policy {policy!r}; choose one of {', '.join(BUILTIN_POLICIES)}")
+        chosen = BUILTIN_POLICIES[policy]()
+    elif model is not None:
+        chosen = _model_policy(model)
+    if mcap is not None and chosen.autopilot:
+        raise ConfigError(
+            f"--mcap records a policy's decisions; --policy {policy} leaves the car to highway-env"
+        )
+    default = DriveConfig()
+    highway = dataclasses.replace(default.highway, env_id=env)
+    config = dataclasses.replace(default, highway=highway, route_m=route_m, time_limit_s=time_limit_s)
+    children = np.random.SeedSequence(seed).spawn(episodes)
+    seeds = [int(child.generate_state(1)[0]) for child in children]
+    start = time.perf_counter()
+    results = _drive(chosen, config, seeds, mcap)
+    report: dict[str, Any] = {
+        "policy": chosen.name,
+        "env": env,
+        "seed": seed,
+        **summarise_episodes(results),
+        "records": [dataclasses.asdict(r) for r in results],
+    }
+    wall_s = time.perf_counter() - start
+    if as_json:
+        typer.echo(json.dumps(report, sort_keys=True))
+    else:
+        typer.echo(
+            f"{chosen.name} on {env}: route completion {report['route_completion']:.3f}, collisions/km "
+            f"{report['collisions_per_km']:.2f}, offroad/km {report['offroad_per_km']:.2f}, distance "
+            f"{report['distance_m']:.1f} m, speed {report['mean_speed_mps']:.2f} m/s ({episodes} episodes)"
+        )
+    typer.echo(f"({wall_s:.1f} s)", err=True)
+
+
+def _model_policy(run: Path) -> Policy:
+    """The waypoint network of a `karnet train waypoints` run, its frozen KARNet and the PID."""
+    from karnet_models.driving.policy import WaypointPolicy
+    from karnet_models.training.waypoints import load_waypoint_net
+
+    net, config = load_waypoint_net(run)
+    return WaypointPolicy(net, config.data.normaliser, name=f"model {run.name}")
+
+
+def _drive(policy: Policy, config: DriveConfig, seeds: list[int], mcap: Path | None) -> list[EpisodeResult]:
+    """The episodes, each also written to MCAP/episode-K.mcap where --mcap is given."""
+    from karnet_data.sources.highway.closed_loop import Step, run_episode
+
+    if mcap is None:
+        return [run_episode(policy, config, s) for s in seeds]
+    from karnet_data.export.drive_mcap import DriveMcap
+
+    results = []
+    for k, seed in enumerate(seeds):
+        with DriveMcap(mcap / f"episode-{k}.mcap") as out:
+
+            def record(step: Step, out: DriveMcap = out) -> None:
+                out.write(
+                    step, getattr(policy, "last_waypoints", None), getattr(policy, "last_speed_mps", math.nan)
+                )
+
+            results.append(run_episode(policy, config, seed, record))
+    return results

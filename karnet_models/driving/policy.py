@@ -1,0 +1,112 @@
+"""A driving policy from the world model: frames and EKF states -> KARNet -> waypoints -> PID -> controls.
+
+Each control period: the observation's window of frames (oldest first, resized to the autoencoder's
+side as at training) and its online EKF states (normalised with the statistics the KARNet trained on;
+a state before the filter started, NaN, enters as the mean, 0) give `[l̂_{t+1}, l_t]`; the command picks
+the branch; the PID steers towards waypoint `waypoint_index` (the authors took the second, 1.0 s ahead)
+at the predicted speed ahead. It matches `karnet_data.sources.highway.closed_loop.Policy` by structure
+(karnet_models never imports the simulator).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from karnet_models.driving.pid import PidConfig, PidController
+from karnet_models.driving.waypoints import WaypointNet
+from karnet_models.errors import RunError
+from karnet_models.windows import Normaliser, StateForm, resize_frames
+
+
+class Observation(Protocol):
+    """What the policy reads (closed_loop.Observation has these)."""
+
+    @property
+    def frames(self) -> Sequence[npt.NDArray[np.uint8]]: ...  # (H, W) each, oldest first
+
+    @property
+    def corrected(self) -> npt.NDArray[np.float64]: ...  # (T, 4) [east, north, v_east, v_north]
+
+    @property
+    def predicted(self) -> npt.NDArray[np.float64]: ...
+
+    @property
+    def speed_mps(self) -> float: ...
+
+    @property
+    def command(self) -> int: ...
+
+    @property
+    def dt_s(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class Control:
+    steering_rad: float  # positive left
+    accel_mps2: float
+
+
+class WaypointPolicy:
+    """The frozen KARNet and the waypoint branches, then the authors' PID."""
+
+    autopilot = False
+
+    def __init__(
+        self,
+        net: WaypointNet,
+        normaliser: Normaliser,
+        *,
+        name: str = "model",
+        pid: PidConfig | None = None,
+        waypoint_index: int = 1,
+    ) -> None:
+        if net.config.karnet is None:
+            raise RunError("a driving policy needs a waypoint network with its frozen KARNet")
+        if normaliser.state is not StateForm.PAPER:
+            raise RunError(
+                f"the KARNet reads {normaliser.state} states; the closed loop gives the online EKF's paper "
+                "states only: train the KARNet with --state paper"
+            )
+        self.net = net.eval()
+        self.normaliser = normaliser
+        self.name = name
+        self.pid_config = pid or PidConfig()
+        self.waypoint_index = waypoint_index
+        self.side = net.config.karnet.autoencoder.image_size
+        self.pid: PidController | None = None
+        self.last_waypoints = np.zeros((net.config.n_waypoints, 2))  # (n, 2) m, the car's frame
+        self.last_speed_mps = 0.0
+
+    def reset(self) -> None:
+        self.pid = None
+        self.last_waypoints = np.zeros_like(self.last_waypoints)
+        self.last_speed_mps = 0.0
+
+    @torch.no_grad()
+    def plan(self, obs: Observation) -> tuple[npt.NDArray[np.float64], float]:
+        """(n, 2) waypoints in the car's frame (m) and the target speed (m/s)."""
+        device = self.net.feature_mean.device
+        frames = resize_frames(np.stack(list(obs.frames)), self.side)  # (T, S, S)
+        images = torch.from_numpy(frames).to(device).float().div_(255.0)[None, :, None]  # (1, T, 1, S, S)
+        normalised = self.normaliser.apply(np.hstack([obs.corrected, obs.predicted]))  # (T, 8)
+        states = torch.from_numpy(np.nan_to_num(normalised, nan=0.0)).to(device)[None]  # (1, T, 8)
+        half = states.shape[-1] // 2
+        features = self.net.extract(images, states[..., :half], states[..., half:])  # (1, 2L)
+        waypoints, speed = self.net(features, torch.tensor([obs.command], device=device))
+        return waypoints[0].cpu().numpy().astype(np.float64), float(speed[0])
+
+    def act(self, obs: Observation) -> Control:
+        if self.pid is None:
+            self.pid = PidController(obs.dt_s, self.pid_config)
+        self.last_waypoints, self.last_speed_mps = self.plan(obs)
+        target = self.last_waypoints[min(self.waypoint_index, len(self.last_waypoints) - 1)]
+        steering, accel = self.pid.step(
+            (float(target[0]), float(target[1])), self.last_speed_mps, obs.speed_mps
+        )
+        return Control(steering, accel)

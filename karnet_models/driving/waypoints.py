@@ -1,0 +1,140 @@
+"""The waypoint network: four command branches on a frozen KARNet's `[l̂_{t+1}, l_t]` (the authors'
+AutoRegressorBranchNet, HemuManju/karnet way-point-predictor, src/architectures/nets.py).
+
+Each branch (one per `stages.targets.Command`):
+    h_0     = MLP(z)                       z: the z-scored features, MLP F -> 128 -> 64 (ReLU)
+    h_i     = GRUCell(w_{i-1} / scale, h_{i-1})      w_0 = (0, 0), the car
+    δw_i    = scale · tanh(Linear(h_i))    scale = `step_scale_m` (x forward, y left), metres
+    w_i     = w_{i-1} + δw_i               in the car's frame, i = 1 .. n_waypoints
+    speed   = speed_scale_mps · MLP_s(z)   the target speed (the authors' speed branch)
+The authors' head emitted the waypoint itself through tanh; here tanh bounds each step, so the
+scale is the largest distance one horizon (0.5 s) can cover: 8 m forward (16 m/s) and 4 m sideways.
+The command picks the branch; every branch runs on the batch and the chosen one is gathered.
+
+Loss (the authors'): L1 on the waypoints (metres) plus L1 on the speed (m/s), summed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from karnet_data.stages.targets import WAYPOINT_HORIZONS_S, Command
+from karnet_models.karnet import KARNet, KARNetConfig
+
+NUM_COMMANDS = len(Command)
+
+
+@dataclass(frozen=True, kw_only=True)
+class WaypointConfig:
+    in_features: int = 256  # 2 x the KARNet latent: [l̂_{t+1}, l_t]
+    hidden: int = 128  # the branch MLP's inner width
+    gru_hidden: int = 64  # the authors' gru_hidden_size
+    n_waypoints: int = len(WAYPOINT_HORIZONS_S)
+    step_scale_m: tuple[float, float] = (8.0, 4.0)  # the largest (forward, left) step between waypoints
+    speed_scale_mps: float = 10.0
+    speed_weight: float = 1.0  # of the speed's L1 term
+    karnet: KARNetConfig | None = None  # the frozen feature network (None: features given directly)
+
+
+def _mlp(widths: tuple[int, ...]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(widths) - 1):
+        layers.append(nn.Linear(widths[i], widths[i + 1]))
+        if i < len(widths) - 2:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class AutoRegressor(nn.Module):
+    """One branch: features -> n_waypoints cumulative waypoints (B, n, 2) and a speed (B,)."""
+
+    def __init__(self, config: WaypointConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.initial = _mlp((config.in_features, config.hidden, config.gru_hidden))
+        self.gru = nn.GRUCell(2, config.gru_hidden)
+        self.step = nn.Linear(config.gru_hidden, 2)
+        self.speed = _mlp((config.in_features, config.hidden, 1))
+        self.scale: Tensor
+        self.register_buffer("scale", torch.tensor(config.step_scale_m, dtype=torch.float32))
+
+    def steps(self, features: Tensor) -> Tensor:
+        """(B, F) -> (B, n, 2) the steps δw_i (metres)."""
+        h = torch.tanh(self.initial(features))  # (B, 64): the GRU state, in its range
+        w = features.new_zeros(len(features), 2)  # w_0: the car
+        out = []
+        for _ in range(self.config.n_waypoints):
+            h = self.gru(w / self.scale, h)
+            delta = self.scale * torch.tanh(self.step(h))  # (B, 2)
+            out.append(delta)
+            w = w + delta
+        return torch.stack(out, dim=1)
+
+    def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
+        waypoints = torch.cumsum(self.steps(features), dim=1)  # w_i = w_{i-1} + δw_i
+        speed = self.config.speed_scale_mps * self.speed(features)[:, 0]
+        return waypoints, speed
+
+
+class WaypointNet(nn.Module):
+    """The frozen KARNet (`features`, always in eval mode; None: features come precomputed) and the four
+    branches. Features are z-scored with the train split's mean and std (buffers, in the checkpoint)."""
+
+    def __init__(self, config: WaypointConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.features = KARNet(config.karnet) if config.karnet is not None else None
+        if self.features is not None:
+            self.features.requires_grad_(False)
+        self.branches = nn.ModuleList(AutoRegressor(config) for _ in range(NUM_COMMANDS))
+        self.feature_mean: Tensor
+        self.feature_std: Tensor
+        self.register_buffer("feature_mean", torch.zeros(config.in_features))
+        self.register_buffer("feature_std", torch.ones(config.in_features))
+
+    def head_parameters(self) -> list[nn.Parameter]:
+        return list(self.branches.parameters())
+
+    def set_scaling(self, features: Tensor) -> None:
+        """Z-score with the (N, F) train features' mean and std. The std is floored at a tenth of the
+        median one: a feature nearly constant in train (a barely trained encoder has many) would
+        otherwise scale its noise on other drives by 1e6 (measured: val L1 27 m against train 0.3 m)."""
+        std = features.std(dim=0).nan_to_num(1.0)
+        self.feature_mean.copy_(features.mean(dim=0))
+        self.feature_std.copy_(std.clamp_min(max(1e-6, 0.1 * float(std.median()))))
+
+    def train(self, mode: bool = True) -> WaypointNet:
+        super().train(mode)
+        if self.features is not None:
+            self.features.eval()  # frozen: BatchNorm keeps the statistics it was trained with
+        return self
+
+    @torch.no_grad()
+    def extract(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
+        """(B, T, 1, H, W) frames in [0, 1] and (B, T, S) normalised states -> (B, 2L) [l̂_{t+1}, l_t]."""
+        if self.features is None:
+            raise ValueError("this waypoint network has no KARNet; give it features")
+        latents = self.features.encode(frames)  # (B, T, L)
+        predicted = self.features.predict_latents(latents, state_c, state_p)
+        return torch.cat([predicted[:, -1], latents[:, -1]], dim=-1)
+
+    def forward(self, features: Tensor, command: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, F) features, (B,) commands -> (B, n, 2) waypoints (m, car frame), (B,) speed (m/s)."""
+        z = (features - self.feature_mean) / self.feature_std
+        outputs = [branch(z) for branch in self.branches]
+        waypoints = torch.stack([w for w, _ in outputs], dim=1)  # (B, 4, n, 2)
+        speeds = torch.stack([s for _, s in outputs], dim=1)  # (B, 4)
+        rows = torch.arange(len(features), device=features.device)
+        index = command.long().clamp(0, NUM_COMMANDS - 1)
+        return waypoints[rows, index], speeds[rows, index]
+
+
+def waypoint_loss(
+    predicted: tuple[Tensor, Tensor], waypoints: Tensor, speed: Tensor, speed_weight: float = 1.0
+) -> Tensor:
+    """L1 on the (B, n, 2) waypoints (m) plus `speed_weight` x L1 on the (B,) speed (m/s)."""
+    return F.l1_loss(predicted[0], waypoints) + speed_weight * F.l1_loss(predicted[1], speed)

@@ -1,0 +1,224 @@
+"""The waypoint training stage: the four-branch waypoint network on a frozen KARNet.
+
+train_waypoints   windows of T frames whose last frame has driving targets (karnet_data.stages.targets);
+                  the frozen KARNet's `[l̂_{t+1}, l_t]` computed once per split and cached in the run folder
+                  (OUT/features-<split>.pt, karnet_models.features); L1 on the waypoints plus L1 on the
+                  speed ahead; best.pt at the lowest validation loss; OUT/waypoints.png draws predicted
+                  against true waypoints of six validation windows.
+load_waypoint_net the trained network of a run (its checkpoint holds the frozen KARNet too), for driving.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor, nn
+
+from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.stages.targets import Command
+from karnet_models.classifier import ActionClassifier, ClassifierConfig
+from karnet_models.driving.waypoints import WaypointConfig, WaypointNet, waypoint_loss
+from karnet_models.errors import RunError, WindowError
+from karnet_models.features import FEATURES_PATTERN, cached, compute, feature_key
+from karnet_models.karnet import KARNetConfig
+from karnet_models.training.config import CONFIG_FILE, LAST_CHECKPOINT, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.loop import (
+    FitResult,
+    ProgressFn,
+    StepFn,
+    StepResult,
+    Task,
+    deterministic,
+    fit,
+    resolve_device,
+)
+from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
+from karnet_models.windows import Batch, FrameIndex, Normaliser, WindowDataset
+
+log = logging.getLogger(__name__)
+
+WAYPOINTS_PICTURE = "waypoints.png"
+
+
+@dataclass(frozen=True)
+class WaypointSet:
+    """One split's frozen features and targets, as the training loop's samples."""
+
+    features: Tensor  # (N, F)
+    waypoints: Tensor  # (N, n, 2) m
+    speed: Tensor  # (N,) m/s
+    command: Tensor  # (N,) int64
+    where: str
+
+    def __len__(self) -> int:
+        return len(self.command)
+
+    def __getitem__(self, i: int) -> Batch:
+        return {
+            "features": self.features[i],
+            "waypoints": self.waypoints[i],
+            "speed_ahead": self.speed[i],
+            "command": self.command[i],
+        }
+
+    def groups(self) -> npt.NDArray[np.int64]:
+        return np.arange(len(self), dtype=np.int64)  # no images to cache: a plain shuffle
+
+    def require(self, count: int, what: str) -> None:
+        if len(self) < count:
+            raise WindowError(
+                f"{self.where}: {len(self)} window(s) with driving targets, {what} needs {count}; build a "
+                "larger dataset (longer episodes) or pass a smaller --batch-size"
+            )
+
+
+def waypoint_step(config: WaypointConfig) -> StepFn:
+    def step(model: nn.Module, batch: Batch) -> StepResult:
+        if not isinstance(model, WaypointNet):
+            raise TypeError("waypoint_step needs a WaypointNet")
+        device = model.feature_mean.device
+        predicted = model(batch["features"].to(device), batch["command"].to(device))
+        loss = waypoint_loss(
+            predicted, batch["waypoints"].to(device), batch["speed_ahead"].to(device), config.speed_weight
+        )
+        return StepResult(loss, len(batch["command"]))
+
+    return step
+
+
+def _feature_view(net: WaypointNet) -> ActionClassifier:
+    """The frozen KARNet seen as a `karnet`-input classifier: what karnet_models.features computes from."""
+    if net.features is None or net.config.karnet is None:
+        raise RunError("the waypoint network has no frozen KARNet")
+    view = ActionClassifier(ClassifierConfig(in_features=net.config.in_features, karnet=net.config.karnet))
+    view.features = net.features  # shared, not copied
+    return view
+
+
+def split_set(
+    net: WaypointNet, dataset: Dataset, split: str, *, window: int, normaliser: Normaliser, index: FrameIndex,
+    cache_dir: Path,
+) -> WaypointSet:  # fmt: skip
+    """The features (cached in cache_dir) and targets of every window of `split` that has targets."""
+    windows = WindowDataset(
+        dataset, split, window=window, normaliser=normaliser, images=False, index=index, targets=True
+    )
+    view = _feature_view(net)
+    size = net.config.karnet.autoencoder.image_size if net.config.karnet is not None else None
+    frames = WindowDataset(dataset, split, window=1, normaliser=normaliser, index=index, image_size=size)
+    key = {**feature_key(view, windows, dataset.version_id, size), "targets": True}
+    path = cache_dir / FEATURES_PATTERN.format(split=split)
+    features = cached(path, key, lambda: compute(view, windows, frames)).features
+    targets = windows.targets
+    if targets is None:
+        raise WindowError(f"{dataset.root}: no driving targets were read")
+    last = windows.starts + window - 1
+    return WaypointSet(
+        features,
+        torch.tensor(targets.waypoints[last], dtype=torch.float32).view(-1, net.config.n_waypoints, 2),
+        torch.tensor(targets.speed_ahead_mps[last], dtype=torch.float32),
+        torch.tensor(targets.command[last], dtype=torch.int64),
+        where=f"{dataset.root} ({split})",
+    )
+
+
+def train_waypoints(
+    data: Path,
+    out: Path,
+    *,
+    karnet: Path | None,
+    train: TrainConfig,
+    device: str = "auto",
+    resume: bool = False,
+    on_progress: ProgressFn | None = None,
+) -> FitResult:
+    """Train the waypoint network's branches on the frozen KARNet of `karnet` (a karnet run)."""
+    dataset = open_dataset(data)
+    if not resume and (out / CONFIG_FILE).exists():  # before extracting anything into it
+        raise RunError(f"{out} already holds a run; pass --resume to continue it, or choose a new --out")
+    if karnet is not None:
+        parent = read_run_config(karnet, expect=Stage.KARNET, flag="--karnet")
+        karnet_config, normaliser, parents = (
+            parent.karnet or KARNetConfig(),
+            parent.data.normaliser,
+            {"karnet": str(karnet)},
+        )
+    elif resume and (out / CONFIG_FILE).is_file():
+        stored = read_run_config(out, expect=Stage.WAYPOINTS, flag="--out")
+        karnet_config = (stored.waypoints or WaypointConfig()).karnet or KARNetConfig()
+        normaliser, parents = stored.data.normaliser, stored.parents
+    else:
+        raise RunError("--karnet is required: pass the --out of `karnet train karnet`")
+    model = WaypointConfig(in_features=2 * karnet_config.autoencoder.latent_dim, karnet=karnet_config)
+    data_ref = DataRef(
+        path=str(dataset.root.resolve()),
+        version_id=dataset.version_id,
+        recipe_id=dataset.recipe_id,
+        normaliser=normaliser,
+    )
+    config = RunConfig(stage=Stage.WAYPOINTS, train=train, data=data_ref, waypoints=model, parents=parents)
+    deterministic(train.seed)
+    net = WaypointNet(model)
+    if resume and (out / LAST_CHECKPOINT).is_file():
+        load_weights(net, load_checkpoint(out, LAST_CHECKPOINT), out)  # the frozen weights it trained on
+    elif karnet is not None and net.features is not None:
+        load_weights(net.features, load_checkpoint(karnet), karnet)
+    else:
+        raise RunError(f"{out}: no checkpoint to resume the frozen KARNet from; pass --karnet again")
+    torch_device = resolve_device(device)
+    net.to(torch_device)
+    index = FrameIndex(dataset, normaliser.state, targets=True)
+    sets = [
+        split_set(net, dataset, s, window=train.window, normaliser=normaliser, index=index, cache_dir=out)
+        for s in ("train", "val")
+    ]
+    if len(sets[0]):
+        net.set_scaling(sets[0].features.to(torch_device))
+    task = Task(config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1])
+    result = fit(task, out, device=torch_device, resume=resume, on_progress=on_progress)
+    draw_waypoints(net, sets[1] if len(sets[1]) else sets[0], out / WAYPOINTS_PICTURE)
+    return result
+
+
+@torch.no_grad()
+def draw_waypoints(net: WaypointNet, samples: WaypointSet, path: Path) -> None:
+    """Predicted against true waypoints of six windows spread over `samples`, in the car's frame."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    picked = sorted({round(i * (len(samples) - 1) / 5) for i in range(6)})
+    net.eval()
+    device = net.feature_mean.device
+    features, command = samples.features[picked].to(device), samples.command[picked].to(device)
+    predicted, speed = (t.cpu().numpy() for t in net(features, command))
+    fig = Figure(figsize=(9, 6), layout="constrained")
+    for k, i in enumerate(picked):
+        ax = fig.add_subplot(2, 3, k + 1)
+        true = np.vstack([[0.0, 0.0], samples.waypoints[i].numpy()])
+        guess = np.vstack([[0.0, 0.0], predicted[k]])
+        ax.plot(-true[:, 1], true[:, 0], "o-", label="true")  # x forward (up), y left (drawn left)
+        ax.plot(-guess[:, 1], guess[:, 0], "s--", label="predicted")
+        ax.set_aspect("equal", adjustable="datalim")
+        name = Command(int(samples.command[i])).name.lower()
+        ax.set_title(
+            f"window {i} ({name}): {float(samples.speed[i]):.1f} / {float(speed[k]):.1f} m/s", fontsize=8
+        )
+        ax.set_xlabel("right, m")
+        ax.set_ylabel("forward, m")
+    fig.axes[0].legend(fontsize=8)
+    fig.suptitle("waypoints in the car's frame: true and predicted (speed ahead: true / predicted)")
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=100)
+
+
+def load_waypoint_net(run_dir: Path) -> tuple[WaypointNet, RunConfig]:
+    """The trained network of a `karnet train waypoints` run (best.pt, else last.pt), in eval mode."""
+    config = read_run_config(run_dir, expect=Stage.WAYPOINTS, flag="--model")
+    net = WaypointNet(config.waypoints or WaypointConfig())
+    load_weights(net, load_checkpoint(run_dir), run_dir)
+    return net.eval(), config

@@ -1,0 +1,77 @@
+"""`karnet eval-drive` end to end: short closed-loop episodes, deterministic per seed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from karnet_cli.app import app
+
+SHORT = ["--episodes", "1", "--seed", "5", "--route-m", "20", "--time-limit-s", "4", "--json"]
+
+
+def test_eval_drive_straight_is_deterministic_and_reports_every_metric() -> None:
+    runs = [CliRunner().invoke(app, ["eval-drive", "--policy", "straight", *SHORT]) for _ in range(2)]
+    assert all(r.exit_code == 0 for r in runs), runs[0].output
+    first, second = (json.loads(r.stdout.strip().splitlines()[-1]) for r in runs)
+    assert first == second
+    for key in ("route_completion", "collisions_per_km", "offroad_per_km", "distance_m", "mean_speed_mps"):
+        assert key in first
+    assert len(first["records"]) == 1 and first["policy"] == "straight"
+
+
+def test_the_expert_completes_short_routes() -> None:
+    result = CliRunner().invoke(
+        app, ["eval-drive", "--policy", "expert", *SHORT[:-1], "--episodes", "2", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout.strip().splitlines()[-1])["route_completion"] >= 0.8
+
+
+def test_eval_drive_wants_exactly_one_policy() -> None:
+    result = CliRunner().invoke(app, ["eval-drive", "--episodes", "1"])
+    assert result.exit_code == 1
+    assert "exactly one of --policy" in result.output
+
+
+@pytest.fixture(scope="module")
+def waypoint_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny trained waypoint run (32 px KARNet, a few steps): the pipeline, not a good driver."""
+    import torch
+
+    from tests.karnet_models.test_waypoints import tiny_waypoint_run
+    from tests.karnet_models.tiny_dataset import EpisodeSpec, write_tiny_dataset
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("drive")
+    episodes = (EpisodeSpec("ep-000", (("train", 40),)), EpisodeSpec("ep-001", (("val", 36),)))
+    data = write_tiny_dataset(root / "data", episodes, image_size=32, targets=True)
+    return tiny_waypoint_run(data, root)
+
+
+def test_eval_drive_model_drives_a_short_episode_end_to_end_deterministically(waypoint_run: Path) -> None:
+    runs = [CliRunner().invoke(app, ["eval-drive", "--model", str(waypoint_run), *SHORT]) for _ in range(2)]
+    assert all(r.exit_code == 0 for r in runs), runs[0].output
+    first, second = (json.loads(r.stdout.strip().splitlines()[-1]) for r in runs)
+    assert first == second
+    assert first["policy"] == "model wp" and first["records"][0]["duration_s"] > 0
+
+
+def test_eval_drive_mcap_writes_camera_waypoints_ekf_and_actions(waypoint_run: Path, tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    args = ["eval-drive", "--model", str(waypoint_run), *SHORT, "--mcap", str(tmp_path / "mcap")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    with (tmp_path / "mcap" / "episode-0.mcap").open("rb") as f:
+        topics = {channel.topic for _, channel, _ in make_reader(f).iter_messages()}
+    assert topics == {"/camera/front", "/ekf/corrected", "/plan/waypoints", "/control"}
+
+
+def test_eval_drive_refuses_mcap_for_the_autopilot(tmp_path: Path) -> None:
+    args = ["eval-drive", "--policy", "expert", *SHORT, "--mcap", str(tmp_path)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 1 and "--mcap records a policy's decisions" in result.output

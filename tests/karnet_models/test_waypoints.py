@@ -1,0 +1,148 @@
+"""The waypoint network: shapes, autoregression, branches, one-batch overfit; its stage and run folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import cast
+
+import numpy as np
+import pytest
+import torch
+
+from karnet_data.format.dataset import open_dataset
+from karnet_models.driving.waypoints import AutoRegressor, WaypointConfig, WaypointNet, waypoint_loss
+from karnet_models.training.config import TrainConfig
+from karnet_models.training.stages import Runtime
+from karnet_models.windows import Normaliser, WindowDataset
+from tests.karnet_models.tiny_dataset import EpisodeSpec, write_tiny_dataset
+
+F = 8
+
+
+def _net(seed: int = 0) -> WaypointNet:
+    torch.manual_seed(seed)
+    return WaypointNet(WaypointConfig(in_features=F))
+
+
+def test_the_network_predicts_two_waypoints_and_a_speed_per_window() -> None:
+    waypoints, speed = _net()(torch.randn(5, F), torch.tensor([0, 1, 2, 3, 0]))
+    assert waypoints.shape == (5, 2, 2) and speed.shape == (5,)
+
+
+def test_waypoints_accumulate_bounded_steps_from_the_car() -> None:
+    net = _net()
+    z = torch.randn(6, F)
+    branch = cast(AutoRegressor, net.branches[2])
+    steps = branch.steps(z)  # (6, 2, 2)
+    waypoints, _ = branch(z)
+    assert torch.allclose(waypoints[:, 0], steps[:, 0])  # w_1 = w_0 + δw_1, w_0 = (0, 0)
+    assert torch.allclose(waypoints[:, 1] - waypoints[:, 0], steps[:, 1])  # w_2 - w_1 = δw_2
+    assert (steps.abs() <= torch.tensor([8.0, 4.0])).all()  # tanh x step_scale_m
+
+
+def test_the_command_picks_its_branch() -> None:
+    net = _net()
+    z = torch.randn(4, F)
+    for command in range(4):
+        chosen, speed = net(z, torch.full((4,), command))
+        own, own_speed = net.branches[command](z)  # identity scaling: z-scoring leaves z as it is
+        assert torch.equal(chosen, own) and torch.equal(speed, own_speed)
+    assert not torch.equal(net(z, torch.zeros(4))[0], net(z, torch.ones(4))[0])
+
+
+def test_a_feature_constant_in_train_is_not_scaled_up_a_millionfold() -> None:
+    net = _net()
+    features = torch.randn(64, F, generator=torch.Generator().manual_seed(2))
+    features[:, 0] = 0.5  # constant in train
+    net.set_scaling(features)
+    median = float(features.std(dim=0).median())
+    assert float(net.feature_std[0]) == pytest.approx(0.1 * median)
+    assert torch.equal(net.feature_std[1:], features.std(dim=0)[1:])
+
+
+def test_one_batch_is_overfit() -> None:
+    net = _net()
+    generator = torch.Generator().manual_seed(1)
+    z = torch.randn(16, F, generator=generator)
+    command = torch.randint(0, 4, (16,), generator=generator)
+    target = torch.cumsum(torch.rand(16, 2, 2, generator=generator) * torch.tensor([6.0, 1.0]), dim=1)
+    speed = 4 + 8 * torch.rand(16, generator=generator)
+    optimizer = torch.optim.Adam(net.head_parameters(), lr=3e-3)
+    losses = []
+    for _ in range(300):
+        loss = waypoint_loss(net(z, command), target, speed)
+        optimizer.zero_grad()
+        loss.backward()  # type: ignore[no-untyped-call]
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.03 * losses[0]  # from ~10 (m + m/s) to a few decimetres
+
+
+@pytest.fixture(scope="module")
+def targets_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # 1.0 s of targets is 20 frames: episodes long enough to leave windows with targets in both splits
+    episodes = (
+        EpisodeSpec("ep-000", (("train", 40),)),
+        EpisodeSpec("ep-001", (("train", 40),)),
+        EpisodeSpec("ep-002", (("val", 36),)),
+    )
+    root = tmp_path_factory.mktemp("wp") / "dataset"
+    return write_tiny_dataset(root, episodes, image_size=32, targets=True)
+
+
+def test_windows_carry_their_last_frames_targets_and_skip_those_without(targets_data: Path) -> None:
+    dataset = open_dataset(targets_data)
+    normaliser = Normaliser.from_dataset(dataset)
+    plain = WindowDataset(dataset, "train", window=4, normaliser=normaliser, images=False)
+    windows = WindowDataset(dataset, "train", window=4, normaliser=normaliser, images=False, targets=True)
+    assert windows.targets is not None
+    # 1.0 s of targets = 20 frames: every train window ending within 20 frames of its episode's end goes
+    assert 0 < len(windows) < len(plain)
+    assert windows.targets.valid()[windows.starts + 3].all()
+    item = windows[0]
+    last = int(windows.starts[0]) + 3
+    assert item["waypoints"].shape == (4,) and int(item["command"]) == int(windows.targets.command[last])
+    np.testing.assert_allclose(item["waypoints"].numpy(), windows.targets.waypoints[last], rtol=1e-6)
+    assert float(item["waypoints"][0]) > 0  # a straight drive at >= 10 m/s: x1 ahead of the car
+
+
+def tiny_waypoint_run(data: Path, root: Path, steps: int = 3) -> Path:
+    """ae (1 step) -> karnet (1 step) -> waypoints (`steps`) on 32 px frames; the waypoint run's folder."""
+    from karnet_models.autoencoder import AutoencoderConfig
+    from karnet_models.karnet import Fusion
+    from karnet_models.training.stages import train_autoencoder, train_karnet
+    from karnet_models.training.waypoints import train_waypoints
+
+    one = TrainConfig(max_steps=1, epochs=None, batch_size=4)
+    ae_config = AutoencoderConfig(widths=(2, 4, 8), latent_dim=16)
+    train_autoencoder(data, root / "ae", train=one, model=ae_config, runtime=Runtime(device="cpu"))
+    train_karnet(
+        data, root / "karnet", ae=root / "ae", fusion=Fusion.EARLY, train=one, runtime=Runtime(device="cpu")
+    )
+    wp = TrainConfig(max_steps=steps, epochs=None, batch_size=4)
+    train_waypoints(data, root / "wp", karnet=root / "karnet", train=wp, device="cpu")
+    return root / "wp"
+
+
+def test_train_waypoints_writes_a_run_folder_and_loads_back(targets_data: Path, tmp_path: Path) -> None:
+    from karnet_models.training.waypoints import WAYPOINTS_PICTURE, load_waypoint_net
+
+    out = tiny_waypoint_run(targets_data, tmp_path)
+    for name in ("config.json", "metrics.csv", "last.pt", "best.pt", "loss.png", WAYPOINTS_PICTURE):
+        assert (out / name).is_file(), name
+    record = json.loads((out / "config.json").read_text())
+    assert record["stage"] == "waypoints" and record["parents"] == {"karnet": str(tmp_path / "karnet")}
+    assert record["dataset"]["version_id"] == open_dataset(targets_data).version_id
+    assert sum(1 for r in (out / "metrics.csv").read_text().splitlines()[1:] if ",train," in r) == 3
+    net, _ = load_waypoint_net(out)
+    assert net.features is not None and not net.training
+    assert net.feature_std.ne(1.0).any()  # z-scored with the train features' statistics
+
+
+def test_train_waypoints_needs_a_karnet_run(targets_data: Path, tmp_path: Path) -> None:
+    from karnet_models.errors import RunError
+    from karnet_models.training.waypoints import train_waypoints
+
+    with pytest.raises(RunError, match="--karnet is required"):
+        train_waypoints(targets_data, tmp_path / "wp", karnet=None, train=TrainConfig(max_steps=1))
