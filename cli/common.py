@@ -1,11 +1,20 @@
-"""What every command shares: one-line errors and rich progress bars."""
+"""What every command shares: one-line errors, exit codes, signals and rich progress bars.
+
+Exit codes: 0 done, 1 bad input (a KarnetError, one line), 2 usage (a bad option, one line), 130 stopped
+by SIGINT (Ctrl-C), 143 stopped by SIGTERM. A stop raises an exception in the command, so every
+`finally` of the libraries runs: temporary folders are removed and build workers killed.
+"""
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Iterator
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import ParamSpec, TypeVar
+from types import FrameType
+from typing import Any, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console
@@ -18,26 +27,137 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+# Typer vendors click; its exception classes are public only through this module.
+from typer._click.exceptions import (
+    BadParameter,
+    ClickException,
+    MissingParameter,
+    NoArgsIsHelpError,
+    UsageError,
+)
+from typer.core import TyperGroup
+
 from karnet_data.errors import KarnetError
 
 P = ParamSpec("P")
 R = TypeVar("R")
 
+EXIT_OK, EXIT_BAD_INPUT, EXIT_USAGE, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 130, 143
+STOPPED = "stopped by {signal}; unfinished output was removed"
+
 console = Console(stderr=True)
 
 
+class Stopped(BaseException):
+    """SIGTERM, raised in the main thread; a BaseException so that no `except Exception` swallows it."""
+
+
+def _raise_stopped(signum: int, frame: FrameType | None) -> None:
+    signal.signal(signum, signal.SIG_IGN)  # a second SIGTERM must not interrupt the cleanup
+    raise Stopped(signum)
+
+
+@contextmanager
+def stops_on_sigterm() -> Iterator[None]:
+    """SIGTERM raises `Stopped` while the block runs (Python's default would exit with no cleanup)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_stopped)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def fails_cleanly(func: Callable[P, R]) -> Callable[P, R]:
-    """A KarnetError becomes one line on stderr and exit code 1; anything else is a real bug."""
+    """A KarnetError becomes one line on stderr and exit code 1; SIGINT/SIGTERM one line and 130/143.
+
+    Anything else is a real bug and keeps its traceback.
+    """
 
     @functools.wraps(func)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
         try:
-            return func(*args, **kwargs)
+            with stops_on_sigterm():
+                return func(*args, **kwargs)
         except KarnetError as err:
             typer.echo(f"error: {err}", err=True)
-            raise typer.Exit(1) from None
+            raise typer.Exit(EXIT_BAD_INPUT) from None
+        except KeyboardInterrupt:
+            typer.echo(f"karnet: {STOPPED.format(signal='SIGINT')}", err=True)
+            raise typer.Exit(EXIT_SIGINT) from None
+        except Stopped:
+            typer.echo(f"karnet: {STOPPED.format(signal='SIGTERM')}", err=True)
+            raise typer.Exit(EXIT_SIGTERM) from None
 
     return wrapper
+
+
+class OneLineUsageGroup(TyperGroup):
+    """The root command group: a usage error is one line and exit 2, not Typer's boxed panel."""
+
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, windows_expand_args, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        except NoArgsIsHelpError as err:  # `karnet ingest` alone: its help, as before
+            err.show()
+            sys.exit(err.exit_code)
+        except UsageError as err:
+            typer.echo(usage_line(err), err=True)
+            sys.exit(EXIT_USAGE)
+        except ClickException as err:
+            err.show()
+            sys.exit(err.exit_code)
+        except typer.Abort:
+            typer.echo(f"karnet: {STOPPED.format(signal='SIGINT')}", err=True)
+            sys.exit(EXIT_SIGINT)
+        sys.exit(code if isinstance(code, int) else EXIT_OK)
+
+
+def usage_line(err: UsageError) -> str:
+    """`karnet ingest highway: --episodes must be >= 1, got 0`, naming the command and its --help."""
+    command = err.ctx.command_path if err.ctx is not None else "karnet"
+    message = err.format_message()
+    if isinstance(err, BadParameter):
+        message = _bad_parameter(err)
+    text = " ".join(message.split()).rstrip(".")  # one line, whatever the message held
+    return f"{command}: {text[:1].lower() + text[1:]} (see `{command} --help`)"
+
+
+def _bad_parameter(err: BadParameter) -> str:
+    if err.param is None or isinstance(err, MissingParameter):
+        return err.format_message() if err.param is not None else err.message
+    flag = err.param.get_error_hint().split(" / ")[0].strip("'")
+    if flag in err.message:  # our own parsers already name the flag: `--view must be ...`
+        return err.message
+    return _pydantic_message(flag, err.__cause__) or f"{flag}: {err.message}"
+
+
+BOUNDS = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=", "less_than": "<"}
+
+
+def _pydantic_message(flag: str, cause: BaseException | None) -> str | None:
+    """Typer checks `min=`/`max=` and types with pydantic: say the rule and the value given."""
+    errors = getattr(cause, "errors", None)
+    first: dict[str, Any] = (errors() or [{}])[0] if callable(errors) else {}
+    if not first:
+        return None
+    sign, limits = BOUNDS.get(str(first.get("type"))), first.get("ctx") or {}
+    if sign is not None and limits:
+        return f"{flag} must be {sign} {next(iter(limits.values()))}, got {first.get('input')}"
+    text = str(first.get("msg", "invalid value"))
+    return f"{flag}: {text[:1].lower() + text[1:]}, got {first.get('input')!r}"
 
 
 @contextmanager

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -41,13 +41,36 @@ def info(root: DatasetDir, as_json: AsJson = False) -> None:
         table.add_row(str(c), *(str(data["class_histogram"][s][c]) for s in data["splits"]))
     table.add_row("frames", *(str(v["frames"]) for v in data["splits"].values()), style="bold")
     out.print(table)
-    ekf = data["ekf"]
+    for line in _ekf_lines(data["ekf"]):
+        out.print(line)
+    dropped = ", ".join(f"{k} {v}" for k, v in sorted(data["dropped"].items()) if v)
+    out.print(f"dropped: {dropped or 'none'}")
+
+
+def _ekf_lines(ekf: dict[str, Any]) -> list[str]:
+    """The EKF's own figures (every source), then its error against truth (simulators only)."""
+    lines = []
+    if ekf.get("fixes_used") is not None:
+        residual = ekf.get("fix_residual_rms_m")
+        lines.append(
+            f"EKF: {ekf['fixes_used']} GNSS fixes used, {ekf.get('gnss_gaps', 0)} gap(s), "
+            f"longest {_fmt(ekf.get('longest_gnss_gap_s'))} s"
+        )
+        lines.append(f"EKF: RMS distance to the fixes after update {_metres(residual)} (worst episode)")
     if ekf.get("position_rmse_m") is not None:
-        out.print(
+        lines.append(
             f"EKF vs truth: position RMSE {ekf['position_rmse_m']:.3f} m, speed RMSE {ekf['speed_rmse_mps']:.3f} m/s"
         )
-    if data["dropped"]:
-        out.print("dropped: " + ", ".join(f"{k} {v}" for k, v in data["dropped"].items() if v))
+    return lines
+
+
+def _fmt(value: Any) -> str:
+    return "n/a" if value is None or value != value else f"{float(value):.3f}"  # NaN != NaN
+
+
+def _metres(value: Any) -> str:
+    text = _fmt(value)
+    return text if text == "n/a" else f"{text} m"
 
 
 @app.command()
@@ -55,15 +78,17 @@ def info(root: DatasetDir, as_json: AsJson = False) -> None:
 def verify(root: DatasetDir) -> None:
     """Re-hash every file against the manifest; exit 1 naming each bad or missing file."""
     from karnet_data.format.dataset import open_dataset
+    from karnet_data.format.integrity import outside_lines
     from karnet_data.lineage.manifest import verify as verify_files
 
-    ds = open_dataset(root)
-    problems = verify_files(root, ds.manifest)
+    ds = open_dataset(root, check=False)  # verify reports every problem, not the first
+    problems = outside_lines(root, ds.manifest) + verify_files(root, ds.manifest)
     if problems:
         for line in problems:
             typer.echo(f"{root / line}", err=True)
         typer.echo(
-            f"error: {root}: {len(problems)} problem(s); rebuild with `karnet dataset rebuild {root}`",
+            f"error: {root}: {len(problems)} problem(s); rebuild it with "
+            f"`karnet dataset rebuild {root} --out NEW_DIR`",
             err=True,
         )
         raise typer.Exit(1)
@@ -106,10 +131,18 @@ def rebuild(
     ] = None,
     workers: BuildWorkers = 1,
     overwrite: Overwrite = False,
+    sources: Annotated[
+        Path | None,
+        typer.Option(
+            "--sources",
+            help="Folder holding the source files (searched recursively); default: next to DIR.",
+        ),
+    ] = None,
 ) -> None:
     """Rerun the recipe recorded in meta/provenance.json from its sources.
 
-    Recorded source files are checked by sha256 first. With --check: exit 0 when the rebuilt version id
+    Source files are found by name and sha256 under --sources, or else in the folder that holds DIR and
+    the folders below it; never relative to the working directory. With --check: exit 0 when the rebuilt version id
     equals the recorded one, 1 otherwise (naming the files that differ).
     """
     from karnet_data.build.rebuild import rebuild as run_rebuild
@@ -117,7 +150,7 @@ def rebuild(
 
     if check == (out is not None):
         raise typer.BadParameter("pass exactly one of --check and --out NEW")
-    frames = open_dataset(root).info.frames or None
+    frames = open_dataset(root, check=False).info.frames or None  # rebuild() checks what it needs
     with progress_bar("rebuild", frames) as advance:
         result = run_rebuild(
             root,
@@ -125,6 +158,7 @@ def rebuild(
             workers=workers,
             overwrite=overwrite,
             progress=lambda kind, n: advance(n, "") if kind == "frames" else None,
+            sources=sources,
         )
     _report(root, result)
     if check and not result.matches:

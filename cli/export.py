@@ -38,6 +38,9 @@ def mcap(
             "listed in the dataset's manifest (its version id does not change).",
         ),
     ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace .mcap files that already exist at --out.")
+    ] = False,
 ) -> None:
     """Camera frames (foxglove.CompressedImage), EKF states, IMU, GNSS, vehicle signals and action classes.
 
@@ -49,28 +52,40 @@ def mcap(
     if (episode is None) == (not all_episodes):
         raise typer.BadParameter("pass exactly one of --episode ID and --all")
     ds = open_dataset(root)
-    paths = _all(ds, out) if episode is None else [_one(ds, episode, out)]
+    if out is not None:
+        _refuse_inside(ds, out)
+    paths = _all(ds, out, overwrite) if episode is None else [_one(ds, episode, out, overwrite)]
     for path in paths:
         typer.echo(f"wrote {path}")
 
 
-def _one(ds: Dataset, episode: str, out: Path | None) -> Path:
+def _refuse_inside(ds: Dataset, out: Path) -> None:
+    """An --out inside the dataset would add files its manifest does not list."""
+    if out.resolve().is_relative_to(ds.root.resolve()):
+        raise typer.BadParameter(
+            f"--out {out} lies inside the dataset {ds.root}; leave --out out to write into "
+            f"{ds.root}/mcap/ (listed in its manifest), or choose a folder outside it"
+        )
+
+
+def _one(ds: Dataset, episode: str, out: Path | None, overwrite: bool) -> Path:
     from karnet_data.export.mcap import write_episode_mcap
     from karnet_data.format.schema import MCAP_DIR
     from karnet_data.lineage.commit import check_content, refresh_derived
 
     if out is not None:
-        return write_episode_mcap(ds, episode, out)
+        return write_episode_mcap(ds, episode, out, overwrite=overwrite)
     check_content(ds)  # refuse before writing into a damaged dataset
-    path = write_episode_mcap(ds, episode, ds.root / MCAP_DIR / f"{episode}.mcap")
+    # the dataset's own derived view: replaced freely, like `export_dataset_mcap` does
+    path = write_episode_mcap(ds, episode, ds.root / MCAP_DIR / f"{episode}.mcap", overwrite=True)
     refresh_derived(ds.root, check=False)
     return path
 
 
-def _all(ds: Dataset, out: Path | None) -> list[Path]:
+def _all(ds: Dataset, out: Path | None, overwrite: bool) -> list[Path]:
     from karnet_data.export.mcap import episode_ids, export_dataset_mcap, export_mcap_files
 
     with progress_bar("mcap", len(episode_ids(ds))) as advance:
         if out is None:
             return export_dataset_mcap(ds.root, on_episode=lambda e: advance(1, e))
-        return export_mcap_files(ds, out, on_episode=lambda e: advance(1, e))
+        return export_mcap_files(ds, out, on_episode=lambda e: advance(1, e), overwrite=overwrite)

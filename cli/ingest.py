@@ -37,6 +37,7 @@ def run_build(
     overwrite: bool,
     expected_frames: int | None,
     mcap: bool = False,
+    inputs: list[Path] | None = None,
 ) -> Any:
     """Build with a progress bar and print the summary; shared by every `ingest` command."""
     from karnet_data.build.pipeline import build_dataset, planned_recipe_id
@@ -50,6 +51,7 @@ def run_build(
             workers=workers,
             overwrite=overwrite,
             progress=lambda kind, n: advance(n, "") if kind == "frames" else None,
+            inputs=inputs or [],  # --out must neither be, hold nor lie inside one of these
         )
     if mcap:
         from karnet_data.export.mcap import export_dataset_mcap
@@ -95,7 +97,12 @@ def highway(
     Needs no download. Each episode: a heading-up 256x256 camera at 20 Hz, a 100 Hz IMU, 1 Hz GNSS,
     steering, acceleration and speed at 50 Hz, all seeded; the first 10 s after reset are dropped.
     """
-    from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
+    from karnet_data.sources.highway.rollout import (
+        HighwayConfig,
+        HighwaySource,
+        highway_ingest_config,
+        min_trainable_steps,
+    )
     from karnet_data.sources.highway.sensors import SensorConfig
 
     config = HighwayConfig(
@@ -107,6 +114,12 @@ def highway(
         sensors=SensorConfig(gnss_sigma_m=gnss_sigma_m),
     )
     ingest = highway_ingest_config(gnss_sigma_m)
+    if steps < (minimum := min_trainable_steps(config, ingest.split)):
+        typer.echo(
+            f"warning: --steps {steps} is below {minimum}: with {episodes} episode(s) some split holds no "
+            f"training window of 4+1 frames; pass --steps {minimum} or more to train on this dataset",
+            err=True,
+        )
     run_build(
         HighwaySource(config),
         ingest,
@@ -149,7 +162,7 @@ def udacity(
     source = UdacitySource(paths, camera=camera.value, join_gap_s=join_gap_s)
     # The CH03_002 sample's quaternion turns ENU into the body (measured: benchmarks/RESULTS.md).
     ekf = _ekf(attitude, orientation_frame="enu_to_body")
-    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf)
+    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf, inputs=paths)
 
 
 @app.command()
@@ -190,7 +203,8 @@ def rosbag(
         topic_map = topic_map.with_camera(camera)
     source = RosbagSource(paths, topic_map, join_gap_s=join_gap_s)
     ekf = _ekf(attitude, orientation_frame="body_to_enu")  # the ROS convention
-    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf)
+    inputs = [*paths, topics]
+    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf, inputs=inputs)
 
 
 def _ekf(attitude: Attitude, *, orientation_frame: Literal["body_to_enu", "enu_to_body"]) -> Any:
@@ -201,11 +215,15 @@ def _ekf(attitude: Attitude, *, orientation_frame: Literal["body_to_enu", "enu_t
     return EkfConfig(attitude="imu_orientation", orientation_frame=orientation_frame)
 
 
-def _build(source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool, ekf: Any) -> None:
+def _build(
+    source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool, ekf: Any, inputs: list[Path]
+) -> None:  # fmt: skip
     import dataclasses
 
     from karnet_data.stages.recipe import IngestConfig
     from karnet_data.stages.splits import SplitConfig
 
     config = IngestConfig(split=dataclasses.replace(SplitConfig(), seed=seed), ekf=ekf)
-    run_build(source, config, out, workers=workers, overwrite=overwrite, expected_frames=None, mcap=mcap)
+    run_build(
+        source, config, out, workers=workers, overwrite=overwrite, expected_frames=None, mcap=mcap, inputs=inputs
+    )  # fmt: skip

@@ -50,10 +50,13 @@ def inspect(
         typer.echo(starter_topic_map(report.topic_types()), nl=False)
         return
     out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 200)  # piped: do not fold topics
-    for bag in report.bags:
+    for bag in report.bags + report.not_ros:
         out.print(_bag_table(bag))
-    out.print(_drives_table(report.drives))
-    out.print(_matches_table(report))
+    for bag in report.not_ros:  # karnet's own MCAP exports: listed, but not ROS bags to ingest
+        out.print(f"{bag.path}: not a ROS bag ({bag.kind}), e.g. a karnet export: open it in Foxglove")
+    if report.bags:
+        out.print(_drives_table(report.drives))
+        out.print(_matches_table(report))
 
 
 def _utc(t_ns: int | None) -> str:

@@ -24,8 +24,30 @@ def test_ingest_train_and_evaluate_on_a_tiny_highway_dataset(tmp_path: Path) -> 
     data, runs = tmp_path / "hw", tmp_path / "runs"
     run("ingest", "highway", "--out", str(data), "--episodes", "3", "--steps", "30", "--seed", "2")
     run("train", "ae", "--data", str(data), "--out", str(runs / "ae"), *COMMON)
-    run("train", "karnet", "--data", str(data), "--ae", str(runs / "ae"), "--fusion", "late", "--out", str(runs / "k"), *COMMON)
-    run("train", "classifier", "--data", str(data), "--karnet", str(runs / "k"), "--out", str(runs / "c"), *COMMON)
+    run(
+        "train",
+        "karnet",
+        "--data",
+        str(data),
+        "--ae",
+        str(runs / "ae"),
+        "--fusion",
+        "late",
+        "--out",
+        str(runs / "k"),
+        *COMMON,
+    )
+    run(
+        "train",
+        "classifier",
+        "--data",
+        str(data),
+        "--karnet",
+        str(runs / "k"),
+        "--out",
+        str(runs / "c"),
+        *COMMON,
+    )
     report = json.loads(run("eval-classifier", "--data", str(data), "--model", str(runs / "c"), "--json"))
     matrix = np.array(report["confusion_matrix"])
     assert matrix.shape == (9, 9)

@@ -151,8 +151,8 @@ def test_rebuild_check_fails_after_the_recipe_was_edited(seeds: tuple[Path, Path
     (copy / PROVENANCE_PATH).write_text(json.dumps(provenance, indent=2, sort_keys=True) + "\n")
     result = invoke("dataset", "rebuild", copy, "--check")
     assert result.exit_code == 1
-    assert "meta/provenance.json was changed after the build" in result.stderr
-    assert "data/shard-00000.parquet: differs" in result.stderr
+    assert f"cannot compare: {copy} fails verification" in result.stderr
+    assert "meta/provenance.json: sha256" in result.stderr and "karnet dataset verify" in result.stderr
 
 
 def test_rebuild_needs_check_or_out(seeds: tuple[Path, Path]) -> None:

@@ -98,7 +98,9 @@ def test_a_swap_without_glob_is_an_error_not_a_key_error() -> None:
 
 @pytest.mark.parametrize("stream", ["imu", "gnss", "steering", "speed"])
 def test_leaving_out_a_needed_stream_is_refused_naming_it_and_why(stream: str) -> None:
-    with pytest.raises(ConfigError, match=rf"a \[{stream}\] table is required: {re.escape(MANDATORY[stream])}"):
+    with pytest.raises(
+        ConfigError, match=rf"a \[{stream}\] table is required: {re.escape(MANDATORY[stream])}"
+    ):
         parse_topic_map(complete(**{stream: None}))
 
 
@@ -106,7 +108,9 @@ def test_leaving_out_a_needed_stream_is_refused_naming_it_and_why(stream: str) -
 def test_required_false_on_a_needed_stream_is_refused_naming_the_key(stream: str) -> None:
     data = complete()
     data[stream] = {**data[stream], "required": False}
-    with pytest.raises(ConfigError, match=rf"{stream}\.required = false is not allowed: {re.escape(MANDATORY[stream])}"):
+    with pytest.raises(
+        ConfigError, match=rf"{stream}\.required = false is not allowed: {re.escape(MANDATORY[stream])}"
+    ):
         parse_topic_map(data)
 
 
