@@ -12,6 +12,7 @@ from .options import (
     Attitude,
     AttitudeOpt,
     BagPaths,
+    BuildThreads,
     BuildWorkers,
     Camera,
     DatasetOut,
@@ -25,7 +26,9 @@ from .options import (
 
 app = typer.Typer(help="Build a versioned dataset from a source.", no_args_is_help=True)
 
-SplitSeed = Annotated[int, typer.Option("--seed", help="Seed of the train/val/test assignment of drives.")]
+SplitSeed = Annotated[
+    int, typer.Option("--seed", help="Seed of the train/validation/test assignment of drives.")
+]
 
 
 def run_build(
@@ -36,6 +39,7 @@ def run_build(
     workers: int,
     overwrite: bool,
     expected_frames: int | None,
+    threads: int | None = None,
     mcap: bool = False,
     inputs: list[Path] | None = None,
 ) -> Any:
@@ -49,6 +53,7 @@ def run_build(
             config,
             out,
             workers=workers,
+            threads=threads,
             overwrite=overwrite,
             progress=lambda kind, n: advance(n, "") if kind == "frames" else None,
             inputs=inputs or [],  # --out must neither be, hold nor lie inside one of these
@@ -89,6 +94,7 @@ def highway(
     ] = View.HEADING_UP,
     gnss_sigma_m: Annotated[float, typer.Option(help="GNSS horizontal noise std in metres.")] = 1.0,
     workers: BuildWorkers = 1,
+    threads: BuildThreads = None,
     overwrite: Overwrite = False,
     mcap: Mcap = False,
 ) -> None:
@@ -125,6 +131,7 @@ def highway(
         ingest,
         out,
         workers=workers,
+        threads=threads,
         overwrite=overwrite,
         expected_frames=episodes * steps,
         mcap=mcap,
@@ -142,6 +149,7 @@ def udacity(
     ] = Camera.CENTER,
     join_gap_s: JoinGap = 5.0,
     workers: BuildWorkers = 1,
+    threads: BuildThreads = None,
     overwrite: Overwrite = False,
     seed: SplitSeed = 0,
     mcap: Mcap = False,
@@ -162,7 +170,17 @@ def udacity(
     source = UdacitySource(paths, camera=camera.value, join_gap_s=join_gap_s)
     # The CH03_002 sample's quaternion turns ENU into the body (measured: benchmarks/RESULTS.md).
     ekf = _ekf(attitude, orientation_frame="enu_to_body")
-    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf, inputs=paths)
+    _build(
+        source,
+        out,
+        workers=workers,
+        threads=threads,
+        overwrite=overwrite,
+        seed=seed,
+        mcap=mcap,
+        ekf=ekf,
+        inputs=paths,
+    )
 
 
 @app.command()
@@ -181,6 +199,7 @@ def rosbag(
     ] = None,
     join_gap_s: JoinGap = 5.0,
     workers: BuildWorkers = 1,
+    threads: BuildThreads = None,
     overwrite: Overwrite = False,
     seed: SplitSeed = 0,
     mcap: Mcap = False,
@@ -204,7 +223,17 @@ def rosbag(
     source = RosbagSource(paths, topic_map, join_gap_s=join_gap_s)
     ekf = _ekf(attitude, orientation_frame="body_to_enu")  # the ROS convention
     inputs = [*paths, topics]
-    _build(source, out, workers=workers, overwrite=overwrite, seed=seed, mcap=mcap, ekf=ekf, inputs=inputs)
+    _build(
+        source,
+        out,
+        workers=workers,
+        threads=threads,
+        overwrite=overwrite,
+        seed=seed,
+        mcap=mcap,
+        ekf=ekf,
+        inputs=inputs,
+    )
 
 
 def _ekf(attitude: Attitude, *, orientation_frame: Literal["body_to_enu", "enu_to_body"]) -> Any:
@@ -216,7 +245,8 @@ def _ekf(attitude: Attitude, *, orientation_frame: Literal["body_to_enu", "enu_t
 
 
 def _build(
-    source: Any, out: Path, *, workers: int, overwrite: bool, seed: int, mcap: bool, ekf: Any, inputs: list[Path]
+    source: Any, out: Path, *, workers: int, threads: int | None, overwrite: bool, seed: int, mcap: bool, ekf: Any,
+    inputs: list[Path],
 ) -> None:  # fmt: skip
     import dataclasses
 
@@ -225,5 +255,6 @@ def _build(
 
     config = IngestConfig(split=dataclasses.replace(SplitConfig(), seed=seed), ekf=ekf)
     run_build(
-        source, config, out, workers=workers, overwrite=overwrite, expected_frames=None, mcap=mcap, inputs=inputs
+        source, config, out, workers=workers, threads=threads, overwrite=overwrite, expected_frames=None, mcap=mcap,
+        inputs=inputs,
     )  # fmt: skip

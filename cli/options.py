@@ -105,6 +105,15 @@ DatasetOut = Annotated[
 BuildWorkers = Annotated[
     int, typer.Option("--workers", "-j", min=1, help="Drives processed in parallel; output is identical.")
 ]
+BuildThreads = Annotated[
+    int | None,
+    typer.Option(
+        "--threads",
+        min=1,
+        help="Threads per worker for the frame work (decode, square, encode); output is identical "
+        "(default the cores available to the process divided among --workers).",
+    ),
+]
 Overwrite = Annotated[
     bool,
     typer.Option(

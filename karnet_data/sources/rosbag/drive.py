@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from karnet_data.sources.rosbag.topic_map import (
     TopicMap,
     TopicSpec,
 )
+from karnet_data.stages.frame_pool import FrameJob
 
 log = logging.getLogger(__name__)
 
@@ -192,17 +193,33 @@ class RosbagDrive:
 
     def iter_frames(self) -> Iterator[CameraFrame]:
         """The frames that `camera_plan` keeps, decoded, in read order (None: undecodable)."""
+        jobs = self._jobs(prefetch=True)
+        try:
+            for job in jobs:
+                yield CameraFrame(job.t_ns, job.decode())
+        finally:
+            jobs.close()
+
+    def iter_frame_jobs(self) -> Iterator[FrameJob]:
+        """The frames of `iter_frames` with the decoding left to the caller (`stages.frame_pool`), which
+        runs it on its threads; messages are read here, in order."""
+        return self._jobs(prefetch=False)
+
+    def _jobs(self, *, prefetch: bool) -> Generator[FrameJob, None, None]:
         plan = self.camera_plan
         if plan is None:
             return
         with BagSet([f.path for f in self.files]) as bags:
             conns = bags.topics().get(plan.topic, [])
+            for path, conn in conns:  # a bad definition fails here, not as a corrupt frame in a worker
+                bags.check_definition(path, conn)
             kept = iter(plan.t_ns)
-            for index, msg in enumerate(prefetched(bags.messages(conns))):
+            messages = bags.messages(conns)
+            for index, msg in enumerate(prefetched(messages) if prefetch else messages):
                 if index >= len(plan.keep):
                     break
                 if plan.keep[index]:
-                    yield CameraFrame(int(next(kept)), _decode(bags, msg))
+                    yield FrameJob(int(next(kept)), functools.partial(_decode, bags, msg))
 
 
 def _add_samples(targets: list[tuple[str, Samples]], msg: Message, bags: BagSet) -> None:

@@ -1,0 +1,151 @@
+"""The per-frame image work of a drive (decode, grayscale, square, encode) on a bounded thread pool.
+
+OpenCV releases the GIL in `imdecode`, `resize` and `imencode`, so threads run the frame work on every
+core while the main thread does the drive's Python work (alignment, the EKF, the shard writer). A
+feeder thread pulls jobs from the source in read order and hands them to the workers; results come
+back in that same order, so the output is byte-identical for any thread count. At most
+`max_in_flight` frames are queued or being worked on at once, whatever the drive's length: the feeder
+waits for the consumer, and memory stays flat.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import queue
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+import cv2
+
+from karnet_data.records import ImageArray
+from karnet_data.stages.images import ImageConfig, encode, to_square
+
+MAX_IN_FLIGHT = 256  # frames ahead of the consumer: ~25 MB of JPEG + PNG; covers the EKF's time
+
+
+@dataclass(frozen=True)
+class FrameJob:
+    """One camera frame before the image work: its stamp and how to decode it (None: corrupt)."""
+
+    t_ns: int
+    decode: Callable[[], ImageArray | None]
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    t_ns: int
+    image: bytes | None  # the encoded square frame; None where the frame did not decode
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its affinity mask), not the machine's count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity masks (macOS)
+        return max(1, os.cpu_count() or 1)
+
+
+def threads_per_worker(workers: int, cores: int | None = None) -> int:
+    """The default `--threads`: the available cores divided among the worker processes, at least 1."""
+    return max(1, (cores or available_cores()) // max(1, workers))
+
+
+def frame_jobs(drive: Any) -> Iterator[FrameJob]:
+    """The drive's frames as jobs: its `iter_frame_jobs` (decode deferred to the pool) if it has one,
+    else its decoded `iter_frames`, leaving the square and encode to the pool."""
+    if hasattr(drive, "iter_frame_jobs"):
+        yield from drive.iter_frame_jobs()
+        return
+    for frame in drive.iter_frames():
+        yield FrameJob(frame.t_ns, _constant(frame.image))
+
+
+def _constant(image: ImageArray | None) -> Callable[[], ImageArray | None]:
+    return lambda: image
+
+
+def encode_job(job: FrameJob, config: ImageConfig) -> EncodedFrame:
+    image = job.decode()
+    return EncodedFrame(job.t_ns, None if image is None else encode(to_square(image, config), config))
+
+
+_END = object()
+
+
+class FramePool:
+    """Iterate over the encoded frames of `jobs`, in order; a context manager that stops its threads.
+
+    `threads` 1 still runs the work off the caller's thread (one worker), so reading and encoding
+    overlap with the caller the same way at any count.
+    """
+
+    def __init__(
+        self,
+        jobs: Iterator[FrameJob],
+        config: ImageConfig,
+        *,
+        threads: int,
+        max_in_flight: int = MAX_IN_FLIGHT,
+    ) -> None:
+        if threads < 1 or max_in_flight < 1:
+            raise ValueError(f"threads and max_in_flight must be >= 1, got {threads} and {max_in_flight}")
+        self._jobs, self._config = jobs, config
+        self._executor = ThreadPoolExecutor(threads, thread_name_prefix="frame")
+        # Each queued future holds its frame; the semaphore bounds queued + running + done-unread.
+        self._ahead: queue.Queue[Any] = queue.Queue()
+        self._slots = threading.BoundedSemaphore(max_in_flight)
+        self._stop = threading.Event()
+        self._cv2_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # our threads are the parallelism: OpenCV's own would oversubscribe
+        self._feeder = threading.Thread(target=self._feed, name="frame-feeder", daemon=True)
+        self._feeder.start()
+
+    def _feed(self) -> None:
+        try:
+            for job in self._jobs:
+                while not self._slots.acquire(timeout=0.05):
+                    if self._stop.is_set():
+                        return
+                if self._stop.is_set():
+                    return
+                self._ahead.put(self._executor.submit(encode_job, job, self._config))
+        except BaseException as err:  # the source's error, raised in the consumer in its place
+            self._ahead.put(err)
+        finally:
+            close = getattr(self._jobs, "close", None)
+            if close is not None:
+                close()  # a generator's own finally (an open bag) runs here, on the thread that ran it
+            self._ahead.put(_END)
+
+    def __iter__(self) -> Iterator[EncodedFrame]:
+        while (item := self._ahead.get()) is not _END:
+            if isinstance(item, BaseException):
+                raise item
+            future: Future[EncodedFrame] = item
+            result = future.result()
+            self._slots.release()
+            yield result
+
+    def close(self) -> None:
+        self._stop.set()
+        self._feeder.join()
+        with contextlib.suppress(queue.Empty):
+            while True:
+                item = self._ahead.get_nowait()
+                if isinstance(item, Future):
+                    item.cancel()
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        cv2.setNumThreads(self._cv2_threads)
+
+    def __enter__(self) -> FramePool:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, err: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
