@@ -8,6 +8,6 @@ shards with a manifest whose sha256 is the dataset version id.
 from karnet_data.errors import KarnetError
 
 __version__ = "0.1.0"
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "2.0"
 
 __all__ = ["FORMAT_VERSION", "KarnetError", "__version__"]

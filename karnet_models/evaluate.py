@@ -17,7 +17,7 @@ import torch
 
 from karnet_data.config import canonical_json
 from karnet_data.format.dataset import open_dataset
-from karnet_data.format.schema import SPLITS
+from karnet_data.format.schema import SPLITS, split_name
 from karnet_data.stages.actions import class_table
 from karnet_models.classifier import ActionClassifier, ClassifierConfig
 from karnet_models.errors import WindowError
@@ -59,6 +59,7 @@ def evaluate_classifier(
 ) -> dict[str, Any]:
     """Score the classifier run `model_dir` on `split` of the dataset `data`; write and return the report."""
     runtime = runtime or Runtime()
+    split = split_name(split)  # `val`, format 1's name, still accepted
     if split not in SPLITS:
         raise WindowError(f"--split {split!r}: use one of {', '.join(SPLITS)}")
     config = read_run_config(model_dir, expect=Stage.CLASSIFIER, flag="--model")

@@ -31,8 +31,8 @@ from torch.utils.data import Sampler
 
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset
-from karnet_data.format.images import decode_image
-from karnet_data.format.schema import SPLITS, STATE_FORMS, STATS_PATH, TARGET_COLUMNS
+from karnet_data.format.images import decode_image, image_bytes
+from karnet_data.format.schema import SPLITS, STATE_FORMS, STATS_PATH, TARGET_COLUMNS, split_name
 from karnet_models.driving.frame_targets import WindowTargets
 from karnet_models.errors import WindowError
 
@@ -215,6 +215,7 @@ class WindowDataset(TorchDataset[Batch]):
         image_size: int | None = None,
         targets: bool = False,
     ) -> None:
+        split = split_name(split)  # `val`, format 1's name, still accepted
         if split not in SPLITS:
             raise WindowError(f"unknown split {split!r}; use one of {', '.join(SPLITS)}")
         if window < 1:
@@ -304,7 +305,7 @@ class WindowDataset(TorchDataset[Batch]):
         if parquet is None:
             parquet = self._files[shard] = pq.ParquetFile(path)
         column = parquet.read_row_group(group, columns=["image"])["image"]
-        frames = np.stack([decode_image(b, path) for b in column.to_pylist()])  # (rows, H, W)
+        frames = np.stack([decode_image(b, path) for b in image_bytes(column)])  # (rows, H, W)
         if frames.ndim != 3 or (self.image_size[0] and frames.shape[1:] != self.image_size):
             raise DatasetError(
                 f"{path}: frames are {frames.shape[1:]}, meta/info.json says "

@@ -24,18 +24,19 @@ import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.build.destination import check_destination, remove_stale, replace, temp_folder
+from karnet_data.build.placement import place_shards
 from karnet_data.config import canonical_json, to_dict
 from karnet_data.errors import SourceError
 from karnet_data.format.schema import (
     EPISODE_SCHEMA,
     EPISODES_PATH,
-    FRAME_SCHEMA,
+    FRAME_FIELDS,
     INFO_PATH,
     NUM_CLASSES,
     PROVENANCE_PATH,
-    SHARD_PATTERN,
     SPLITS,
     STATS_PATH,
+    shard_path,
 )
 from karnet_data.lineage.commit import write_card_and_manifest
 from karnet_data.lineage.manifest import library_versions, recipe_id
@@ -43,8 +44,9 @@ from karnet_data.records import Drive
 from karnet_data.sources.base import Source
 from karnet_data.stages.actions import class_table
 from karnet_data.stages.drive import EpisodeSummary, assign_splits, describe_drops, process_drive
+from karnet_data.stages.frame_pool import threads_per_worker
 from karnet_data.stages.recipe import IngestConfig
-from karnet_data.stages.splits import plan_splits, split_method
+from karnet_data.stages.splits import PROVISIONAL, plan_splits, split_method
 from karnet_data.stages.stats import merge_all
 
 log = logging.getLogger(__name__)
@@ -76,11 +78,16 @@ def build_dataset(
     out: Path,
     *,
     workers: int = 1,
+    threads: int | None = None,
     overwrite: bool = False,
     progress: Progress | None = None,
     inputs: Sequence[Path] = (),
 ) -> BuildResult:
     """Build `source` into `out`; `inputs` are the files and folders read, which `out` must not touch.
+
+    `workers` drives run in parallel processes, each encoding its frames on `threads` threads (default:
+    the cores available to this process divided among the workers). Neither enters the recipe: the
+    output is byte-identical for any counts.
 
     `out` is checked and its temporary folder made before any drive is read (`destination`).
     """
@@ -95,8 +102,11 @@ def build_dataset(
         if ids != sorted(ids) or len(set(ids)) != len(ids):
             raise SourceError(f"source {source.name!r} must yield unique drives sorted by id, got {ids}")
         plan = plan_splits(ids, config.split)  # episode splits are assigned once the classes are known
-        summaries = _run_episodes(drives, plan, config, tmp, workers, progress)
+        workers = 1 if len(drives) == 1 else max(1, min(workers, len(drives)))
+        threads = threads or threads_per_worker(workers)
+        summaries = _run_episodes(drives, plan, config, tmp, (workers, threads), progress)
         summaries = assign_splits(summaries, plan, config, tmp)
+        summaries = place_shards(summaries, tmp, config.shards)  # data/{split}/ folders
         kept = [s for s in summaries if s.frames > 0]
         if not kept:
             raise SourceError(
@@ -104,7 +114,7 @@ def build_dataset(
                 "see `karnet inspect`"
             )
         for empty in (s for s in summaries if s.frames == 0):
-            (tmp / empty.shard).unlink(missing_ok=True)
+            (tmp / empty.shards[0]).unlink(missing_ok=True)
             log.warning("episode %s has no frames after alignment; left out", empty.drive_id)
         provenance = _provenance(source, config)
         manifest = _write_meta(tmp, kept, config, provenance)
@@ -115,7 +125,8 @@ def build_dataset(
 
 
 def _shard_path(root: Path, index: int) -> Path:
-    return root / SHARD_PATTERN.format(index=index)
+    """Where a worker writes episode `index`: the provisional split's folder (build.placement moves it)."""
+    return root / shard_path(PROVISIONAL, index)
 
 
 def _run_episodes(
@@ -123,24 +134,32 @@ def _run_episodes(
     plan: list[str],
     config: IngestConfig,
     tmp: Path,
-    workers: int,
+    parallel: tuple[int, int],  # (worker processes, frame threads per worker)
     progress: Progress | None,
 ) -> list[EpisodeSummary]:
     report = progress or (lambda kind, n: None)
-    if workers <= 1 or len(drives) == 1:
+    workers, threads = parallel
+    if workers <= 1:
         summaries = []
         for i, drive in enumerate(drives):
+            tick = lambda n: report("frames", n)  # noqa: E731
             summaries.append(
-                process_drive(drive, i, plan[i], config, _shard_path(tmp, i), lambda n: report("frames", n))
+                process_drive(drive, i, plan[i], config, _shard_path(tmp, i), tick, threads=threads)
             )
             report("episode", 1)
         return summaries
-    return _run_pool(drives, plan, config, tmp, workers, report)
+    return _run_pool(drives, plan, config, tmp, parallel, report)
 
 
 def _run_pool(
-    drives: list[Drive], plan: list[str], config: IngestConfig, tmp: Path, workers: int, report: Progress
+    drives: list[Drive],
+    plan: list[str],
+    config: IngestConfig,
+    tmp: Path,
+    parallel: tuple[int, int],
+    report: Progress,
 ) -> list[EpisodeSummary]:
+    workers, threads = parallel
     # A forkserver, not fork: simulators and codecs keep process-wide state that must not be shared.
     # Workers fork from a clean server that has imported the libraries once (spawn paid ~3 s each).
     context = multiprocessing.get_context("forkserver")
@@ -156,7 +175,7 @@ def _run_pool(
         try:
             ticks: Any = manager.Queue()
             futures: list[Future[EpisodeSummary]] = [
-                pool.submit(_worker, drive, i, plan[i], config, _shard_path(tmp, i), ticks)
+                pool.submit(_worker, drive, i, plan[i], config, _shard_path(tmp, i), ticks, threads)
                 for i, drive in enumerate(drives)
             ]
             pending = set(futures)
@@ -197,9 +216,9 @@ def _drain(ticks: Any, report: Progress, timeout_s: float = 0.1) -> None:
 
 
 def _worker(
-    drive: Drive, index: int, plan: str, config: IngestConfig, shard: Path, ticks: Any
+    drive: Drive, index: int, plan: str, config: IngestConfig, shard: Path, ticks: Any, threads: int
 ) -> EpisodeSummary:
-    return process_drive(drive, index, plan, config, shard, ticks.put)
+    return process_drive(drive, index, plan, config, shard, ticks.put, threads=threads)
 
 
 def _provenance(source: Source, config: IngestConfig) -> dict[str, Any]:
@@ -248,7 +267,7 @@ def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict
         "recipe_id": provenance["recipe_id"],
         "episodes": len(episodes),
         "frames": sum(e.frames for e in episodes),
-        "shards": [e.shard for e in episodes],
+        "shards": [shard for e in episodes for shard in e.shards],
         "fps": _fps(episodes),
         "image": {
             "height": config.image.size_px,
@@ -257,7 +276,7 @@ def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict
             "codec": config.image.codec,
             "resize": config.image.resize,
         },
-        "schema": [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_SCHEMA],
+        "schema": [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_FIELDS],
         "split_method": split_method(len(episodes), config.split),
         "splits": splits,
         "class_table": class_table(),
@@ -304,7 +323,7 @@ def _episode_row(e: EpisodeSummary) -> dict[str, Any]:
     return {
         "episode_id": e.drive_id,
         "episode_index": e.episode_index,
-        "shard": e.shard,
+        "shards": list(e.shards),
         "frames": e.frames,
         "camera_frames": e.camera_frames,
         "t_start_ns": e.t_start_ns,

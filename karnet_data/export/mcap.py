@@ -138,7 +138,7 @@ def _image(codec: str) -> Callable[[Row], Message]:
         return {
             "timestamp": _stamp(int(row["t_ns"])),
             "frame_id": CAMERA_FRAME_ID,
-            "data": base64.b64encode(row["image"]).decode("ascii"),
+            "data": base64.b64encode(row["image"]["bytes"]).decode("ascii"),  # struct<bytes, path>
             "format": codec,
         }
 
@@ -243,17 +243,19 @@ def _episode(ds: Dataset, episode_id: str) -> Row:
 
 
 def _frames(ds: Dataset, episode: Row) -> Iterator[Row]:
-    shard = ds.root / str(episode["shard"])
-    if not shard.is_file():
-        raise DatasetError(
-            f"{shard}: missing shard of episode {episode['episode_id']!r}; "
-            f"check with `karnet dataset verify {ds.root}`"
-        )
-    table = ds.read_shard(str(episode["shard"])).table  # sha256 checked on this first read
-    for batch in table.to_batches(max_chunksize=FRAME_BATCH):
-        for row in batch.to_pylist():
-            if row["episode_id"] == episode["episode_id"]:
-                yield row
+    # an episode's shards, one per split it has frames in, listed in time order (train first)
+    for relpath in (str(p) for p in episode["shards"]):
+        shard = ds.root / relpath
+        if not shard.is_file():
+            raise DatasetError(
+                f"{shard}: missing shard of episode {episode['episode_id']!r}; "
+                f"check with `karnet dataset verify {ds.root}`"
+            )
+        table = ds.read_shard(relpath).table  # sha256 checked on this first read
+        for batch in table.to_batches(max_chunksize=FRAME_BATCH):
+            for row in batch.to_pylist():
+                if row["episode_id"] == episode["episode_id"]:
+                    yield row
 
 
 def _metadata(ds: Dataset, episode_id: str) -> dict[str, str]:

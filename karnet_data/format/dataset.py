@@ -109,6 +109,30 @@ def _read_json(path: Path, root: Path) -> dict[str, Any]:
     return data
 
 
+def format_major(version: object) -> int | None:
+    """The major number of a `format_version` string ("2.0" -> 2); None when it is not one."""
+    try:
+        return int(str(version).split(".")[0])
+    except ValueError:
+        return None
+
+
+def check_format_version(root: Path, version: object) -> None:
+    """Refuse a dataset of another major format version, naming what to do about it."""
+    major, ours = format_major(version), format_major(FORMAT_VERSION)
+    if major == ours:
+        return
+    if major is not None and ours is not None and major > ours:
+        raise DatasetError(
+            f"{root}: format version {version}, newer than the {FORMAT_VERSION} this karnet reads; "
+            "upgrade karnet (`pip install -U karnet`)"
+        )
+    raise DatasetError(
+        f"{root}: format version {version!r}, this karnet reads {FORMAT_VERSION}; convert it with "
+        f"`karnet dataset upgrade {root} --out NEW`"
+    )
+
+
 def open_dataset(path: Path | str, *, check: bool = True) -> Dataset:
     """Read a dataset's meta files; raise DatasetError naming what is missing and how to fix it.
 
@@ -122,11 +146,7 @@ def open_dataset(path: Path | str, *, check: bool = True) -> Dataset:
             f"{root}: no such dataset folder; build one with `karnet ingest highway --out {root}`"
         )
     info = _read_json(root / INFO_PATH, root)
-    if info.get("format_version", "").split(".")[0] != FORMAT_VERSION.split(".")[0]:
-        raise DatasetError(
-            f"{root}: format version {info.get('format_version')!r}, this karnet reads {FORMAT_VERSION}; "
-            "rebuild it with `karnet dataset rebuild`"
-        )
+    check_format_version(root, info.get("format_version"))
     ds = Dataset(
         root=root,
         info=DatasetInfo.parse(info, root / INFO_PATH),

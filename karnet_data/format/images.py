@@ -1,14 +1,19 @@
 """A frame's image bytes read back: the one decoder, for every reader of the format.
 
-The writer's side (grayscale, square, encode) is stages/images.py.
+The writer's side (grayscale, square, encode) is stages/images.py. A shard stores a frame as
+`struct<bytes, path>` (schema.IMAGE_TYPE, what `datasets` decodes as Image()); `image_bytes` takes the
+encoded bytes out of such a column, `image_value` makes one.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from karnet_data.errors import DatasetError
 from karnet_data.records import ImageArray
@@ -25,3 +30,14 @@ def decode_image(data: bytes, where: Path | str | None = None) -> ImageArray:
         prefix = f"{where}: " if where is not None else ""
         raise DatasetError(f"{prefix}a frame's image bytes do not decode as PNG or JPEG; rebuild the dataset")
     return np.asarray(image, dtype=np.uint8)
+
+
+def image_value(data: bytes) -> dict[str, Any]:
+    """A shard's `image` value: the encoded bytes, no file name (the frame lives in the shard)."""
+    return {"bytes": data, "path": None}
+
+
+def image_bytes(column: pa.Array | pa.ChunkedArray) -> list[bytes]:
+    """The encoded bytes of an `image` column, one per row."""
+    values: list[bytes] = pc.struct_field(column, "bytes").to_pylist()
+    return values

@@ -5,14 +5,19 @@ Readers (the model package, `karnet dataset`, MCAP export) use these names rathe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import pyarrow as pa
 
 from karnet_data import FORMAT_VERSION
+from karnet_data.format.features import HF_METADATA_KEY, hf_features, hf_metadata
 
 DATA_DIR = "data"
 META_DIR = "meta"
 MCAP_DIR = "mcap"
-SHARD_PATTERN = "data/shard-{index:05d}.parquet"
+SHEETS_DIR = "sheets"  # contact sheets, `karnet dataset show` (export/sheet.py)
+# Shards grouped by split (the folders `datasets` and the card's `configs` read); index = episode index.
+SHARD_PATTERN = "data/{split}/shard-{index:05d}.parquet"
 INFO_PATH = "meta/info.json"
 EPISODES_PATH = "meta/episodes.parquet"
 STATS_PATH = "meta/stats.json"
@@ -21,14 +26,29 @@ MANIFEST_PATH = "meta/manifest.json"
 CARD_PATH = "README.md"
 
 
+def shard_path(split: str, index: int) -> str:
+    """A shard's path inside the dataset: `data/{split}/shard-{index:05d}.parquet`."""
+    return SHARD_PATTERN.format(split=split, index=index)
+
+
+def split_name(name: str) -> str:
+    """A split name as typed (`val` accepted for `validation`); unknown names pass through to be refused."""
+    return SPLIT_ALIASES.get(name, name)
+
+
 def is_derived(relpath: str) -> bool:
-    """The card and MCAP files: views regenerated from the content, listed in the manifest and checked,
-    but never read as data and left out of the version id."""
-    return relpath == CARD_PATH or relpath.startswith(f"{MCAP_DIR}/")
+    """The card, MCAP files and contact sheets: views regenerated from the content, listed in the manifest
+    and checked, but never read as data and left out of the version id."""
+    return relpath == CARD_PATH or relpath.startswith((f"{MCAP_DIR}/", f"{SHEETS_DIR}/"))
 
 
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "validation", "test")  # as the Hugging Face ecosystem names them
+SPLIT_ALIASES = {"val": "validation"}  # format 1's name, still accepted where a user types a split
 NUM_CLASSES = 9
+# The action classes' names, 3 * steering bin + accel bin (stages.actions.class_table's labels).
+CLASS_NAMES = tuple(
+    f"{steer}+{accel}" for steer in ("right", "straight", "left") for accel in ("brake", "keep", "accelerate")
+)
 STATE_COLUMNS = ("ekf_corrected", "ekf_predicted")  # [east m, north m, v_east m/s, v_north m/s]
 STATE_FIELDS = ("east_m", "north_m", "v_east_mps", "v_north_mps")
 # The same EKF state in the vehicle's own frame: independent of where the car is and which way it heads.
@@ -45,17 +65,20 @@ ALIGNED_SIGNALS = ("imu", "gnss", "steering", "accel", "speed")
 STALENESS_FIELDS = tuple(f"stale_{name}_ns" for name in ALIGNED_SIGNALS)
 
 _state = pa.list_(pa.float64(), 4)
+# An encoded frame (PNG/JPEG) and its name (null): the layout `datasets` decodes as Image().
+IMAGE_TYPE = pa.struct([pa.field("bytes", pa.binary()), pa.field("path", pa.string())])
 
-FRAME_SCHEMA = pa.schema(
+# The columns with what each promises (nullable or not): info.json's "schema" table.
+FRAME_FIELDS = pa.schema(
     [
         pa.field("episode_id", pa.string(), nullable=False),
         pa.field("frame_index", pa.int32(), nullable=False),
         pa.field("t_ns", pa.int64(), nullable=False),
-        pa.field("image", pa.binary(), nullable=False),
+        pa.field("image", IMAGE_TYPE, nullable=False),
         pa.field("steering_rad", pa.float64(), nullable=False),
         pa.field("accel_mps2", pa.float64(), nullable=False),
         pa.field("speed_mps", pa.float64(), nullable=False),
-        pa.field("action_class", pa.int8(), nullable=False),
+        pa.field("action_class", pa.int64(), nullable=False),  # int64: a ClassLabel's storage
         *(pa.field(name, pa.float64(), nullable=False) for name in IMU_FIELDS),
         *(pa.field(name, pa.float64(), nullable=True) for name in GNSS_FIELDS),
         pa.field("ekf_corrected", _state, nullable=False),
@@ -71,16 +94,32 @@ FRAME_SCHEMA = pa.schema(
         pa.field("speed_ahead_mps", pa.float64(), nullable=True),
         pa.field("command", pa.int8(), nullable=True),
         pa.field("split", pa.string(), nullable=False),
-    ],
-    metadata={"karnet.format_version": FORMAT_VERSION},
+    ]
 )
+FRAME_FEATURES = hf_features(FRAME_FIELDS, images=("image",), class_labels={"action_class": CLASS_NAMES})
+# What a shard's file declares: every field nullable, as `datasets` writes them (it takes the features of
+# the metadata only for fields equal to its own, nullability included), and the features in the metadata.
+FRAME_SCHEMA = pa.schema(
+    [f.with_nullable(True) for f in FRAME_FIELDS],
+    metadata={"karnet.format_version": FORMAT_VERSION, HF_METADATA_KEY: hf_metadata(FRAME_FEATURES)},
+)
+
+
+def frame_schema(names: Sequence[str]) -> pa.Schema:
+    """FRAME_SCHEMA restricted to the columns `names` has (a dataset built before some existed)."""
+    kept = [f for f in FRAME_SCHEMA if f.name in set(names)]
+    features = {f.name: FRAME_FEATURES[f.name] for f in kept}
+    return pa.schema(
+        kept, metadata={"karnet.format_version": FORMAT_VERSION, HF_METADATA_KEY: hf_metadata(features)}
+    )
+
 
 # meta/episodes.parquet: one row per episode (lists of source files, JSON text for the open-ended dicts).
 EPISODE_SCHEMA = pa.schema(
     [
         ("episode_id", pa.string()),
         ("episode_index", pa.int32()),
-        ("shard", pa.string()),
+        ("shards", pa.list_(pa.string())),  # one per split the episode has frames in
         ("frames", pa.int64()),
         ("camera_frames", pa.int64()),
         ("t_start_ns", pa.int64()),

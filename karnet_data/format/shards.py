@@ -33,10 +33,12 @@ class ShardConfig:
 class ShardWriter:
     """Buffers rows and writes a row group every `row_group_frames` rows."""
 
-    def __init__(self, path: Path, config: ShardConfig) -> None:
+    def __init__(self, path: Path, config: ShardConfig, schema: pa.Schema = FRAME_SCHEMA) -> None:
+        """`schema`: FRAME_SCHEMA, or part of it for an upgraded dataset built before some columns."""
         self._path = path
         self._config = config
-        self._rows: dict[str, list[Any]] = {name: [] for name in FRAME_SCHEMA.names}
+        self._schema = schema
+        self._rows: dict[str, list[Any]] = {name: [] for name in schema.names}
         self._writer: pq.ParquetWriter | None = None
         self.rows_written = 0
 
@@ -50,18 +52,19 @@ class ShardWriter:
         n = len(self._rows["t_ns"])
         if n == 0:
             return
-        table = pa.Table.from_pydict(self._rows, schema=FRAME_SCHEMA)
+        table = pa.Table.from_pydict(self._rows, schema=self._schema)
         if self._writer is None:
+            self._path.parent.mkdir(parents=True, exist_ok=True)  # data/{split}/
             level = None if self._config.compression == "none" else self._config.compression_level
             self._writer = pq.ParquetWriter(
                 self._path,
-                FRAME_SCHEMA,
+                self._schema,
                 compression=self._config.compression,
                 compression_level=level,
             )
         self._writer.write_table(table, row_group_size=self._config.row_group_frames)
         self.rows_written += n
-        self._rows = {name: [] for name in FRAME_SCHEMA.names}
+        self._rows = {name: [] for name in self._schema.names}
 
     def close(self) -> None:
         self._flush()

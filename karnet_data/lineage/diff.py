@@ -141,8 +141,8 @@ def _episodes(ds: Dataset) -> dict[str, dict[str, Any]]:
     shas = {f.path: f.sha256 for f in ds.manifest.files}
     return {
         str(e["episode_id"]): {
-            "shard": e["shard"],
-            "sha256": shas.get(str(e["shard"])),
+            "shards": e["shards"],
+            "sha256": [shas.get(str(shard)) for shard in e["shards"]],
             "frames": e["frames"],
         }
         for e in ds.episodes().to_pylist()

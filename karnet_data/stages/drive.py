@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from karnet_data.errors import SourceError
+from karnet_data.format.images import image_value
 from karnet_data.format.schema import (
     ALIGNED_SIGNALS,
     GNSS_FIELDS,
@@ -32,7 +33,7 @@ from karnet_data.stages.actions import discretise
 from karnet_data.stages.align import MISSING_NS, AlignResult, align_drive, monotonic_keep, sort_and_dedupe
 from karnet_data.stages.ego import ego_states
 from karnet_data.stages.ekf import EkfResult, EkfSummary, check_sensors, gyro_reads_zero, run_ekf, summarise
-from karnet_data.stages.images import encode, to_square
+from karnet_data.stages.frame_pool import FramePool, frame_jobs
 from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import PROVISIONAL, TIME_BLOCKS, assign_episodes, time_block_splits
 from karnet_data.stages.stats import Moments, column_moments
@@ -48,7 +49,7 @@ class EpisodeSummary:
 
     drive_id: str
     episode_index: int
-    shard: str
+    shards: tuple[str, ...]  # relative paths; one per split with frames once placed (build.placement)
     frames: int
     camera_frames: int
     t_start_ns: int
@@ -94,9 +95,35 @@ def describe_drops(summaries: list[EpisodeSummary]) -> str:
 
 
 def process_drive(
-    drive: Any, episode_index: int, split_plan: str, config: IngestConfig, shard_path: Path, tick: Tick
+    drive: Any,
+    episode_index: int,
+    split_plan: str,
+    config: IngestConfig,
+    shard_path: Path,
+    tick: Tick,
+    *,
+    threads: int = 1,
 ) -> EpisodeSummary:
+    """`threads`: the frame pool's (a runtime setting: the shard's bytes are the same for any count).
+
+    The pool starts once the signals (and so the camera plan) are read, and encodes up to
+    `frame_pool.MAX_IN_FLIGHT` frames ahead while the EKF and the alignment run on this thread.
+    """
     signals = drive.read_signals()
+    with FramePool(frame_jobs(drive), config.image, threads=threads) as frames:
+        return _process(drive, signals, frames, episode_index, split_plan, config, shard_path, tick)
+
+
+def _process(
+    drive: Any,
+    signals: DriveSignals,
+    frames: FramePool,
+    episode_index: int,
+    split_plan: str,
+    config: IngestConfig,
+    shard_path: Path,
+    tick: Tick,
+) -> EpisodeSummary:
     camera_keep = monotonic_keep(signals.camera_t_ns)
     camera_t = signals.camera_t_ns[camera_keep]
     streams, counts = _clean_streams(signals)
@@ -109,7 +136,7 @@ def process_drive(
     dropped["ekf_not_initialised"] = int(np.count_nonzero(aligned.keep & ~ekf_ok))
     span = (int(camera_t[0]), int(camera_t[-1])) if len(camera_t) else (0, 0)
     rows = _rows(camera_t, keep, aligned, ekf, signals, split_plan, span, config)
-    written = _write_shard(drive, camera_keep, keep, rows, config, shard_path, tick)
+    written = _write_shard(drive, frames, camera_keep, keep, rows, config, shard_path, tick)
     dropped["corrupt_image"] = int(np.count_nonzero(~written))
     return _summarise(
         drive, episode_index, signals, camera_t, rows, written, ekf, aligned, dropped, counts, shard_path
@@ -210,6 +237,7 @@ def _truth(t: Int64Array, signals: DriveSignals, ekf: EkfResult) -> FloatArray |
 
 def _write_shard(
     drive: Any,
+    frames: FramePool,
     camera_keep: np.ndarray,
     keep: np.ndarray,
     rows: _Rows,
@@ -224,7 +252,7 @@ def _write_shard(
     frame_index = 0
     pending = 0
     with ShardWriter(shard_path, config.shards) as writer:
-        for raw_index, frame in enumerate(drive.iter_frames()):
+        for raw_index, frame in enumerate(frames):
             if raw_index >= len(camera_keep) or not camera_keep[raw_index]:
                 continue
             survives = bool(keep[kept_stamp])
@@ -249,13 +277,13 @@ def _write_shard(
 
 
 def _frame_row(
-    drive_id: str, frame_index: int, row: int, image: np.ndarray, rows: _Rows, config: IngestConfig
+    drive_id: str, frame_index: int, row: int, image: bytes, rows: _Rows, config: IngestConfig
 ) -> dict[str, Any]:
     out: dict[str, Any] = {
         "episode_id": drive_id,
         "frame_index": frame_index,
         "t_ns": int(rows.t_ns[row]),
-        "image": encode(to_square(image, config.image), config.image),
+        "image": image_value(image),  # encoded by the frame pool
         "action_class": int(rows.classes[row]),
         "truth_state": None if rows.truth is None else rows.truth[row].tolist(),
         "split": rows.split[row],
@@ -291,7 +319,7 @@ def _summarise(
     return EpisodeSummary(
         drive_id=drive.drive_id,
         episode_index=episode_index,
-        shard=f"{shard_path.parent.name}/{shard_path.name}",
+        shards=(shard_path.relative_to(shard_path.parents[2]).as_posix(),),  # data/{split}/shard-…
         frames=int(np.count_nonzero(written)),
         camera_frames=len(signals.camera_t_ns),
         t_start_ns=int(t_written[0]) if len(t_written) else 0,
@@ -319,7 +347,7 @@ def assign_splits(
 ) -> list[EpisodeSummary]:
     """The episode splits, once every episode's classes are known (`splits.assign_episodes`).
 
-    Episodes planned PROVISIONAL were written as train; the shards of those that move to val or test
+    Episodes planned PROVISIONAL were written as train; the shards of those that move to validation or test
     are rewritten with their split (the same bytes as a direct write: a shard's bytes depend only on
     its rows) and their summaries follow. Episodes without frames take no part; a time-block plan
     passes through unchanged.
@@ -331,7 +359,7 @@ def assign_splits(
     out = list(summaries)
     for i, name in zip(kept, names, strict=True):
         if name != PROVISIONAL:
-            _relabel_shard(root / summaries[i].shard, name, config)
+            _relabel_shard(root / summaries[i].shards[0], name, config)
             out[i] = _moved(summaries[i], name)
     return out
 

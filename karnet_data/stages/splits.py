@@ -1,19 +1,19 @@
 """Deterministic 70/15/15 splits: by episode when there are enough, else by time blocks per episode.
 
 Long real drives are few, so splitting by episode would leave a split empty; then each episode is cut
-into contiguous blocks by time (first 70 % train, next 15 % val, last 15 % test).
+into contiguous blocks by time (first 70 % train, next 15 % validation, last 15 % test).
 
 By episode, the assignment is stratified by action class (method "stratified", the default) so that
-val and test hold the classes the data has, not just the common ones. It needs every episode's class
+validation and test hold the classes the data has, not just the common ones. It needs every episode's class
 histogram, so it runs after the episodes are processed: they are written as train first
-(`PROVISIONAL`) and the few that move to val or test are relabelled (`stages.drive.assign_splits`).
+(`PROVISIONAL`) and the few that move to validation or test are relabelled (`stages.drive.assign_splits`).
 The greedy rule, from the rarest class (by total frames) to the commonest:
-  for test, then val: if the split lacks the class, is below its frame target, and at least two
+  for test, then validation: if the split lacks the class, is below its frame target, and at least two
   unassigned episodes hold the class (so train keeps one), it takes the unassigned episode with the
   largest share of the class (ties: the seeded order below);
-then test and val are filled to their frame targets (fraction x all frames) in a fixed order, a seeded
-permutation of the sorted episode ids; the rest is train. Train always keeps an episode, and val and
-test get one each from 3 episodes up. The result depends only on (seed, ids, histograms), never on
+then test and validation are filled to their frame targets (fraction x all frames) in a fixed order, a seeded
+permutation of the sorted episode ids; the rest is train. Train always keeps an episode, and validation
+and test get one each from 3 episodes up. The result depends only on (seed, ids, histograms), never on
 the number of workers. Method "random" is the plain seeded shuffle by episode count (the earlier one).
 """
 
@@ -75,9 +75,9 @@ def assign_episodes(histograms: Sequence[Sequence[int]], config: SplitConfig) ->
     rank[order] = np.arange(len(counts))
     plan = [""] * len(counts)
     for c in _rarest_first(counts):
-        for split in ("test", "val"):
+        for split in ("test", "validation"):
             _give_class(plan, split, c, counts, frames, targets[split], rank)
-    for split in ("test", "val"):
+    for split in ("test", "validation"):
         _fill(plan, split, frames, targets[split], order)
     return [name or "train" for name in plan]
 
@@ -86,7 +86,7 @@ def _shuffled(order: np.ndarray, config: SplitConfig) -> list[str]:
     n = len(order)
     n_val = max(1, round(n * config.fractions[1]))
     n_test = max(1, round(n * config.fractions[2]))
-    names = ["train"] * (n - n_val - n_test) + ["val"] * n_val + ["test"] * n_test
+    names = ["train"] * (n - n_val - n_test) + ["validation"] * n_val + ["test"] * n_test
     plan = [""] * n
     for slot, episode in enumerate(order):
         plan[int(episode)] = names[slot]
@@ -124,8 +124,8 @@ def _give_class(
 
 
 def _reserve(plan: list[str], split: str) -> int:
-    """Unassigned episodes `split` must leave: one for train, one more for val while val has none."""
-    return 1 + int(split == "test" and "val" not in plan)
+    """Unassigned episodes `split` must leave: one for train, one more for validation while it has none."""
+    return 1 + int(split == "test" and "validation" not in plan)
 
 
 def _fill(plan: list[str], split: str, frames: np.ndarray, target: float, order: np.ndarray) -> None:

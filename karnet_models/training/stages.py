@@ -186,7 +186,7 @@ def _splits(
     )
     val = WindowDataset(
         dataset,
-        "val",
+        "validation",
         window=window,
         normaliser=normaliser,
         images=images,
@@ -319,7 +319,7 @@ def train_classifier(
         split_features(
             net, dataset, split, window=train.window, normaliser=source.normaliser, cache_dir=out, index=index
         )
-        for split in ("train", "val")
+        for split in ("train", "validation")
     ]
     net.set_scaling(splits[0].features.to(_device(net)))
     weights = torch.tensor(

@@ -47,7 +47,7 @@ def waypoint_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("drive")
-    episodes = (EpisodeSpec("ep-000", (("train", 40),)), EpisodeSpec("ep-001", (("val", 36),)))
+    episodes = (EpisodeSpec("ep-000", (("train", 40),)), EpisodeSpec("ep-001", (("validation", 36),)))
     data = write_tiny_dataset(root / "data", episodes, image_size=32, targets=True)
     return tiny_waypoint_run(data, root)
 

@@ -120,7 +120,7 @@ def test_a_folder_that_is_not_a_dataset_gets_one_line(command: list[str], tmp_pa
 def test_diff_names_the_seed_and_exits_1(seeds: tuple[Path, Path]) -> None:
     result = invoke("dataset", "diff", *seeds)
     assert result.exit_code == 1
-    assert "source.seed: 4 -> 5" in result.stdout and "data/shard-00000.parquet" in result.stdout
+    assert "source.seed: 4 -> 5" in result.stdout and "data/train/shard-00000.parquet" in result.stdout
 
 
 def test_diff_json_for_machines(seeds: tuple[Path, Path]) -> None:

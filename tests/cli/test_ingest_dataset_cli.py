@@ -56,10 +56,10 @@ def test_verify_passes_then_names_a_damaged_shard(tmp_path: Path, tiny_highway: 
     copy = tmp_path / "copy"
     shutil.copytree(tiny_highway, copy)
     assert runner.invoke(app, ["dataset", "verify", str(copy)]).exit_code == 0
-    (copy / "data" / "shard-00002.parquet").unlink()
+    (copy / "data" / "train" / "shard-00002.parquet").unlink()
     result = runner.invoke(app, ["dataset", "verify", str(copy)])
     assert result.exit_code == 1
-    assert "data/shard-00002.parquet: missing" in result.stderr
+    assert "data/train/shard-00002.parquet: missing" in result.stderr
 
 
 def test_a_folder_that_is_not_a_dataset_gets_one_line(tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ COMMON = ["--max-steps", "3", "--batch-size", "4", "--seed", "1", "--device", "c
 # small: few validation windows, so the three stages and the evaluation take seconds
 EPISODES = (
     EpisodeSpec("ep-a", (("train", 10),)),
-    EpisodeSpec("ep-b", (("train", 8), ("val", 6))),
+    EpisodeSpec("ep-b", (("train", 8), ("validation", 6))),
     EpisodeSpec("ep-c", (("test", 9),)),
 )
 

@@ -15,7 +15,7 @@ from tests.karnet_models.tiny_dataset import EpisodeSpec, write_tiny_dataset
 
 runner = CliRunner()
 COMMON = ["--max-steps", "1", "--batch-size", "4", "--device", "cpu", "--loss", "mse"]
-EPISODES = (EpisodeSpec("ep-a", (("train", 10),)), EpisodeSpec("ep-b", (("train", 8), ("val", 6))))
+EPISODES = (EpisodeSpec("ep-a", (("train", 10),)), EpisodeSpec("ep-b", (("train", 8), ("validation", 6))))
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -56,9 +56,9 @@ def test_diff_of_two_seeds_names_the_seed_and_the_changed_shards(seeds: tuple[Pa
     assert d.recipe == [Change("source.seed", "changed", 4, 5)]
     assert d.episodes.added == ["racetrack-s5-e0000", "racetrack-s5-e0001"]
     assert d.episodes.removed == ["racetrack-s4-e0000", "racetrack-s4-e0001"]
-    assert {"data/shard-00000.parquet", "data/shard-00001.parquet"} <= {c.key for c in d.files}
+    assert {"data/train/shard-00000.parquet", "data/train/shard-00001.parquet"} <= {c.key for c in d.files}
     words = "\n".join(describe(d))
-    assert "source.seed: 4 -> 5" in words and "data/shard-00000.parquet" in words
+    assert "source.seed: 4 -> 5" in words and "data/train/shard-00000.parquet" in words
     assert json.loads(json.dumps(d.to_dict()))["recipe"][0]["key"] == "source.seed"
 
 
@@ -111,7 +111,9 @@ def test_a_rebuild_into_a_new_folder_after_an_edit_says_why(seeds: tuple[Path, P
     result = rebuild(copy, tmp_path / "edited")
     assert not result.matches
     assert "meta/provenance.json was changed after the build" in result.reason()
-    assert {"data/shard-00000.parquet", "meta/provenance.json"} <= {c.key for c in result.differing_files}
+    assert {"data/train/shard-00000.parquet", "meta/provenance.json"} <= {
+        c.key for c in result.differing_files
+    }
     assert any("no longer matches its manifest (meta/provenance.json)" in w for w in result.warnings)
 
 

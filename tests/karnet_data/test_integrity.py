@@ -21,7 +21,7 @@ from karnet_data.format.schema import EPISODES_PATH
 from karnet_data.lineage.diff import diff_datasets
 from karnet_models.windows import FrameIndex
 
-SHARD = "data/shard-00001.parquet"
+SHARD = "data/train/shard-00001.parquet"
 
 
 @pytest.fixture
@@ -121,6 +121,7 @@ def test_a_symlink_inside_the_dataset_is_accepted(copy: Path) -> None:
 def test_an_unparsable_shard_is_one_error_naming_it(tmp_path: Path) -> None:
     junk = b"PAR1 not a parquet file PAR1"
     (tmp_path / "data").mkdir()
+    (tmp_path / SHARD).parent.mkdir(parents=True)
     (tmp_path / SHARD).write_bytes(junk)
     entry = FileEntry(path=SHARD, size=len(junk), sha256=hashlib.sha256(junk).hexdigest())
     manifest = Manifest(version_id="v", files=(entry,))
@@ -132,6 +133,7 @@ def test_an_unparsable_shard_is_one_error_naming_it(tmp_path: Path) -> None:
 
 def test_read_shard_parses_from_the_bytes_it_hashed(tmp_path: Path) -> None:
     (tmp_path / "data").mkdir()
+    (tmp_path / SHARD).parent.mkdir(parents=True)
     pq.write_table(pa.table({"a": [1, 2, 3], "b": ["x", "y", "z"]}), tmp_path / SHARD, row_group_size=2)
     data = (tmp_path / SHARD).read_bytes()
     entry = FileEntry(path=SHARD, size=len(data), sha256=hashlib.sha256(data).hexdigest())

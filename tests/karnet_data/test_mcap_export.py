@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
@@ -46,13 +47,16 @@ def test_two_exports_of_the_same_episode_are_byte_identical(
     assert again.read_bytes() == exported.read_bytes()
 
 
+def _episode_table(root: Path, episode: dict[str, Any], columns: list[str]) -> pa.Table:
+    """An episode's rows over its shards (one per split), in time order."""
+    return pa.concat_tables([pq.read_table(root / shard, columns=columns) for shard in episode["shards"]])
+
+
 def test_every_frame_is_one_compressed_image_that_foxglove_recognises(
     tiny_highway: Path, exported: Path
 ) -> None:
     episode = first_episode(tiny_highway)
-    frames = pq.read_table(
-        tiny_highway / episode["shard"], columns=["frame_index", "t_ns", "image"]
-    ).to_pylist()
+    frames = _episode_table(tiny_highway, episode, ["frame_index", "t_ns", "image"]).to_pylist()
     images = messages(exported, CAMERA_TOPIC)
     assert len(images) == episode["frames"] == len(frames)
     schema, channel, _ = images[0]
@@ -69,15 +73,13 @@ def test_every_frame_is_one_compressed_image_that_foxglove_recognises(
             frame["frame_index"],
         )
         assert body["timestamp"] == {"sec": frame["t_ns"] // 10**9, "nsec": frame["t_ns"] % 10**9}
-        assert body["format"] == "png" and base64.b64decode(body["data"]) == frame["image"]
+        assert body["format"] == "png" and base64.b64decode(body["data"]) == frame["image"]["bytes"]
     assert base64.b64decode(json.loads(images[0][2].data)["data"]).startswith(PNG_MAGIC)
 
 
 def test_state_channels_carry_the_ekf_states_of_each_frame(tiny_highway: Path, exported: Path) -> None:
     episode = first_episode(tiny_highway)
-    rows = pq.read_table(
-        tiny_highway / episode["shard"], columns=["ekf_corrected", "ekf_predicted"]
-    ).to_pylist()
+    rows = _episode_table(tiny_highway, episode, ["ekf_corrected", "ekf_predicted"]).to_pylist()
     for topic, column in (("/ekf/corrected", "ekf_corrected"), ("/ekf/predicted", "ekf_predicted")):
         states = [json.loads(m.data) for _, _, m in messages(exported, topic)]
         assert len(states) == len(rows)
@@ -129,8 +131,10 @@ def test_an_unknown_episode_is_an_error_naming_the_known_ones(tiny_highway: Path
 def test_export_refuses_a_dataset_whose_shard_was_changed(tiny_highway: Path, tmp_path: Path) -> None:
     copy = tmp_path / "copy"
     shutil.copytree(tiny_highway, copy)
-    shard = copy / "data" / "shard-00001.parquet"
+    shard = copy / "data" / "train" / "shard-00001.parquet"
     shard.write_bytes(shard.read_bytes() + b"x")
-    with pytest.raises(DatasetError, match=r"data/shard-00001.parquet: .* bytes, .*karnet dataset verify"):
+    with pytest.raises(
+        DatasetError, match=r"data/train/shard-00001.parquet: .* bytes, .*karnet dataset verify"
+    ):
         export_dataset_mcap(copy)
     assert not (copy / "mcap").exists()

@@ -31,7 +31,7 @@ def test_info_reads_as_attributes(tiny_highway: Path) -> None:
     ds = open_dataset(tiny_highway)
     assert (ds.info.image.height, ds.info.image.width, ds.info.image.channels) == (256, 256, 1)
     assert ds.info.image.codec == "png" and ds.info.source == "highway"
-    assert ds.info.recipe_id == ds.recipe_id and len(ds.info.shards) == ds.info.episodes == 3
+    assert ds.info.recipe_id == ds.recipe_id and len(ds.info.shards) == 3 * ds.info.episodes == 9
     assert [f.path for f in ds.manifest.files] == sorted(f.path for f in ds.manifest.files)
 
 

@@ -31,14 +31,21 @@ def files_of(root: Path) -> dict[str, bytes]:
 
 def test_shards_read_with_pyarrow_alone(tiny_highway: Path) -> None:
     ds = open_dataset(tiny_highway)
-    assert len(ds.shard_paths()) == 3
+    # three episodes cut into time blocks: a shard per episode and split, in its split's folder
+    assert [p.relative_to(ds.root).parent.as_posix() for p in ds.shard_paths()] == [
+        "data/train",
+        "data/validation",
+        "data/test",
+    ] * 3
     for shard in ds.shard_paths():
         table = pq.read_table(shard)
         assert set(table.column_names) >= REQUIRED_COLUMNS
         t_ns = np.asarray(table["t_ns"])
         assert (np.diff(t_ns) > 0).all()
-        assert table["frame_index"].to_pylist() == list(range(table.num_rows))
-        image = cv2.imdecode(np.frombuffer(table["image"][0].as_py(), np.uint8), cv2.IMREAD_UNCHANGED)
+        assert (np.diff(np.asarray(table["frame_index"])) == 1).all()  # the episode's frame numbers
+        image = cv2.imdecode(
+            np.frombuffer(table["image"][0].as_py()["bytes"], np.uint8), cv2.IMREAD_UNCHANGED
+        )
         assert image.shape == (256, 256) and image.dtype == np.uint8
         assert len(set(table["episode_id"].to_pylist())) == 1  # an episode per shard
         assert pq.ParquetFile(shard).metadata.row_group(0).num_rows <= 256
@@ -50,7 +57,7 @@ def test_meta_files_describe_the_data(tiny_highway: Path) -> None:
     assert ds.info.frames == frames == sum(s.frames for s in ds.info.splits.values())
     assert sum(sum(h) for h in ds.info.class_histogram.values()) == frames
     assert ds.info.split_method == "time_blocks"
-    assert all(ds.info.splits[s].frames > 0 for s in ("train", "val", "test"))
+    assert all(ds.info.splits[s].frames > 0 for s in ("train", "validation", "test"))
     assert ds.stats["split"] == "train"
     assert ds.column_stats("ekf_corrected[2]").count == ds.info.splits["train"].frames
     assert len(ds.version_id) == 64 and ds.episodes().num_rows == 3
@@ -69,12 +76,12 @@ def test_verify_names_the_shard_with_one_flipped_byte(tmp_path: Path, tiny_highw
     copy = tmp_path / "copy"
     shutil.copytree(tiny_highway, copy)
     assert verify(copy, open_dataset(copy).manifest) == []
-    shard = copy / "data" / "shard-00001.parquet"
+    shard = copy / "data" / "train" / "shard-00001.parquet"
     data = bytearray(shard.read_bytes())
     data[len(data) // 2] ^= 0xFF
     shard.write_bytes(bytes(data))
     assert verify(copy, open_dataset(copy).manifest) == [
-        "data/shard-00001.parquet: sha256 differs from the manifest (the file was modified)"
+        "data/train/shard-00001.parquet: sha256 differs from the manifest (the file was modified)"
     ]
 
 
@@ -93,10 +100,10 @@ def test_existing_output_is_refused_without_overwrite(tiny_highway: Path) -> Non
 def test_an_interrupted_build_leaves_nothing_behind(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     real = pipeline.process_drive
 
-    def fail_on_second(drive, index, *args):  # type: ignore[no-untyped-def]
+    def fail_on_second(drive, index, *args, **kwargs):  # type: ignore[no-untyped-def]
         if index == 1:
             raise SourceError("simulated crash in episode 1")
-        return real(drive, index, *args)
+        return real(drive, index, *args, **kwargs)
 
     monkeypatch.setattr(pipeline, "process_drive", fail_on_second)
     with pytest.raises(SourceError, match="simulated crash"):

@@ -50,7 +50,7 @@ def test_many_episodes_are_planned_by_episode_and_few_by_time_blocks() -> None:
 
 def test_the_plain_shuffle_keeps_its_episode_counts() -> None:
     plan = assign_episodes([[100]] * 20, SplitConfig(method="random"))
-    assert (plan.count("train"), plan.count("val"), plan.count("test")) == (14, 3, 3)
+    assert (plan.count("train"), plan.count("validation"), plan.count("test")) == (14, 3, 3)
 
 
 def test_the_plain_shuffle_leaves_rare_classes_out_of_test_and_the_stratified_one_does_not() -> None:
@@ -60,11 +60,11 @@ def test_the_plain_shuffle_leaves_rare_classes_out_of_test_and_the_stratified_on
     plan = assign_episodes(histograms, SplitConfig())
     assert classes_of(plan, histograms, "test") == set(range(9))
     assert classes_of(plan, histograms, "train") == set(range(9))
-    assert classes_of(plan, histograms, "val") == set(range(8))  # class 8's last holder stays in train
-    assert (plan.count("train"), plan.count("val"), plan.count("test")) == (8, 2, 2)
+    assert classes_of(plan, histograms, "validation") == set(range(8))  # class 8's last holder stays in train
+    assert (plan.count("train"), plan.count("validation"), plan.count("test")) == (8, 2, 2)
     # seeded order 9 2 7 4 5 11 0 3 6 10 8 1: class 6 (rarest, tie by index) -> test 9, val 2;
     # class 8 -> test 4 (its tie with 0 by that order); val is then filled with 7
-    assert plan == ["train", "train", "val", "train", "test", "train", "train", "val", "train", "test",
+    assert plan == ["train", "train", "validation", "train", "test", "train", "train", "validation", "train", "test",
                     "train", "train"]  # fmt: skip
 
 
@@ -80,14 +80,16 @@ def test_the_stratified_assignment_fills_to_the_frame_targets() -> None:
     frames = [100, 900, 150, 80, 400, 60, 300, 700, 120, 250]  # 3060 frames: 459 each for val and test
     plan = assign_episodes([[n] for n in frames], SplitConfig())
     share = {s: sum(n for n, name in zip(frames, plan, strict=True) if name == s) / 3060 for s in SPLITS}
-    assert share["val"] == pytest.approx(0.15, abs=0.06) and share["test"] == pytest.approx(0.15, abs=0.06)
+    assert share["validation"] == pytest.approx(0.15, abs=0.06) and share["test"] == pytest.approx(
+        0.15, abs=0.06
+    )
 
 
 def test_few_episodes_split_by_time_blocks() -> None:
     assert plan_splits(["a", "b", "c"], SplitConfig()) == [TIME_BLOCKS] * 3
     t = np.arange(100, dtype=np.int64)
     names = time_block_splits(t, (0, 99), SplitConfig())
-    assert (names.count("train"), names.count("val"), names.count("test")) == (70, 15, 15)
+    assert (names.count("train"), names.count("validation"), names.count("test")) == (70, 15, 15)
     assert names[:70] == ["train"] * 70 and names[-15:] == ["test"] * 15
 
 
@@ -97,7 +99,7 @@ def test_few_episodes_split_by_time_blocks() -> None:
 )
 def test_every_split_is_non_empty(histograms: list[list[int]], method: str) -> None:
     plan = assign_episodes(histograms, SplitConfig(method=method))  # type: ignore[arg-type]
-    assert len(plan) == len(histograms) and {"train", "val", "test"} == set(plan)
+    assert len(plan) == len(histograms) and {"train", "validation", "test"} == set(plan)
 
 
 def test_an_unknown_split_method_is_named() -> None:
@@ -146,7 +148,7 @@ def test_a_build_split_by_episode_relabels_shards_the_same_whatever_the_workers(
     ds = open_dataset(tmp_path / "one")
     assert ds.info.split_method == "episodes_stratified"
     splits = [set(pq.read_table(p, columns=["split"])["split"].to_pylist()) for p in ds.shard_paths()]
-    assert sorted(s.pop() for s in splits if len(s) == 1) == ["test", "train", "val"]  # one per shard
+    assert sorted(s.pop() for s in splits if len(s) == 1) == ["test", "train", "validation"]  # one per shard
     assert ds.column_stats("speed_mps").count == ds.info.splits["train"].frames
     assert sum(ds.info.class_histogram["test"]) == ds.info.splits["test"].frames > 0
     assert files_of(tmp_path / "one") == files_of(tmp_path / "two")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -35,7 +36,8 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, bf.Written]:
 
 
 def frames(out: Path) -> dict[str, np.ndarray]:
-    table = pq.read_table(open_dataset(out).shard_paths()[0])
+    ds = open_dataset(out)  # one drive: its train, validation and test shards, in time order
+    table = pa.concat_tables([pq.read_table(path) for path in ds.shard_paths()])
     return {
         "t_ns": np.asarray(table["t_ns"]),
         "class": np.asarray(table["action_class"]),

@@ -76,17 +76,17 @@ def test_evaluation_on_another_dataset_version_records_a_warning(
 ) -> None:
     _, run = ekf_classifier
     other = write_tiny_dataset(tmp_path / "other", image_size=32, seed=7)
-    report = evaluate_classifier(run, other, split="val", runtime=CPU)
+    report = evaluate_classifier(run, other, split="val", runtime=CPU)  # format 1's name, an alias
     assert report["dataset_version_mismatch"] is True
     assert "the classifier was trained on" in report["warnings"][0]
-    assert json.loads((run / "eval-val.json").read_text())["dataset_version_mismatch"] is True
+    assert json.loads((run / "eval-validation.json").read_text())["dataset_version_mismatch"] is True
 
 
 def test_evaluation_refuses_runs_of_other_stages_and_unknown_splits(
     ekf_classifier: tuple[Path, Path], tmp_path: Path
 ) -> None:
     data, run = ekf_classifier
-    with pytest.raises(WindowError, match="--split 'dev': use one of train, val, test"):
+    with pytest.raises(WindowError, match="--split 'dev': use one of train, validation, test"):
         evaluate_classifier(run, data, split="dev")
     config = TrainConfig(epochs=None, max_steps=1, batch_size=8, loss=Loss.MSE)
     train_autoencoder(

@@ -252,7 +252,7 @@ def test_an_existing_run_needs_resume_and_a_resume_needs_a_run(small_dataset: Pa
 def test_a_dataset_too_small_for_one_batch_is_refused(
     make_dataset: Callable[..., Path], tmp_path: Path
 ) -> None:
-    path = make_dataset(episodes=(EpisodeSpec("short", (("train", 5), ("val", 2))),), image_size=32)
+    path = make_dataset(episodes=(EpisodeSpec("short", (("train", 5), ("validation", 2))),), image_size=32)
     with pytest.raises(WindowError, match=r"train split has 5 window\(s\).*needs 16.*smaller --batch-size"):
         train_autoencoder(path, tmp_path / "ae", train=_config(), model=SMALL_AE, runtime=CPU)
     assert not (tmp_path / "ae").exists()  # nothing written before the check

@@ -85,7 +85,7 @@ def targets_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     episodes = (
         EpisodeSpec("ep-000", (("train", 40),)),
         EpisodeSpec("ep-001", (("train", 40),)),
-        EpisodeSpec("ep-002", (("val", 36),)),
+        EpisodeSpec("ep-002", (("validation", 36),)),
     )
     root = tmp_path_factory.mktemp("wp") / "dataset"
     return write_tiny_dataset(root, episodes, image_size=32, targets=True)

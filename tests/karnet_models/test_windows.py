@@ -32,13 +32,13 @@ def _windows(path: Path, split: str, window: int = 4, **kwargs: object) -> Windo
     return WindowDataset(dataset, split, window=window, normaliser=Normaliser.from_dataset(dataset), **kwargs)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize(("split", "count"), [("train", 48), ("val", 14), ("test", 13)])
+@pytest.mark.parametrize(("split", "count"), [("train", 48), ("validation", 14), ("test", 13)])
 def test_window_counts_of_the_tiny_dataset(tiny_dataset: Path, split: str, count: int) -> None:
     # train: ep-000 24 frames -> 21; ep-001 first 16 -> 13; ep-002 split by its gap into 10 + 10 -> 7 + 7
     assert len(_windows(tiny_dataset, split)) == count
 
 
-@pytest.mark.parametrize("split", ["train", "val", "test"])
+@pytest.mark.parametrize("split", ["train", "validation", "test"])
 def test_windows_never_cross_episodes_splits_or_gaps(tiny_dataset: Path, split: str) -> None:
     windows = _windows(tiny_dataset, split)
     index = windows.index
@@ -53,7 +53,7 @@ def test_windows_never_cross_episodes_splits_or_gaps(tiny_dataset: Path, split: 
 
 def test_a_split_change_inside_an_episode_ends_its_windows(tiny_dataset: Path) -> None:
     # ep-001 is train for its first 16 frames, then val: no window holds frames of both
-    train, val = _windows(tiny_dataset, "train"), _windows(tiny_dataset, "val")
+    train, val = _windows(tiny_dataset, "train"), _windows(tiny_dataset, "validation")
     ep1 = np.flatnonzero(train.index.episode_id == "ep-001")
     assert [s - ep1[0] for s in train.starts if s in ep1] == list(range(13))
     assert [s - ep1[0] for s in val.starts if s in ep1] == list(range(16, 21))
@@ -65,7 +65,7 @@ def _episodes(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for e in range(draw(st.integers(1, 4))):
         n = draw(st.integers(1, 15))
         steps = draw(st.lists(st.sampled_from([50, 50, 50, 51, 49, 200]), min_size=n, max_size=n))
-        labels = draw(st.lists(st.sampled_from(["train", "val", "test"]), min_size=1, max_size=3))
+        labels = draw(st.lists(st.sampled_from(["train", "validation", "test"]), min_size=1, max_size=3))
         cut = sorted(draw(st.lists(st.integers(0, n), min_size=len(labels) - 1, max_size=len(labels) - 1)))
         bounds = [0, *cut, n]
         ids += [f"e{e}"] * n
@@ -93,7 +93,7 @@ def test_window_starts_are_exactly_the_clean_runs_of_t_frames(
 
 
 def test_states_are_normalised_with_the_train_statistics(tiny_dataset: Path) -> None:
-    windows = _windows(tiny_dataset, "val")
+    windows = _windows(tiny_dataset, "validation")
     stats = json.loads((tiny_dataset / "meta/stats.json").read_text())["columns"]
     item = windows[3]
     row = int(windows.starts[3])
@@ -116,10 +116,12 @@ def test_an_item_holds_the_frames_of_its_rows_and_the_label_of_its_last_frame(ti
     windows = _windows(tiny_dataset, "test")
     item = windows[5]
     row = int(windows.starts[5])
-    table = pq.read_table(tiny_dataset / "data/shard-00004.parquet")  # the test episode
+    table = pq.read_table(tiny_dataset / "data/test/shard-00004.parquet")  # the test episode
     first = row - int(np.flatnonzero(windows.index.episode_id == "ep-004")[0])
     for t in range(4):
-        image = cv2.imdecode(np.frombuffer(table["image"][first + t].as_py(), np.uint8), cv2.IMREAD_UNCHANGED)
+        image = cv2.imdecode(
+            np.frombuffer(table["image"][first + t].as_py()["bytes"], np.uint8), cv2.IMREAD_UNCHANGED
+        )
         np.testing.assert_array_equal(item["frames"][t, 0].numpy(), image)
     assert item["frames"].shape == (4, 1, 256, 256)
     assert int(item["label"]) == table["action_class"][first + 3].as_py()
@@ -167,13 +169,13 @@ def test_shuffled_batches_stay_within_a_few_row_groups(tiny_dataset: Path) -> No
 
 
 def test_evaluation_batches_keep_every_window_in_order(tiny_dataset: Path) -> None:
-    groups = _windows(tiny_dataset, "val").groups()
+    groups = _windows(tiny_dataset, "validation").groups()
     batches = list(WindowBatches(groups, 4, seed=0, shuffle=False))
     assert [i for b in batches for i in b] == list(range(len(groups)))
 
 
 def test_a_dataset_too_small_for_one_window_says_what_to_do(make_dataset: Callable[..., Path]) -> None:
-    path = make_dataset(episodes=(EpisodeSpec("short", (("train", 3), ("val", 3))),), image_size=32)
+    path = make_dataset(episodes=(EpisodeSpec("short", (("train", 3), ("validation", 3))),), image_size=32)
     windows = _windows(path, "train")
     assert len(windows) == 0
     with pytest.raises(
@@ -193,7 +195,7 @@ def test_unknown_split_and_non_increasing_time_are_errors(make_dataset: Callable
 
 def test_frame_index_rejects_a_missing_shard(make_dataset: Callable[..., Path]) -> None:
     path = make_dataset(image_size=32)
-    (path / "data/shard-00001.parquet").unlink()
+    (path / "data/train/shard-00001.parquet").unlink()
     with pytest.raises(
         DatasetError, match=r"shard-00001\.parquet: listed in meta/manifest\.json but missing"
     ):

@@ -3,7 +3,8 @@
 It keeps the model tests independent of the simulator: a few episodes of 256x256 grayscale PNG frames
 (a bright bar that moves across a textured background, so consecutive frames are predictable), EKF
 states that follow a straight drive (world frame, and the vehicle-frame `ego_*` columns), seeded action
-classes, all three splits, one episode split into train and val time blocks, and one gap in `t_ns`.
+classes, all three splits, one episode split into train and validation time
+blocks (kept in one shard, under the folder of its first split), and one gap in `t_ns`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
+from karnet_data.format.images import image_value
 from karnet_data.format.schema import (
     EGO_COLUMNS,
     FRAME_SCHEMA,
@@ -28,11 +30,11 @@ from karnet_data.format.schema import (
     INFO_PATH,
     MANIFEST_PATH,
     PROVENANCE_PATH,
-    SHARD_PATTERN,
     SPLITS,
     STALENESS_FIELDS,
     STATS_COLUMNS,
     STATS_PATH,
+    shard_path,
 )
 from karnet_data.records import sha256_file
 from karnet_data.stages.actions import class_table
@@ -54,9 +56,9 @@ class EpisodeSpec:
 
 DEFAULT_EPISODES = (
     EpisodeSpec("ep-000", (("train", 24),)),
-    EpisodeSpec("ep-001", (("train", 16), ("val", 8))),  # a long drive cut into time blocks
+    EpisodeSpec("ep-001", (("train", 16), ("validation", 8))),  # a long drive cut into time blocks
     EpisodeSpec("ep-002", (("train", 20),), gap_after=9),
-    EpisodeSpec("ep-003", (("val", 12),)),
+    EpisodeSpec("ep-003", (("validation", 12),)),
     EpisodeSpec("ep-004", (("test", 16),)),
 )
 
@@ -93,7 +95,9 @@ def _episode_rows(
         "episode_id": [spec.episode_id] * n,
         "frame_index": list(range(n)),
         "t_ns": t.tolist(),
-        "image": [cv2.imencode(".png", frame_image(index, k, size, rng))[1].tobytes() for k in range(n)],
+        "image": [
+            image_value(cv2.imencode(".png", frame_image(index, k, size, rng))[1].tobytes()) for k in range(n)
+        ],
         "steering_rad": steering.tolist(),
         "accel_mps2": accel.tolist(),
         "speed_mps": [speed] * n,
@@ -185,7 +189,8 @@ def write_tiny_dataset(
             if field.name not in rows and field.nullable:
                 rows[field.name] = [None] * spec.frames
         table = pa.Table.from_pydict(rows, schema=schema)
-        name = SHARD_PATTERN.format(index=index)
+        name = shard_path(spec.splits[0][0], index)
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, root / name, row_group_size=row_group_frames, compression="zstd")
         tables.append(table)
         shards.append(name)
