@@ -1,4 +1,5 @@
-"""`karnet dataset info | verify | diff | rebuild | card`: look at, check, compare and rebuild datasets."""
+"""`karnet dataset info | verify | diff | rebuild | card | upgrade`: look at, check, compare, rebuild
+and convert datasets."""
 
 from __future__ import annotations
 
@@ -197,3 +198,67 @@ def card(root: DatasetDir) -> None:
 
     manifest = refresh_derived(root)
     typer.echo(f"wrote {root / CARD_PATH} (version {manifest['version_id']})")
+
+
+@app.command()
+@fails_cleanly
+def show(
+    root: DatasetDir,
+    episode: Annotated[
+        str | None, typer.Option("--episode", "-e", help="The episode id; default: the first episode.")
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="The PNG to write. Left out: DIR/sheets/EPISODE.png, listed in the dataset's manifest "
+            "and linked from its card (its version id does not change).",
+        ),
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace the file at --out if it exists.")
+    ] = False,
+    frames: Annotated[int, typer.Option("--frames", min=1, max=40, help="Frames on the sheet.")] = 12,
+) -> None:
+    """Draw a contact sheet of an episode: frames labelled with time, action class, steering and
+    acceleration; the EKF track against the GNSS fixes; the class timeline and the control traces."""
+    from karnet_data.export.sheet import first_episode, sheet_path, write_sheet
+    from karnet_data.format.dataset import open_dataset
+    from karnet_data.lineage.commit import check_content, refresh_derived
+
+    ds = open_dataset(root)
+    episode_id = episode if episode is not None else first_episode(ds)
+    if out is not None:
+        if out.resolve().is_relative_to(ds.root.resolve()):
+            raise typer.BadParameter(
+                f"--out {out} lies inside the dataset {ds.root}; leave --out out to write into "
+                f"{ds.root}/sheets/ (listed in its manifest), or choose a file outside it"
+            )
+        typer.echo(f"wrote {write_sheet(ds, episode_id, out, overwrite=overwrite, frames=frames)}")
+        return
+    check_content(ds)  # refuse before writing into a damaged dataset
+    # the dataset's own derived view, regenerated from the content: replaced freely, like mcap/
+    path = write_sheet(ds, episode_id, sheet_path(ds, episode_id), overwrite=True, frames=frames)
+    refresh_derived(ds.root, check=False)
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
+@fails_cleanly
+def upgrade(
+    root: DatasetDir,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The new folder for the converted dataset.")],
+    overwrite: Overwrite = False,
+) -> None:
+    """Convert a dataset of format 1 to the current format (images as struct<bytes, path>, split folders).
+
+    DIR is only read; the new dataset gets its own manifest and version id, and verifies.
+    """
+    from karnet_data.build.upgrade import upgrade_dataset
+
+    result = upgrade_dataset(root, out, overwrite=overwrite)
+    typer.echo(
+        f"upgraded {result.frames} frames to {out}: version id {result.version_id} "
+        f"(was {result.old_version_id})"
+    )

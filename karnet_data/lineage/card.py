@@ -6,9 +6,11 @@ regenerated at any time (`karnet dataset card DIR`) and always matches the data.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from karnet_data.format.schema import SPLITS
+from karnet_data.format.schema import DATA_DIR, SHEETS_DIR, SPLITS
 
 _SOURCE_TEXT = {
     "highway": (
@@ -60,8 +62,7 @@ def _yaml_header(info: dict[str, Any], provenance: dict[str, Any], version_id: s
             "configs:",
             "- config_name: default",
             "  data_files:",
-            "  - split: all",
-            "    path: data/*.parquet",
+            *(f"  - split: {s}\n    path: {DATA_DIR}/{s}/*.parquet" for s in SPLITS),
             f"karnet_format_version: '{info['format_version']}'",
             f"karnet_recipe_id: {provenance['recipe_id']}",
             f"karnet_version_id: {version_id}",
@@ -125,12 +126,12 @@ def _ekf_lines(info: dict[str, Any], provenance: dict[str, Any]) -> list[str]:
 
 def _episode_table(episodes: list[dict[str, Any]]) -> list[str]:
     lines = [
-        "| episode | frames | train | val | test | EKF pos RMSE (m) | GNSS gaps |",
+        "| episode | frames | train | validation | test | EKF pos RMSE (m) | GNSS gaps |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for e in episodes:
         lines.append(
-            f"| {e['episode_id']} | {e['frames']} | {e['frames_train']} | {e['frames_val']} | {e['frames_test']} "
+            f"| {e['episode_id']} | {e['frames']} | {e['frames_train']} | {e['frames_validation']} | {e['frames_test']} "
             f"| {_fmt(e['ekf_position_rmse_m'])} | {e['gnss_gaps']} |"
         )
     return lines
@@ -147,9 +148,9 @@ _EGO_TEXT = (
     "change / dt. Below 0.5 m/s the heading of a velocity is held from the last defined one.",
 )
 _SPLIT_TEXT = {
-    "time_blocks": "each episode cut by time into contiguous train / val / test blocks.",
+    "time_blocks": "each episode cut by time into contiguous train / validation / test blocks.",
     "episodes_stratified": "whole episodes, assigned greedily from the rarest action class up so that "
-    "val and test hold the classes the data has, then filled to the frame fractions in a seeded order.",
+    "validation and test hold the classes the data has, then filled to the frame fractions in a seeded order.",
     "episodes_random": "whole episodes in a seeded shuffle.",
 }
 
@@ -163,13 +164,30 @@ def _stats_names(stats: dict[str, Any]) -> str:
     return ", ".join(f"`{b}[0..{n - 1}]`" if n else f"`{b}`" for b, n in widths.items())
 
 
+def sheet_files(root: Path) -> list[str]:
+    """The contact sheets in a dataset (`sheets/<episode>.png`, by `karnet dataset show`), sorted."""
+    return sorted(f"{SHEETS_DIR}/{p.name}" for p in (root / SHEETS_DIR).glob("*.png"))
+
+
+def _sheet_lines(sheets: Sequence[str]) -> list[str]:
+    if not sheets:
+        return []
+    links = ", ".join(f"[{Path(s).stem}]({s})" for s in sheets)
+    return [
+        "",
+        f"Contact sheets (frames, track and class timeline; `karnet dataset show DIR -e ID`): {links}.",
+    ]
+
+
 def render_card(
     info: dict[str, Any],
     episodes: list[dict[str, Any]],
     stats: dict[str, Any],
     provenance: dict[str, Any],
     version_id: str,
+    sheets: Sequence[str] = (),
 ) -> str:
+    """`sheets`: the contact sheets present (`sheet_files`), linked below the episode table."""
     source = info["source"]
     described = provenance["source"]
     sections = [
@@ -243,6 +261,7 @@ def render_card(
         "",
         "### Episodes",
         *_episode_table(episodes),
+        *_sheet_lines(sheets),
         "",
         "## Uses",
         "Pre-training the autoencoder, training KARNet with fusion none / early / late, and the nine-class",
@@ -252,8 +271,10 @@ def render_card(
         "Synthetic data is not a substitute for real driving in any safety argument.",
         "",
         "## Distribution",
-        "Parquet shards (`data/`, one episode per shard, row groups of at most 256 frames) with `meta/`",
-        "(info, episodes, stats, provenance, manifest). `karnet dataset verify` re-hashes every file.",
+        "Parquet shards (`data/{train,validation,test}/`, one episode per shard and split, row groups of at",
+        "most 256 frames) with `meta/` (info, episodes, stats, provenance, manifest); the `configs` above let",
+        "`datasets.load_dataset(DIR)` open it with decoded images. `karnet dataset verify` re-hashes every",
+        "file.",
         "",
         "## Maintenance",
         f"Build it again with `{rebuild_command(provenance)}` (the header's `karnet_recipe`), or check a copy",

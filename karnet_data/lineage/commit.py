@@ -16,7 +16,7 @@ from karnet_data.config import canonical_json
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH, is_derived
-from karnet_data.lineage.card import render_card
+from karnet_data.lineage.card import render_card, sheet_files
 from karnet_data.lineage.diff import Change, compare_files
 from karnet_data.lineage.manifest import build_manifest, with_derived
 
@@ -36,7 +36,7 @@ def write_card_and_manifest(
     """
     content = build_manifest(root, exclude_derived=True)
     info, stats, provenance = (_as_written(d) for d in (info, stats, provenance))
-    card = render_card(info, episodes, stats, provenance, str(content["version_id"]))
+    card = render_card(info, episodes, stats, provenance, str(content["version_id"]), sheet_files(root))
     (root / CARD_PATH).write_text(card)
     manifest = with_derived(root, content)  # the content files are hashed once
     (root / MANIFEST_PATH).write_text(canonical_json(manifest))

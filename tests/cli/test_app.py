@@ -9,7 +9,15 @@ from karnet_cli.app import app
 
 EXPECTED = {
     "ingest": {"highway": None, "udacity": None, "rosbag": None},
-    "dataset": {"info": None, "verify": None, "diff": None, "rebuild": None, "card": None},
+    "dataset": {
+        "info": None,
+        "verify": None,
+        "diff": None,
+        "rebuild": None,
+        "card": None,
+        "show": None,
+        "upgrade": None,
+    },
     "export": {"mcap": None},
     "train": {"ae": None, "karnet": None, "classifier": None, "waypoints": None},
     "eval-classifier": None,

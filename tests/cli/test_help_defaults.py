@@ -39,6 +39,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     """(command, parameter) -> the library default the command must show."""
     from karnet_data.build.pipeline import build_dataset
     from karnet_data.build.rebuild import rebuild
+    from karnet_data.export.sheet import write_sheet
     from karnet_data.sources.highway.closed_loop import EVAL_EPISODES, EVAL_SEED, DriveConfig
     from karnet_data.sources.highway.rollout import HighwayConfig
     from karnet_data.sources.highway.sensors import SensorConfig
@@ -72,6 +73,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("ingest rosbag", "join_gap_s"): default_of(RosbagSource, "join_gap_s"),
         ("inspect", "join_gap_s"): default_of(inspect_bags, "join_gap_s"),
         ("dataset rebuild", "workers"): default_of(rebuild, "workers"),
+        ("dataset show", "frames"): default_of(write_sheet, "frames"),
         ("eval-classifier", "split"): default_of(evaluate_classifier, "split"),
         ("eval-classifier", "batch_size"): default_of(evaluate_classifier, "batch_size"),
         ("eval-classifier", "device"): runtime.device,
@@ -99,6 +101,9 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("eval-drive", "route_m"): DriveConfig().route_m,
         ("eval-drive", "time_limit_s"): DriveConfig().time_limit_s,
     }
+    for command in ("ingest highway", "ingest udacity", "ingest rosbag"):
+        # frame_pool.threads_per_worker, what build_dataset's threads=None means
+        expected[(command, "threads")] = "the cores available to the process divided among --workers"
     for command in ("ingest udacity", "ingest rosbag"):
         expected |= {
             (command, "workers"): build_workers,
