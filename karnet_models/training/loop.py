@@ -49,6 +49,7 @@ from karnet_models.training.run_folder import (
     restore_checkpoint,
     save_checkpoint,
 )
+from karnet_models.training.tensorboard import Board
 from karnet_models.windows import Batch, WindowBatches, collate_windows
 
 log = logging.getLogger(__name__)
@@ -267,53 +268,59 @@ def fit(
     pos = Position()
     if restore:
         pos = Position(**restore_checkpoint(task.model, optimizer, scheduler, run_dir))
-    metrics = MetricsLog(run_dir / METRICS_FILE, resumed_at=pos if restore else None)
-    train_loader = loader(task.train_set, train_batches, workers, device)
-    val_loader = None
-    if task.val_set is not None and len(task.val_set) > 0:
-        val_batches = WindowBatches(task.val_set.groups(), config.batch_size, seed=config.seed, shuffle=False)
-        val_loader = loader(task.val_set, val_batches, workers, device)
-    else:
-        log.warning("%s: no validation windows; best.pt follows the training loss", task.config.data.path)
+    board = Board(run_dir, fresh=True)  # RUN/tb/, where tensorboard is installed
+    try:
+        metrics = MetricsLog(run_dir / METRICS_FILE, resumed_at=pos if restore else None, board=board)
+        train_loader = loader(task.train_set, train_batches, workers, device)
+        val_loader = None
+        if task.val_set is not None and len(task.val_set) > 0:
+            val_batches = WindowBatches(
+                task.val_set.groups(), config.batch_size, seed=config.seed, shuffle=False
+            )
+            val_loader = loader(task.val_set, val_batches, workers, device)
+        else:
+            log.warning("%s: no validation windows; best.pt follows the training loss", task.config.data.path)
 
-    def save_last() -> None:
-        _keep(run_dir / LAST_CHECKPOINT, task, optimizer, scheduler, pos)
+        def save_last() -> None:
+            _keep(run_dir / LAST_CHECKPOINT, task, optimizer, scheduler, pos)
 
-    final_loss = math.nan
-    steps_per_epoch = len(train_batches)
-    every = config.eval_every
-    started = time.perf_counter()
-    while pos.step < total:
-        train_batches.set_epoch(pos.epoch, start=pos.step_in_epoch)
-        stop = total if every is None else min(total, (pos.step // every + 1) * every)
-        train_one_epoch(
-            task,
-            optimizer,
-            scheduler,
-            train_loader,
-            pos,
-            total=total,
-            stop=stop,
-            metrics=metrics,
-            save=save_last,
-            on_progress=on_progress,
-        )
-        epoch_done = pos.step_in_epoch >= steps_per_epoch
-        due = pos.step >= total or (epoch_done if every is None else pos.step % every == 0)
-        if due:
+        final_loss = math.nan
+        steps_per_epoch = len(train_batches)
+        every = config.eval_every
+        started = time.perf_counter()
+        while pos.step < total:
+            train_batches.set_epoch(pos.epoch, start=pos.step_in_epoch)
+            stop = total if every is None else min(total, (pos.step // every + 1) * every)
+            train_one_epoch(
+                task,
+                optimizer,
+                scheduler,
+                train_loader,
+                pos,
+                total=total,
+                stop=stop,
+                metrics=metrics,
+                save=save_last,
+                on_progress=on_progress,
+            )
+            epoch_done = pos.step_in_epoch >= steps_per_epoch
+            due = pos.step >= total or (epoch_done if every is None else pos.step % every == 0)
+            if due:
+                final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
+            if epoch_done:
+                pos.epoch += 1
+                pos.step_in_epoch = 0
+            if epoch_done or due:
+                save_last()
+        if pos.last_eval_step != pos.step:  # stopped between the last step and its evaluation
             final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
-        if epoch_done:
-            pos.epoch += 1
-            pos.step_in_epoch = 0
-        if epoch_done or due:
             save_last()
-    if pos.last_eval_step != pos.step:  # stopped between the last step and its evaluation
-        final_loss = _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
-        save_last()
-    _draw(task, metrics, run_dir)
-    log.info("%s: %d steps in %.1f s", run_dir, pos.step, time.perf_counter() - started)
-    best_score = pos.best_score if task.select is Select.BALANCED_ACCURACY and val_loader else None
-    return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss, best_score)
+        _draw(task, metrics, run_dir, pos.step)
+        log.info("%s: %d steps in %.1f s", run_dir, pos.step, time.perf_counter() - started)
+        best_score = pos.best_score if task.select is Select.BALANCED_ACCURACY and val_loader else None
+        return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss, best_score)
+    finally:
+        board.close()
 
 
 def _evaluate_and_keep(
@@ -365,8 +372,9 @@ def _keep(
     save_checkpoint(path, task.config, task.model, optimizer, scheduler, dataclasses.asdict(pos))
 
 
-def _draw(task: Task, metrics: MetricsLog, run_dir: Path) -> None:
-    """loss.png, and the stage's picture of six windows spread over the validation split."""
+def _draw(task: Task, metrics: MetricsLog, run_dir: Path, step: int) -> None:
+    """loss.png, and the stage's picture of six windows spread over the validation split (also an
+    image in the TensorBoard events, at the last step)."""
     from karnet_models import plots  # matplotlib only when a picture is drawn
 
     plots.loss_curves(metrics.rows, run_dir / LOSS_PICTURE, title=f"{task.config.stage} loss")
@@ -377,3 +385,5 @@ def _draw(task: Task, metrics: MetricsLog, run_dir: Path) -> None:
         task.model.eval()
         with torch.no_grad():
             task.picture(task.model, batch, run_dir / FRAMES_PICTURE)
+        if metrics.board is not None:
+            metrics.board.picture(run_dir / FRAMES_PICTURE, step)

@@ -29,6 +29,7 @@ from karnet_models.training.config import (
     RunConfig,
     Stage,
 )
+from karnet_models.training.tensorboard import Board
 
 
 def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "--model") -> RunConfig:
@@ -196,10 +197,15 @@ class Resumed(Protocol):
 
 
 class MetricsLog:
-    """metrics.csv, appended row by row; on resume, the rows logged after the checkpoint are dropped."""
+    """metrics.csv, appended row by row; on resume, the rows logged after the checkpoint are dropped.
 
-    def __init__(self, path: Path, resumed_at: Resumed | None) -> None:
+    With a `board`, every row also goes to the TensorBoard events; on resume the rows kept are written
+    to it again (the board starts its files afresh), so the events say what metrics.csv says.
+    """
+
+    def __init__(self, path: Path, resumed_at: Resumed | None, board: Board | None = None) -> None:
         self.path = path
+        self.board = board
         self.rows = []
         if resumed_at is not None:
             last = {"train": resumed_at.step, "val": resumed_at.last_eval_step}
@@ -208,6 +214,8 @@ class MetricsLog:
             writer = csv.DictWriter(f, METRICS_COLUMNS)
             writer.writeheader()
             writer.writerows(self.rows)
+        if board is not None:
+            board.rows(self.rows)
 
     def read(self) -> list[dict[str, str]]:
         if not self.path.is_file():
@@ -220,3 +228,5 @@ class MetricsLog:
         self.rows.append(text)
         with self.path.open("a", newline="") as f:
             csv.DictWriter(f, METRICS_COLUMNS).writerow(text)
+        if self.board is not None:
+            self.board.row(text)  # the text written, so a replay on resume logs the same values

@@ -38,6 +38,7 @@ from karnet_models.training.loop import (
     resolve_device,
 )
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
+from karnet_models.training.tensorboard import add_picture
 from karnet_models.windows import Batch, FrameIndex, Normaliser, WindowDataset
 
 log = logging.getLogger(__name__)
@@ -175,13 +176,14 @@ def train_waypoints(
     index = FrameIndex(dataset, normaliser.state, targets=True)
     sets = [
         split_set(net, dataset, s, window=train.window, normaliser=normaliser, index=index, cache_dir=out)
-        for s in ("train", "val")
+        for s in ("train", "validation")
     ]
     if len(sets[0]):
         net.set_scaling(sets[0].features.to(torch_device))
     task = Task(config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1])
     result = fit(task, out, device=torch_device, resume=resume, on_progress=on_progress)
     draw_waypoints(net, sets[1] if len(sets[1]) else sets[0], out / WAYPOINTS_PICTURE)
+    add_picture(out, out / WAYPOINTS_PICTURE, result.steps)  # also in the TensorBoard events
     return result
 
 
