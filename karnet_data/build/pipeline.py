@@ -172,6 +172,7 @@ def _run_pool(
     )
     with context.Manager() as manager:  # its server process ignores SIGINT itself
         pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_ignore_sigint)
+        stopped = False
         try:
             ticks: Any = manager.Queue()
             futures: list[Future[EpisodeSummary]] = [
@@ -188,10 +189,12 @@ def _run_pool(
             _drain(ticks, report, timeout_s=0.0)
             return [f.result() for f in futures]  # episode order, never completion order
         except BaseException:
+            stopped = True
             _kill_workers(pool)  # an error, SIGTERM or Ctrl-C: stop now, not after the running drives
             raise
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            # After a kill there is nothing to wait for; waiting could only hang on a dead worker's pipe.
+            pool.shutdown(wait=not stopped, cancel_futures=True)
 
 
 def _ignore_sigint() -> None:

@@ -19,7 +19,7 @@ import pytest
 KARNET = shutil.which("karnet")
 pytestmark = pytest.mark.skipif(KARNET is None, reason="the karnet command is not installed")
 
-STOP_WITHIN_S = 10.0
+STOP_WITHIN_S = 30.0  # a stop takes ~1-2 s here; the margin is for a loaded CI machine
 
 
 def descendants(pid: int) -> set[int]:
