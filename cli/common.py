@@ -52,22 +52,45 @@ class Stopped(BaseException):
     """SIGTERM, raised in the main thread; a BaseException so that no `except Exception` swallows it."""
 
 
+_signalled: list[int] = []  # the stops received while a command runs
+
+
 def _raise_stopped(signum: int, frame: FrameType | None) -> None:
-    signal.signal(signum, signal.SIG_IGN)  # a second SIGTERM must not interrupt the cleanup
+    _signalled.append(signum)
+    signal.signal(signum, signal.SIG_IGN)  # a second signal must not interrupt the cleanup
+    _raise_for(signum)
+
+
+def _raise_for(signum: int) -> None:
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
     raise Stopped(signum)
+
+
+def check_stopped() -> None:
+    """Raise again a stop that was swallowed where it landed.
+
+    Python only prints an exception raised in a finalizer (a multiprocessing proxy's, say), so a signal
+    that arrives during garbage collection would otherwise be lost and the build would run on.
+    """
+    if _signalled:
+        _raise_for(_signalled[-1])
 
 
 @contextmanager
 def stops_on_sigterm() -> Iterator[None]:
-    """SIGTERM raises `Stopped` while the block runs (Python's default would exit with no cleanup)."""
+    """SIGTERM raises `Stopped` and SIGINT KeyboardInterrupt while the block runs, and both are recorded
+    so that `check_stopped` (called by the progress bars) raises them again if a library swallowed them."""
     if threading.current_thread() is not threading.main_thread():
         yield  # signal handlers can only be set from the main thread
         return
-    previous = signal.signal(signal.SIGTERM, _raise_stopped)
+    _signalled.clear()
+    previous = {signum: signal.signal(signum, _raise_stopped) for signum in (signal.SIGTERM, signal.SIGINT)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def fails_cleanly(func: Callable[P, R]) -> Callable[P, R]:
@@ -175,6 +198,7 @@ def progress_bar(description: str, total: int | None) -> Iterator[Callable[[int,
         task = progress.add_task(description, total=total, message="")
 
         def advance(n: int, message: str = "") -> None:
+            check_stopped()  # long work calls this often: a stop that was swallowed surfaces here
             progress.update(task, advance=n, message=message)
 
         yield advance
