@@ -42,7 +42,7 @@ def timed(name: str, func: Callable[..., Any]) -> Callable[..., Any]:
 
 def instrument() -> None:
     highway.simulate = timed("rollout", highway.simulate)  # type: ignore[assignment]
-    highway._render = timed("rendering", highway._render)  # type: ignore[assignment]
+    highway.render_camera = timed("rendering", highway.render_camera)  # type: ignore[assignment]
     episode.run_ekf = timed("ekf", episode.run_ekf)  # type: ignore[assignment]
     episode.encode = timed("encoding", episode.encode)  # type: ignore[assignment]
     episode.to_square = timed("encoding", episode.to_square)  # type: ignore[assignment]

@@ -34,7 +34,7 @@ from karnet_models.training.run_folder import load_checkpoint, load_weights, rea
 from karnet_models.training.stages import Runtime
 from karnet_models.windows import FrameIndex, WindowDataset
 
-__all__ = ["classification_metrics", "confusion_matrix", "evaluate_classifier", "predict"]
+__all__ = ["evaluate_classifier", "predict"]
 
 
 @torch.no_grad()

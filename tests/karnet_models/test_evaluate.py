@@ -12,9 +12,10 @@ import torch
 from karnet_models.autoencoder import AutoencoderConfig
 from karnet_models.classifier import ClassifierInput
 from karnet_models.errors import RunError, WindowError
-from karnet_models.evaluate import classification_metrics, confusion_matrix, evaluate_classifier
+from karnet_models.evaluate import evaluate_classifier
 from karnet_models.features import FeatureSet, SplitFeatures
 from karnet_models.losses import Loss
+from karnet_models.metrics import classification_metrics, confusion_matrix
 from karnet_models.training.config import DataRef, RunConfig, Stage, TrainConfig
 from karnet_models.training.loop import Select, StepResult, Task, fit
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier

@@ -26,12 +26,12 @@ from karnet_data.records import FloatArray, ImageArray
 from karnet_data.sources.highway.rollout import (
     START_NS,
     HighwayConfig,
-    _autopilot,
-    _make_env,
-    _render,
-    _restored_vehicle_classes,
-    _trajectory,
+    autopilot,
     highway_ingest_config,
+    make_env,
+    render_camera,
+    restored_vehicle_classes,
+    trajectory,
 )
 from karnet_data.sources.highway.sensors import can_streams, gnss_stream, imu_stream
 from karnet_data.stages.ekf import EkfConfig, OnlineEkf
@@ -149,8 +149,8 @@ def run_episode(
 ) -> EpisodeResult:
     """One seeded episode; the same seed gives the same result. `record` sees every decision."""
     policy.reset()
-    with _restored_vehicle_classes():
-        env = _make_env(config.highway)
+    with restored_vehicle_classes():
+        env = make_env(config.highway)
         try:
             return _Episode(env.unwrapped, policy, config, seed, record).run()
         finally:
@@ -164,7 +164,7 @@ class _Episode:
         hw = config.highway
         self.env, self.policy, self.config, self.seed, self.record = env, policy, config, seed, record
         env.reset(seed=seed % 2**31)
-        self.ego = _autopilot(env, np.random.default_rng([seed, 0]), hw)
+        self.ego = autopilot(env, np.random.default_rng([seed, 0]), hw)
         self.ego.target_speed = config.expert_speed_mps
         self.rng = np.random.default_rng([seed, 1])  # sensor noise
         self.ekf = OnlineEkf(config.ekf)
@@ -216,7 +216,7 @@ class _Episode:
 
     def _decide(self, k: int) -> Controls:
         t_ns = START_NS + k * self.dt_ns
-        self.frames.append((t_ns, _render(self.env, self.ego, self.config.highway)))
+        self.frames.append((t_ns, render_camera(self.env, self.ego, self.config.highway)))
         states = [self.ekf.state_at(t, self.every * self.dt_s) for t, _ in self.frames]
         nan = np.full(4, np.nan)
         obs = Observation(
@@ -237,7 +237,7 @@ class _Episode:
         """Sample k-1's sensors, complete once step k's action is known (IMU: velocity k-1 -> k)."""
         if k == 0:
             return
-        traj = _trajectory(np.array(self.log[-2:]), self.config.highway, self.dt_s)
+        traj = trajectory(np.array(self.log[-2:]), self.config.highway, self.dt_s)
         t_ns = START_NS + (k - 1) * self.dt_ns
         sensors = self.config.highway.sensors
         self.ekf.imu(t_ns, imu_stream(traj, self.config.highway.sim_hz, sensors, self.rng).values[0])

@@ -221,7 +221,7 @@ register_source("highway", _from_described)
 
 
 @contextmanager
-def _restored_vehicle_classes() -> Iterator[None]:
+def restored_vehicle_classes() -> Iterator[None]:
     """Some envs (intersection-v0) overwrite IDM class parameters for the whole process: undo it."""
     from highway_env.vehicle import behavior, kinematics
 
@@ -235,7 +235,7 @@ def _restored_vehicle_classes() -> Iterator[None]:
                 setattr(cls, key, value)
 
 
-def _make_env(config: HighwayConfig) -> Any:
+def make_env(config: HighwayConfig) -> Any:
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
 
@@ -263,7 +263,7 @@ def _make_env(config: HighwayConfig) -> Any:
         ) from None
 
 
-def _autopilot(env: Any, rng: np.random.Generator, config: HighwayConfig) -> Any:
+def autopilot(env: Any, rng: np.random.Generator, config: HighwayConfig) -> Any:
     """Swap the ego for highway-env's IDM/MOBIL vehicle at the same state."""
     from highway_env.vehicle.behavior import IDMVehicle
 
@@ -286,8 +286,8 @@ def _autopilot(env: Any, rng: np.random.Generator, config: HighwayConfig) -> Any
 def simulate(config: HighwayConfig, seed: int) -> _Rollout:
     """Run one episode: record the ego state every step and render every camera step."""
     rng = np.random.default_rng([seed, 0])
-    with _restored_vehicle_classes():
-        env = _make_env(config)
+    with restored_vehicle_classes():
+        env = make_env(config)
         try:
             return _run(env.unwrapped, config, seed, rng)
         finally:
@@ -296,7 +296,7 @@ def simulate(config: HighwayConfig, seed: int) -> _Rollout:
 
 def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -> _Rollout:
     env.reset(seed=seed % 2**31)
-    ego = _autopilot(env, rng, config)
+    ego = autopilot(env, rng, config)
     every = config.sim_hz // config.camera_hz
     warmup = round(config.warmup_s * config.sim_hz)
     total = warmup + config.steps * every
@@ -311,7 +311,7 @@ def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -
             ego.target_speed = float(rng.uniform(*config.target_speed_mps))
             next_change = k + round(rng.uniform(*config.target_speed_every_s) * config.sim_hz)
         log[k, :4] = (*ego.position, ego.heading, ego.speed)
-        frame = _render(env, ego, config) if k >= warmup and (k - warmup) % every == 0 else None
+        frame = render_camera(env, ego, config) if k >= warmup and (k - warmup) % every == 0 else None
         env.road.act()  # what AbstractEnv._simulate does for one step, minus the unused observation
         env.road.step(dt)
         steering = float(ego.action["steering"])
@@ -325,10 +325,10 @@ def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -
             frames.append(frame)
     if len(log) < 2:
         raise SourceError(f"highway episode seed {seed}: the ego crashed immediately; try another --seed")
-    return _Rollout(_trajectory(log, config, dt), np.asarray(frame_steps, np.int64), frames, crashed)
+    return _Rollout(trajectory(log, config, dt), np.asarray(frame_steps, np.int64), frames, crashed)
 
 
-def _trajectory(log: np.ndarray, config: HighwayConfig, dt: float) -> Trajectory:
+def trajectory(log: np.ndarray, config: HighwayConfig, dt: float) -> Trajectory:
     """Simulator log (y down, steering right-positive) to east-north-up, as the bicycle model moves."""
     x, y, heading, speed, steering, accel, beta = log.T
     half_length = 2.5  # highway-env's Vehicle.LENGTH / 2
@@ -348,7 +348,7 @@ def _trajectory(log: np.ndarray, config: HighwayConfig, dt: float) -> Trajectory
     )
 
 
-def _render(env: Any, ego: Any, config: HighwayConfig) -> ImageArray:
+def render_camera(env: Any, ego: Any, config: HighwayConfig) -> ImageArray:
     rgb = env.render()
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     if not gray.any():
