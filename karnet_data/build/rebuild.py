@@ -20,7 +20,6 @@ from typing import Any
 from karnet_data import FORMAT_VERSION
 from karnet_data.build.locate import locate_sources
 from karnet_data.build.pipeline import Progress, build_dataset
-from karnet_data.config import from_dict
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.format.schema import PROVENANCE_PATH, is_derived
@@ -28,7 +27,7 @@ from karnet_data.lineage.commit import content_changes
 from karnet_data.lineage.diff import Change, compare_files, open_comparable
 from karnet_data.lineage.manifest import library_versions, recipe_id
 from karnet_data.sources.base import Source, get_source
-from karnet_data.stages.recipe import IngestConfig
+from karnet_data.stages.recipe import IngestConfig, recorded_config
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +92,7 @@ def recorded_recipe(ds: Dataset, located: dict[str, Path] | None = None) -> tupl
     if not isinstance(described, dict) or "name" not in described:
         raise DatasetError(f"{where}: no recorded source (key 'source.name'); rebuild with `karnet ingest`")
     _register_sources()
-    config = from_dict(IngestConfig, ds.provenance.get("config"), f"{where}: config")
+    config = recorded_config(ds.provenance.get("config"), f"{where}: config")
     return get_source(str(described["name"]), described, located or {}), config
 
 

@@ -3,6 +3,12 @@
 Real frames are 4:3; `crop` (the default) takes the centred square so nothing is stretched, `squash`
 resizes the whole frame (what the published code did). PNG is lossless; JPEG is there for size.
 Reading frames back is the format's: `format.images.decode_image`.
+
+PNG settings: zlib level 1 with the run-length strategy and the Up row filter encodes a 256x256 camera
+frame in 0.34-0.47 of the time of level 1 with libpng's adaptive filters, and 4 % smaller, on textured,
+smooth and real frames alike (benchmarks/RESULTS.md, "PNG settings"; the Average filter, as fast on
+textured frames, makes smooth ones 5 times larger). Recipes recorded before those two keys existed were built with
+libpng's defaults (`RECORDED_BEFORE_STRATEGY`).
 """
 
 from __future__ import annotations
@@ -16,6 +22,26 @@ import numpy as np
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import ImageArray
 
+PngStrategy = Literal["default", "filtered", "huffman", "rle", "fixed"]
+PngFilter = Literal["adaptive", "none", "sub", "up", "avg", "paeth"]
+_STRATEGIES: dict[str, int] = {
+    "default": cv2.IMWRITE_PNG_STRATEGY_DEFAULT,
+    "filtered": cv2.IMWRITE_PNG_STRATEGY_FILTERED,
+    "huffman": cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+    "rle": cv2.IMWRITE_PNG_STRATEGY_RLE,
+    "fixed": cv2.IMWRITE_PNG_STRATEGY_FIXED,
+}
+_FILTERS: dict[str, int] = {
+    "adaptive": cv2.IMWRITE_PNG_ALL_FILTERS,
+    "none": cv2.IMWRITE_PNG_FILTER_NONE,
+    "sub": cv2.IMWRITE_PNG_FILTER_SUB,
+    "up": cv2.IMWRITE_PNG_FILTER_UP,
+    "avg": cv2.IMWRITE_PNG_FILTER_AVG,
+    "paeth": cv2.IMWRITE_PNG_FILTER_PAETH,
+}
+# What a recorded image recipe without these keys was encoded with (OpenCV's defaults then).
+RECORDED_BEFORE_STRATEGY = {"png_strategy": "default", "png_filter": "adaptive"}
+
 
 @dataclass(frozen=True, kw_only=True)
 class ImageConfig:
@@ -23,6 +49,8 @@ class ImageConfig:
     resize: Literal["crop", "squash"] = "crop"
     codec: Literal["png", "jpeg"] = "png"
     png_compression: int = 1  # zlib level 0..9: 1 is ~3x faster than the default 3 for ~10 % more bytes
+    png_strategy: PngStrategy = "rle"  # zlib's: run-length matches only, faster than "default" at level 1
+    png_filter: PngFilter = "up"  # one row filter for every row; "adaptive" is libpng's per-row choice
     jpeg_quality: int = 95
 
     def __post_init__(self) -> None:
@@ -49,9 +77,17 @@ def to_square(image: ImageArray, config: ImageConfig) -> ImageArray:
     return np.asarray(cv2.resize(image, (size, size), interpolation=interpolation), dtype=np.uint8)
 
 
+def _png_params(config: ImageConfig) -> list[int]:
+    return [
+        cv2.IMWRITE_PNG_COMPRESSION, config.png_compression,
+        cv2.IMWRITE_PNG_STRATEGY, _STRATEGIES[config.png_strategy],
+        cv2.IMWRITE_PNG_FILTER, _FILTERS[config.png_filter],
+    ]  # fmt: skip
+
+
 def encode(image: ImageArray, config: ImageConfig) -> bytes:
     if config.codec == "png":
-        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, config.png_compression])
+        ok, buf = cv2.imencode(".png", image, _png_params(config))
     else:
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
     if not ok:

@@ -7,12 +7,15 @@ name it without importing upward.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
+from karnet_data.config import from_dict
+from karnet_data.errors import ConfigError
 from karnet_data.format.shards import ShardConfig
 from karnet_data.stages.actions import ActionConfig
 from karnet_data.stages.align import AlignConfig
 from karnet_data.stages.ekf import EkfConfig
-from karnet_data.stages.images import ImageConfig
+from karnet_data.stages.images import RECORDED_BEFORE_STRATEGY, ImageConfig
 from karnet_data.stages.splits import SplitConfig
 
 
@@ -26,3 +29,14 @@ class IngestConfig:
     image: ImageConfig = ImageConfig()
     split: SplitConfig = SplitConfig()
     shards: ShardConfig = ShardConfig()
+
+
+def recorded_config(data: Any, where: str) -> IngestConfig:
+    """The config a dataset's provenance.json records, with the values of keys added since then that
+    the build used (a missing key otherwise reads as today's default, which may encode differently)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected an object for IngestConfig, got {data!r}")
+    image = data.get("image")
+    if isinstance(image, dict):
+        data = {**data, "image": {**RECORDED_BEFORE_STRATEGY, **image}}
+    return from_dict(IngestConfig, data, where)

@@ -213,7 +213,9 @@ def test_a_replacement_that_fails_after_the_old_one_is_removed_keeps_the_staged_
         publish(tiny_highway, url, overwrite=True)
     listing = s3.fs.get_file_info(pafs.FileSelector(f"{BUCKET}/lost", recursive=False))
     (staged,) = [i.path for i in listing if ".hw.staging-" in i.base_name]
-    files = {i.path[len(staged) + 1 :] for i in s3.fs.get_file_info(pafs.FileSelector(staged, recursive=True))}
+    files = {
+        i.path[len(staged) + 1 :] for i in s3.fs.get_file_info(pafs.FileSelector(staged, recursive=True))
+    }
     assert {f for f in files if f.endswith(".parquet")} >= {SHARD}  # the new shards survive there
     monkeypatch.undo()
     assert publish(tiny_highway, url, overwrite=True).version_id == open_dataset(tiny_highway).version_id
