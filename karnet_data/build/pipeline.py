@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -25,7 +25,6 @@ import pyarrow.parquet as pq
 from karnet_data import FORMAT_VERSION
 from karnet_data.build.destination import check_destination, remove_stale, replace, temp_folder
 from karnet_data.build.placement import place_shards
-from karnet_data.build.ray_runner import RayCluster, run_on_ray
 from karnet_data.config import canonical_json, to_dict
 from karnet_data.errors import SourceError
 from karnet_data.format.schema import (
@@ -50,6 +49,9 @@ from karnet_data.stages.frame_pool import threads_per_worker
 from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import PROVISIONAL, plan_splits, split_method
 from karnet_data.stages.stats import merge_all
+
+if TYPE_CHECKING:
+    from karnet_data.build.ray_runner import RayCluster
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +148,8 @@ def _run_episodes(
     report = progress or (lambda kind, n: None)
     workers, threads = parallel
     if ray is not None:
+        from karnet_data.build.ray_runner import run_on_ray  # lazy: most builds run without Ray
+
         return run_on_ray(drives, plan, config, tmp, threads, report, ray)
     if workers <= 1:
         summaries = []

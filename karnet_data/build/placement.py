@@ -13,7 +13,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from karnet_data.format.schema import SPLITS, frame_schema, shard_path
@@ -48,6 +47,8 @@ def split_shard(
 ) -> None:
     """Write the rows of each split of `table` (FRAME_SCHEMA, or the part `table` has) to its target (a temporary name first:
     a target may be the file `table` was read from)."""
+    import pyarrow.compute as pc  # lazy: a build that writes placed shards never divides one
+
     for split, target in zip(splits, targets, strict=True):
         path = root / target
         path.parent.mkdir(parents=True, exist_ok=True)

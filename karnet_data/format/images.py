@@ -13,7 +13,6 @@ from typing import Any
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from karnet_data.errors import DatasetError
 from karnet_data.records import ImageArray
@@ -39,5 +38,7 @@ def image_value(data: bytes) -> dict[str, Any]:
 
 def image_bytes(column: pa.Array | pa.ChunkedArray) -> list[bytes]:
     """The encoded bytes of an `image` column, one per row."""
+    import pyarrow.compute as pc  # lazy: ~40 ms of imports that an ingest never needs
+
     values: list[bytes] = pc.struct_field(column, "bytes").to_pylist()
     return values

@@ -27,6 +27,7 @@ from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_
 from rosbags.typesys.store import Typestore
 
 from karnet_data.errors import SourceError
+from karnet_data.sources.rosbag.bag_index import open_ros1
 
 if TYPE_CHECKING:  # imported when a ROS2 bag is opened: it pulls in mcap, sqlite3 and yaml
     from rosbags.rosbag2 import Reader as Reader2
@@ -39,12 +40,12 @@ def open_reader(path: Path) -> Reader1 | Reader2:
     reader: Reader1 | Reader2
     try:
         if path.suffix == ".bag":
-            reader = Reader1(path)
+            reader = open_ros1(path)  # the index parsed once per process (bag_index)
         else:
             from rosbags.rosbag2 import Reader as Reader2
 
             reader = Reader2(path)
-        reader.open()
+            reader.open()
     except Exception as err:  # rosbags raises ReaderError, OSError, ValueError, struct.error ...
         raise SourceError(_open_error(path, err)) from None
     return reader

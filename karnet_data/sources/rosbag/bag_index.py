@@ -1,0 +1,83 @@
+"""ROS1 bags opened with their index read once per process.
+
+rosbags' `Reader.open` reads every chunk's header and index records: about 0.08 s of CPU for a
+60-second Udacity bag (463 chunks, 13,000 messages), and an ingest opens each bag four times (the scan,
+the topic check, the frame pass and the signal pass), before and while the frame pool runs. Here the
+first open of a file keeps what it read; later opens of the same unchanged file (same size, mtime and
+inode) get a fresh file handle with copies of that index. A reader is still one per thread: only the
+parsed index is shared, and it is never written after the first open.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rosbags.rosbag1 import Reader as Reader1
+
+MAX_BAGS = 64  # indexes kept; a drive's bags are a handful, a 10-hour Udacity set ~300 bags
+
+
+@dataclass(frozen=True)
+class _Index:
+    connections: list[Any]
+    chunk_infos: list[Any]
+    chunks: dict[int, Any]
+    indexes: dict[int, list[Any]]
+
+
+_lock = threading.Lock()  # held through a first open, so a second thread waits and reuses it
+_indexes: OrderedDict[tuple[str, int, int, int, int], _Index] = OrderedDict()
+
+
+def open_ros1(path: Path) -> Reader1:
+    """An open rosbags ROS1 reader of `path`; the index parsed at most once per unchanged file.
+
+    Errors are rosbags' own (the caller turns them into one-line messages)."""
+    reader = Reader1(path)
+    try:
+        stat = os.stat(path)
+    except OSError:
+        reader.open()  # rosbags says what is wrong with it
+        return reader
+    key = (os.path.realpath(path), stat.st_size, stat.st_mtime_ns, stat.st_ino, stat.st_dev)
+    with _lock:
+        index = _indexes.get(key)
+        if index is None or not _restore(reader, index):
+            reader.open()
+            _remember(key, reader)
+        else:
+            _indexes.move_to_end(key)
+    return reader
+
+
+def _remember(key: tuple[str, int, int, int, int], reader: Reader1) -> None:
+    if reader.bio is None or not reader.chunk_infos:  # nothing worth keeping (an empty bag)
+        return
+    _indexes[key] = _Index(
+        list(reader.connections), list(reader.chunk_infos), dict(reader.chunks), dict(reader.indexes)
+    )
+    while len(_indexes) > MAX_BAGS:
+        _indexes.popitem(last=False)
+
+
+def _restore(reader: Reader1, index: _Index) -> bool:
+    """Give `reader` its own handle and containers (its `close` clears them) over the shared index."""
+    if not all(hasattr(reader, name) for name in ("bio", "connections", "chunk_infos", "chunks", "indexes")):
+        return False  # another rosbags layout: open it the ordinary way
+    reader.bio = reader.path.open("rb")
+    reader.connections = list(index.connections)
+    reader.chunk_infos = list(index.chunk_infos)
+    reader.chunks = dict(index.chunks)
+    reader.indexes = dict(index.indexes)
+    return True
+
+
+def forget() -> None:
+    """Drop every kept index (tests; a long-lived process that rewrites bags in place)."""
+    with _lock:
+        _indexes.clear()
