@@ -19,7 +19,8 @@ dataset, whatever else it holds. `Destination` wraps a build whose `--out` is a 
 An interrupted publish removes what it uploaded (the new files, or the staging prefix); a process
 killed outright (SIGKILL, power loss) may leave files without a manifest, which are no dataset: the
 next publish refuses them without `--overwrite` ("an unfinished upload") and names any staging prefix
-left beside them. Two writers to one prefix at once are not supported.
+left beside them. Its local build in TMPDIR (`karnet-upload-PID-*`) is removed by the next upload on
+the machine, once that pid is gone. Two writers to one prefix at once are not supported.
 """
 
 from __future__ import annotations
@@ -52,6 +53,33 @@ from karnet_data.format.store import CHECK_ACCESS, Store, open_store
 log = logging.getLogger(__name__)
 
 LAYOUT = (f"{DATA_DIR}/", f"{META_DIR}/", f"{MCAP_DIR}/", f"{SHEETS_DIR}/")  # plus the card
+
+
+SCRATCH_PREFIX = "karnet-upload-"  # + the building process's pid: a killed build's folder is found by it
+
+
+def remove_abandoned(tmp: Path) -> list[Path]:
+    """Remove the local builds of uploads whose process is gone (killed before its cleanup ran);
+    returns them. A folder whose pid is alive, or taken by another process since, is left alone."""
+    removed = []
+    for folder in tmp.glob(f"{SCRATCH_PREFIX}*-*"):
+        pid = folder.name[len(SCRATCH_PREFIX) :].split("-", 1)[0]
+        if not pid.isdigit() or not folder.is_dir() or _alive(int(pid)):
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        log.info("removed %s, the local build of an upload whose process is gone", folder)
+        removed.append(folder)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 class PublishError(DatasetError):
@@ -91,7 +119,8 @@ class Destination:
             return
         self.store = store
         check_remote(store, overwrite=overwrite)
-        scratch = Path(tempfile.mkdtemp(prefix="karnet-upload-"))
+        remove_abandoned(Path(tempfile.gettempdir()))
+        scratch = Path(tempfile.mkdtemp(prefix=f"{SCRATCH_PREFIX}{os.getpid()}-"))
         self._cleanup = weakref.finalize(self, shutil.rmtree, scratch, ignore_errors=True)
         self.path, self.where = scratch / "dataset", self.store.where
 

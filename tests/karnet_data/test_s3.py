@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
+import subprocess
+import sys
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -171,6 +175,23 @@ def test_an_upload_killed_before_its_manifest_is_not_a_dataset_until_overwritten
         Destination(url, overwrite=False)
     assert publish(tiny_highway, url, overwrite=True).staged
     assert verify(open_dataset(url).store, open_dataset(url).manifest) == []
+
+
+def test_the_local_build_of_a_killed_upload_is_removed_by_the_next_one(
+    s3: S3, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    killed = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    killed.kill()
+    killed.wait()  # its pid is free now: what a SIGKILLed ingest leaves
+    abandoned = tmp_path / f"karnet-upload-{killed.pid}-x1"
+    ours = tmp_path / f"karnet-upload-{os.getpid()}-x2"
+    for folder in (abandoned, ours, tmp_path / "karnet-upload-notapid"):
+        (folder / "dataset").mkdir(parents=True)
+    destination = Destination(f"s3://{BUCKET}/after-kill/hw", overwrite=False)
+    assert not abandoned.exists()
+    assert ours.is_dir() and (tmp_path / "karnet-upload-notapid").is_dir()  # alive, or not ours to judge
+    assert destination.path.parent.name.startswith(f"karnet-upload-{os.getpid()}-")
 
 
 def test_overwrite_keeps_the_old_dataset_readable_until_the_new_one_is_staged(
