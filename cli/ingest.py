@@ -102,6 +102,13 @@ def highway(
         ),
     ] = View.HEADING_UP,
     gnss_sigma_m: Annotated[float, typer.Option(help="GNSS horizontal noise std in metres.")] = 1.0,
+    steering_impulse_rad: Annotated[
+        float,
+        typer.Option(
+            help="Peak road-wheel angle in rad (0..0.5) of steering pulses added to the autopilot's, so the "
+            "data hold drifts and their recoveries (0: none; `karnet reproduce --drive` uses 0.25)."
+        ),
+    ] = 0.0,
     workers: BuildWorkers = 1,
     threads: BuildThreads = None,
     overwrite: Overwrite = False,
@@ -128,6 +135,7 @@ def highway(
         steps=steps,
         seed=seed,
         view="heading_up" if view is View.HEADING_UP else "world",
+        steering_impulse_rad=steering_impulse_rad,
         sensors=SensorConfig(gnss_sigma_m=gnss_sigma_m),
     )
     ingest = highway_ingest_config(gnss_sigma_m)

@@ -67,6 +67,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("ingest highway", "env"): highway.env_id,
         ("ingest highway", "view"): highway.view.replace("_", "-"),
         ("ingest highway", "gnss_sigma_m"): SensorConfig().gnss_sigma_m,
+        ("ingest highway", "steering_impulse_rad"): highway.steering_impulse_rad,
         ("ingest highway", "workers"): build_workers,
         ("ingest udacity", "camera"): default_of(UdacitySource, "camera"),
         ("ingest udacity", "join_gap_s"): default_of(UdacitySource, "join_gap_s"),

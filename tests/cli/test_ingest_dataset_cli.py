@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 import shutil
 from pathlib import Path
 
@@ -28,6 +29,20 @@ def test_ingest_highway_prints_the_version_id(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     version = json.loads((out / "meta" / "manifest.json").read_text())["version_id"]
     assert f"version id: {version}" in result.stdout
+
+
+def test_a_pulsed_recipe_card_names_its_command_and_that_command_rebuilds_it(tmp_path: Path) -> None:
+    args = ["ingest", "highway", "--episodes", "1", "--steps", "5", "--seed", "3"]
+    first = runner.invoke(app, [*args, "--steering-impulse-rad", "0.25", "--out", str(tmp_path / "a")])
+    assert first.exit_code == 0, first.output
+    card = (tmp_path / "a" / "README.md").read_text()
+    (recipe,) = [line for line in card.splitlines() if line.startswith("karnet_recipe: ")]
+    assert recipe.endswith("--gnss-sigma-m 1.0 --steering-impulse-rad 0.25'")
+    words = shlex.split(recipe.removeprefix("karnet_recipe: ").strip("'"))
+    again = runner.invoke(app, [str(tmp_path / "b") if w == "DIR" else w for w in words[1:]])
+    assert again.exit_code == 0, again.output
+    version = json.loads((tmp_path / "a" / "meta" / "manifest.json").read_text())["version_id"]
+    assert json.loads((tmp_path / "b" / "meta" / "manifest.json").read_text())["version_id"] == version
 
 
 def test_ingest_refuses_an_existing_dataset(tiny_highway: Path) -> None:

@@ -25,10 +25,12 @@ def ingest_command(described: dict[str, Any], ingest: dict[str, Any]) -> str | N
         steps=config.steps,
         seed=config.seed,
         view=config.view,
+        steering_impulse_rad=config.steering_impulse_rad,
         sensors=SensorConfig(gnss_sigma_m=gnss),
     )
     if by_flags != config or canonical_json(to_dict(highway_ingest_config(gnss))) != canonical_json(ingest):
         return None
     view = "heading-up" if config.view == "heading_up" else "world"
     words = " ".join(f"--{k} {v}" for k, v in flags.items())
-    return f"karnet ingest highway --out DIR {words} --view {view} --gnss-sigma-m {gnss}"
+    pulses = f" --steering-impulse-rad {config.steering_impulse_rad}" if config.steering_impulse_rad else ""
+    return f"karnet ingest highway --out DIR {words} --view {view} --gnss-sigma-m {gnss}{pulses}"
