@@ -125,8 +125,11 @@ def from_main(read_or_write: Callable[[], T]) -> T:
             box = [("ok", read_or_write())]
         except KarnetError as err:
             box, failure = [("error", err)], err
-        except Exception as err:  # a bug: its traceback on rank 0, one line on the others
-            box, failure = [("error", RunError(f"rank 0 failed: {type(err).__name__}: {err}"))], err
+        except BaseException as err:  # a bug, or Ctrl-C: its traceback on rank 0, one line on the others
+            box, failure = (
+                [("error", RunError(f"rank 0 failed: {type(err).__name__}: {err}".rstrip(": ")))],
+                err,
+            )
     dist.broadcast_object_list(box, src=0)
     if failure is not None:
         raise failure

@@ -117,6 +117,18 @@ def identity(config: RunConfig) -> dict[str, Any]:
     return data
 
 
+def _refuse_inside_dataset(run_dir: Path, data: str) -> None:
+    """A run inside its dataset's folder would add files the manifest does not list (verify fails)."""
+    if "://" in data:
+        return
+    dataset = Path(data).resolve()
+    if run_dir.resolve().is_relative_to(dataset):
+        raise RunError(
+            f"--out {run_dir} is inside the dataset {data}: a run there changes the dataset's files; "
+            "choose an --out outside it"
+        )
+
+
 def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
     """Check a run to resume against `config`, or create a fresh run folder and its config.json."""
     if resume:
@@ -132,6 +144,7 @@ def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
         return  # without last.pt (stopped before its first checkpoint) it starts again from step 0
     if (run_dir / CONFIG_FILE).exists():
         raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose a new --out")
+    _refuse_inside_dataset(run_dir, config.data.path)
     run_dir.mkdir(parents=True, exist_ok=True)
     record = {
         "stage": str(config.stage),

@@ -115,6 +115,7 @@ def test_resume_refuses_other_options_and_accepts_the_recorded_ones(runs: dict[s
         (["train", "karnet", "--data", "{data}", "--ae", "{ae}", "--out", "{tmp}/k2", "--window", "12"],
          "train split has 0 window(s) of 12 consecutive frames"),
         (["train", "ae", "--data", "{data}", "--out", "{ae}"], "already holds a run; pass --resume"),
+        (["train", "ae", "--data", "{data}", "--out", "{data}/runs/ae"], "is inside the dataset"),
     ],
 )  # fmt: skip
 def test_bad_input_is_one_line_on_stderr_and_exit_1(

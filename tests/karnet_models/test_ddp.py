@@ -192,6 +192,20 @@ def test_one_process_is_a_group_of_one(monkeypatch: pytest.MonkeyPatch) -> None:
     assert distributed.batch_scores(2.0, 4, 3) == (2.0, 0.75)
 
 
+def test_ctrl_c_on_rank_0_in_from_main_releases_the_other_ranks(monkeypatch: pytest.MonkeyPatch) -> None:
+    sent: list[object] = []
+    monkeypatch.setattr(distributed, "group", lambda: Group(rank=0, world=2))
+    monkeypatch.setattr(distributed.dist, "broadcast_object_list", lambda box, src: sent.extend(box))
+
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        distributed.from_main(interrupted)
+    ((kind, error),) = sent  # type: ignore[misc]
+    assert kind == "error" and str(error) == "rank 0 failed: KeyboardInterrupt"  # what the others raise
+
+
 def test_under_torchrun_each_process_takes_the_gpu_of_its_local_rank(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("RANK", "1")
