@@ -4,6 +4,8 @@ first test, which checks that a build starts and stops its own instance."""
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 import signal
 import sys
@@ -221,8 +223,6 @@ runner = CliRunner()
 
 
 def test_cli_ingest_highway_with_ray(local_ray: None, tmp_path: Path) -> None:
-    import json
-
     from karnet_cli.app import app
 
     out = tmp_path / "hw"
@@ -258,3 +258,36 @@ def test_a_node_with_other_library_versions_is_refused(
     with pytest.raises(SourceError, match=r"ran on Ray node .* with other versions of pyarrow than this"):
         build_dataset(UdacitySource([bags]), IngestConfig(), tmp_path / "ds", ray=RayCluster())
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_ingest_udacity_with_ray_into_s3_is_the_one_worker_dataset(
+    local_ray: None, bags: Path, one_worker: dict[str, bytes], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`--ray` and an `s3://` `--out` together: the tasks' shards reach the local build that is uploaded."""
+    moto_server = pytest.importorskip("moto.server")
+    pafs = pytest.importorskip("pyarrow.fs")
+    from karnet_cli.app import app
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # one line per request otherwise
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0)
+    server.start()
+    try:
+        host, port = server.get_host_and_port()
+        for name, value in {
+            "AWS_ACCESS_KEY_ID": "testing",
+            "AWS_SECRET_ACCESS_KEY": "testing",
+            "AWS_DEFAULT_REGION": "us-east-1",
+            "AWS_EC2_METADATA_DISABLED": "true",
+            "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+        }.items():
+            monkeypatch.setenv(name, value)
+        fs = pafs.S3FileSystem(endpoint_override=f"http://{host}:{port}", allow_bucket_creation=True)
+        fs.create_dir("karnet")
+        result = runner.invoke(app, ["ingest", "udacity", str(bags), "--out", "s3://karnet/ray/ds", "--ray"])
+        assert result.exit_code == 0, result.output
+        manifest = json.loads(one_worker["meta/manifest.json"])
+        assert f"version id: {manifest['version_id']}" in result.stdout
+        with fs.open_input_stream("karnet/ray/ds/data/train/shard-00000.parquet") as stream:
+            assert stream.read() == one_worker["data/train/shard-00000.parquet"]
+    finally:
+        server.stop()
