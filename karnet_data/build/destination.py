@@ -16,6 +16,7 @@ import logging
 import os
 import re
 import shutil
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -127,6 +128,27 @@ def remove_stale(target: Path) -> list[Path]:
         shutil.rmtree(path, ignore_errors=True)
         log.info("removed %s, left by process %s that no longer runs", path, match.group(2))
         removed.append(path)
+    return removed
+
+
+def scratch_folder(prefix: str) -> Path:
+    """A new folder `{prefix}{pid}-XXXX` in TMPDIR, after removing those of processes that are gone (a
+    build killed outright never runs its cleanup: `remove_abandoned`)."""
+    remove_abandoned(Path(tempfile.gettempdir()), prefix)
+    return Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-"))
+
+
+def remove_abandoned(tmp: Path, prefix: str) -> list[Path]:
+    """Remove the `scratch_folder`s under `tmp` whose process no longer runs; return them. A folder
+    whose pid is alive (or taken by another process since) is left alone."""
+    removed = []
+    for folder in sorted(tmp.glob(f"{glob_escape(prefix)}*-*")):
+        pid = folder.name[len(prefix) :].split("-", 1)[0]
+        if not pid.isdigit() or not folder.is_dir() or _alive(int(pid)):
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        log.info("removed %s, left by process %s that no longer runs", folder, pid)
+        removed.append(folder)
     return removed
 
 

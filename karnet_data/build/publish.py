@@ -29,7 +29,6 @@ import logging
 import os
 import secrets
 import shutil
-import tempfile
 import time
 import weakref
 from dataclasses import dataclass
@@ -38,6 +37,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.fs as pafs
 
+from karnet_data.build.destination import scratch_folder
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import open_dataset
 from karnet_data.format.schema import (
@@ -55,31 +55,7 @@ log = logging.getLogger(__name__)
 LAYOUT = (f"{DATA_DIR}/", f"{META_DIR}/", f"{MCAP_DIR}/", f"{SHEETS_DIR}/")  # plus the card
 
 
-SCRATCH_PREFIX = "karnet-upload-"  # + the building process's pid: a killed build's folder is found by it
-
-
-def remove_abandoned(tmp: Path) -> list[Path]:
-    """Remove the local builds of uploads whose process is gone (killed before its cleanup ran);
-    returns them. A folder whose pid is alive, or taken by another process since, is left alone."""
-    removed = []
-    for folder in tmp.glob(f"{SCRATCH_PREFIX}*-*"):
-        pid = folder.name[len(SCRATCH_PREFIX) :].split("-", 1)[0]
-        if not pid.isdigit() or not folder.is_dir() or _alive(int(pid)):
-            continue
-        shutil.rmtree(folder, ignore_errors=True)
-        log.info("removed %s, the local build of an upload whose process is gone", folder)
-        removed.append(folder)
-    return removed
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
+SCRATCH_PREFIX = "karnet-upload-"  # + the pid (destination.scratch_folder)
 
 
 class PublishError(DatasetError):
@@ -119,8 +95,7 @@ class Destination:
             return
         self.store = store
         check_remote(store, overwrite=overwrite)
-        remove_abandoned(Path(tempfile.gettempdir()))
-        scratch = Path(tempfile.mkdtemp(prefix=f"{SCRATCH_PREFIX}{os.getpid()}-"))
+        scratch = scratch_folder(SCRATCH_PREFIX)
         self._cleanup = weakref.finalize(self, shutil.rmtree, scratch, ignore_errors=True)
         self.path, self.where = scratch / "dataset", self.store.where
 

@@ -16,14 +16,15 @@ from __future__ import annotations
 import logging
 import os
 import platform
+import shutil
 import signal
-import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from karnet_data.build.destination import scratch_folder
 from karnet_data.errors import ConfigError, KarnetError, SourceError
 from karnet_data.format.schema import SPLITS, shard_path
 from karnet_data.lineage.manifest import library_versions
@@ -203,8 +204,8 @@ def drive_task(
 ) -> TaskResult:
     """In a Ray worker: one drive into a shard in a temporary folder of this node; its bytes returned."""
     tick = _Ticker(counts, index)
-    with tempfile.TemporaryDirectory(prefix="karnet-ray-") as local:
-        root = Path(local)  # laid out as the dataset: the summary names the planned path
+    root = scratch_folder("karnet-ray-")  # laid out as the dataset; a killed worker's goes with the next
+    try:
         try:
             summary = process_drive(
                 drive, index, plan, config, root / relpath, tick, threads=threads, placed=True
@@ -214,6 +215,8 @@ def drive_task(
         files = {
             p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
         }
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
     return TaskResult(summary, files, tick.frames, library_versions(), platform.node())
 
 

@@ -6,13 +6,20 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from karnet_data.build.destination import check_destination, is_dataset, remove_stale
+from karnet_data.build.destination import (
+    check_destination,
+    is_dataset,
+    remove_abandoned,
+    remove_stale,
+    scratch_folder,
+)
 from karnet_data.build.pipeline import build_dataset
 from karnet_data.errors import DatasetError
 from karnet_data.records import Drive
@@ -120,6 +127,21 @@ def test_temporary_folders_of_dead_processes_are_removed_and_live_ones_kept(tmp_
     other.mkdir()
     assert remove_stale(tmp_path / "hw") == [stale]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([running.name, other.name])
+
+
+def test_scratch_folders_of_dead_processes_go_when_the_next_is_made(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    dead = tmp_path / f"karnet-ray-{dead_pid()}-ab12"  # a Ray worker killed mid-drive
+    (dead / "data" / "train").mkdir(parents=True)
+    kept = [tmp_path / f"karnet-ray-{os.getppid()}-cd34", tmp_path / f"karnet-upload-{dead_pid()}-ef56"]
+    for folder in kept:
+        folder.mkdir()
+    made = scratch_folder("karnet-ray-")
+    assert made.parent == tmp_path and made.name.startswith(f"karnet-ray-{os.getpid()}-")
+    assert not dead.exists() and all(folder.is_dir() for folder in kept)  # alive, or another prefix
+    assert remove_abandoned(tmp_path, "karnet-upload-") == [kept[1]]
 
 
 def test_the_next_build_cleans_what_a_killed_build_left(tmp_path: Path) -> None:
