@@ -5,10 +5,10 @@ resizes the whole frame (what the published code did). PNG is lossless; JPEG is 
 Reading frames back is the format's: `format.images.decode_image`.
 
 PNG settings: zlib level 1 with the run-length strategy and the Up row filter encodes a 256x256 camera
-frame in 0.34-0.47 of the time of level 1 with libpng's adaptive filters, and 4 % smaller, on textured,
-smooth and real frames alike (benchmarks/RESULTS.md, "PNG settings"; the Average filter, as fast on
-textured frames, makes smooth ones 5 times larger). Recipes recorded before those two keys existed were built with
-libpng's defaults (`RECORDED_BEFORE_STRATEGY`).
+frame in 0.34-0.48 of the time of level 1 with libpng's adaptive filters, and 4 % smaller, on textured,
+smooth and real frames alike (benchmarks/png_settings.py; the Average filter, as fast on textured
+frames, makes smooth ones 5 times larger). Recipes recorded before those two keys existed were built
+with libpng's defaults (`RECORDED_BEFORE_STRATEGY`).
 """
 
 from __future__ import annotations
