@@ -91,3 +91,19 @@ def test_threads_opening_a_bag_at_once_parse_its_index_once(tmp_path: Path, inde
     messages(bag)
     assert len(index_reads) == 2 * once  # three threads parsed it once; after forget() once more
     assert results[0] == results[1] == results[2]
+
+
+def test_few_indexes_are_kept_and_a_drive_drops_its_own(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    paths = [bf.write_drive(tmp_path / str(i), bf.BagSpec(duration_s=0.5)).paths[0] for i in range(3)]
+    monkeypatch.setattr(bag_index, "MAX_BAGS", 2)
+    for path in paths:
+        messages(path)
+    assert [Path(key[0]).parent.name for key in bag_index._indexes] == ["1", "2"]  # the oldest went
+    bag_index.forget([str(paths[2])])
+    assert [Path(key[0]).parent.name for key in bag_index._indexes] == ["1"]
+    monkeypatch.setattr(bag_index, "MAX_ENTRIES", 10)  # fewer messages than one bag has
+    bag_index.forget()
+    messages(paths[0])
+    assert not bag_index._indexes

@@ -6,6 +6,10 @@ the topic check, the frame pass and the signal pass), before and while the frame
 first open of a file keeps what it read; later opens of the same unchanged file (same size, mtime and
 inode) get a fresh file handle with copies of that index. A reader is still one per thread: only the
 parsed index is shared, and it is never written after the first open.
+
+Memory: an index costs about 3.4 MB per minute of Udacity drive (rosbags' own, held by any open reader),
+so few are kept after their readers close: at most MAX_BAGS bags and MAX_ENTRIES messages, and a
+drive drops its bags' once both of its passes have opened them (`forget`).
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from typing import Any
 
 from rosbags.rosbag1 import Reader as Reader1
 
-MAX_BAGS = 64  # indexes kept; a drive's bags are a handful, a 10-hour Udacity set ~300 bags
+MAX_BAGS = 8  # a drive's bags are a handful; a scan of a 300-bag set keeps only the last few
+MAX_ENTRIES = 600_000  # messages indexed, all kept bags together: ~100 MB, 45 minutes of a Udacity drive
 
 
 @dataclass(frozen=True)
@@ -28,6 +33,10 @@ class _Index:
     chunk_infos: list[Any]
     chunks: dict[int, Any]
     indexes: dict[int, list[Any]]
+
+    @property
+    def entries(self) -> int:
+        return sum(len(entries) for entries in self.indexes.values())
 
 
 _lock = threading.Lock()  # held through a first open, so a second thread waits and reuses it
@@ -58,10 +67,13 @@ def open_ros1(path: Path) -> Reader1:
 def _remember(key: tuple[str, int, int, int, int], reader: Reader1) -> None:
     if reader.bio is None or not reader.chunk_infos:  # nothing worth keeping (an empty bag)
         return
-    _indexes[key] = _Index(
+    index = _Index(
         list(reader.connections), list(reader.chunk_infos), dict(reader.chunks), dict(reader.indexes)
     )
-    while len(_indexes) > MAX_BAGS:
+    if index.entries > MAX_ENTRIES:
+        return
+    _indexes[key] = index
+    while len(_indexes) > MAX_BAGS or sum(i.entries for i in _indexes.values()) > MAX_ENTRIES:
         _indexes.popitem(last=False)
 
 
@@ -77,7 +89,10 @@ def _restore(reader: Reader1, index: _Index) -> bool:
     return True
 
 
-def forget() -> None:
-    """Drop every kept index (tests; a long-lived process that rewrites bags in place)."""
+def forget(paths: list[str] | None = None) -> None:
+    """Drop the kept indexes of `paths` (None: all; tests, or a process that rewrites bags in place).
+    Open readers keep theirs."""
+    wanted = None if paths is None else {os.path.realpath(p) for p in paths}
     with _lock:
-        _indexes.clear()
+        for key in [k for k in _indexes if wanted is None or k[0] in wanted]:
+            del _indexes[key]

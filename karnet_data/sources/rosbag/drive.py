@@ -24,6 +24,7 @@ from rosbags.rosbag1 import Reader as Reader1
 
 from karnet_data.errors import SourceError
 from karnet_data.records import CameraFrame, DriveSignals, ImageArray, Int64Array, SourceFile
+from karnet_data.sources.rosbag import bag_index
 from karnet_data.sources.rosbag.bag_files import BagFile
 from karnet_data.sources.rosbag.bag_reader import BagSet, Message, prefetched, raw_header_stamp_ns
 from karnet_data.sources.rosbag.camera import (
@@ -130,6 +131,7 @@ class RosbagDrive:
                     readers[topic].add(msg)
             for reader in readers.values():
                 reader.flush()
+        bag_index.forget([f.path for f in self.files])  # the frame pass opened them first (stages.drive)
         plan = self._plan(camera[0], header_ns, receive_ns) if camera is not None else None
         self.camera_plan = plan  # the same plan a camera-only pass finds: iter_frames reuses it
         signals = drive_signals(self.topic_map, plan, self._camera_topics()[1], samples)
