@@ -45,6 +45,8 @@ def test_the_default_settings_give_frames_no_larger_than_the_legacy_ones(texture
 
 
 def test_the_default_encoding_is_pinned() -> None:
+    if cv2.__version__ != "5.1.0":  # its libpng and zlib make the bytes (as for the cards' version ids)
+        pytest.skip(f"pinned with OpenCV 5.1.0, this is {cv2.__version__}")
     new = encode(camera_frame(), ImageConfig())
     assert (
         hashlib.sha256(new).hexdigest()[:16] == "dff1d290383754a7"
