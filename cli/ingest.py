@@ -105,7 +105,9 @@ def highway(
     steering_impulse_rad: Annotated[
         float,
         typer.Option(
-            help="Peak road-wheel angle in rad (0..0.5) of steering pulses added to the autopilot's, so the "
+            min=0.0,
+            max=0.5,
+            help="Peak road-wheel angle in rad of steering pulses added to the autopilot's, so the "
             "data hold drifts and their recoveries (0: none; `karnet reproduce --drive` uses 0.25)."
         ),
     ] = 0.0,

@@ -36,6 +36,7 @@ def invoke(*args: object) -> tuple[int, list[str]]:
         ("--episodes", "0", "--episodes must be >= 1, got 0"),
         ("--workers", "0", "--workers must be >= 1, got 0"),
         ("-j", "-3", "--workers must be >= 1, got -3"),
+        ("--steering-impulse-rad", "2", "--steering-impulse-rad must be <= 0.5, got 2"),
         ("--steps", "many", "--steps: input should be a valid integer, unable to parse string as an integer, "
                             "got 'many'"),
     ],
