@@ -107,3 +107,13 @@ def test_few_indexes_are_kept_and_a_drive_drops_its_own(
     bag_index.forget()
     messages(paths[0])
     assert not bag_index._indexes
+
+
+def test_another_rosbags_release_opens_each_time(
+    tmp_path: Path, index_reads: list[int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(bag_index, "SHARED", False)
+    (bag,) = bf.write_drive(tmp_path / "d", bf.BagSpec(duration_s=1.0)).paths
+    first = messages(bag)
+    once = len(index_reads)
+    assert messages(bag) == first and len(index_reads) == 2 * once and not bag_index._indexes

@@ -18,11 +18,15 @@ import os
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
 from rosbags.rosbag1 import Reader as Reader1
 
+# The index lives in these attributes of rosbags 0.11's Reader (what `_restore` copies, checked by
+# tests/karnet_data/test_bag_index.py); another release is opened the ordinary way.
+SHARED = version("rosbags").startswith("0.11.")
 MAX_BAGS = 8  # a drive's bags are a handful; a scan of a 300-bag set keeps only the last few
 MAX_ENTRIES = 600_000  # messages indexed, all kept bags together: ~100 MB, 45 minutes of a Udacity drive
 
@@ -48,6 +52,9 @@ def open_ros1(path: Path) -> Reader1:
 
     Errors are rosbags' own (the caller turns them into one-line messages)."""
     reader = Reader1(path)
+    if not SHARED:
+        reader.open()
+        return reader
     try:
         stat = os.stat(path)
     except OSError:
