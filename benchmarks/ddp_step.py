@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import torch
+from bench_env import load_average
 
 
 def _worker(args: argparse.Namespace) -> None:
@@ -117,13 +118,6 @@ def _machine(device: str) -> str:
     return text
 
 
-def _load() -> str:
-    try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return "n/a"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -151,7 +145,7 @@ def main() -> None:
     base = rows[0][1]
     what = f"{args.model}" + (f" {args.image_size} px, {args.loss}" if args.model == "ae" else " (ekf input)")
     print(f"DDP step, {what}, global batch {args.batch}, {args.device}, {args.threads} thread(s) per process")
-    print(f"{_machine(args.device)}; load average after: {_load()}\n")
+    print(f"{_machine(args.device)}; load average after: {load_average()}\n")
     print(
         f"| processes | batch per process | median s/step | min s/step | samples/s | vs {rows[0][0]} process(es) |"
     )

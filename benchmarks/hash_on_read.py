@@ -27,6 +27,7 @@ from unittest import mock
 
 import pyarrow.parquet as pq
 import torch
+from bench_env import load_average
 
 from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.format.integrity import Shard
@@ -103,9 +104,7 @@ def main() -> None:
                 runs[verified].append(times)
     size, hashing = hash_rate(args.data)
     ds = open_dataset(args.data)
-    load = (
-        " ".join(Path("/proc/loadavg").read_text().split()[:3]) if Path("/proc/loadavg").exists() else "n/a"
-    )
+    load = load_average()
     print(f"`python benchmarks/hash_on_read.py --data {args.data} --repeats {args.repeats} "
           f"--workers {args.workers}`, {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC, "
           f"{platform.machine()} {os.cpu_count()} cores, load average {load}.")  # fmt: skip

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
+from bench_env import load_average
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # the test factory
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -149,7 +151,7 @@ def main() -> None:
         done = run(karnet(bags[name], work / f"m-{name}" / "ds"), work / "runs" / f"mem-{name}")
         memory[name] = done.peak_mb
 
-    load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    load = load_average()
     print(
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, {len(os.sched_getaffinity(0))} cores, "
         f"load average after the runs {load}; {args.seconds:g}-s drive ({frames} frames written); "

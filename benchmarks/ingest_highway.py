@@ -24,6 +24,7 @@ from karnet_data.format import shards
 from karnet_data.sources.highway import rollout as highway
 from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
 from karnet_data.stages import drive as episode
+from karnet_data.stages import frame_pool
 from karnet_data.stages.recipe import IngestConfig
 
 TIMES: dict[str, float] = defaultdict(float)
@@ -41,12 +42,13 @@ def timed(name: str, func: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def instrument() -> None:
-    highway.simulate = timed("rollout", highway.simulate)  # type: ignore[assignment]
-    highway.render_camera = timed("rendering", highway.render_camera)  # type: ignore[assignment]
-    episode.run_ekf = timed("ekf", episode.run_ekf)  # type: ignore[assignment]
-    episode.encode = timed("encoding", episode.encode)  # type: ignore[assignment]
-    episode.to_square = timed("encoding", episode.to_square)  # type: ignore[assignment]
-    shards.ShardWriter._flush = timed("writing", shards.ShardWriter._flush)  # type: ignore[method-assign]
+    # the names the stages call through their own module: patched there
+    highway.simulate = timed("rollout", highway.simulate)
+    highway.render_camera = timed("rendering", highway.render_camera)
+    episode.run_ekf = timed("ekf", episode.run_ekf)  # type: ignore[attr-defined]
+    frame_pool.encode = timed("encoding", frame_pool.encode)  # type: ignore[attr-defined]  # pool threads: summed
+    frame_pool.to_square = timed("encoding", frame_pool.to_square)  # type: ignore[attr-defined]
+    shards.ShardWriter._write = timed("writing", shards.ShardWriter._write)  # type: ignore[method-assign]
 
 
 def build(config: HighwayConfig, workers: int) -> tuple[float, int]:

@@ -31,6 +31,8 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
+from bench_env import load_average
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # the test factory
 
@@ -172,7 +174,7 @@ def main() -> None:
             argv = tools[name]
             assert not isinstance(argv, str)
             walls[name].append(timed(argv, work / "out" / str(len(walls[name])) / name.replace(" ", "_")))
-    load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    load = load_average()
     print(f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, {len(os.sched_getaffinity(0))} cores, "
           f"load average {load}; {args.seconds:g}-s bag, medians of {args.repeats} interleaved rounds")  # fmt: skip
     floor = statistics.median(walls["floor"]) if "floor" in walls else float("nan")

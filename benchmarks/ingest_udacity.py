@@ -29,6 +29,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from bench_env import load_average
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for the test factory
 
@@ -164,9 +165,7 @@ def main() -> None:
     size_mb = sum(p.stat().st_size for p in written.paths) / 1e6
     both = Best(t["source"].wall_s + t["signals"].wall_s, t["source"].cpu_s + t["signals"].cpu_s, n)
     t["both"] = both
-    print(
-        f"date: {datetime.now(UTC):%Y-%m-%d %H:%M} UTC; load average {' '.join(Path('/proc/loadavg').read_text().split()[:3])}"
-    )
+    print(f"date: {datetime.now(UTC):%Y-%m-%d %H:%M} UTC; load average {load_average()}")
     print(
         f"machine: {platform.machine()} {platform.processor() or ''}, {platform.system()}, "
         f"python {platform.python_version()}, opencv {cv2.__version__}"

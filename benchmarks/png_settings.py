@@ -23,6 +23,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from bench_env import load_average
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # the test factory
@@ -90,7 +91,7 @@ def main() -> None:
     }
     if real := real_frames():
         sets["real CTU frames (3)"] = real * max(1, args.frames // len(real))
-    load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    load = load_average()
     print(f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, {len(os.sched_getaffinity(0))} cores, "
           f"load average {load}, OpenCV {cv2.__version__}; level 1, one thread, best of {args.repeats}")  # fmt: skip
     print("\n| frames | strategy | filter | ms/frame | vs baseline | bytes/frame | vs baseline |")

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from bench_env import load_average
 from pytorch_msssim import ms_ssim as reference_ms_ssim
 
 from karnet_data.format.dataset import open_dataset
@@ -152,7 +153,7 @@ def steps_table(
     config = _autoencoder(args)
     ae = autoencoder_steps(config, args.ae_batch, args.reps, device, losses)
     km = karnet_steps(config, args.karnet_batch, args.window, args.reps, device, losses)
-    print(f"load average after the steps: {_load()}\n")
+    print(f"load average after the steps: {load_average()}\n")
     print("| step | loss | median s/step | min s/step | images/s (median) | vs MSE step (paired median) |")
     print("|---|---|---|---|---|---|")
     consumed = {}
@@ -170,13 +171,6 @@ def steps_table(
 def _autoencoder(args: argparse.Namespace) -> AutoencoderConfig:
     widths = tuple(int(w) for w in args.widths.split(",")) if args.widths else None
     return AutoencoderConfig(widths=widths_for(args.image_size, widths), latent=Latent(args.latent))
-
-
-def _load() -> str:
-    try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return "n/a"
 
 
 def main() -> None:
