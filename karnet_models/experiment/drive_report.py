@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from karnet_data.config import canonical_json
-from karnet_models.experiment.report import data_lines
+from karnet_models.experiment.report import data_lines, rerun_lines
 from karnet_models.training.waypoints import WAYPOINTS_PICTURE
 
 FIGURES = "figures"
@@ -116,13 +116,11 @@ def write_drive_report(results: dict[str, Any], out: Path) -> Path:
         "",
         *_pictures(out, figures),
         "",
-        "## To rerun",
-        "",
-        "The full recipe (dataset, training and driving settings) is in `results.json` under",
-        "`drive_experiment`, `drive` and `dataset.recipe`; software versions: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(results["versions"].items()))
-        + ".",
-        "",
+        *rerun_lines(
+            "The full recipe (dataset, training and driving settings) is in `results.json` under",
+            "`drive_experiment`, `drive` and `dataset.recipe`",
+            results["versions"],
+        ),
     ]
     report = out / "report.md"
     report.write_text("\n".join(lines))

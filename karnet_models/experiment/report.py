@@ -237,17 +237,21 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
         "",
         *_confusions(figures, results),
         "",
-        "## To rerun",
-        "",
-        "The full recipe (dataset and training settings) is in `results.json` under `experiment` and",
-        "`dataset.recipe`; software versions: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(results["versions"].items()))
-        + ".",
-        "",
+        *rerun_lines(
+            "The full recipe (dataset and training settings) is in `results.json` under `experiment` and",
+            "`dataset.recipe`",
+            results["versions"],
+        ),
     ]
     report = out / "report.md"
     report.write_text("\n".join(lines))
     return report
+
+
+def rerun_lines(recipe: str, keys: str, versions: dict[str, str]) -> list[str]:
+    """The "To rerun" section of every report: where results.json holds the recipe, and the versions."""
+    listed = ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
+    return ["## To rerun", "", recipe, f"{keys}; software versions: {listed}.", ""]
 
 
 def data_lines(data: dict[str, Any], ekf: dict[str, Any]) -> list[str]:
