@@ -28,8 +28,9 @@ def check_bag(path: Path) -> int:
                 assert standard_compressed(bags.typestore(bag, conn))
                 for msg in bags.messages([(bag, conn)]):
                     data = compressed_data(msg.raw, LIMIT)
-                    assert data is not None
-                    assert bytes(data) == bytes(np.asarray(bags.deserialize(msg).data, np.uint8))
+                    assert data is not None and bytes(data) == bytes(
+                        np.asarray(bags.deserialize(msg).data, np.uint8)
+                    )
                     read += 1
     return read
 

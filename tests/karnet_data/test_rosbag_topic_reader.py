@@ -4,7 +4,7 @@ same rows in the same order, same stamps, same counts, for clean and faulty driv
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +38,17 @@ def assert_same(a: DriveSignals, b: DriveSignals) -> None:
         assert stream.values.tobytes() == other.values.tobytes(), name  # bit for bit, NaN included
 
 
+def edit_messages(monkeypatch: pytest.MonkeyPatch, edit: Callable[[int, Message], Message]) -> None:
+    """Every message a BagSet reads passes through `edit(k, msg)` (k: its place in its bag)."""
+    real_read = BagSet._read
+
+    def read(self: BagSet, path: str, conns: Any) -> Iterator[Message]:
+        for k, msg in enumerate(real_read(self, path, conns)):
+            yield edit(k, msg)
+
+    monkeypatch.setattr(BagSet, "_read", read)
+
+
 SPECS = {
     "clean": bf.BagSpec(duration_s=3.0),
     "faults": bf.BagSpec(
@@ -64,16 +75,12 @@ def test_undecodable_messages_between_read_ones_are_skipped_in_place(
 ) -> None:
     """Every 13th IMU and steering message cut short: rosbags refuses those, the rest keep their order."""
     bf.write_drive(tmp_path, bf.BagSpec(duration_s=3.0))
-    real_read = BagSet._read
 
-    def damaged(self: BagSet, path: str, conns: Any) -> Iterator[Message]:
-        for k, msg in enumerate(real_read(self, path, conns)):
-            cut = (
-                msg.connection.topic in ("/vehicle/imu/data_raw", "/vehicle/steering_report") and k % 13 == 0
-            )
-            yield msg._replace(raw=msg.raw[:-2]) if cut else msg
+    def damaged(k: int, msg: Message) -> Message:
+        cut = msg.connection.topic in ("/vehicle/imu/data_raw", "/vehicle/steering_report") and k % 13 == 0
+        return msg._replace(raw=msg.raw[:-2]) if cut else msg
 
-    monkeypatch.setattr(BagSet, "_read", damaged)
+    edit_messages(monkeypatch, damaged)
     fast = signals_of(tmp_path, monkeypatch, fast=True, batch=50)
     assert_same(fast, signals_of(tmp_path, monkeypatch, fast=False, batch=50))
     assert fast.counts["imu_undecodable"] > 10 and fast.counts["steering_undecodable"] > 5
@@ -92,20 +99,18 @@ def test_unknown_orientations_and_fixless_fixes_count_as_when_deserialised(
 ) -> None:
     """IMU orientation covariance[0] = -1 or |q|² < 0.25 (NaN orientation, counted), GNSS status -1 (dropped)."""
     bf.write_drive(tmp_path, bf.BagSpec(duration_s=6.0))
-    real_read = BagSet._read
 
-    def edited(self: BagSet, path: str, conns: Any) -> Iterator[Message]:
-        for k, msg in enumerate(real_read(self, path, conns)):
-            raw, topic = msg.raw, msg.connection.topic
-            if topic == "/vehicle/imu/data_raw" and k % 11 == 0:
-                raw = _edited(raw, 32, "<d", -1.0)  # orientation_covariance[0], after the quaternion
-            elif topic == "/vehicle/imu/data_raw" and k % 17 == 0:
-                raw = _edited(raw, 0, "<4d", 0.1, 0.0, 0.0, 0.1)
-            elif topic == "/vehicle/gps/fix" and k % 3 == 0:
-                raw = _edited(raw, 0, "<b", -1)  # status.status: no fix
-            yield msg._replace(raw=raw)
+    def edited(k: int, msg: Message) -> Message:
+        raw, topic = msg.raw, msg.connection.topic
+        if topic == "/vehicle/imu/data_raw" and k % 11 == 0:
+            raw = _edited(raw, 32, "<d", -1.0)  # orientation_covariance[0], after the quaternion
+        elif topic == "/vehicle/imu/data_raw" and k % 17 == 0:
+            raw = _edited(raw, 0, "<4d", 0.1, 0.0, 0.0, 0.1)
+        elif topic == "/vehicle/gps/fix" and k % 3 == 0:
+            raw = _edited(raw, 0, "<b", -1)  # status.status: no fix
+        return msg._replace(raw=raw)
 
-    monkeypatch.setattr(BagSet, "_read", edited)
+    edit_messages(monkeypatch, edited)
     fast = signals_of(tmp_path, monkeypatch, fast=True, batch=64)
     assert_same(fast, signals_of(tmp_path, monkeypatch, fast=False, batch=64))
     assert fast.counts["imu_orientation_unknown"] > 50 and fast.counts["gnss_no_fix"] > 1
