@@ -63,16 +63,17 @@ def open_ros1(path: Path) -> Reader1:
     key = (os.path.realpath(path), stat.st_size, stat.st_mtime_ns, stat.st_ino, stat.st_dev)
     with _lock:
         index = _indexes.get(key)
-        if index is None or not _restore(reader, index):
+        if index is None:
             reader.open()
             _remember(key, reader)
         else:
+            _restore(reader, index)
             _indexes.move_to_end(key)
     return reader
 
 
 def _remember(key: tuple[str, int, int, int, int], reader: Reader1) -> None:
-    if reader.bio is None or not reader.chunk_infos:  # nothing worth keeping (an empty bag)
+    if not reader.chunk_infos:  # nothing worth keeping (an empty bag)
         return
     index = _Index(
         list(reader.connections), list(reader.chunk_infos), dict(reader.chunks), dict(reader.indexes)
@@ -84,16 +85,13 @@ def _remember(key: tuple[str, int, int, int, int], reader: Reader1) -> None:
         _indexes.popitem(last=False)
 
 
-def _restore(reader: Reader1, index: _Index) -> bool:
+def _restore(reader: Reader1, index: _Index) -> None:
     """Give `reader` its own handle and containers (its `close` clears them) over the shared index."""
-    if not all(hasattr(reader, name) for name in ("bio", "connections", "chunk_infos", "chunks", "indexes")):
-        return False  # another rosbags layout: open it the ordinary way
     reader.bio = reader.path.open("rb")
     reader.connections = list(index.connections)
     reader.chunk_infos = list(index.chunk_infos)
     reader.chunks = dict(index.chunks)
     reader.indexes = dict(index.indexes)
-    return True
 
 
 def forget(paths: list[str] | None = None) -> None:
