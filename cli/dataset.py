@@ -200,7 +200,7 @@ def card(root: DatasetDir) -> None:
 
     folder = _local(root, "card")
     manifest = refresh_derived(folder)
-    typer.echo(f"wrote {folder / CARD_PATH} (version {manifest['version_id']})")
+    typer.echo(f"wrote {folder / CARD_PATH} (version {manifest.version_id})")
 
 
 @app.command()

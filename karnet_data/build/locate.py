@@ -31,15 +31,15 @@ class RecordedFile:
 def recorded_files(ds: Dataset) -> list[RecordedFile]:
     """Every source file that provenance.json or episodes.parquet names, one per sha256, by name."""
     found: dict[str, RecordedFile] = {}
-    for f in ds.provenance.get("source", {}).get("files", []):
+    for f in (ds.recipe.source or {}).get("files", []):
         size = f.get("size")
         name = str(f.get("name", ""))
         found[str(f["sha256"])] = RecordedFile(
             name, str(f["sha256"]), int(size) if size is not None else None
         )
-    for row in ds.episodes().select(["source_files", "source_sha256"]).to_pylist():
-        for name, sha in zip(row["source_files"] or [], row["source_sha256"] or [], strict=True):
-            found.setdefault(str(sha), RecordedFile(str(name), str(sha), None))
+    for row in ds.episode_rows():
+        for name, sha in zip(row.source_files, row.source_sha256, strict=True):
+            found.setdefault(sha, RecordedFile(name, sha, None))
     return sorted(found.values(), key=lambda f: (f.name, f.sha256))
 
 

@@ -19,36 +19,31 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import pyarrow as pa
-import pyarrow.parquet as pq
-
 from karnet_data import FORMAT_VERSION
 from karnet_data.build.destination import check_destination, remove_stale, replace, temp_folder
-from karnet_data.build.placement import place_shards
 from karnet_data.config import canonical_json, to_dict
 from karnet_data.errors import SourceError
-from karnet_data.format.schema import (
-    EPISODE_SCHEMA,
-    EPISODES_PATH,
-    FRAME_FIELDS,
-    INFO_PATH,
-    NUM_CLASSES,
-    PROVENANCE_PATH,
-    SPLITS,
-    STATS_PATH,
-    shard_path,
+from karnet_data.format.metadata import (
+    ColumnStats,
+    DatasetInfo,
+    EpisodeRow,
+    Episodes,
+    ImageInfo,
+    Provenance,
+    SplitInfo,
+    Stats,
+    write_meta,
 )
-from karnet_data.format.shards import column
+from karnet_data.format.schema import NUM_CLASSES, SPLITS, schema_table
 from karnet_data.lineage.commit import write_card_and_manifest
 from karnet_data.lineage.manifest import library_versions, recipe_id
-from karnet_data.records import Drive
 from karnet_data.sources.base import Source
 from karnet_data.stages.actions import class_table
 from karnet_data.stages.drive import EpisodeSummary, assign_splits, describe_drops, process_drive
-from karnet_data.stages.frame_pool import threads_per_worker
+from karnet_data.stages.frame_pool import IngestDrive, threads_per_worker
 from karnet_data.stages.recipe import IngestConfig
-from karnet_data.stages.splits import PROVISIONAL, plan_splits, split_method
-from karnet_data.stages.stats import merge_all
+from karnet_data.stages.splits import plan_splits, split_method
+from karnet_data.stages.stats import Moments, merge_all
 
 if TYPE_CHECKING:
     from karnet_data.build.ray_runner import RayCluster
@@ -112,32 +107,28 @@ def build_dataset(
         workers = 1 if len(drives) == 1 else max(1, min(workers, len(drives)))
         threads = threads or (1 if ray is not None else threads_per_worker(workers))
         summaries = _run_episodes(drives, plan, config, tmp, (workers, threads), progress, ray)
-        summaries = assign_splits(summaries, plan, config, tmp)
-        summaries = place_shards(summaries, tmp, config.shards)  # data/{split}/ folders
+        summaries = assign_splits(summaries, plan, config, tmp)  # provisional episodes to their split
         kept = [s for s in summaries if s.frames > 0]
         if not kept:
             raise SourceError(
                 f"source {source.name!r}: no frame survived alignment ({describe_drops(summaries)}); "
                 "see `karnet inspect`"
             )
-        for empty in (s for s in summaries if s.frames == 0):
-            (tmp / empty.shards[0]).unlink(missing_ok=True)
+        for empty in (s for s in summaries if s.frames == 0):  # they wrote no shard
             log.warning("episode %s has no frames after alignment; left out", empty.drive_id)
-        provenance = _provenance(source, config)
-        manifest = _write_meta(tmp, kept, config, provenance)
+        described = {"name": source.name, **source.describe()}
+        provenance = _provenance(described, config)
+        info = _info(kept, config, source=str(described["name"]), recipe_id=provenance.recipe_id)
+        write_meta(tmp, _stats(kept), info, provenance, _episodes(kept))
+        manifest = write_card_and_manifest(tmp)  # last: they hash the rest
         replace(tmp, target)
     finally:  # also on SIGTERM/SIGINT, which the CLI turns into exceptions
         shutil.rmtree(tmp, ignore_errors=True)
-    return BuildResult(out, str(manifest["version_id"]), str(provenance["recipe_id"]), kept)
-
-
-def _shard_path(root: Path, index: int) -> Path:
-    """Where a worker writes episode `index`: the provisional split's folder (build.placement moves it)."""
-    return root / shard_path(PROVISIONAL, index)
+    return BuildResult(out, manifest.version_id, provenance.recipe_id, kept)
 
 
 def _run_episodes(
-    drives: list[Drive],
+    drives: list[IngestDrive],
     plan: list[str],
     config: IngestConfig,
     tmp: Path,
@@ -155,18 +146,14 @@ def _run_episodes(
         summaries = []
         for i, drive in enumerate(drives):
             tick = lambda n: report("frames", n)  # noqa: E731
-            summaries.append(
-                process_drive(
-                    drive, i, plan[i], config, _shard_path(tmp, i), tick, threads=threads, placed=True
-                )
-            )
+            summaries.append(process_drive(drive, i, plan[i], config, tmp, tick, threads=threads))
             report("episode", 1)
         return summaries
     return _run_pool(drives, plan, config, tmp, parallel, report)
 
 
 def _run_pool(
-    drives: list[Drive],
+    drives: list[IngestDrive],
     plan: list[str],
     config: IngestConfig,
     tmp: Path,
@@ -175,22 +162,17 @@ def _run_pool(
 ) -> list[EpisodeSummary]:
     workers, threads = parallel
     # A forkserver, not fork: simulators and codecs keep process-wide state that must not be shared.
-    # Workers fork from a clean server that has imported the libraries once (spawn paid ~3 s each).
+    # Workers fork from a clean server that has imported the libraries once (spawn paid ~3 s each):
+    # the stages and the modules of the drives' own classes.
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(
-        [
-            "karnet_data.stages.drive",
-            "karnet_data.sources.highway.rollout",
-            "karnet_data.sources.rosbag.source",
-        ]
-    )
+    context.set_forkserver_preload(_preload(drives))
     with context.Manager() as manager:  # its server process ignores SIGINT itself
         pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_ignore_sigint)
         stopped = False
         try:
             ticks: Any = manager.Queue()
             futures: list[Future[EpisodeSummary]] = [
-                pool.submit(_worker, drive, i, plan[i], config, _shard_path(tmp, i), ticks, threads)
+                pool.submit(_worker, drive, i, plan[i], config, tmp, ticks, threads)
                 for i, drive in enumerate(drives)
             ]
             pending = set(futures)
@@ -209,6 +191,10 @@ def _run_pool(
         finally:
             # After a kill there is nothing to wait for; waiting could only hang on a dead worker's pipe.
             pool.shutdown(wait=not stopped, cancel_futures=True)
+
+
+def _preload(drives: list[IngestDrive]) -> list[str]:
+    return sorted({process_drive.__module__, *(type(d).__module__ for d in drives)})
 
 
 def _ignore_sigint() -> None:
@@ -233,76 +219,66 @@ def _drain(ticks: Any, report: Progress, timeout_s: float = 0.1) -> None:
 
 
 def _worker(
-    drive: Drive, index: int, plan: str, config: IngestConfig, shard: Path, ticks: Any, threads: int
+    drive: IngestDrive, index: int, plan: str, config: IngestConfig, root: Path, ticks: Any, threads: int
 ) -> EpisodeSummary:
-    return process_drive(drive, index, plan, config, shard, ticks.put, threads=threads, placed=True)
+    return process_drive(drive, index, plan, config, root, ticks.put, threads=threads)
 
 
-def _provenance(source: Source, config: IngestConfig) -> dict[str, Any]:
-    described = {"name": source.name, **source.describe()}
+def _provenance(described: dict[str, Any], config: IngestConfig) -> Provenance:
     versions = library_versions()
-    return {
-        "format_version": FORMAT_VERSION,
-        "recipe_id": recipe_id(to_dict(config), described, versions),
-        "source": described,
-        "config": to_dict(config),
-        "versions": versions,
-    }
-
-
-def _write_meta(
-    root: Path, episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]
-) -> dict[str, Any]:
-    """Write the meta files, then the card and the manifest (returned), last as they hash the rest."""
-    stats = merge_all([e.moments for e in episodes])
-    stats_json = {"split": "train", "columns": {name: m.summary() for name, m in sorted(stats.items())}}
-    info = _info(episodes, config, provenance)
-    table = _episodes_table(episodes)
-    (root / STATS_PATH).write_text(canonical_json(stats_json))
-    (root / INFO_PATH).write_text(canonical_json(info))
-    (root / PROVENANCE_PATH).write_text(canonical_json(provenance))
-    pq.write_table(table, root / EPISODES_PATH, compression="zstd")
-    return write_card_and_manifest(
-        root, info=info, episodes=table.to_pylist(), stats=stats_json, provenance=provenance
+    return Provenance(
+        format_version=FORMAT_VERSION,
+        recipe_id=recipe_id(to_dict(config), described, versions),
+        source=described,
+        config=to_dict(config),
+        versions=versions,
     )
 
 
-def _info(episodes: list[EpisodeSummary], config: IngestConfig, provenance: dict[str, Any]) -> dict[str, Any]:
+def _stats(episodes: list[EpisodeSummary]) -> Stats:
+    """The train split's moments over every episode (the others' are left out at the source)."""
+    merged = merge_all([e.moments for e in episodes])
+    return Stats(split="train", columns={name: _column(m) for name, m in sorted(merged.items())})
+
+
+def _column(moments: Moments) -> ColumnStats:
+    s = moments.summary()
+    return ColumnStats(count=int(s["count"] or 0), mean=s["mean"], std=s["std"], min=s["min"], max=s["max"])
+
+
+def _info(
+    episodes: list[EpisodeSummary], config: IngestConfig, *, source: str, recipe_id: str
+) -> DatasetInfo:
     histogram = {
-        s: [sum(e.class_histogram[s][c] for e in episodes) for c in range(NUM_CLASSES)] for s in SPLITS
+        s: tuple(sum(e.class_histogram[s][c] for e in episodes) for c in range(NUM_CLASSES)) for s in SPLITS
     }
     splits = {
-        s: {
-            "episodes": sum(1 for e in episodes if e.split_frames[s] > 0),
-            "frames": sum(e.split_frames[s] for e in episodes),
-        }
+        s: SplitInfo(
+            episodes=sum(1 for e in episodes if e.split_frames[s] > 0),
+            frames=sum(e.split_frames[s] for e in episodes),
+        )
         for s in SPLITS
     }
-    return {
-        "format_version": FORMAT_VERSION,
-        "source": provenance["source"]["name"],
-        "recipe_id": provenance["recipe_id"],
-        "episodes": len(episodes),
-        "frames": sum(e.frames for e in episodes),
-        "shards": [shard for e in episodes for shard in e.shards],
-        "fps": _fps(episodes),
-        "image": {
-            "height": config.image.size_px,
-            "width": config.image.size_px,
-            "channels": 1,
-            "codec": config.image.codec,
-            "resize": config.image.resize,
-        },
-        "schema": [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_FIELDS],
-        "split_method": split_method(len(episodes), config.split),
-        "splits": splits,
-        "class_table": class_table(),
-        "class_histogram": histogram,
-        "dropped": _sum_counts([e.dropped for e in episodes]),
-        "null": _sum_counts([e.null for e in episodes]),
-        "repairs": _sum_counts([e.counts for e in episodes]),
-        "ekf": _ekf_totals(episodes),
-    }
+    size, image = config.image.size_px, config.image
+    return DatasetInfo(
+        format_version=FORMAT_VERSION,
+        source=source,
+        recipe_id=recipe_id,
+        episodes=len(episodes),
+        frames=sum(e.frames for e in episodes),
+        shards=tuple(shard for e in episodes for shard in e.shards),
+        fps=_fps(episodes),
+        image=ImageInfo(height=size, width=size, channels=1, codec=image.codec, resize=image.resize),
+        schema=schema_table(),
+        split_method=split_method(len(episodes), config.split),
+        splits=splits,
+        class_table=class_table(),
+        class_histogram=histogram,
+        dropped=_sum_counts([e.dropped for e in episodes]),
+        null=_sum_counts([e.null for e in episodes]),
+        repairs=_sum_counts([e.counts for e in episodes]),
+        ekf=_ekf_totals(episodes),
+    )
 
 
 def _fps(episodes: list[EpisodeSummary]) -> float:
@@ -336,33 +312,30 @@ def _ekf_totals(episodes: list[EpisodeSummary]) -> dict[str, Any]:
     }
 
 
-def _episode_row(e: EpisodeSummary) -> dict[str, Any]:
-    return {
-        "episode_id": e.drive_id,
-        "episode_index": e.episode_index,
-        "shards": list(e.shards),
-        "frames": e.frames,
-        "camera_frames": e.camera_frames,
-        "t_start_ns": e.t_start_ns,
-        "t_end_ns": e.t_end_ns,
-        "camera_stamp_source": e.camera_stamp_source,
-        **{f"frames_{s}": e.split_frames[s] for s in SPLITS},
-        "source_files": [f.name for f in e.source_files],  # own names, never paths (SourceFile)
-        "source_sha256": [f.sha256 for f in e.source_files],
-        "dropped": canonical_json(e.dropped).strip(),
-        "notes": canonical_json(e.notes).strip(),
-        "ekf_position_rmse_m": e.ekf.position_rmse_m,
-        "ekf_speed_rmse_mps": e.ekf.speed_rmse_mps,
-        "ekf_fix_residual_rms_m": e.ekf.fix_residual_rms_m,
-        "gnss_gaps": e.ekf.gnss_gaps,
-        "ekf_origin_lat_deg": e.ekf.origin_lat_deg,
-        "ekf_origin_lon_deg": e.ekf.origin_lon_deg,
-        "ekf_origin_alt_m": e.ekf.origin_alt_m,
-    }
+def _episode_row(e: EpisodeSummary) -> EpisodeRow:
+    return EpisodeRow(
+        episode_id=e.drive_id,
+        episode_index=e.episode_index,
+        shards=e.shards,
+        frames=e.frames,
+        camera_frames=e.camera_frames,
+        t_start_ns=e.t_start_ns,
+        t_end_ns=e.t_end_ns,
+        camera_stamp_source=e.camera_stamp_source,
+        split_frames=e.split_frames,
+        source_files=tuple(f.name for f in e.source_files),  # own names, never paths (SourceFile)
+        source_sha256=tuple(f.sha256 for f in e.source_files),
+        dropped=canonical_json(e.dropped).strip(),
+        notes=canonical_json(e.notes).strip(),
+        ekf_position_rmse_m=e.ekf.position_rmse_m,
+        ekf_speed_rmse_mps=e.ekf.speed_rmse_mps,
+        ekf_fix_residual_rms_m=e.ekf.fix_residual_rms_m,
+        gnss_gaps=e.ekf.gnss_gaps,
+        ekf_origin_lat_deg=e.ekf.origin_lat_deg,
+        ekf_origin_lon_deg=e.ekf.origin_lon_deg,
+        ekf_origin_alt_m=e.ekf.origin_alt_m,
+    )
 
 
-def _episodes_table(episodes: list[EpisodeSummary]) -> pa.Table:
-    # column by column from buffers: Table.from_pylist would import pandas (~0.7 s CPU) for this one table
-    rows = [_episode_row(e) for e in episodes]
-    columns = [column(f.type, [row[f.name] for row in rows]) for f in EPISODE_SCHEMA]
-    return pa.Table.from_arrays(columns, schema=EPISODE_SCHEMA)
+def _episodes(episodes: list[EpisodeSummary]) -> Episodes:
+    return Episodes(tuple(_episode_row(e) for e in episodes))

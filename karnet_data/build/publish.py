@@ -73,10 +73,6 @@ class Upload:
     seconds: float
     staged: bool
 
-    @property
-    def mb_per_s(self) -> float:
-        return self.bytes / 1e6 / self.seconds if self.seconds > 0 else float("inf")
-
 
 class Destination:
     """Where a build whose `--out` is `location` writes (`path`) and what to print (`where`).
@@ -187,15 +183,9 @@ def _unfinished(store: Store) -> bool:
     return MANIFEST_PATH not in store.list_files()
 
 
-def _fs(store: Store) -> pafs.FileSystem:
-    if store.fs is None:
-        raise PublishError(f"{store.where}: not a remote location")
-    return store.fs
-
-
 def _info(store: Store, key: str) -> pafs.FileInfo:
     try:
-        return _fs(store).get_file_info(key)
+        return store.filesystem.get_file_info(key)
     except (OSError, pa.ArrowException) as err:
         raise store.unreachable("", err) from None
 
@@ -214,7 +204,7 @@ def _report_stale(store: Store, staging: Store) -> None:
     parent, _, name = store.base.rpartition("/")
     selector = pafs.FileSelector(parent, recursive=False, allow_not_found=True)
     try:
-        infos = _fs(store).get_file_info(selector)
+        infos = store.filesystem.get_file_info(selector)
     except (OSError, pa.ArrowException):
         return
     stale = [i.path for i in infos if i.base_name.startswith(f".{name}.staging-") and i.path != staging.base]
@@ -223,7 +213,7 @@ def _report_stale(store: Store, staging: Store) -> None:
 
 
 def _upload(local: Path, store: Store, relpaths: list[str]) -> None:
-    fs = _fs(store)
+    fs = store.filesystem
     for relpath in relpaths:
         try:
             pafs.copy_files(
@@ -238,7 +228,7 @@ def _upload(local: Path, store: Store, relpaths: list[str]) -> None:
 
 def _copy(source: Store, target: Store, relpaths: list[str]) -> None:
     """Server-side copies (S3 CopyObject): the bytes do not travel through this machine again."""
-    fs = _fs(target)
+    fs = target.filesystem
     for relpath in relpaths:
         try:
             fs.copy_file(source.key(relpath), target.key(relpath))
@@ -259,7 +249,7 @@ def _check_sizes(store: Store, expected: dict[str, int]) -> None:
 
 def _remove_old(store: Store) -> None:
     """The old manifest first (the old dataset stops being one), then its other files."""
-    fs = _fs(store)
+    fs = store.filesystem
     try:
         if store.is_file(MANIFEST_PATH):
             fs.delete_file(store.key(MANIFEST_PATH))
@@ -272,9 +262,9 @@ def _delete_prefix(store: Store, *, contents: bool = False) -> None:
     """Best effort, on the way out: the staging prefix, or (`contents`) a new upload that failed."""
     try:
         if contents:
-            _fs(store).delete_dir_contents(store.base, missing_dir_ok=True)
+            store.filesystem.delete_dir_contents(store.base, missing_dir_ok=True)
         else:
-            _fs(store).delete_dir(store.base)
+            store.filesystem.delete_dir(store.base)
     except (OSError, pa.ArrowException) as err:
         log.warning("%s: could not remove the unfinished upload (%s); delete it by hand", store.where, err)
 

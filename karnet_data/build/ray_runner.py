@@ -28,11 +28,9 @@ from karnet_data.build.destination import scratch_folder
 from karnet_data.errors import ConfigError, KarnetError, SourceError
 from karnet_data.format.schema import SPLITS, shard_path
 from karnet_data.lineage.manifest import library_versions
-from karnet_data.records import Drive
 from karnet_data.stages.drive import EpisodeSummary, process_drive
-from karnet_data.stages.frame_pool import available_cores
+from karnet_data.stages.frame_pool import IngestDrive, available_cores
 from karnet_data.stages.recipe import IngestConfig
-from karnet_data.stages.splits import PROVISIONAL
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +94,7 @@ def import_ray() -> Any:
 
 
 def run_on_ray(
-    drives: list[Drive],
+    drives: list[IngestDrive],
     plan: list[str],
     config: IngestConfig,
     tmp: Path,
@@ -113,8 +111,7 @@ def run_on_ray(
             num_cpus=threads, max_retries=MAX_RETRIES, retry_exceptions=RETRY_EXCEPTIONS
         )
         pending = {
-            task.remote(drive, i, plan[i], config, shard_path(PROVISIONAL, i), counts, threads): i
-            for i, drive in enumerate(drives)
+            task.remote(drive, i, plan[i], config, counts, threads): i for i, drive in enumerate(drives)
         }
         try:
             with _stops_unwrapped():
@@ -200,16 +197,14 @@ def _check_fits(ray: Any, threads: int) -> None:
 
 
 def drive_task(
-    drive: Drive, index: int, plan: str, config: IngestConfig, relpath: str, counts: Any, threads: int
+    drive: IngestDrive, index: int, plan: str, config: IngestConfig, counts: Any, threads: int
 ) -> TaskResult:
-    """In a Ray worker: one drive into a shard in a temporary folder of this node; its bytes returned."""
+    """In a Ray worker: one drive into its shards in a temporary folder of this node; their bytes returned."""
     tick = _Ticker(counts, index)
     root = scratch_folder("karnet-ray-")  # laid out as the dataset; a killed worker's goes with the next
     try:
         try:
-            summary = process_drive(
-                drive, index, plan, config, root / relpath, tick, threads=threads, placed=True
-            )
+            summary = process_drive(drive, index, plan, config, root, tick, threads=threads)
         except LASTING as err:  # not retried: every try would fail the same way
             raise SourceError(f"{err} (each Ray node must read the bags at the same path)") from None
         files = {
@@ -230,7 +225,7 @@ class _Ticker:
 
 
 def _collect(
-    ray: Any, pending: dict[Any, int], drives: list[Drive], tmp: Path, counts: Any, report: Progress
+    ray: Any, pending: dict[Any, int], drives: list[IngestDrive], tmp: Path, counts: Any, report: Progress
 ) -> list[EpisodeSummary]:
     """Results as tasks finish, written at once (the object store is freed as refs are dropped);
     frames reported from the live counts, exactly the ticked frames once every task is done."""
@@ -255,7 +250,7 @@ def _collect(
     return [summaries[i] for i in range(len(drives))]
 
 
-def _result(ray: Any, ref: Any, drive: Drive) -> TaskResult:
+def _result(ray: Any, ref: Any, drive: IngestDrive) -> TaskResult:
     """The task's result, or the drive's error: one line for bad input and lost workers."""
     try:
         result: TaskResult = ray.get(ref)
@@ -280,7 +275,7 @@ def _result(ray: Any, ref: Any, drive: Drive) -> TaskResult:
 
 
 def _write(
-    result: TaskResult, drive: Drive, versions: dict[str, str], tmp: Path, planned: tuple[str, ...]
+    result: TaskResult, drive: IngestDrive, versions: dict[str, str], tmp: Path, planned: tuple[str, ...]
 ) -> int:
     """The task's files written under `tmp`, at the planned shard paths; returns their bytes."""
     if result.versions != versions:
@@ -301,13 +296,13 @@ def _write(
 
 
 def _planned(index: int) -> tuple[str, ...]:
-    """The shards episode `index` may write: one per split with frames (process_drive placed=True)."""
+    """The shards episode `index` may write: one per split with frames (`stages.drive.process_drive`)."""
     return tuple(shard_path(split, index) for split in SPLITS)
 
 
-def _named(drive: Drive, message: str = "") -> str:
+def _named(drive: IngestDrive, message: str = "") -> str:
     """The drive and its bags (paths as this machine names them) unless `message` names one already."""
-    bags = [str(getattr(bag, "path", bag)) for bag in getattr(drive, "files", ())]
+    bags = [str(path) for path in drive.input_paths()]
     if not bags or any(bag in message for bag in bags):
         return f"drive {drive.drive_id}"
     return f"drive {drive.drive_id} ({', '.join(bags)})"

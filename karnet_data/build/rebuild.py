@@ -1,39 +1,35 @@
 """Rerun a dataset's recorded recipe (the derived views, card and manifest, are lineage/commit.py's).
 
-The recipe is meta/provenance.json: the source rebuilt from its description through the source registry,
-and the `IngestConfig` from its recorded dict. Recorded source files are found by name and sha256 under
-`--sources DIR` or next to the dataset (`locate.py`) before anything is built. The same sources, config and library versions give the same version id;
-library versions that differ from the recorded ones are reported, since they alone can change bytes.
+The recipe is meta/provenance.json: the source rebuilt from its description through the table of sources
+(`sources.registry`), and the `IngestConfig` from its recorded dict. Recorded source files are found by
+name and sha256 under `--sources DIR` or next to the dataset (`locate.py`) before anything is built. The
+same sources, config and library versions give the same version id; library versions that differ from
+the recorded ones are reported, since they alone can change bytes.
 """
 
 from __future__ import annotations
 
-import contextlib
-import importlib
 import logging
 import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.build.locate import locate_sources
 from karnet_data.build.pipeline import Progress, build_dataset
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.format.metadata import FileEntry, Provenance
 from karnet_data.format.schema import PROVENANCE_PATH, is_derived
 from karnet_data.lineage.commit import content_changes
 from karnet_data.lineage.diff import Change, compare_files, open_comparable
 from karnet_data.lineage.manifest import library_versions, recipe_id
-from karnet_data.sources.base import Source, get_source
+from karnet_data.sources.base import Source
+from karnet_data.sources.registry import get_source
 from karnet_data.stages.recipe import IngestConfig, recorded_config
 
 log = logging.getLogger(__name__)
-
-# Importing a source module registers it; the optional ones may be absent from an installation.
-SOURCE_MODULES = ("karnet_data.sources.highway.rollout",)
-OPTIONAL_SOURCE_MODULES = ("karnet_data.sources.rosbag.udacity", "karnet_data.sources.rosbag.source")
 
 
 @dataclass(frozen=True)
@@ -74,25 +70,16 @@ class RebuildResult:
 # --- the recorded recipe -------------------------------------------------------------------------
 
 
-def _register_sources() -> None:
-    for name in SOURCE_MODULES:
-        importlib.import_module(name)
-    for name in OPTIONAL_SOURCE_MODULES:
-        with contextlib.suppress(ImportError):
-            importlib.import_module(name)
-
-
 def recorded_recipe(ds: Dataset, located: dict[str, Path] | None = None) -> tuple[Source, IngestConfig]:
     """The source and config a dataset was built with, from meta/provenance.json.
 
     `located` ({sha256: path}, from `check_source_files`) says where the recorded source files are now.
     """
     where = str(ds.root / PROVENANCE_PATH)
-    described = ds.provenance.get("source")
-    if not isinstance(described, dict) or "name" not in described:
+    described = ds.recipe.source
+    if described is None or "name" not in described:
         raise DatasetError(f"{where}: no recorded source (key 'source.name'); rebuild with `karnet ingest`")
-    _register_sources()
-    config = recorded_config(ds.provenance.get("config"), f"{where}: config")
+    config = recorded_config(ds.recipe.config, f"{where}: config")
     return get_source(str(described["name"]), described, located or {}), config
 
 
@@ -104,12 +91,12 @@ def check_source_files(ds: Dataset, sources: Path | None = None) -> dict[str, Pa
     return locate_sources(ds, sources)
 
 
-def provenance_edited(provenance: dict[str, Any]) -> bool:
+def provenance_edited(provenance: Provenance) -> bool:
     """True when the recorded settings do not hash to the recorded recipe id."""
-    config, source, versions = (provenance.get(k) for k in ("config", "source", "versions"))
-    if not (isinstance(config, dict) and isinstance(source, dict) and isinstance(versions, dict)):
+    config, source, versions = provenance.config, provenance.source, provenance.versions
+    if config is None or source is None or versions is None:
         return True
-    return bool(recipe_id(config, source, versions) != provenance.get("recipe_id"))
+    return bool(recipe_id(config, source, versions) != provenance.recipe_id)
 
 
 def version_drift(recorded: dict[str, str]) -> list[str]:
@@ -151,14 +138,14 @@ def rebuild(
     if out is not None and out.resolve() == root.resolve():
         raise DatasetError(f"{out}: is the dataset being rebuilt; pass another --out (or --check)")
     ds = open_comparable(root) if out is None else open_dataset(root, check=False)
-    drift = version_drift(ds.provenance.get("versions", {}))
+    drift = version_drift(ds.recipe.versions or {})
     warnings = [f"library version differs: {line}" for line in drift]
     if out is not None:
         warnings += _modified_warning(ds)
     located = check_source_files(ds, sources)
     source, config = recorded_recipe(ds, located)
     target = out if out is not None else _scratch(root)
-    same_format = ds.provenance.get("format_version") == FORMAT_VERSION
+    same_format = ds.recipe.format_version == FORMAT_VERSION
     log.info("rebuilding %s from its recorded %s source into %s", root, source.name, target)
     if out is None:
         shutil.rmtree(target, ignore_errors=True)
@@ -180,7 +167,7 @@ def rebuild(
         path=out,
         differing_files=differing,
         warnings=warnings,
-        provenance_edited=same_format and provenance_edited(ds.provenance),
+        provenance_edited=same_format and provenance_edited(ds.recipe),
         format_differs=not same_format,
         versions_differ=bool(drift),
     )
@@ -195,7 +182,7 @@ def _modified_warning(ds: Dataset) -> list[str]:
 
 
 def _content_diff(recorded: Dataset, rebuilt: Dataset) -> list[Change]:
-    def content(ds: Dataset) -> list[dict[str, Any]]:
-        return [f for f in ds.manifest.entries() if not is_derived(str(f["path"]))]
+    def content(ds: Dataset) -> list[FileEntry]:
+        return [f for f in ds.manifest.files if not is_derived(f.path)]
 
     return compare_files(content(recorded), content(rebuilt))

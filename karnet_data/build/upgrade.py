@@ -3,18 +3,21 @@
 Format 2 stores the image as `struct<bytes, path>` with the Hugging Face features in each shard's schema
 metadata, names the split `validation` (was `val`) and groups shards by split (`data/{split}/`). The
 rows are otherwise the same, so the conversion reads each format-1 shard (its sha256 checked against the
-old manifest), rewrites it through the same ShardWriter as a build, rewrites the meta files and computes
-the manifest and version id afresh. Like a build, it happens in a temporary folder renamed into place
-when whole (build.destination); the old dataset is only read.
+old manifest), divides it by split into shards written as a build writes them (`frame_rows.write_table`),
+writes the meta files through their records and computes the manifest and version id afresh. Like a
+build, it happens in a temporary folder renamed into place when whole (build.destination); the old
+dataset is only read.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -22,17 +25,21 @@ import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.build.destination import check_destination, remove_stale, replace, temp_folder
-from karnet_data.build.placement import split_shard
-from karnet_data.config import canonical_json
 from karnet_data.errors import DatasetError
 from karnet_data.format import integrity
 from karnet_data.format.dataset import format_major
 from karnet_data.format.images import image_value
-from karnet_data.format.metadata import Manifest
+from karnet_data.format.metadata import (
+    DatasetInfo,
+    EpisodeRow,
+    Episodes,
+    Manifest,
+    Provenance,
+    Stats,
+    write_meta,
+)
 from karnet_data.format.schema import (
-    EPISODE_SCHEMA,
     EPISODES_PATH,
-    FRAME_FIELDS,
     IMAGE_TYPE,
     INFO_PATH,
     MANIFEST_PATH,
@@ -41,13 +48,16 @@ from karnet_data.format.schema import (
     SPLITS,
     STATS_PATH,
     frame_schema,
+    schema_table,
     shard_path,
 )
 from karnet_data.format.shards import ShardConfig
 from karnet_data.lineage.commit import write_card_and_manifest
 from karnet_data.lineage.manifest import recipe_id
+from karnet_data.stages.frame_rows import write_table
 
 UPGRADABLE_MAJOR = 1
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -60,27 +70,31 @@ class UpgradeResult:
 
 def upgrade_dataset(old: Path, out: Path, *, overwrite: bool = False) -> UpgradeResult:
     """Convert the format-1 dataset `old` into `out` (format 2); `old` is left untouched."""
-    info = _read_json(old, INFO_PATH)
-    major = format_major(info.get("format_version"))
+    data = _read_json(old, INFO_PATH)
+    major = format_major(data.get("format_version"))
     if major != UPGRADABLE_MAJOR:
         raise DatasetError(
-            f"{old}: format version {info.get('format_version')!r}; `karnet dataset upgrade` converts "
+            f"{old}: format version {data.get('format_version')!r}; `karnet dataset upgrade` converts "
             f"format {UPGRADABLE_MAJOR} datasets to {FORMAT_VERSION}"
             + (", and this one needs no upgrade" if major == format_major(FORMAT_VERSION) else "")
         )
+    info = DatasetInfo.parse(data, old / INFO_PATH)
     manifest = Manifest.parse(_read_json(old, MANIFEST_PATH), old / MANIFEST_PATH)
-    integrity.check_manifest(old, manifest, info["shards"], (INFO_PATH, EPISODES_PATH))
+    integrity.check_manifest(old, manifest, info.shards, (INFO_PATH, EPISODES_PATH))
     target = check_destination(out, overwrite=overwrite, inputs=[old])
     remove_stale(target)
     tmp = temp_folder(target)
     try:
-        config = ShardConfig(**_recorded_shard_config(old))
-        episodes = [_upgrade_episode(old, manifest, row, tmp, config) for row in _episode_rows(old)]
-        written = _write_meta(old, tmp, info, episodes)
+        provenance = Provenance.parse(_read_json(old, PROVENANCE_PATH), old / PROVENANCE_PATH)
+        config = ShardConfig(**_recorded_shard_config(provenance))
+        rows = enumerate(_episode_rows(old))
+        episodes = Episodes(tuple(_upgrade_episode(old, manifest, row, i, tmp, config) for i, row in rows))
+        stats = Stats.parse(_read_json(old, STATS_PATH), old / STATS_PATH)
+        written = _write_meta(old, tmp, info, stats, provenance, episodes)
         replace(tmp, target)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return UpgradeResult(out, str(written["version_id"]), manifest.version_id, int(info["frames"]))
+    return UpgradeResult(out, written.version_id, manifest.version_id, info.frames)
 
 
 def _read_json(root: Path, relpath: str) -> dict[str, Any]:
@@ -94,9 +108,9 @@ def _read_json(root: Path, relpath: str) -> dict[str, Any]:
     return data
 
 
-def _recorded_shard_config(old: Path) -> dict[str, Any]:
+def _recorded_shard_config(provenance: Provenance) -> dict[str, Any]:
     """The shard settings the old build recorded (row groups, compression), so the layout is kept."""
-    recorded = _read_json(old, PROVENANCE_PATH).get("config", {}).get("shards", {})
+    recorded = (provenance.config or {}).get("shards", {})
     return dict(recorded) if isinstance(recorded, dict) else {}
 
 
@@ -120,43 +134,51 @@ def upgrade_table(table: pa.Table) -> pa.Table:
 
 
 def _upgrade_episode(
-    old: Path, manifest: Manifest, row: dict[str, Any], tmp: Path, config: ShardConfig
-) -> dict[str, Any]:
+    old: Path, manifest: Manifest, row: dict[str, Any], index: int, tmp: Path, config: ShardConfig
+) -> EpisodeRow:
+    """The episode's format-1 shard divided into one shard per split it has frames in; its new row."""
     table = upgrade_table(integrity.read_shard(old, manifest, str(row["shard"]), set()).table)
     present = set(table["split"].to_pylist())
     splits = [s for s in SPLITS if s in present]
     targets = [shard_path(s, int(row["episode_index"])) for s in splits]
-    split_shard(table, tmp, targets, splits, config)
-    out = {k: v for k, v in row.items() if k != "shard" and not k.startswith("frames_")}
+    schema = frame_schema(table.column_names)
+    for split, relpath in zip(splits, targets, strict=True):
+        write_table(table.filter(pc.equal(table["split"], split)), tmp / relpath, config, schema)
+    kept = {k: v for k, v in row.items() if k != "shard" and not k.startswith("frames_")}
     frames = {
         f"frames_{_new_split(k[len('frames_') :])}": v for k, v in row.items() if k.startswith("frames_")
     }
-    return {**out, **frames, "shards": targets}
+    return EpisodeRow.parse({**kept, **frames, "shards": targets}, old / EPISODES_PATH, index)
 
 
-def _renamed(counts: dict[str, Any]) -> dict[str, Any]:
+def _renamed(counts: Mapping[str, T]) -> dict[str, T]:
     return {_new_split(k): v for k, v in counts.items()}
 
 
-def _write_meta(old: Path, tmp: Path, info: dict[str, Any], episodes: list[dict[str, Any]]) -> dict[str, Any]:
-    provenance = _read_json(old, PROVENANCE_PATH)
-    provenance = {**provenance, "format_version": FORMAT_VERSION}
-    provenance["recipe_id"] = recipe_id(provenance["config"], provenance["source"], provenance["versions"])
-    info = {
-        **info,
-        "format_version": FORMAT_VERSION,
-        "recipe_id": provenance["recipe_id"],
-        "shards": [s for e in episodes for s in e["shards"]],
-        "splits": _renamed(info["splits"]),
-        "class_histogram": _renamed(info["class_histogram"]),
-        "schema": [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_FIELDS],
-    }
-    stats = _read_json(old, STATS_PATH)
-    table = pa.Table.from_pylist(episodes, schema=EPISODE_SCHEMA)
-    (tmp / STATS_PATH).write_text(canonical_json(stats))
-    (tmp / INFO_PATH).write_text(canonical_json(info))
-    (tmp / PROVENANCE_PATH).write_text(canonical_json(provenance))
-    pq.write_table(table, tmp / EPISODES_PATH, compression="zstd")
-    return write_card_and_manifest(
-        tmp, info=info, episodes=table.to_pylist(), stats=stats, provenance=provenance
+def _recorded(value: T | None, key: str, old: Path) -> T:
+    if value is None:
+        raise DatasetError(f"{old / PROVENANCE_PATH}: missing key '{key}'; rebuild the dataset")
+    return value
+
+
+def _write_meta(
+    old: Path, tmp: Path, info: DatasetInfo, stats: Stats, provenance: Provenance, episodes: Episodes
+) -> Manifest:
+    """The format-2 meta files: the recipe id afresh (it hashes the format), the splits renamed."""
+    recipe = recipe_id(
+        _recorded(provenance.config, "config", old),
+        _recorded(provenance.source, "source", old),
+        _recorded(provenance.versions, "versions", old),
     )
+    provenance = dataclasses.replace(provenance, format_version=FORMAT_VERSION, recipe_id=recipe)
+    info = dataclasses.replace(
+        info,
+        format_version=FORMAT_VERSION,
+        recipe_id=recipe,
+        shards=tuple(s for e in episodes.rows for s in e.shards),
+        splits=_renamed(info.splits),
+        class_histogram=_renamed(info.class_histogram),
+        schema=schema_table(),
+    )
+    write_meta(tmp, stats, info, provenance, episodes)
+    return write_card_and_manifest(tmp)

@@ -28,6 +28,7 @@ from karnet_data import __version__
 from karnet_data.config import canonical_json
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.format.metadata import EpisodeRow
 from karnet_data.format.schema import (
     GNSS_FIELDS,
     IMU_FIELDS,
@@ -230,31 +231,19 @@ def episode_ids(ds: Dataset) -> list[str]:
     return [str(e) for e in ds.episodes().column("episode_id").to_pylist()]
 
 
-def _episode(ds: Dataset, episode_id: str) -> Row:
-    rows: list[Row] = ds.episodes().to_pylist()
-    for row in rows:
-        if row["episode_id"] == episode_id:
-            return row
-    known = ", ".join(str(r["episode_id"]) for r in rows[:5]) + (", ..." if len(rows) > 5 else "")
-    raise DatasetError(
-        f"{ds.root}: no episode {episode_id!r} (its episodes: {known}); "
-        f"list them with `karnet dataset info {ds.root}`"
-    )
-
-
-def _frames(ds: Dataset, episode: Row) -> Iterator[Row]:
+def _frames(ds: Dataset, episode: EpisodeRow) -> Iterator[Row]:
     # an episode's shards, one per split it has frames in, listed in time order (train first)
-    for relpath in (str(p) for p in episode["shards"]):
+    for relpath in episode.shards:
         shard = ds.root / relpath
         if not shard.is_file():
             raise DatasetError(
-                f"{shard}: missing shard of episode {episode['episode_id']!r}; "
+                f"{shard}: missing shard of episode {episode.episode_id!r}; "
                 f"check with `karnet dataset verify {ds.root}`"
             )
         table = ds.read_shard(relpath).table  # sha256 checked on this first read
         for batch in table.to_batches(max_chunksize=FRAME_BATCH):
             for row in batch.to_pylist():
-                if row["episode_id"] == episode["episode_id"]:
+                if row["episode_id"] == episode.episode_id:
                     yield row
 
 
@@ -285,12 +274,12 @@ def _register(writer: Writer, channels: list[Topic]) -> dict[str, int]:
     return channel_ids
 
 
-def _write(stream: IO[bytes], ds: Dataset, episode: Row) -> int:
+def _write(stream: IO[bytes], ds: Dataset, episode: EpisodeRow) -> int:
     writer = Writer(stream, chunk_size=CHUNK_BYTES, compression=COMPRESSION)
     writer.start(profile=PROFILE, library=LIBRARY)
     channels = topics(ds.info.image.codec)
     ids = _register(writer, channels)
-    writer.add_metadata(METADATA_NAME, _metadata(ds, str(episode["episode_id"])))
+    writer.add_metadata(METADATA_NAME, _metadata(ds, episode.episode_id))
     frames = 0
     for row in _frames(ds, episode):
         t_ns, sequence = int(row["t_ns"]), int(row["frame_index"])
@@ -311,7 +300,7 @@ def _write(stream: IO[bytes], ds: Dataset, episode: Row) -> int:
 
 def write_episode_mcap(ds: Dataset, episode_id: str, out: Path, *, overwrite: bool = False) -> Path:
     """Write one episode to `out` (replaced only once complete, and only with `overwrite`); return `out`."""
-    episode = _episode(ds, episode_id)
+    episode = ds.episode(episode_id)
     if out.is_dir():
         raise DatasetError(f"{out}: is a folder; pass a file name such as {out / (episode_id + '.mcap')}")
     _refuse_existing([out], overwrite)

@@ -15,7 +15,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -24,6 +24,7 @@ import pyarrow as pa
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset
 from karnet_data.format.images import decode_image, image_bytes
+from karnet_data.format.metadata import EpisodeRow
 from karnet_data.format.schema import GNSS_FIELDS, NUM_CLASSES, SHEETS_DIR
 from karnet_data.records import FloatArray
 from karnet_data.stages.actions import class_table
@@ -91,42 +92,30 @@ def write_sheet(
 # --- reading --------------------------------------------------------------------------------------
 
 
-def _episode_row(ds: Dataset, episode_id: str) -> dict[str, Any]:
-    rows: list[dict[str, Any]] = ds.episodes().to_pylist()
-    for row in rows:
-        if row["episode_id"] == episode_id:
-            return row
-    known = ", ".join(str(r["episode_id"]) for r in rows[:5]) + (", ..." if len(rows) > 5 else "")
-    raise DatasetError(
-        f"{ds.root}: no episode {episode_id!r} (its episodes: {known}); "
-        f"list them with `karnet dataset info {ds.root}`"
-    )
-
-
-def _frames(ds: Dataset, row: dict[str, Any]) -> pa.Table:
+def _frames(ds: Dataset, row: EpisodeRow) -> pa.Table:
     """The episode's frames from its shards (one per split it has frames in), in time order."""
     parts = []
-    for relpath in (str(p) for p in row["shards"]):
+    for relpath in row.shards:
         table = ds.read_shard(relpath, [*_COLUMNS, "image"]).table  # sha256 checked on the first read
-        mask = np.asarray(table.column("episode_id").to_numpy(zero_copy_only=False) == row["episode_id"])
+        mask = np.asarray(table.column("episode_id").to_numpy(zero_copy_only=False) == row.episode_id)
         parts.append(table.filter(pa.array(mask)))
     frames = pa.concat_tables(parts)
     if frames.num_rows == 0:
-        raise DatasetError(f"{ds.root}: episode {row['episode_id']!r} has no frames in its shards")
+        raise DatasetError(f"{ds.root}: episode {row.episode_id!r} has no frames in its shards")
     return frames.sort_by("t_ns")
 
 
 def read_episode(ds: Dataset, episode_id: str) -> EpisodeView:
-    row = _episode_row(ds, episode_id)
+    row = ds.episode(episode_id)
     table = _frames(ds, row)
     t_ns = table.column("t_ns").to_numpy()
     corrected = np.asarray(table.column("ekf_corrected").to_pylist(), dtype=np.float64)  # (N, 4)
     lat, lon, alt = (table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in GNSS_FIELDS)
     fresh = ~(np.isnan(lat) | np.isnan(lon) | np.isnan(alt))  # null (stale) fixes read as NaN
-    origin = (row["ekf_origin_lat_deg"], row["ekf_origin_lon_deg"], row["ekf_origin_alt_m"])
-    if fresh.any() and all(v is not None for v in origin):
+    origin = (row.ekf_origin_lat_deg, row.ekf_origin_lon_deg, row.ekf_origin_alt_m)
+    if fresh.any():
         fixes = geodetic_to_enu(lat[fresh], lon[fresh], alt[fresh], origin)[:, :2]
-    else:  # a drive without GNSS, or an origin not recorded: the track alone
+    else:  # a drive without fresh GNSS fixes: the track alone
         fixes = np.empty((0, 2))
     return EpisodeView(
         episode_id=episode_id,

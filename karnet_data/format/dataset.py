@@ -1,9 +1,10 @@
 """Open a dataset written by the pipeline, in a folder or on object storage: meta files (typed), shards.
 
-info.json and manifest.json are parsed into records (format/metadata.py); stats.json is read a column at
-a time (`column_stats`); provenance.json is the recipe, kept as recorded JSON for the rebuild to turn back
-into configs. Opening checks the manifest cheaply and reading a shard checks its sha256 the first time
-(format/integrity.py), so no command reads a damaged dataset without saying which file is damaged.
+The meta files are parsed into their records (format/metadata.py) when a dataset is opened: info.json,
+stats.json, manifest.json and provenance.json (the recipe, whose recorded source and config a rebuild
+turns back into configs); meta/episodes.parquet when asked for. Opening checks the manifest cheaply and
+reading a shard checks its sha256 the first time (format/integrity.py), so no command reads a damaged
+dataset without saying which file is damaged.
 
 Files are read through a `Store` (format/store.py): a local folder, or a URL such as `s3://bucket/ds`.
 On an object store the manifest is the commit point (an upload writes it last, build/publish.py), so a
@@ -24,7 +25,17 @@ import pyarrow.parquet as pq
 from karnet_data import FORMAT_VERSION
 from karnet_data.errors import DatasetError
 from karnet_data.format import integrity
-from karnet_data.format.metadata import ColumnStats, DatasetInfo, Manifest
+from karnet_data.format.metadata import (
+    ColumnStats,
+    ContentMeta,
+    DatasetInfo,
+    EpisodeRow,
+    Episodes,
+    JsonObject,
+    Manifest,
+    Provenance,
+    Stats,
+)
 from karnet_data.format.schema import (
     EPISODES_PATH,
     INFO_PATH,
@@ -45,9 +56,9 @@ SUMMARY_KEYS = (
 class Dataset:
     store: Store  # where its files are read: a local folder or a URL
     info: DatasetInfo
-    stats: dict[str, Any]  # stats.json as read; typed per column by `column_stats`
+    stats: Stats
     manifest: Manifest
-    provenance: dict[str, Any]  # the recipe: source description, config dicts, library versions
+    recipe: Provenance  # provenance.json: source description, config, library versions
     # shards whose sha256 this process has checked (read_shard); a worker's copy starts from the parent's
     verified: set[str] = field(default_factory=set, compare=False, repr=False)
 
@@ -81,7 +92,12 @@ class Dataset:
 
     @property
     def recipe_id(self) -> str:
-        return str(self.provenance["recipe_id"])
+        return self.recipe.recipe_id
+
+    @property
+    def provenance(self) -> JsonObject:
+        """provenance.json as written, for what quotes the recipe whole (run reports, MCAP metadata)."""
+        return self.recipe.to_json()
 
     def shard_paths(self) -> list[Path]:
         return [self.root / name for name in self.info.shards]
@@ -90,41 +106,42 @@ class Dataset:
         """A shard (`data/shard-00000.parquet`), its sha256 checked on the first read in this process."""
         return integrity.read_shard(self.store, self.manifest, relpath, self.verified, columns)
 
-    def open_shard(self, relpath: str) -> pq.ParquetFile:
-        """A shard opened for reading row groups (range requests on object storage); not hashed here."""
-        return pq.ParquetFile(self.store.open_input(integrity.inside_store(self.store, relpath)))
-
     def episodes(self) -> pa.Table:
-        integrity.inside_store(self.store, EPISODES_PATH)
-        path = self.show(EPISODES_PATH)
-        if not self.store.is_file(EPISODES_PATH):
-            raise DatasetError(
-                f"{path}: missing; the dataset is incomplete, rebuild it with `karnet dataset rebuild`"
-            )
-        try:
-            return pq.read_table(pa.BufferReader(self.store.read_bytes(EPISODES_PATH)))
-        except (pa.ArrowException, OSError) as err:
-            raise DatasetError(
-                f"{path}: unreadable ({err}); run `karnet dataset verify {self.where}`"
-            ) from None
+        """meta/episodes.parquet as a table (`episode_rows` for typed rows)."""
+        return _read_episodes(self.store)
+
+    def episode_rows(self) -> tuple[EpisodeRow, ...]:
+        """meta/episodes.parquet as typed rows, in episode order."""
+        return Episodes.parse(self.episodes(), message_path(self.store, EPISODES_PATH)).rows
+
+    def episode(self, episode_id: str) -> EpisodeRow:
+        """The row of `episode_id`; a DatasetError lists some of the ids there are."""
+        rows = self.episode_rows()
+        found = next((row for row in rows if row.episode_id == episode_id), None)
+        if found is not None:
+            return found
+        known = ", ".join(r.episode_id for r in rows[:5]) + (", ..." if len(rows) > 5 else "")
+        raise DatasetError(
+            f"{self.root}: no episode {episode_id!r} (its episodes: {known}); "
+            f"list them with `karnet dataset info {self.root}`"
+        )
 
     def summary(self) -> dict[str, Any]:
         """What `karnet dataset info` shows and reports quote: ids, sizes, splits, classes, EKF error."""
+        info = self.info.to_json()
         return {
             "path": self.where,
             "version_id": self.version_id,
             "recipe_id": self.recipe_id,
-            **{key: self.info.raw[key] for key in SUMMARY_KEYS},
+            **{key: info.get(key) for key in SUMMARY_KEYS},
         }
 
     def column_stats(self, column: str) -> ColumnStats:
         """Train-split statistics of one scalar column (`ekf_corrected[2]` for list entries)."""
-        path = message_path(self.store, STATS_PATH)
-        try:
-            data = self.stats["columns"][column]
-        except (KeyError, TypeError):
-            raise DatasetError(f"{path}: no statistics for column {column!r}") from None
-        return ColumnStats.parse(data, path, column)
+        stats = self.stats.columns.get(column)
+        if stats is None:
+            raise DatasetError(f"{message_path(self.store, STATS_PATH)}: no statistics for column {column!r}")
+        return stats
 
 
 def message_path(store: Store, relpath: str) -> Path:
@@ -133,6 +150,19 @@ def message_path(store: Store, relpath: str) -> Path:
     if store.local is not None:
         return store.local / relpath
     return cast(Path, store.show(relpath))
+
+
+def _read_episodes(store: Store) -> pa.Table:
+    integrity.inside_store(store, EPISODES_PATH)
+    path = store.show(EPISODES_PATH)
+    if not store.is_file(EPISODES_PATH):
+        raise DatasetError(
+            f"{path}: missing; the dataset is incomplete, rebuild it with `karnet dataset rebuild`"
+        )
+    try:
+        return pq.read_table(pa.BufferReader(store.read_bytes(EPISODES_PATH)))
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(f"{path}: unreadable ({err}); run `karnet dataset verify {store.where}`") from None
 
 
 def _read_json(store: Store, relpath: str) -> dict[str, Any]:
@@ -178,6 +208,17 @@ def check_format_version(root: Path | str, version: object) -> None:
     )
 
 
+def read_content_meta(path: Path | str | Store) -> ContentMeta:
+    """info, stats, provenance and episodes as written, manifest or not (a build writes it after them)."""
+    store = open_store(path)
+    return ContentMeta(
+        info=DatasetInfo.parse(_read_json(store, INFO_PATH), message_path(store, INFO_PATH)),
+        stats=Stats.parse(_read_json(store, STATS_PATH), message_path(store, STATS_PATH)),
+        provenance=Provenance.parse(_read_json(store, PROVENANCE_PATH), message_path(store, PROVENANCE_PATH)),
+        episodes=Episodes.parse(_read_episodes(store), message_path(store, EPISODES_PATH)),
+    )
+
+
 def open_dataset(path: Path | str | Store, *, check: bool = True) -> Dataset:
     """Read a dataset's meta files; raise DatasetError naming what is missing and how to fix it.
 
@@ -193,20 +234,26 @@ def open_dataset(path: Path | str | Store, *, check: bool = True) -> Dataset:
             f"{root}: no such dataset folder; build one with `karnet ingest highway --out {root}`"
         )
     # on object storage the manifest, written last, says whether the upload finished: read it first
-    manifest = _read_json(store, MANIFEST_PATH) if store.remote else None
-    info = _read_json(store, INFO_PATH)
-    check_format_version(store.local if store.local is not None else store.where, info.get("format_version"))
-    ds = Dataset(
-        store=store,
-        info=DatasetInfo.parse(info, message_path(store, INFO_PATH)),
-        stats=_read_json(store, STATS_PATH),
-        manifest=Manifest.parse(
-            manifest if manifest is not None else _read_json(store, MANIFEST_PATH),
-            message_path(store, MANIFEST_PATH),
-        ),
-        provenance=_read_json(store, PROVENANCE_PATH),
+    manifest_data = _read_json(store, MANIFEST_PATH) if store.remote else None
+    info_data = _read_json(store, INFO_PATH)
+    check_format_version(
+        store.local if store.local is not None else store.where, info_data.get("format_version")
     )
+    info = DatasetInfo.parse(info_data, message_path(store, INFO_PATH))
+    stats = _read_json(store, STATS_PATH)
+    manifest = Manifest.parse(
+        manifest_data if manifest_data is not None else _read_json(store, MANIFEST_PATH),
+        message_path(store, MANIFEST_PATH),
+    )
+    provenance = _read_json(store, PROVENANCE_PATH)
     if check:
         meta = (INFO_PATH, STATS_PATH, MANIFEST_PATH, PROVENANCE_PATH, EPISODES_PATH)
-        integrity.check_manifest(store, ds.manifest, ds.info.shards, meta)
-    return ds
+        integrity.check_manifest(store, manifest, info.shards, meta)
+    # parsed once the manifest has vouched for them: a changed file is named as changed, not as malformed
+    return Dataset(
+        store=store,
+        info=info,
+        stats=Stats.parse(stats, message_path(store, STATS_PATH)),
+        manifest=manifest,
+        recipe=Provenance.parse(provenance, message_path(store, PROVENANCE_PATH)),
+    )

@@ -96,6 +96,13 @@ FRAME_FIELDS = pa.schema(
         pa.field("split", pa.string(), nullable=False),
     ]
 )
+
+
+def schema_table() -> list[dict[str, object]]:
+    """The frame columns as info.json lists them: name, Arrow type and whether null is allowed."""
+    return [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_FIELDS]
+
+
 FRAME_FEATURES = hf_features(FRAME_FIELDS, images=("image",), class_labels={"action_class": CLASS_NAMES})
 # What a shard's file declares: every field nullable, as `datasets` writes them (it takes the features of
 # the metadata only for fields equal to its own, nullability included), and the features in the metadata.

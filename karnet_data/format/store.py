@@ -81,13 +81,16 @@ class Store:
             return Store(str(self.local / relpath), local=self.local / relpath)
         return Store(_join_url(self.where, relpath), fs=self.fs, base=self.key(relpath))
 
-    def _fs(self) -> pafs.FileSystem:
-        assert self.fs is not None, "a local store has no pyarrow file system"
+    @property
+    def filesystem(self) -> pafs.FileSystem:
+        """The pyarrow file system of a remote dataset (`key` paths inside it); a folder has none."""
+        if self.fs is None:
+            raise StoreError(f"{self.where}: not a remote location")
         return self.fs
 
     def info(self, relpath: str) -> pafs.FileInfo:
         try:
-            return self._fs().get_file_info(self.key(relpath))
+            return self.filesystem.get_file_info(self.key(relpath))
         except (OSError, pa.ArrowException) as err:
             raise self.unreachable(relpath, err) from None
 
@@ -108,7 +111,7 @@ class Store:
         if self.local is not None:
             return (self.local / relpath).read_bytes()
         try:
-            with self._fs().open_input_stream(self.key(relpath)) as stream:
+            with self.filesystem.open_input_stream(self.key(relpath)) as stream:
                 data: bytes = stream.read()
                 return data
         except FileNotFoundError:
@@ -121,7 +124,7 @@ class Store:
         if self.local is not None:
             return sha256_file(self.local / relpath)
         try:
-            with self._fs().open_input_stream(self.key(relpath)) as stream:
+            with self.filesystem.open_input_stream(self.key(relpath)) as stream:
                 return sha256_stream(stream, CHUNK_BYTES)
         except (OSError, pa.ArrowException) as err:
             raise self.unreachable(relpath, err) from None
@@ -131,7 +134,7 @@ class Store:
         if self.local is not None:
             return str(self.local / relpath)
         try:
-            return self._fs().open_input_file(self.key(relpath))
+            return self.filesystem.open_input_file(self.key(relpath))
         except (OSError, pa.ArrowException) as err:
             raise self.unreachable(relpath, err) from None
 
@@ -147,7 +150,7 @@ class Store:
     def _listing(self) -> Iterator[tuple[str, pafs.FileInfo]]:
         selector = pafs.FileSelector(self.base, recursive=True, allow_not_found=True)
         try:
-            infos = self._fs().get_file_info(selector)
+            infos = self.filesystem.get_file_info(selector)
         except (OSError, pa.ArrowException) as err:
             raise self.unreachable("", err) from None
         prefix = f"{self.base}/" if self.base else ""

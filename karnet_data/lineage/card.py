@@ -1,16 +1,21 @@
 """The data card: Hugging Face YAML header plus datasheet sections, generated from the meta files.
 
-Every number comes from info.json, episodes.parquet, stats.json and provenance.json, so a card can be
-regenerated at any time (`karnet dataset card DIR`) and always matches the data.
+Every number comes from info.json, episodes.parquet, stats.json and provenance.json (their records,
+`format.metadata.ContentMeta`), so a card can be regenerated at any time (`karnet dataset card DIR`) and
+always matches the data.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from karnet_data.format.schema import DATA_DIR, SHEETS_DIR, SPLITS
+from karnet_data.errors import DatasetError
+from karnet_data.format.metadata import ContentMeta, DatasetInfo, EpisodeRow, Provenance, Stats
+from karnet_data.format.schema import DATA_DIR, INFO_PATH, PROVENANCE_PATH, SHEETS_DIR, SPLITS
+
+T = TypeVar("T")
 
 _SOURCE_TEXT = {
     "highway": (
@@ -31,21 +36,28 @@ def _fmt(value: Any, digits: int = 3) -> str:
     return str(value)
 
 
-def rebuild_command(provenance: dict[str, Any]) -> str:
+def rebuild_command(provenance: Provenance) -> str:
     """What rebuilds the dataset: its `karnet ingest` command where flags say the whole recipe (highway),
     else `karnet dataset rebuild` of the dataset, which reads the recipe from provenance.json."""
-    described = provenance["source"]
+    described = _recorded(provenance.source, f"{PROVENANCE_PATH}: source")
     if described.get("name") == "highway":
         from karnet_data.sources.highway.command import ingest_command  # lazy: the simulator's imports
 
-        command = ingest_command(described, provenance["config"])
+        command = ingest_command(described, _recorded(provenance.config, f"{PROVENANCE_PATH}: config"))
         if command is not None:
             return command
     return "karnet dataset rebuild DIR --out NEW" + (" --sources FOLDER" if described.get("files") else "")
 
 
-def _yaml_header(info: dict[str, Any], provenance: dict[str, Any], version_id: str) -> str:
-    source = info["source"]
+def _recorded(value: T | None, where: str) -> T:
+    """A part of the meta files the card needs: every build writes it, a hand-made dataset may not."""
+    if value is None:
+        raise DatasetError(f"{where}: not recorded, so no card can be made; rebuild the dataset")
+    return value
+
+
+def _yaml_header(info: DatasetInfo, provenance: Provenance, version_id: str) -> str:
+    source = str(info.source)
     return "\n".join(
         [
             "---",
@@ -63,8 +75,8 @@ def _yaml_header(info: dict[str, Any], provenance: dict[str, Any], version_id: s
             "- config_name: default",
             "  data_files:",
             *(f"  - split: {s}\n    path: {DATA_DIR}/{s}/*.parquet" for s in SPLITS),
-            f"karnet_format_version: '{info['format_version']}'",
-            f"karnet_recipe_id: {provenance['recipe_id']}",
+            f"karnet_format_version: '{info.format_version}'",
+            f"karnet_recipe_id: {provenance.recipe_id}",
             f"karnet_version_id: {version_id}",
             f"karnet_recipe: '{rebuild_command(provenance)}'",
             "---",
@@ -73,29 +85,29 @@ def _yaml_header(info: dict[str, Any], provenance: dict[str, Any], version_id: s
     )
 
 
-def _split_table(info: dict[str, Any]) -> list[str]:
+def _split_table(info: DatasetInfo) -> list[str]:
     lines = ["| split | episodes | frames |", "|---|---:|---:|"]
     for s in SPLITS:
-        lines.append(f"| {s} | {info['splits'][s]['episodes']} | {info['splits'][s]['frames']} |")
+        lines.append(f"| {s} | {info.splits[s].episodes} | {info.splits[s].frames} |")
     return lines
 
 
-def _class_table(info: dict[str, Any]) -> list[str]:
+def _class_table(info: DatasetInfo) -> list[str]:
     lines = [
         "| class | steering | acceleration | label | " + " | ".join(SPLITS) + " |",
         "|---:|---|---|---|" + "---:|" * len(SPLITS),
     ]
-    for row in info["class_table"]:
+    for row in info.class_table or []:
         c = int(row["class"])
-        counts = " | ".join(str(info["class_histogram"][s][c]) for s in SPLITS)
+        counts = " | ".join(str(info.class_histogram[s][c]) for s in SPLITS)
         lines.append(f"| {c} | {row['steering_bin']} | {row['accel_bin']} | {row['label']} | {counts} |")
-    filled = sum(1 for c in range(9) if sum(info["class_histogram"][s][c] for s in SPLITS) > 0)
+    filled = sum(1 for c in range(9) if sum(info.class_histogram[s][c] for s in SPLITS) > 0)
     lines.append("")
     lines.append(f"{filled} of the 9 classes are present.")
     return lines
 
 
-def _counts_table(title: str, counts: dict[str, int]) -> list[str]:
+def _counts_table(title: str, counts: dict[str, int] | None) -> list[str]:
     if not counts:
         return [f"{title}: none."]
     lines = [f"| {title} | frames or samples |", "|---|---:|"]
@@ -103,8 +115,11 @@ def _counts_table(title: str, counts: dict[str, int]) -> list[str]:
     return lines
 
 
-def _ekf_lines(info: dict[str, Any], provenance: dict[str, Any]) -> list[str]:
-    ekf, cfg = info["ekf"], provenance["config"]["ekf"]
+def _ekf_lines(info: DatasetInfo, provenance: Provenance) -> list[str]:
+    ekf, cfg = (
+        _recorded(info.ekf, f"{INFO_PATH}: ekf"),
+        _recorded(provenance.config, f"{PROVENANCE_PATH}: config")["ekf"],
+    )
     lines = [
         "An error-state EKF (nominal position, velocity, orientation; 9-D error state) runs once per",
         "episode, offline and in time order: the IMU predicts with each sample's real dt, GNSS position",
@@ -124,15 +139,15 @@ def _ekf_lines(info: dict[str, Any], provenance: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _episode_table(episodes: list[dict[str, Any]]) -> list[str]:
+def _episode_table(episodes: Sequence[EpisodeRow]) -> list[str]:
     lines = [
         "| episode | frames | train | validation | test | EKF pos RMSE (m) | GNSS gaps |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for e in episodes:
+        frames = " | ".join(str(e.split_frames[s]) for s in SPLITS)
         lines.append(
-            f"| {e['episode_id']} | {e['frames']} | {e['frames_train']} | {e['frames_validation']} | {e['frames_test']} "
-            f"| {_fmt(e['ekf_position_rmse_m'])} | {e['gnss_gaps']} |"
+            f"| {e.episode_id} | {e.frames} | {frames} | {_fmt(e.ekf_position_rmse_m)} | {e.gnss_gaps} |"
         )
     return lines
 
@@ -155,10 +170,10 @@ _SPLIT_TEXT = {
 }
 
 
-def _stats_names(stats: dict[str, Any]) -> str:
+def _stats_names(stats: Stats) -> str:
     """`name`, or `name[0..k]` for a list column, per column of stats.json in its order."""
     widths: dict[str, int] = {}
-    for key in stats["columns"]:
+    for key in stats.columns:
         base = key.split("[")[0]
         widths[base] = widths.get(base, 0) + int("[" in key)
     return ", ".join(f"`{b}[0..{n - 1}]`" if n else f"`{b}`" for b, n in widths.items())
@@ -179,26 +194,22 @@ def _sheet_lines(sheets: Sequence[str]) -> list[str]:
     ]
 
 
-def render_card(
-    info: dict[str, Any],
-    episodes: list[dict[str, Any]],
-    stats: dict[str, Any],
-    provenance: dict[str, Any],
-    version_id: str,
-    sheets: Sequence[str] = (),
-) -> str:
+def render_card(meta: ContentMeta, version_id: str, sheets: Sequence[str] = ()) -> str:
     """`sheets`: the contact sheets present (`sheet_files`), linked below the episode table."""
-    source = info["source"]
-    described = provenance["source"]
+    info, stats, provenance, image = meta.info, meta.stats, meta.provenance, meta.info.image
+    source = str(info.source)
+    described = _recorded(provenance.source, f"{PROVENANCE_PATH}: source")
+    config = _recorded(provenance.config, f"{PROVENANCE_PATH}: config")
+    versions = _recorded(provenance.versions, f"{PROVENANCE_PATH}: versions")
     sections = [
         _yaml_header(info, provenance, version_id),
         f"# karnet dataset: {source}",
         "",
         f"- version id: `{version_id}`",
-        f"- recipe id: `{provenance['recipe_id']}`",
-        f"- format version: {info['format_version']}; built by karnet {provenance['versions'].get('karnet')}",
-        f"- {info['episodes']} episodes, {info['frames']} frames at {info['fps']} Hz, "
-        f"{info['image']['width']}x{info['image']['height']} grayscale {info['image']['codec']}",
+        f"- recipe id: `{provenance.recipe_id}`",
+        f"- format version: {info.format_version}; built by karnet {versions.get('karnet')}",
+        f"- {info.episodes} episodes, {info.frames} frames at {info.fps} Hz, "
+        f"{image.width}x{image.height} grayscale {image.codec}",
         "",
         "## Motivation",
         "Training and evaluating the KARNet world model (Manjunatha et al.): an autoencoder, a GRU that",
@@ -223,7 +234,7 @@ def render_card(
         "Straight (through a junction) means nothing on a highway and needs a map: never derived. Null,",
         "never zero, where the horizon runs past the episode's last frame.",
         "",
-        f"Splits ({info['split_method']}): {_SPLIT_TEXT.get(info['split_method'], '')}",
+        f"Splits ({info.split_method}): {_SPLIT_TEXT.get(str(info.split_method), '')}",
         "",
         *_split_table(info),
         "",
@@ -246,30 +257,30 @@ def render_card(
         "Alignment: "
         + ", ".join(
             f"{name} {spec['method']} within {spec['tolerance_ms']} ms ({'required' if spec['required'] else 'optional'})"
-            for name, spec in sorted(provenance["config"]["align"].items())
+            for name, spec in sorted(config["align"].items())
         )
         + ".",
         "",
-        *_counts_table("frames dropped because of", info["dropped"]),
+        *_counts_table("frames dropped because of", info.dropped),
         "",
-        *_counts_table("frames with a null optional signal", info["null"]),
+        *_counts_table("frames with a null optional signal", info.null),
         "",
-        *_counts_table("stamp repairs and skips", info["repairs"]),
+        *_counts_table("stamp repairs and skips", info.repairs),
         "",
         "### EKF",
         *_ekf_lines(info, provenance),
         "",
-        f"### Images\nGrayscale, {info['image']['resize']} to {info['image']['width']}x{info['image']['height']}, "
-        f"{info['image']['codec']} ({'lossless' if info['image']['codec'] == 'png' else 'lossy'}).",
+        f"### Images\nGrayscale, {image.resize} to {image.width}x{image.height}, "
+        f"{image.codec} ({'lossless' if image.codec == 'png' else 'lossy'}).",
         "",
         "### Episodes",
-        *_episode_table(episodes),
+        *_episode_table(meta.episodes.rows),
         *_sheet_lines(sheets),
         "",
         "## Uses",
         "Pre-training the autoencoder, training KARNet with fusion none / early / late, and the nine-class",
         "action classifier (`karnet train`, `karnet eval-classifier`, `karnet reproduce`). Normalisation",
-        f"constants are in `meta/stats.json` (train split only, {len(stats['columns'])} columns: "
+        f"constants are in `meta/stats.json` (train split only, {len(stats.columns)} columns: "
         f"{_stats_names(stats)}).",
         "Synthetic data is not a substitute for real driving in any safety argument.",
         "",
@@ -284,7 +295,7 @@ def render_card(
         "with `karnet dataset rebuild DIR --check`, which finds source files by name and sha256 next to DIR",
         "or under `--sources FOLDER`; the same sources, config and library versions give the same version",
         "id, wherever the sources lie. Library versions: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(provenance["versions"].items()))
+        + ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))
         + ".",
         "",
     ]

@@ -8,51 +8,36 @@ manifest, so it never blesses damage.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any
 
-from karnet_data.config import canonical_json
 from karnet_data.errors import DatasetError
-from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.format.dataset import Dataset, open_dataset, read_content_meta
+from karnet_data.format.metadata import Manifest, write_meta
 from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH, is_derived
 from karnet_data.lineage.card import render_card, sheet_files
 from karnet_data.lineage.diff import Change, compare_files
 from karnet_data.lineage.manifest import build_manifest, with_derived
 
 
-def write_card_and_manifest(
-    root: Path,
-    *,
-    info: dict[str, Any],
-    episodes: list[dict[str, Any]],
-    stats: dict[str, Any],
-    provenance: dict[str, Any],
-) -> dict[str, Any]:
+def write_card_and_manifest(root: Path) -> Manifest:
     """Write the card (which quotes the version id of the content files), then the manifest; return it.
 
-    `info`, `stats` and `provenance` are the meta files' JSON objects, `episodes` the rows of
-    episodes.parquet, all as written to `root`.
+    The card is rendered from the meta files as written under `root`, so a build's card and a
+    refresh's are the same text.
     """
     content = build_manifest(root, exclude_derived=True)
-    info, stats, provenance = (_as_written(d) for d in (info, stats, provenance))
-    card = render_card(info, episodes, stats, provenance, str(content["version_id"]), sheet_files(root))
+    meta = read_content_meta(root)
+    card = render_card(meta, content.version_id, sheet_files(root))
     (root / CARD_PATH).write_text(card)
     manifest = with_derived(root, content)  # the content files are hashed once
-    (root / MANIFEST_PATH).write_text(canonical_json(manifest))
+    write_meta(root, manifest)
     return manifest
-
-
-def _as_written(data: dict[str, Any]) -> dict[str, Any]:
-    """`data` as its JSON file reads back (sorted keys, lists): a build's card and a refresh's are equal."""
-    loaded: dict[str, Any] = json.loads(canonical_json(data))
-    return loaded
 
 
 def content_changes(ds: Dataset) -> list[Change]:
     """Content files (data/, meta/) that differ from the manifest; derived files are ignored."""
-    recorded = [f for f in ds.manifest.entries() if not is_derived(str(f["path"]))]
-    current = build_manifest(ds.root, exclude_derived=True)["files"]
+    recorded = [f for f in ds.manifest.files if not is_derived(f.path)]
+    current = build_manifest(ds.root, exclude_derived=True).files
     return compare_files(recorded, current)
 
 
@@ -67,18 +52,12 @@ def check_content(ds: Dataset) -> None:
         )
 
 
-def refresh_derived(root: Path, *, check: bool = True) -> dict[str, Any]:
+def refresh_derived(root: Path, *, check: bool = True) -> Manifest:
     """Regenerate the card and the manifest (which then lists the MCAP files); the version id is kept."""
     ds = open_dataset(root)
     if check:
         check_content(ds)
-    manifest = write_card_and_manifest(
-        root,
-        info=dict(ds.info.raw),
-        episodes=ds.episodes().to_pylist(),
-        stats=ds.stats,
-        provenance=ds.provenance,
-    )
-    if manifest["version_id"] != ds.version_id:
+    manifest = write_card_and_manifest(root)
+    if manifest.version_id != ds.version_id:
         raise DatasetError(f"{root}: version id changed on refresh; run `karnet dataset verify {root}`")
     return manifest

@@ -11,12 +11,14 @@ are compared: a version id read from a manifest says nothing about files changed
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.format.integrity import IntegrityError
+from karnet_data.format.metadata import FileEntry
 from karnet_data.format.schema import is_derived
 from karnet_data.lineage.manifest import verify
 
@@ -122,30 +124,35 @@ def compare_values(before: dict[str, Any], after: dict[str, Any]) -> list[Change
     return changes
 
 
-def compare_files(before: list[dict[str, Any]], after: list[dict[str, Any]]) -> list[Change]:
+def compare_files(before: Sequence[FileEntry], after: Sequence[FileEntry]) -> list[Change]:
     """Manifest entries by path; the values compared are {sha256, size}."""
 
-    def by_path(files: list[dict[str, Any]]) -> dict[str, Any]:
-        return {str(f["path"]): {"sha256": f["sha256"], "size": f["size"]} for f in files}
+    def by_path(files: Sequence[FileEntry]) -> dict[str, Any]:
+        return {f.path: {"sha256": f.sha256, "size": f.size} for f in files}
 
     return compare_values(by_path(before), by_path(after))
 
 
 def recipe_of(ds: Dataset) -> dict[str, Any]:
-    p = ds.provenance
-    recipe = {k: p.get(k) for k in ("source", "config", "versions", "format_version")}
+    p = ds.recipe
+    recipe = {
+        "source": p.source,
+        "config": p.config,
+        "versions": p.versions,
+        "format_version": p.format_version,
+    }
     return flatten(recipe)
 
 
 def _episodes(ds: Dataset) -> dict[str, dict[str, Any]]:
     shas = {f.path: f.sha256 for f in ds.manifest.files}
     return {
-        str(e["episode_id"]): {
-            "shards": e["shards"],
-            "sha256": [shas.get(str(shard)) for shard in e["shards"]],
-            "frames": e["frames"],
+        e.episode_id: {
+            "shards": list(e.shards),
+            "sha256": [shas.get(shard) for shard in e.shards],
+            "frames": e.frames,
         }
-        for e in ds.episodes().to_pylist()
+        for e in ds.episode_rows()
     }
 
 
@@ -159,10 +166,10 @@ def compare_episodes(a: Dataset, b: Dataset) -> EpisodeChanges:
 
 
 def compare_stats(a: Dataset, b: Dataset) -> list[StatChange]:
-    ca, cb = a.stats.get("columns", {}), b.stats.get("columns", {})
+    ca, cb = a.stats.columns, b.stats.columns
     changes = []
     for column in sorted(set(ca) | set(cb)):
-        sa, sb = ca.get(column, {}), cb.get(column, {})
+        sa, sb = (c[column].to_json() if column in c else {} for c in (ca, cb))
         for field in sorted(set(sa) | set(sb)):
             if sa.get(field) != sb.get(field):
                 changes.append(StatChange(column, field, sa.get(field), sb.get(field)))
@@ -197,8 +204,8 @@ def open_comparable(path: Path | str) -> Dataset:
 def diff_datasets(path_a: Path | str, path_b: Path | str) -> DatasetDiff:
     """Compare two datasets (folders or URLs); raises DatasetError if either is not a dataset or fails verification."""
     a, b = open_comparable(path_a), open_comparable(path_b)
-    info_a = flatten({k: v for k, v in a.info.raw.items() if k not in _INFO_SKIPPED}, "info")
-    info_b = flatten({k: v for k, v in b.info.raw.items() if k not in _INFO_SKIPPED}, "info")
+    info_a = flatten({k: v for k, v in a.info.to_json().items() if k not in _INFO_SKIPPED}, "info")
+    info_b = flatten({k: v for k, v in b.info.to_json().items() if k not in _INFO_SKIPPED}, "info")
     return DatasetDiff(
         a=str(path_a),
         b=str(path_b),
@@ -207,7 +214,7 @@ def diff_datasets(path_a: Path | str, path_b: Path | str) -> DatasetDiff:
         recipe=compare_values(recipe_of(a), recipe_of(b)),
         info=compare_values(info_a, info_b),
         episodes=compare_episodes(a, b),
-        files=compare_files(a.manifest.entries(), b.manifest.entries()),
+        files=compare_files(a.manifest.files, b.manifest.files),
         stats=compare_stats(a, b),
     )
 

@@ -12,12 +12,14 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import platform
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from karnet_data import FORMAT_VERSION, __version__
 from karnet_data.config import canonical_json, digest
-from karnet_data.format.metadata import Manifest
+from karnet_data.format.metadata import FileEntry, Manifest
 from karnet_data.format.schema import MANIFEST_PATH, is_derived
 from karnet_data.format.store import Store, open_store
 from karnet_data.records import sha256_file
@@ -58,26 +60,25 @@ def list_files(root: Path) -> list[str]:
     return sorted(p for p in paths if p != MANIFEST_PATH)
 
 
-def file_entry(root: Path, relpath: str) -> dict[str, Any]:
+def file_entry(root: Path, relpath: str) -> FileEntry:
     path = root / relpath
-    return {"path": relpath, "size": path.stat().st_size, "sha256": sha256_file(path)}
+    return FileEntry(path=relpath, size=path.stat().st_size, sha256=sha256_file(path))
 
 
-def version_id_of(files: list[dict[str, Any]]) -> str:
-    content = [f for f in sorted(files, key=lambda f: str(f["path"])) if not is_derived(str(f["path"]))]
+def version_id_of(files: Sequence[FileEntry]) -> str:
+    content = [f.to_json() for f in sorted(files, key=lambda f: f.path) if not is_derived(f.path)]
     return hashlib.sha256(canonical_json(content).encode()).hexdigest()
 
 
-def build_manifest(root: Path, exclude_derived: bool = False) -> dict[str, Any]:
+def build_manifest(root: Path, exclude_derived: bool = False) -> Manifest:
     files = [file_entry(root, rel) for rel in list_files(root) if not (exclude_derived and is_derived(rel))]
-    return {"format_version": FORMAT_VERSION, "version_id": version_id_of(files), "files": files}
+    return Manifest(format_version=FORMAT_VERSION, version_id=version_id_of(files), files=tuple(files))
 
 
-def with_derived(root: Path, content: dict[str, Any]) -> dict[str, Any]:
+def with_derived(root: Path, content: Manifest) -> Manifest:
     """`content` (a manifest of the content files) plus entries for the derived files now present."""
     derived = [file_entry(root, rel) for rel in list_files(root) if is_derived(rel)]
-    files = sorted([*content["files"], *derived], key=lambda f: str(f["path"]))
-    return {**content, "files": files}
+    return replace(content, files=tuple(sorted([*content.files, *derived], key=lambda f: f.path)))
 
 
 def verify(root: Path | Store, manifest: Manifest) -> list[str]:
@@ -87,15 +88,15 @@ def verify(root: Path | Store, manifest: Manifest) -> list[str]:
     """
     store = open_store(root)
     problems: list[str] = []
-    recorded = {f.path: f.to_dict() for f in manifest.files}
+    recorded = {f.path: f for f in manifest.files}
     sizes = {rel: size for rel, size in store.sizes().items() if rel != MANIFEST_PATH}
     for relpath, entry in sorted(recorded.items()):
         if relpath not in sizes:
             problems.append(f"{relpath}: missing")
             continue
-        if sizes[relpath] != entry["size"]:
-            problems.append(f"{relpath}: size {sizes[relpath]} != recorded {entry['size']}")
-        elif store.sha256(relpath) != entry["sha256"]:
+        if sizes[relpath] != entry.size:
+            problems.append(f"{relpath}: size {sizes[relpath]} != recorded {entry.size}")
+        elif store.sha256(relpath) != entry.sha256:
             problems.append(f"{relpath}: sha256 differs from the manifest (the file was modified)")
     problems += [f"{relpath}: not in the manifest" for relpath in sorted(set(sizes) - set(recorded))]
     if version_id_of(list(recorded.values())) != manifest.version_id:

@@ -1,10 +1,10 @@
 """One drive through every stage into its shard(s): the unit of work a worker process runs.
 
-Order matters for time and memory: the frame pool starts first (for sources that can hand over their
-camera messages before the signals are read), decoding and encoding on the other cores while this
-thread reads the small signals, aligns and filters them; the rows of the frames that survive are then
-known, and the encoded images stream from the pool (at most `frame_pool.MAX_IN_FLIGHT` ahead) straight
-into the shard writer (`frame_rows`).
+Order matters for time and memory: the frame pool starts first (for drives that can hand over their
+camera messages before the signals are read, `frame_pool.CameraJobs`), decoding and encoding on the
+other cores while this thread reads the small signals, aligns and filters them; the rows of the frames
+that survive are then known, and the encoded images stream from the pool (at most
+`frame_pool.MAX_IN_FLIGHT` ahead) straight into the shard writer (`frame_rows`).
 """
 
 from __future__ import annotations
@@ -13,10 +13,8 @@ import logging
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from karnet_data.errors import SourceError
 from karnet_data.format.schema import (
@@ -27,15 +25,14 @@ from karnet_data.format.schema import (
     SPLITS,
     STATS_COLUMNS,
 )
-from karnet_data.format.shards import ShardWriter
-from karnet_data.records import DriveSignals, FloatArray, Int64Array, SourceFile, Stream
+from karnet_data.records import Drive, DriveSignals, FloatArray, Int64Array, SourceFile, Stream
 from karnet_data.stages import geo
 from karnet_data.stages.actions import discretise
 from karnet_data.stages.align import AlignResult, align_drive, monotonic_keep, sort_and_dedupe
 from karnet_data.stages.ego import ego_states
 from karnet_data.stages.ekf import EkfResult, EkfSummary, check_sensors, gyro_reads_zero, run_ekf, summarise
-from karnet_data.stages.frame_pool import EncodedFrame, FramePool, frame_jobs, planned_frames
-from karnet_data.stages.frame_rows import Rows, ShardTarget, write_frames
+from karnet_data.stages.frame_pool import EncodedFrame, FramePool, IngestDrive, frame_jobs, planned_frames
+from karnet_data.stages.frame_rows import Rows, ShardTarget, move_to_split, write_frames
 from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import PROVISIONAL, TIME_BLOCKS, assign_episodes, time_block_splits
 from karnet_data.stages.stats import Moments, column_moments
@@ -51,7 +48,7 @@ class EpisodeSummary:
 
     drive_id: str
     episode_index: int
-    shards: tuple[str, ...]  # relative paths; one per split with frames once placed (build.placement)
+    shards: tuple[str, ...]  # relative paths, one per split with frames (none without frames)
     frames: int
     camera_frames: int
     t_start_ns: int
@@ -84,37 +81,38 @@ def describe_drops(summaries: list[EpisodeSummary]) -> str:
 
 
 def process_drive(
-    drive: Any,
+    drive: IngestDrive,
     episode_index: int,
     split_plan: str,
     config: IngestConfig,
-    shard_path: Path,
+    root: Path,
     tick: Tick,
     *,
     threads: int = 1,
-    placed: bool = False,
 ) -> EpisodeSummary:
-    """`threads`: the frame pool's (a runtime setting: the shard's bytes are the same for any count).
-    `placed`: write one shard per split at once (`frame_rows.ShardTarget`; the summary names them all)
-    instead of the one shard at `shard_path` that `build.placement` divides afterwards.
+    """The drive's frames into one shard per split under the dataset folder `root`
+    (`data/{split}/shard-{episode_index}.parquet`; the summary names them).
 
-    A drive that can hand over its camera messages before its signals are read (`iter_camera_jobs`,
-    the bag sources) gets its frame pool started first, so the frames are decoded and encoded on the
+    `threads`: the frame pool's (a runtime setting: the shards' bytes are the same for any count).
+
+    A drive that can hand over its camera messages before its signals are read (`camera_jobs`, the
+    bag sources) gets its frame pool started first, so the frames are decoded and encoded on the
     other cores while this thread reads the signals and runs the EKF and the alignment; the camera plan
     then picks the frames among them (`frame_pool.planned_frames`) and the frames no row needs are
     skipped (`FramePool.want`). Otherwise the pool starts once the signals are read. Either way it
     works at most `frame_pool.MAX_IN_FLIGHT` frames ahead of the shard writer.
     """
-    target = ShardTarget(shard_path, episode_index, placed)
-    if not hasattr(drive, "iter_camera_jobs"):
+    target = ShardTarget(root, episode_index)
+    jobs = drive.camera_jobs()
+    if jobs is None:
         signals = drive.read_signals()
-        with FramePool(frame_jobs(drive), config.image, threads=threads) as pool:
+        with FramePool(frame_jobs(drive.iter_frames()), config.image, threads=threads) as pool:
             return _process(
                 drive, signals, pool, lambda _: None, split_plan, config, target, tick, episode_index
             )
-    with FramePool(drive.iter_camera_jobs(), config.image, threads=threads) as pool:
+    with FramePool(jobs.iter_camera_jobs(), config.image, threads=threads) as pool:
         signals = drive.read_signals()
-        keep, t_ns = drive.frame_plan()
+        keep, t_ns = jobs.frame_plan()
         pool.want(keep)
         messages = np.flatnonzero(keep)  # camera message of each planned frame
 
@@ -128,7 +126,7 @@ def process_drive(
 
 
 def _process(
-    drive: Any,
+    drive: Drive,
     signals: DriveSignals,
     frames: Iterable[EncodedFrame],
     want: Callable[[np.ndarray], None],
@@ -253,7 +251,7 @@ def _truth(t: Int64Array, signals: DriveSignals, ekf: EkfResult) -> FloatArray |
 
 
 def _summarise(
-    drive: Any,
+    drive: Drive,
     episode_index: int,
     signals: DriveSignals,
     camera_t: Int64Array,
@@ -303,10 +301,10 @@ def assign_splits(
 ) -> list[EpisodeSummary]:
     """The episode splits, once every episode's classes are known (`splits.assign_episodes`).
 
-    Episodes planned PROVISIONAL were written as train; the shards of those that move to validation or test
-    are rewritten with their split (the same bytes as a direct write: a shard's bytes depend only on
-    its rows) and their summaries follow. Episodes without frames take no part; a time-block plan
-    passes through unchanged.
+    Episodes planned PROVISIONAL were written as train; the shard of each that goes to validation or
+    test is written at its split's path with the split column replaced (`frame_rows.move_to_split`:
+    the bytes of a direct write, a shard's bytes depending only on its rows), and its summary follows.
+    Episodes without frames take no part; a time-block plan passes through unchanged.
     """
     if any(p != PROVISIONAL for p in plan):
         return summaries
@@ -315,25 +313,18 @@ def assign_splits(
     out = list(summaries)
     for i, name in zip(kept, names, strict=True):
         if name != PROVISIONAL:
-            _relabel_shard(root / summaries[i].shards[0], name, config)
-            out[i] = _moved(summaries[i], name)
+            summary = summaries[i]
+            shard = move_to_split(root, summary.shards[0], name, summary.episode_index, config.shards)
+            out[i] = _moved(summary, name, shard)
     return out
 
 
-def _moved(summary: EpisodeSummary, split: str) -> EpisodeSummary:
+def _moved(summary: EpisodeSummary, split: str, shard: str) -> EpisodeSummary:
     histogram = summary.class_histogram[PROVISIONAL]
     return replace(
         summary,
+        shards=(shard,),
         split_frames={s: summary.frames if s == split else 0 for s in SPLITS},
         class_histogram={s: list(histogram) if s == split else [0] * NUM_CLASSES for s in SPLITS},
         moments={},  # stats.json holds the train split only
     )
-
-
-def _relabel_shard(path: Path, split: str, config: IngestConfig) -> None:
-    table = pq.ParquetFile(path).read()  # not pq.read_table: that imports pyarrow.dataset and pandas
-    relabelled = path.with_name(f".{path.name}.relabel")
-    with ShardWriter(relabelled, config.shards) as writer:
-        for row in table.to_pylist():
-            writer.append({**row, "split": split})
-    relabelled.replace(path)

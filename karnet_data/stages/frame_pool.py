@@ -17,14 +17,15 @@ import threading
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
-from karnet_data.records import ImageArray, Int64Array
+from karnet_data.records import CameraFrame, Drive, ImageArray, Int64Array
 from karnet_data.stages.images import ImageConfig, encode, to_square
 
 BoolArray = npt.NDArray[np.bool_]
@@ -60,13 +61,35 @@ def threads_per_worker(workers: int, cores: int | None = None) -> int:
     return max(1, (cores or available_cores()) // max(1, workers))
 
 
-def frame_jobs(drive: Any) -> Iterator[FrameJob]:
-    """The drive's frames as jobs: its `iter_frame_jobs` (decode deferred to the pool) if it has one,
-    else its decoded `iter_frames`, leaving the square and encode to the pool."""
-    if hasattr(drive, "iter_frame_jobs"):
-        yield from drive.iter_frame_jobs()
-        return
-    for frame in drive.iter_frames():
+class CameraJobs(Protocol):
+    """A drive's camera messages handed over before its signals are read (the bag sources): the pool
+    starts on them while the signals are read, and `frame_plan` then says which of them are frames."""
+
+    def iter_camera_jobs(self) -> Iterator[FrameJob]:
+        """Every camera message as a job, in read order (`FrameJob.index`), needing no camera plan."""
+        ...
+
+    def frame_plan(self) -> tuple[BoolArray, Int64Array]:
+        """Per camera message in read order, whether it is a frame; and the frames' stamps."""
+        ...
+
+
+class IngestDrive(Drive, Protocol):
+    """A drive as `stages.drive.process_drive` runs it: what every source's drives are."""
+
+    def camera_jobs(self) -> CameraJobs | None:
+        """Its camera messages before its signals are read, or None: its frames come from `iter_frames`
+        once the signals are read."""
+        ...
+
+    def input_paths(self) -> tuple[Path, ...]:
+        """The files it reads, as this machine names them (for messages; () for a simulator)."""
+        ...
+
+
+def frame_jobs(frames: Iterable[CameraFrame]) -> Iterator[FrameJob]:
+    """Decoded frames (a drive's `iter_frames`) as jobs, leaving the square and encode to the pool."""
+    for frame in frames:
         yield FrameJob(frame.t_ns, _constant(frame.image))
 
 
@@ -86,8 +109,8 @@ def encode_job(job: FrameJob, config: ImageConfig, wanted: BoolArray | None = No
 def planned_frames(
     frames: Iterable[EncodedFrame], keep: BoolArray, t_ns: Int64Array
 ) -> Iterator[EncodedFrame]:
-    """Of the results for every camera message (`iter_camera_jobs`, in read order), the frames that
-    `keep` marks, with their stamps `t_ns`: what the planned jobs (`iter_frame_jobs`) give."""
+    """Of the results for every camera message (`CameraJobs.iter_camera_jobs`, in read order), the frames
+    that `keep` marks, with their stamps `t_ns` (`CameraJobs.frame_plan`)."""
     stamps = iter(t_ns.tolist())
     for index, frame in enumerate(frames):
         if index >= len(keep):

@@ -1,9 +1,11 @@
-"""A drive's surviving frames into shard rows: the per-frame values, streamed with the encoded images.
+"""Shards are written here, from whole columns a row group at a time, and nowhere else.
 
 `Rows` holds what every written frame needs besides its image (computed by `stages.drive` before any
-image is touched); `write_frames` pairs the frame pool's images with them, in order, and streams
-them into the episode's shard, or, `placed`, straight into one shard per split
-(`data/{split}/shard-{index}.parquet`), so the build need not read the shard back to divide it.
+image is touched); `write_frames` pairs the frame pool's images with them, in order, and streams them
+into one shard per split (`data/{split}/shard-{index}.parquet`). A shard written whole from a table
+(`write_table`: an episode moved to its split once the splits are assigned, `move_to_split`; a format-1
+shard divided by split, `build.upgrade`) goes through the same ShardWriter in the same row groups, so
+its bytes are those of a streamed write of the same rows.
 """
 
 from __future__ import annotations
@@ -11,15 +13,15 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from karnet_data.errors import SourceError
 from karnet_data.format.images import image_value
 from karnet_data.format.schema import FRAME_SCHEMA, SPLITS, shard_path
-from karnet_data.format.shards import ShardWriter, column, from_numpy
+from karnet_data.format.shards import ShardConfig, ShardWriter, column, from_numpy
 from karnet_data.records import FloatArray, Int64Array
 from karnet_data.stages.align import MISSING_NS
 from karnet_data.stages.frame_pool import EncodedFrame
@@ -44,18 +46,17 @@ class Rows:
 
 @dataclass(frozen=True)
 class ShardTarget:
-    """Where an episode's rows go: `path` (the build's, in the provisional split's folder), or with
-    `placed` one shard per split beside it, under the same dataset root."""
+    """Where an episode's rows go: one shard per split under the dataset folder `root`."""
 
-    path: Path
-    index: int
-    placed: bool = False
+    root: Path
+    index: int  # the episode's
+
+    def path(self, split: str) -> Path:
+        return self.root / shard_path(split, self.index)
 
     def names(self, split_frames: dict[str, int]) -> tuple[str, ...]:
-        """The shards written, relative to the dataset root (data/{split}/shard-…)."""
-        if self.placed and any(split_frames.values()):
-            return tuple(shard_path(s, self.index) for s in SPLITS if split_frames.get(s, 0) > 0)
-        return (self.path.relative_to(self.path.parents[2]).as_posix(),)
+        """The shards written, relative to the dataset root (data/{split}/shard-…); none without frames."""
+        return tuple(shard_path(s, self.index) for s in SPLITS if split_frames.get(s, 0) > 0)
 
 
 class _Writers:
@@ -68,11 +69,9 @@ class _Writers:
         self._pending: dict[str, list[tuple[int, int, bytes]]] = {}  # (row, frame_index, image)
 
     def append(self, row: int, frame_index: int, image: bytes) -> None:
-        key = self._rows.split[row] if self._target.placed else ""
+        key = self._rows.split[row]
         if key not in self._open:
-            root = self._target.path.parents[2]
-            path = root / shard_path(key, self._target.index) if key else self._target.path
-            self._open[key], self._pending[key] = ShardWriter(path, self._config.shards), []
+            self._open[key], self._pending[key] = ShardWriter(self._target.path(key), self._config.shards), []
         pending = self._pending[key]
         pending.append((row, frame_index, image))
         if len(pending) == self._config.shards.row_group_frames:
@@ -134,7 +133,7 @@ def write_frames(
 
 
 def _group_columns(drive_id: str, group: list[tuple[int, int, bytes]], rows: Rows) -> dict[str, pa.Array]:
-    """The columns of a row group: what `ShardWriter.append` of `frame_row` for each row would hold."""
+    """The columns of a row group of FRAME_SCHEMA: the values of `rows` at the group's rows."""
     at = np.array([row for row, _, _ in group], np.int64)
     n = len(at)
     kinds = {f.name: f.type for f in FRAME_SCHEMA}
@@ -161,21 +160,30 @@ def _group_columns(drive_id: str, group: list[tuple[int, int, bytes]], rows: Row
     return out
 
 
-def frame_row(drive_id: str, frame_index: int, row: int, image: bytes, rows: Rows) -> dict[str, Any]:
-    """One frame's shard row, value by value (what `_group_columns` builds a group of at once)."""
-    out: dict[str, Any] = {
-        "episode_id": drive_id,
-        "frame_index": frame_index,
-        "t_ns": int(rows.t_ns[row]),
-        "image": image_value(image),  # encoded by the frame pool
-        "action_class": int(rows.classes[row]),
-        "truth_state": None if rows.truth is None else rows.truth[row].tolist(),
-        "split": rows.split[row],
-        **rows.targets.row(row),
-    }
-    for name, values in rows.columns.items():
-        value = values[row]
-        out[name] = value.tolist() if np.ndim(value) else (None if np.isnan(value) else float(value))
-    for name, stale in rows.staleness.items():
-        out[f"stale_{name}_ns"] = None if stale[row] == MISSING_NS else int(stale[row])
-    return out
+def write_table(table: pa.Table, path: Path, config: ShardConfig, schema: pa.Schema = FRAME_SCHEMA) -> None:
+    """`table` as the shard `path`, `config.row_group_frames` rows at a time from whole columns.
+
+    `schema`: FRAME_SCHEMA, or the part of it an upgraded dataset has. The table is cast to it: a
+    shard read back names its list items `element`, the format `item`.
+    """
+    table = table.select(schema.names).cast(schema)
+    step = config.row_group_frames
+    with ShardWriter(path, config, schema) as writer:
+        for start in range(0, table.num_rows, step):
+            group = table.slice(start, step)
+            writer.write_group({name: group[name].combine_chunks() for name in schema.names})
+
+
+def move_to_split(root: Path, relpath: str, split: str, index: int, config: ShardConfig) -> str:
+    """The shard `relpath` of episode `index` written at `split`'s path with its `split` column
+    replaced whole (every other column as read), and removed; returns the new path."""
+    source = root / relpath
+    table = pq.ParquetFile(source).read()  # not pq.read_table: that imports pyarrow.dataset and pandas
+    labels = column(pa.string(), [split] * table.num_rows)
+    target = shard_path(split, index)
+    write_table(
+        table.set_column(table.schema.get_field_index("split"), "split", labels), root / target, config
+    )
+    if target != relpath:
+        source.unlink()
+    return target

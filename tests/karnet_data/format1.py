@@ -66,6 +66,6 @@ def write_format1(new: Path, out: Path) -> Path:
     (out / "meta/info.json").write_text(canonical_json(info))
     provenance = json.loads((new / "meta/provenance.json").read_text())
     (out / "meta/provenance.json").write_text(canonical_json({**provenance, "format_version": "1.0"}))
-    manifest = {**build_manifest(out), "format_version": "1.0"}
+    manifest = {**build_manifest(out).to_json(), "format_version": "1.0"}
     (out / "meta/manifest.json").write_text(canonical_json(manifest))
     return out

@@ -3,6 +3,7 @@ checked before any drive is read, and no temporary folder of a dead process left
 
 from __future__ import annotations
 
+import errno
 import os
 import subprocess
 import sys
@@ -105,15 +106,53 @@ def test_an_unwritable_destination_fails_before_the_source_is_read(tmp_path: Pat
         build(tmp_path / "file" / "ds")
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
-def test_a_read_only_parent_fails_before_the_source_is_read(tmp_path: Path) -> None:
+def read_only(folder: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`folder` made read-only: its mode (0o555), and, where that does not bind this process (root
+    writes into any folder, as in CI), its refusals as the kernel gives them to other users: no folder
+    made inside it, and `os.access` saying it is not writable."""
+    folder.chmod(0o555)
+    if not os.access(folder, os.W_OK):
+        return
+    inside, make, access = folder.resolve(), Path.mkdir, os.access
+
+    def mkdir(path: Path, *args: Any, **kwargs: Any) -> None:
+        if path.resolve().parent == inside:
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+        make(path, *args, **kwargs)
+
+    def writable(path: Any, mode: int, *args: Any, **kwargs: Any) -> bool:
+        refused = Path(path).resolve() == inside and mode & os.W_OK
+        return not refused and access(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", mkdir)
+    monkeypatch.setattr(os, "access", writable)
+
+
+def test_a_read_only_parent_fails_before_the_source_is_read(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     parent = tmp_path / "ro"
-    parent.mkdir(mode=0o555)
+    parent.mkdir()
+    read_only(parent, monkeypatch)
     try:
-        with pytest.raises(DatasetError, match="cannot write beside it"):
+        with pytest.raises(DatasetError, match=r"ds: cannot write beside it in .*ro \(Permission denied\)"):
             build(parent / "ds")
     finally:
         parent.chmod(0o755)
+    assert list(parent.iterdir()) == []
+
+
+def test_a_read_only_dataset_is_not_replaced_and_nothing_is_left_beside_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = fake_dataset(tmp_path / "ds")
+    read_only(out, monkeypatch)
+    try:
+        with pytest.raises(DatasetError, match=r"ds: not writable, so it cannot be replaced"):
+            build(out, overwrite=True)
+    finally:
+        out.chmod(0o755)
+    assert is_dataset(out) and sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
 
 
 def test_temporary_folders_of_dead_processes_are_removed_and_live_ones_kept(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 """The frame pool started before the signals are read: the same shards as the pool started after them,
-frames the plan or the alignment drops are never decoded, and per-split shards written at once equal
-the ones `build.placement` divides."""
+frames the plan or the alignment drops are never decoded, and a shard moved to its split once the
+splits are known holds the bytes of one written there at once."""
 
 from __future__ import annotations
 
@@ -12,11 +12,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from karnet_data.build.placement import place_shards
 from karnet_data.format.schema import shard_path
+from karnet_data.format.shards import ShardConfig
 from karnet_data.sources.rosbag.udacity import UdacitySource
 from karnet_data.stages.drive import process_drive
 from karnet_data.stages.frame_pool import EncodedFrame, FrameJob, FramePool, planned_frames
+from karnet_data.stages.frame_rows import move_to_split
 from karnet_data.stages.images import ImageConfig
 from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import PROVISIONAL, TIME_BLOCKS
@@ -30,14 +31,15 @@ def files_of(root: Path) -> dict[str, bytes]:
 
 
 class PlannedOnly:
-    """A drive without `iter_camera_jobs`: process_drive reads its signals before starting the pool."""
+    """A drive without camera jobs: process_drive reads its signals before starting the pool."""
 
     def __init__(self, drive: Any) -> None:
         self._drive = drive
 
+    def camera_jobs(self) -> None:
+        return None
+
     def __getattr__(self, name: str) -> Any:
-        if name == "iter_camera_jobs":
-            raise AttributeError(name)
         return getattr(self._drive, name)
 
 
@@ -99,9 +101,8 @@ def test_the_early_pool_writes_the_shards_of_the_planned_pool(
 ) -> None:
     summaries = {}
     for name, drive in (("early", faulty_drive), ("planned", PlannedOnly(faulty_drive))):
-        shard = tmp_path / name / shard_path(PROVISIONAL, 0)
         summaries[name] = process_drive(
-            drive, 0, PROVISIONAL, IngestConfig(), shard, lambda n: None, threads=threads
+            drive, 0, PROVISIONAL, IngestConfig(), tmp_path / name, lambda n: None, threads=threads
         )
     assert files_of(tmp_path / "early") == files_of(tmp_path / "planned")
     early, planned = summaries["early"], summaries["planned"]
@@ -109,22 +110,20 @@ def test_the_early_pool_writes_the_shards_of_the_planned_pool(
     assert early.counts["camera_duplicate"] == 1 and early.frames > 40
 
 
-def test_placed_shards_equal_those_placement_divides(faulty_drive: Any, tmp_path: Path) -> None:
-    config = IngestConfig()
-    out = {}
-    for placed in (False, True):
-        root = tmp_path / str(placed)
-        summary = process_drive(
-            faulty_drive,
-            3,
-            TIME_BLOCKS,
-            config,
-            root / shard_path(PROVISIONAL, 3),
-            lambda n: None,
-            placed=placed,
-        )
-        if not placed:
-            (summary,) = place_shards([summary], root, config.shards)
-        out[placed] = (summary, files_of(root))
-    assert out[True] == out[False]
-    assert len(out[True][0].shards) == 3  # a 4-s drive in time blocks: frames in every split
+def test_a_shard_moved_to_its_split_holds_the_bytes_of_one_written_there(
+    faulty_drive: Any, tmp_path: Path
+) -> None:
+    config = IngestConfig(shards=ShardConfig(row_group_frames=16))  # several row groups
+    direct = process_drive(faulty_drive, 3, "validation", config, tmp_path / "direct", lambda n: None)
+    written = process_drive(faulty_drive, 3, PROVISIONAL, config, tmp_path / "moved", lambda n: None)
+    assert written.shards == (shard_path(PROVISIONAL, 3),)
+    moved = move_to_split(tmp_path / "moved", written.shards[0], "validation", 3, config.shards)
+    assert (moved,) == direct.shards == (shard_path("validation", 3),)
+    assert files_of(tmp_path / "moved") == files_of(tmp_path / "direct")  # the train shard is gone
+
+
+def test_a_drive_in_time_blocks_writes_a_shard_per_split_at_once(faulty_drive: Any, tmp_path: Path) -> None:
+    summary = process_drive(faulty_drive, 3, TIME_BLOCKS, IngestConfig(), tmp_path, lambda n: None)
+    splits = ("train", "validation", "test")  # a 4-s drive in time blocks: frames in every split
+    assert summary.shards == tuple(shard_path(s, 3) for s in splits)
+    assert sorted(files_of(tmp_path)) == sorted(summary.shards)

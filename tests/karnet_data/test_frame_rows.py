@@ -1,18 +1,30 @@
-"""Row groups built from whole columns hold the bytes that appending `frame_row` row by row gives:
-nulls for NaN scalars, stale values and past-the-end targets, lists kept whole, truth present or not."""
+"""Row groups built from whole columns hold the bytes of a shard pyarrow writes from the same rows, value
+by value: nulls for NaN scalars, stale values and past-the-end targets, lists kept whole, truth present
+or not; and a shard written again whole from a table (`write_table`) keeps its bytes."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
-from karnet_data.format.schema import ALIGNED_SIGNALS, GNSS_FIELDS, IMU_FIELDS, SPLITS, shard_path
-from karnet_data.format.shards import ShardConfig, ShardWriter
+from karnet_data.format.images import image_value
+from karnet_data.format.schema import (
+    ALIGNED_SIGNALS,
+    FRAME_SCHEMA,
+    GNSS_FIELDS,
+    IMU_FIELDS,
+    SPLITS,
+    shard_path,
+)
+from karnet_data.format.shards import ShardConfig
 from karnet_data.stages.align import MISSING_NS
 from karnet_data.stages.frame_pool import EncodedFrame
-from karnet_data.stages.frame_rows import Rows, ShardTarget, frame_row, write_frames
+from karnet_data.stages.frame_rows import Rows, ShardTarget, write_frames, write_table
 from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.targets import driving_targets
 
@@ -49,30 +61,62 @@ def rows_of(n: int, *, truth: bool, seed: int = 0) -> Rows:
     )
 
 
+def expected_row(frame_index: int, row: int, image: bytes, rows: Rows) -> dict[str, Any]:
+    """One frame's shard row, value by value: the oracle for the whole-column groups."""
+    out: dict[str, Any] = {
+        "episode_id": "ep",
+        "frame_index": frame_index,
+        "t_ns": int(rows.t_ns[row]),
+        "image": image_value(image),
+        "action_class": int(rows.classes[row]),
+        "truth_state": None if rows.truth is None else rows.truth[row].tolist(),
+        "split": rows.split[row],
+        **rows.targets.row(row),
+    }
+    for name, values in rows.columns.items():
+        value = values[row]
+        out[name] = value.tolist() if np.ndim(value) else (None if np.isnan(value) else float(value))
+    for name, stale in rows.staleness.items():
+        out[f"stale_{name}_ns"] = None if stale[row] == MISSING_NS else int(stale[row])
+    return out
+
+
+def shards_of(root: Path) -> dict[Path, bytes]:
+    return {p.relative_to(root): p.read_bytes() for p in root.rglob("*.parquet")}
+
+
 @pytest.mark.parametrize("truth", [False, True])
-@pytest.mark.parametrize("placed", [False, True])
-def test_column_groups_write_the_bytes_of_row_appends(tmp_path: Path, truth: bool, placed: bool) -> None:
+def test_column_groups_write_the_bytes_pyarrow_writes_of_the_rows(tmp_path: Path, truth: bool) -> None:
     n, config = 700, IngestConfig(shards=ShardConfig(row_group_frames=64))
     rows = rows_of(n, truth=truth)
     images = [bytes([k % 251]) * (k % 37) for k in range(n)]
     images[5] = None  # type: ignore[call-overload]  # a frame that does not decode: no row
     frames = [EncodedFrame(int(t), image) for t, image in zip(rows.t_ns, images, strict=True)]
-    target = ShardTarget(tmp_path / "cols" / shard_path("train", 4), 4, placed)
-    written = write_frames(
-        "ep", iter(frames), np.ones(n, bool), np.ones(n, bool), rows, config, target, lambda k: None
-    )
+    keep, target = np.ones(n, bool), ShardTarget(tmp_path / "cols", 4)
+    written = write_frames("ep", iter(frames), keep, keep, rows, config, target, lambda k: None)
     assert written.sum() == n - 1
 
-    writers: dict[str, ShardWriter] = {}
+    by_split: dict[str, list[dict[str, Any]]] = {}
     for frame_index, row in enumerate(np.flatnonzero(written)):
-        split = rows.split[row] if placed else "train"
-        if split not in writers:
-            writers[split] = ShardWriter(tmp_path / "rows" / shard_path(split, 4), config.shards)
-        writers[split].append(frame_row("ep", frame_index, int(row), images[row], rows))
-    for writer in writers.values():
-        writer.close()
-    ours = {p.relative_to(tmp_path / "cols"): p.read_bytes() for p in (tmp_path / "cols").rglob("*.parquet")}
-    theirs = {
-        p.relative_to(tmp_path / "rows"): p.read_bytes() for p in (tmp_path / "rows").rglob("*.parquet")
-    }
-    assert len(ours) == (3 if placed else 1) and ours == theirs
+        by_split.setdefault(rows.split[row], []).append(
+            expected_row(frame_index, int(row), images[row], rows)
+        )
+    for split, expected in by_split.items():
+        path = tmp_path / "rows" / shard_path(split, 4)
+        path.parent.mkdir(parents=True)
+        table = pa.Table.from_pylist(expected, schema=FRAME_SCHEMA)
+        pq.write_table(table, path, row_group_size=64, compression="zstd", compression_level=3)
+    ours = shards_of(tmp_path / "cols")
+    assert len(ours) == 3 and ours == shards_of(tmp_path / "rows")
+
+
+def test_a_shard_written_again_whole_keeps_its_bytes(tmp_path: Path) -> None:
+    config = IngestConfig(shards=ShardConfig(row_group_frames=50))
+    rows = rows_of(230, truth=True)
+    frames = [EncodedFrame(int(t), bytes([k % 7]) * 9) for k, t in enumerate(rows.t_ns)]
+    keep = np.ones(len(frames), bool)
+    write_frames("ep", iter(frames), keep, keep, rows, config, ShardTarget(tmp_path / "a", 2), lambda k: None)
+    for relpath, data in shards_of(tmp_path / "a").items():
+        table = pq.read_table(pa.BufferReader(data))  # as read back: list items named `element`
+        write_table(table, tmp_path / "b" / relpath, config.shards)
+        assert (tmp_path / "b" / relpath).read_bytes() == data, relpath

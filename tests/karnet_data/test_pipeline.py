@@ -17,6 +17,7 @@ from karnet_data.format.dataset import open_dataset
 from karnet_data.lineage.commit import refresh_derived
 from karnet_data.lineage.manifest import verify
 from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource
+from karnet_data.sources.highway.sensors import SensorConfig
 from karnet_data.stages.recipe import IngestConfig
 
 REQUIRED_COLUMNS = {
@@ -58,11 +59,24 @@ def test_meta_files_describe_the_data(tiny_highway: Path) -> None:
     assert sum(sum(h) for h in ds.info.class_histogram.values()) == frames
     assert ds.info.split_method == "time_blocks"
     assert all(ds.info.splits[s].frames > 0 for s in ("train", "validation", "test"))
-    assert ds.stats["split"] == "train"
+    assert ds.stats.split == "train"
     assert ds.column_stats("ekf_corrected[2]").count == ds.info.splits["train"].frames
     assert len(ds.version_id) == 64 and ds.episodes().num_rows == 3
     card = (tiny_highway / "README.md").read_text()
     assert ds.version_id in card and card.startswith("---\n")
+
+
+@pytest.mark.parametrize("camera_hz", [10, 25])
+def test_info_fps_is_the_camera_rate(tmp_path: Path, camera_hz: int) -> None:
+    """Without stamp jitter the frames are exactly 1/camera_hz apart: fps is that rate, whatever the
+    library versions (the golden card, which would also catch a wrong fps, skips when they differ)."""
+    config = HighwayConfig(
+        episodes=2, steps=8, camera_hz=camera_hz, sensors=SensorConfig(camera_jitter_ms=0.0)
+    )
+    build_dataset(HighwaySource(config), IngestConfig(), tmp_path / "hw")
+    ds = open_dataset(tmp_path / "hw")
+    assert ds.info.frames > ds.info.episodes  # at least two frames an episode: an interval to measure
+    assert ds.info.fps == pytest.approx(camera_hz, abs=1e-3)
 
 
 def test_same_arguments_give_identical_files_whatever_the_workers(tmp_path: Path, tiny_highway: Path) -> None:

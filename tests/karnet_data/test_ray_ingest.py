@@ -149,8 +149,8 @@ class FlakyDrive:
             raise OSError("the share went away")
         return self.inner.read_signals()
 
-    def iter_frame_jobs(self) -> Iterator[Any]:
-        return self._dying(self.inner.iter_frame_jobs())
+    def camera_jobs(self) -> Any:
+        return self  # its own camera jobs, so that it can die reading them
 
     def iter_camera_jobs(self) -> Iterator[Any]:
         return self._dying(self.inner.iter_camera_jobs())

@@ -10,7 +10,7 @@ import pytest
 
 from karnet_data.errors import DatasetError
 from karnet_data.export.sheet import first_episode, picked_frames, read_episode, sheet_path, write_sheet
-from karnet_data.format.dataset import open_dataset
+from karnet_data.format.dataset import open_dataset, read_content_meta
 from karnet_data.lineage.card import render_card, sheet_files
 
 
@@ -69,8 +69,7 @@ def test_the_default_sheet_is_a_derived_file_the_card_links(tiny_highway: Path, 
 
 
 def test_the_card_links_the_sheets_present_and_says_nothing_without_them(tiny_highway: Path) -> None:
-    ds = open_dataset(tiny_highway)
-    meta = (dict(ds.info.raw), ds.episodes().to_pylist(), ds.stats, ds.provenance, ds.version_id)
+    meta = (read_content_meta(tiny_highway), open_dataset(tiny_highway).version_id)
     with_sheets = render_card(*meta, sheets=["sheets/ep-a.png"])
     assert "[ep-a](sheets/ep-a.png)" in with_sheets
     assert "Contact sheets" not in render_card(*meta)

@@ -34,7 +34,7 @@ from karnet_data.config import from_dict, to_dict
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.format.schema import SPLITS
 from karnet_data.records import CameraFrame, DriveSignals, ImageArray, SourceFile, StampSource, Stream
-from karnet_data.sources.base import Source, register_source
+from karnet_data.sources.base import Source
 from karnet_data.sources.highway.lanes import lane_change_side
 from karnet_data.sources.highway.perturb import steering_impulses
 from karnet_data.sources.highway.sensors import (
@@ -52,7 +52,6 @@ from karnet_data.stages.splits import TIME_BLOCKS, SplitConfig, split_method, ti
 from karnet_data.stages.targets import LANE_CHANGE_COLUMNS, LANE_CHANGE_STREAM
 
 START_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z: a fixed clock keeps stamps reproducible
-EPISODE_SPACING_NS = 3600 * 10**9
 EGO_COLOR = (0, 0, 0)  # black: traffic is light blue; forced so the ego differs in grayscale
 HEADING_UP_RENDER_PX = 512  # ego centred; rotated and cropped to the output size
 
@@ -157,6 +156,14 @@ class HighwayDrive:
             counts={"crashed_episodes": int(roll.crashed)},
         )
 
+    def input_paths(self) -> tuple[Path, ...]:
+        """A simulated episode reads no file."""
+        return ()
+
+    def camera_jobs(self) -> None:
+        """None: the frames exist only once the episode is simulated, with its signals."""
+        return None
+
     def iter_frames(self) -> Iterator[CameraFrame]:
         roll = self.rollout()
         camera_t = self.read_signals().camera_t_ns
@@ -224,12 +231,10 @@ def highway_ingest_config(gnss_sigma_m: float = 1.0) -> IngestConfig:
     return IngestConfig(ekf=ekf)
 
 
-def _from_described(described: dict[str, Any], _located: Mapping[str, Path]) -> Source:
+def source_from_description(described: dict[str, Any], _located: Mapping[str, Path]) -> Source:
+    """Rebuild a HighwaySource from its `describe()` output (its factory in `sources.registry`)."""
     fields = {k: v for k, v in described.items() if k != "name"}
     return HighwaySource(from_dict(HighwayConfig, fields, "provenance.source"))
-
-
-register_source("highway", _from_described)
 
 
 # --- simulation -----------------------------------------------------------------------------------

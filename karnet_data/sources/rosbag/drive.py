@@ -5,9 +5,10 @@ vehicle topics' fields with numpy from the raw bytes (`topic_reader`, `raw_field
 `iter_frames` streams the camera frames that the drive's `camera_plan` keeps. The plan (which
 camera messages become frames, and their stamps) is a cached property: `read_signals` fills it from
 its own pass, so a pipeline reads the camera stamps once; `iter_frames` alone reads them itself.
-`iter_camera_jobs` hands over every camera message before any plan, for a frame pool that works while
-`read_signals` runs (the second, camera-only pass); `frame_plan` then says which are frames. JPEG bytes
-are taken from the raw messages (`camera.compressed_data`) where the definition is the standard one.
+`camera_jobs` (the drive itself, a `stages.frame_pool.CameraJobs`) hands over every camera message
+before any plan, for a frame pool that works while `read_signals` runs (the second, camera-only pass);
+`frame_plan` then says which are frames. JPEG bytes are taken from the raw messages
+(`camera.compressed_data`) where the definition is the standard one.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from karnet_data.sources.rosbag.topic_map import (
     TopicSpec,
 )
 from karnet_data.sources.rosbag.topic_reader import TopicReader
-from karnet_data.stages.frame_pool import FrameJob
+from karnet_data.stages.frame_pool import CameraJobs, FrameJob
 
 log = logging.getLogger(__name__)
 
@@ -218,10 +219,13 @@ class RosbagDrive:
         finally:
             jobs.close()
 
-    def iter_frame_jobs(self) -> Iterator[FrameJob]:
-        """The frames of `iter_frames` with the decoding left to the caller (`stages.frame_pool`), which
-        runs it on its threads; messages are read here, in order."""
-        return self._jobs(prefetch=False)
+    def input_paths(self) -> tuple[Path, ...]:
+        """Its bags, as this machine names them."""
+        return tuple(Path(bag.path) for bag in self.files)
+
+    def camera_jobs(self) -> CameraJobs:
+        """This drive: its camera messages can be handed over before its signals are read."""
+        return self
 
     def iter_camera_jobs(self) -> Iterator[FrameJob]:
         """Every camera message as a job, in read order (`FrameJob.index`), needing no camera plan: the

@@ -22,7 +22,7 @@ Files become drives by folder, and within a folder by time: bags sorted by start
 current drive while they start no later than `join_gap_s` after its end (overlap or adjacency); a
 longer pause starts a new drive.
 
-This module holds the source (and registers it as "rosbag"); the parts it is built from live beside
+This module holds the source ("rosbag" in `sources.registry`); the parts it is built from live beside
 it: `drive` (one drive: one pass for the signals, the camera plan, the frames), `topic_reader` and
 `raw_fields` (a topic's fields read with numpy from the raw ROS1 bytes, rosbags deserialising what they
 cannot read), `samples` (per-message field extraction), `signals` (samples to `DriveSignals`: stamps, conversions, derived accel),
@@ -39,11 +39,10 @@ from pathlib import Path
 from typing import Any
 
 from karnet_data.errors import ConfigError, SourceError
-from karnet_data.records import Drive
-from karnet_data.sources.base import register_source
 from karnet_data.sources.rosbag.bag_files import BagFile, drive_ids, find_bag_paths, group_drives, scan_bag
 from karnet_data.sources.rosbag.drive import RosbagDrive
 from karnet_data.sources.rosbag.topic_map import TopicMap, parse_topic_map, topic_map_to_dict
+from karnet_data.stages.frame_pool import IngestDrive
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +73,7 @@ class RosbagSource:
         self._expected = expected_sha256
         self._drives: list[RosbagDrive] | None = None
 
-    def drives(self) -> list[Drive]:
+    def drives(self) -> list[IngestDrive]:
         return list(self._scan())
 
     def describe(self) -> dict[str, Any]:
@@ -165,7 +164,8 @@ def expected_files(described: dict[str, Any]) -> dict[str, str]:
 
 
 def source_from_description(described: dict[str, Any], located: Mapping[str, Path]) -> RosbagSource:
-    """Rebuild a RosbagSource from its `describe()` output and the files a rebuild found."""
+    """Rebuild a RosbagSource from its `describe()` output and the files a rebuild found (its factory in
+    `sources.registry`)."""
     drives = bag_inputs(described, located)
     return RosbagSource(
         [p for paths in drives.values() for p in paths],
@@ -175,6 +175,3 @@ def source_from_description(described: dict[str, Any], located: Mapping[str, Pat
         recorded_drives=drives,
         expected_sha256=expected_files(described),
     )
-
-
-register_source("rosbag", source_from_description)

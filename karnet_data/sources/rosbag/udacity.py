@@ -15,10 +15,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from karnet_data.records import Drive
-from karnet_data.sources.base import register_source
 from karnet_data.sources.rosbag.source import RosbagSource, bag_inputs, expected_files
 from karnet_data.sources.rosbag.topic_map import TopicMap, parse_topic_map
+from karnet_data.stages.frame_pool import IngestDrive
 
 CAMERAS = ("center", "left", "right")
 STEERING_RATIO = 14.8  # also in the map; kept here for readers and tests
@@ -60,7 +59,7 @@ class UdacitySource:
     def topic_map(self) -> TopicMap:
         return self._bags.topic_map
 
-    def drives(self) -> list[Drive]:
+    def drives(self) -> list[IngestDrive]:
         return self._bags.drives()
 
     def describe(self) -> dict[str, Any]:
@@ -68,7 +67,8 @@ class UdacitySource:
 
 
 def source_from_description(described: dict[str, Any], located: Mapping[str, Path]) -> UdacitySource:
-    """Rebuild from `describe()`: the recorded map (not today's preset), drives and digests."""
+    """Rebuild from `describe()`: the recorded map (not today's preset), drives and digests (its factory
+    in `sources.registry`)."""
     drives = bag_inputs(described, located)
     return UdacitySource(
         [p for paths in drives.values() for p in paths],
@@ -80,7 +80,5 @@ def source_from_description(described: dict[str, Any], located: Mapping[str, Pat
         expected_sha256=expected_files(described),
     )
 
-
-register_source("udacity", source_from_description)
 
 __all__ = ["CAMERAS", "STEERING_RATIO", "UdacitySource", "udacity_topic_map"]
