@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from . import dataset, drive, evaluate, export, ingest, reproduce, train, train_waypoints
+from . import dataset, drive, evaluate, export, ingest, reproduce, train
 from . import inspect as inspect_cmd
 from .common import OneLineUsageGroup
 
@@ -39,7 +39,6 @@ def _root(
 app.add_typer(ingest.app, name="ingest")
 app.add_typer(dataset.app, name="dataset")
 app.add_typer(export.app, name="export")
-train.app.command("waypoints")(train_waypoints.train_waypoints)  # its own module: train.py is full
 app.add_typer(train.app, name="train")
 app.command("eval-classifier")(evaluate.eval_classifier)
 app.command("eval-drive")(drive.eval_drive)

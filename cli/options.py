@@ -196,7 +196,7 @@ AttitudeOpt = Annotated[
 ]
 
 # --- training and evaluation -------------------------------------------------------------------------
-# Tunable options default to None so that `--resume` can take them from the run folder (see train.py);
+# Tunable options default to None so that `--resume` can take them from the run folder (see train/);
 # the help names the default of a fresh run.
 
 Data = Annotated[

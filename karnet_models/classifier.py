@@ -1,9 +1,9 @@
-"""The action classifier: an MLP from features of a window to the nine action classes.
+"""The action classifier: an MLP from frozen features of a window to the nine action classes.
 
-Inputs (`ClassifierInput`): `karnet`, the paper's `[l̂_{t+1}, l_t]` from a frozen KARNet (the prediction
-after the window's last frame, and that frame's latent); `latent`, the autoencoder latent l_t alone;
-`ekf`, the normalised EKF states of the window alone (T x [s^c, s^p], in the run's state form). The last
-two are baselines.
+Inputs (`ClassifierInput`, karnet_models.features): `karnet`, the paper's `[l̂_{t+1}, l_t]` from a frozen
+KARNet (the prediction after the window's last frame, and that frame's latent); `latent`, the autoencoder
+latent l_t alone; `ekf`, the normalised EKF states of the window alone (T x [s^c, s^p], in the run's
+state form). The last two are baselines.
 
 The features are z-scored with the train split's mean and std (buffers, so a checkpoint carries them)
 before the head: latents and states come in very different scales. Training and evaluation compute the
@@ -13,7 +13,6 @@ of windows.
 
 from __future__ import annotations
 
-import enum
 import itertools
 from dataclasses import dataclass
 
@@ -21,14 +20,11 @@ import torch
 from torch import Tensor, nn
 
 from karnet_data.format.schema import NUM_CLASSES
+from karnet_models.features import FeatureInput, FrozenFeatures, feature_width
 from karnet_models.karnet import KARNet, KARNetConfig
 from karnet_models.metrics import ClassWeights
 
-
-class ClassifierInput(enum.StrEnum):
-    KARNET = "karnet"
-    LATENT = "latent"
-    EKF = "ekf"
+ClassifierInput = FeatureInput  # the classifier's name for its frozen features (config.json's `input`)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,10 +38,7 @@ class ClassifierConfig:
 
 
 def in_features(kind: ClassifierInput, karnet: KARNetConfig | None, window: int, state_dim: int = 4) -> int:
-    if kind is ClassifierInput.EKF:
-        return window * 2 * state_dim
-    latent = (karnet or KARNetConfig()).autoencoder.latent_dim
-    return 2 * latent if kind is ClassifierInput.KARNET else latent
+    return feature_width(kind, karnet, window, state_dim)
 
 
 class ActionClassifier(nn.Module):
@@ -78,19 +71,13 @@ class ActionClassifier(nn.Module):
             self.features.eval()  # frozen: BatchNorm keeps the statistics it was trained with
         return self
 
-    @torch.no_grad()
+    @property
+    def frozen(self) -> FrozenFeatures:
+        return FrozenFeatures(self.config.input, self.features)
+
     def extract(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
         """(B, T, ...) window -> (B, F) input features."""
-        kind = self.config.input
-        if kind is ClassifierInput.EKF:
-            return torch.cat([state_c, state_p], dim=-1).flatten(1)  # (B, T * 2S)
-        if self.features is None:
-            raise ValueError(f"classifier input {kind} needs a KARNet")
-        latents = self.features.encode(frames)  # (B, T, L)
-        if kind is ClassifierInput.LATENT:
-            return latents[:, -1]
-        predicted = self.features.predict_latents(latents, state_c, state_p)
-        return torch.cat([predicted[:, -1], latents[:, -1]], dim=-1)  # (B, 2L): [l̂_{t+1}, l_t]
+        return self.frozen.extract(frames, state_c, state_p)
 
     def classify(self, features: Tensor) -> Tensor:
         """(B, F) features from `extract` -> (B, classes) logits."""

@@ -64,14 +64,14 @@ def evaluate_classifier(
         raise WindowError(f"--split {split!r}: use one of {', '.join(SPLITS)}")
     config = read_run_config(model_dir, expect=Stage.CLASSIFIER, flag="--model")
     dataset = open_dataset(data)
-    classifier = config.classifier or ClassifierConfig()
+    classifier = config.model_of(ClassifierConfig)
     model = ActionClassifier(classifier)
     load_weights(model, load_checkpoint(model_dir, BEST_CHECKPOINT), model_dir)
     model.to(resolve_device(runtime.device))
     normaliser, window = config.data.normaliser, config.train.window
     index = FrameIndex(dataset, normaliser.state)
     features = split_features(
-        model, dataset, split, window=window, normaliser=normaliser, cache_dir=model_dir, index=index
+        model.frozen, dataset, split, window=window, normaliser=normaliser, cache_dir=model_dir, index=index
     )
     if len(features.labels) == 0:
         WindowDataset(

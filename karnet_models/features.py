@@ -1,19 +1,27 @@
-"""A frozen network's features of every window of a split, computed once and cached in the run folder.
+"""Frozen features: what a head (the action classifier, the waypoint network, later an RL policy) learns
+from, computed from a frozen network once per split and cached in the run folder.
 
-The classifier trains only its head, so the frozen KARNet (or autoencoder) would give the same features
-at every step; computing them once turns a classifier stage from minutes into seconds. Each frame of the
-split is encoded once (a window of T frames shares T-1 of them with its neighbour), then the GRU runs over
-all windows: the same numbers as `ActionClassifier.extract` on each window (a test pins that).
+`FeatureInput` says what they are: `karnet`, the paper's `[l̂_{t+1}, l_t]` of a frozen KARNet (the
+prediction after the window's last frame, and that frame's latent); `latent`, its autoencoder's l_t
+alone; `ekf`, the window's normalised EKF states (T x [s^c, s^p]). `FrozenFeatures` pairs the input with
+the frozen KARNet a head holds (None for `ekf`); it knows nothing of the head's class.
+
+A head trains only its own layers, so the frozen network would give the same features at every step;
+computing them once turns a stage from minutes into seconds. Each frame of the split is encoded once (a
+window of T frames shares T-1 of them with its neighbour), then the GRU runs over all windows: the same
+numbers as `FrozenFeatures.extract` on each window (a test pins that).
 
 `cached` keeps OUT/features-<split>.pt with the key it was computed for: a digest of the frozen weights,
-the dataset version id, the state form and the normalised states, the window, the image size and the input. A file
-whose key differs is recomputed, so a changed checkpoint or dataset never feeds stale features.
+the dataset version id, the state form and the normalised states, the window, the image size, the input,
+and `targets` where only windows with driving targets were kept. A file whose key differs is recomputed,
+so a changed checkpoint or dataset never feeds stale features.
 Under torchrun only rank 0 writes the file; another rank reads it when it already holds the key, else
 computes the features in memory (no rank waits on another, and no two write one file).
 """
 
 from __future__ import annotations
 
+import enum
 import hashlib
 import logging
 import os
@@ -31,10 +39,10 @@ from torch.utils.data import Dataset as TorchDataset
 
 from karnet_data.config import canonical_json
 from karnet_data.format.dataset import Dataset
-from karnet_models.classifier import ActionClassifier, ClassifierInput
 from karnet_models.errors import WindowError
-from karnet_models.karnet import KARNet
+from karnet_models.karnet import KARNet, KARNetConfig
 from karnet_models.windows import (
+    STATE_DIM,
     Batch,
     FrameIndex,
     Normaliser,
@@ -47,6 +55,48 @@ log = logging.getLogger(__name__)
 
 FEATURES_PATTERN = "features-{split}.pt"
 FEATURES_FORMAT = 1
+
+
+class FeatureInput(enum.StrEnum):
+    KARNET = "karnet"
+    LATENT = "latent"
+    EKF = "ekf"
+
+
+def feature_width(
+    kind: FeatureInput, karnet: KARNetConfig | None, window: int, state_dim: int = STATE_DIM
+) -> int:
+    """Features per window: T x [s^c, s^p] for `ekf`, else one (`latent`) or two (`karnet`) latents."""
+    if kind is FeatureInput.EKF:
+        return window * 2 * state_dim
+    latent = (karnet or KARNetConfig()).autoencoder.latent_dim
+    return 2 * latent if kind is FeatureInput.KARNET else latent
+
+
+@dataclass(frozen=True)
+class FrozenFeatures:
+    """A head's features: `input` from its frozen `network` (None: `ekf`, which reads no frames)."""
+
+    input: FeatureInput
+    network: KARNet | None
+
+    @property
+    def image_size(self) -> int | None:
+        """The side the network reads frames at (None without a network)."""
+        return self.network.config.autoencoder.image_size if self.network is not None else None
+
+    @torch.no_grad()
+    def extract(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
+        """(B, T, 1, H, W) frames in [0, 1] and (B, T, S) normalised states -> (B, F) features."""
+        if self.input is FeatureInput.EKF:
+            return torch.cat([state_c, state_p], dim=-1).flatten(1)  # (B, T * 2S)
+        if self.network is None:
+            raise ValueError(f"{self.input} features need a frozen KARNet")
+        latents = self.network.encode(frames)  # (B, T, L)
+        if self.input is FeatureInput.LATENT:
+            return latents[:, -1]
+        predicted = self.network.predict_latents(latents, state_c, state_p)
+        return torch.cat([predicted[:, -1], latents[:, -1]], dim=-1)  # (B, 2L): [l̂_{t+1}, l_t]
 
 
 @dataclass(frozen=True)
@@ -83,7 +133,7 @@ def _frame_latents(net: KARNet, frames: WindowDataset, batch_size: int, device: 
 
 @torch.no_grad()
 def compute(
-    model: ActionClassifier,
+    frozen: FrozenFeatures,
     windows: WindowDataset,
     frames: WindowDataset | None,
     *,
@@ -92,20 +142,21 @@ def compute(
     """Features of every window of `windows`; `frames` (window 1, same split, images) feeds the network."""
     labels = torch.from_numpy(window_labels(windows))
     state_c, state_p = _window_states(windows)
-    kind = model.config.input
+    kind = frozen.input
     if len(windows) == 0:
-        return SplitFeatures(windows.split, torch.zeros(0, model.config.in_features), labels)
-    if kind is ClassifierInput.EKF:
+        width = feature_width(kind, frozen.network.config if frozen.network else None, windows.window)
+        return SplitFeatures(windows.split, torch.zeros(0, width), labels)
+    if kind is FeatureInput.EKF:
         features = torch.cat([state_c, state_p], dim=-1).flatten(1)  # (W, T * 2S)
         return SplitFeatures(windows.split, features.float(), labels)
-    if model.features is None or frames is None:
-        raise WindowError(f"classifier input {kind} needs a KARNet and the split's frames")
-    net = model.features.eval()
+    if frozen.network is None or frames is None:
+        raise WindowError(f"{kind} features need a frozen KARNet and the split's frames")
+    net = frozen.network.eval()
     device = next(net.parameters()).device
     latents = _frame_latents(net, frames, batch_size, device)  # (N, L)
     position = np.searchsorted(frames.starts, windows.starts[:, None] + np.arange(windows.window))
     windowed = latents[torch.from_numpy(position)]  # (W, T, L)
-    if kind is ClassifierInput.LATENT:
+    if kind is FeatureInput.LATENT:
         return SplitFeatures(windows.split, windowed[:, -1].contiguous(), labels)
     predicted = [
         net.predict_latents(
@@ -130,21 +181,22 @@ def weights_digest(module: nn.Module | None) -> str:
     return digest.hexdigest()
 
 
-def feature_key(
-    model: ActionClassifier, windows: WindowDataset, dataset_version: str, image_size: int | None
-) -> dict[str, object]:
+def feature_key(frozen: FrozenFeatures, windows: WindowDataset, dataset_version: str) -> dict[str, object]:
     """What the features of `windows` depend on."""
-    return {
+    key: dict[str, object] = {
         "format": FEATURES_FORMAT,
-        "input": str(model.config.input),
-        "weights_sha256": weights_digest(model.features),
+        "input": str(frozen.input),
+        "weights_sha256": weights_digest(frozen.network),
         "dataset_version_id": dataset_version,
         "split": windows.split,
         "window": windows.window,
         "state": str(windows.index.state),
         "states_sha256": hashlib.sha256(windows.states.tobytes()).hexdigest(),  # covers the normaliser
-        "image_size": image_size,
+        "image_size": frozen.image_size,
     }
+    if windows.targets is not None:  # only the windows whose last frame has driving targets
+        key["targets"] = True
+    return key
 
 
 def cached(path: Path, key: Mapping[str, object], make: Callable[[], SplitFeatures]) -> SplitFeatures:
@@ -199,7 +251,7 @@ class FeatureSet(TorchDataset[Batch]):
 
 
 def split_features(
-    model: ActionClassifier,
+    frozen: FrozenFeatures,
     dataset: Dataset,
     split: str,
     *,
@@ -210,12 +262,20 @@ def split_features(
 ) -> SplitFeatures:
     """The features of every window of `split`, from OUT/features-<split>.pt when its key still holds."""
     windows = WindowDataset(dataset, split, window=window, normaliser=normaliser, images=False, index=index)
-    size = model.config.karnet.autoencoder.image_size if model.config.karnet is not None else None
+    return window_features(frozen, dataset, windows, normaliser=normaliser, cache_dir=cache_dir)
+
+
+def window_features(
+    frozen: FrozenFeatures, dataset: Dataset, windows: WindowDataset, *, normaliser: Normaliser,
+    cache_dir: Path,
+) -> SplitFeatures:  # fmt: skip
+    """The features of `windows` (a split's, images=False), cached as OUT/features-<split>.pt."""
     frames = None
-    if model.config.input is not ClassifierInput.EKF:
+    if frozen.input is not FeatureInput.EKF:
         frames = WindowDataset(
-            dataset, split, window=1, normaliser=normaliser, index=windows.index, image_size=size
-        )
-    key = feature_key(model, windows, dataset.version_id, size)
-    path = cache_dir / FEATURES_PATTERN.format(split=split)
-    return cached(path, key, lambda: compute(model, windows, frames))
+            dataset, windows.split, window=1, normaliser=normaliser, index=windows.index,
+            image_size=frozen.image_size,
+        )  # fmt: skip
+    key = feature_key(frozen, windows, dataset.version_id)
+    path = cache_dir / FEATURES_PATTERN.format(split=windows.split)
+    return cached(path, key, lambda: compute(frozen, windows, frames))

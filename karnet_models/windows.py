@@ -33,8 +33,8 @@ from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import Dataset
 from karnet_data.format.images import decode_image, image_bytes
 from karnet_data.format.schema import SPLITS, STATE_FORMS, STATS_PATH, TARGET_COLUMNS, split_name
-from karnet_models.driving.frame_targets import WindowTargets
 from karnet_models.errors import WindowError
+from karnet_models.frame_targets import WindowTargets
 
 log = logging.getLogger(__name__)
 

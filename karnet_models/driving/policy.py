@@ -7,8 +7,8 @@ online EKF and the newest IMU sample at each frame, the dataset's own code), nor
 statistics it trained on (a state before the filter started, NaN, enters as the mean, 0), give
 `[l̂_{t+1}, l_t]`; the command picks
 the branch; the PID steers towards waypoint `waypoint_index` (the authors took the second, 1.0 s ahead)
-at the predicted speed ahead. It matches `karnet_data.sources.highway.closed_loop.Policy` by structure
-(karnet_models never imports the simulator).
+at the predicted speed ahead. It matches `karnet_models.experiment.closed_loop.policies.Policy` by structure
+(karnet_models.driving never imports the simulator).
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from karnet_data.stages.targets import WAYPOINT_HORIZONS_S, Command
+from karnet_models.features import FeatureInput, FrozenFeatures
 from karnet_models.karnet import KARNet, KARNetConfig
 
 NUM_COMMANDS = len(Command)
@@ -113,14 +114,13 @@ class WaypointNet(nn.Module):
             self.features.eval()  # frozen: BatchNorm keeps the statistics it was trained with
         return self
 
-    @torch.no_grad()
+    @property
+    def frozen(self) -> FrozenFeatures:
+        return FrozenFeatures(FeatureInput.KARNET, self.features)
+
     def extract(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
         """(B, T, 1, H, W) frames in [0, 1] and (B, T, S) normalised states -> (B, 2L) [l̂_{t+1}, l_t]."""
-        if self.features is None:
-            raise ValueError("this waypoint network has no KARNet; give it features")
-        latents = self.features.encode(frames)  # (B, T, L)
-        predicted = self.features.predict_latents(latents, state_c, state_p)
-        return torch.cat([predicted[:, -1], latents[:, -1]], dim=-1)
+        return self.frozen.extract(frames, state_c, state_p)
 
     def forward(self, features: Tensor, command: Tensor) -> tuple[Tensor, Tensor]:
         """(B, F) features, (B,) commands -> (B, n, 2) waypoints (m, car frame), (B,) speed (m/s)."""

@@ -1,13 +1,14 @@
-"""What a training run is: its stage, its options, the dataset it read, and the names of its files.
+"""What a training run is: its stage, its options, its model, the dataset it read, and the names of its files.
 
 A run folder holds:
 
-    RUN/config.json   stage, the whole RunConfig, dataset version and recipe ids, parent runs
+    RUN/config.json   stage, the whole RunConfig (its model under the stage's key, see run_folder),
+                      dataset version and recipe ids, parent runs
     RUN/metrics.csv   one row per training step and per evaluation
     RUN/last.pt       weights, optimiser, scheduler, position (epoch, step), RNG state, config
     RUN/best.pt       the same at the best validation score: the lowest loss (ae, karnet), the highest
                       balanced accuracy (classifier)
-    RUN/features-<split>.pt  the classifier's frozen features (karnet_models.features)
+    RUN/features-<split>.pt  a head's frozen features (classifier, waypoints; karnet_models.features)
     RUN/loss.png, RUN/frames.png
 """
 
@@ -15,14 +16,16 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from karnet_data.errors import ConfigError
+from karnet_data.format.dataset import Dataset
 from karnet_models.autoencoder import AutoencoderConfig
 from karnet_models.classifier import ClassifierConfig
 from karnet_models.driving.waypoints import WaypointConfig
 from karnet_models.karnet import KARNetConfig
 from karnet_models.losses import Loss
-from karnet_models.windows import Normaliser
+from karnet_models.windows import Normaliser, StateForm
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
@@ -36,10 +39,25 @@ CHECKPOINT_FORMAT = 1
 
 
 class Stage(enum.StrEnum):
+    """A training stage; karnet_models.training.registry says how each is resolved, built and trained."""
+
     AE = "ae"
     KARNET = "karnet"
     CLASSIFIER = "classifier"
-    WAYPOINTS = "waypoints"  # karnet_models.training.waypoints
+    WAYPOINTS = "waypoints"
+
+
+ModelConfig = AutoencoderConfig | KARNetConfig | ClassifierConfig | WaypointConfig
+M = TypeVar("M", AutoencoderConfig, KARNetConfig, ClassifierConfig, WaypointConfig)
+MODEL_CONFIGS: dict[Stage, type[ModelConfig]] = {
+    Stage.AE: AutoencoderConfig,
+    Stage.KARNET: KARNetConfig,
+    Stage.CLASSIFIER: ClassifierConfig,
+    Stage.WAYPOINTS: WaypointConfig,
+}
+# config.json's key for each stage's model: a run writes its model under its own key, null under the others
+MODEL_KEYS = {Stage.AE: "autoencoder", Stage.KARNET: "karnet", Stage.CLASSIFIER: "classifier",
+              Stage.WAYPOINTS: "waypoints"}  # fmt: skip
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,14 +94,34 @@ class DataRef:
     recipe_id: str
     normaliser: Normaliser  # the train-split statistics the EKF states were normalised with
 
+    @staticmethod
+    def of(
+        dataset: Dataset, normaliser: Normaliser | None = None, state: StateForm = StateForm.PAPER
+    ) -> DataRef:
+        """The dataset as a run records it; `normaliser` defaults to its train statistics of `state`."""
+        return DataRef(
+            path=dataset.location,  # the absolute folder, or the URL
+            version_id=dataset.version_id,
+            recipe_id=dataset.recipe_id,
+            normaliser=normaliser or Normaliser.from_dataset(dataset, state),
+        )
+
 
 @dataclass(frozen=True, kw_only=True)
 class RunConfig:
     stage: Stage
     train: TrainConfig
     data: DataRef
-    autoencoder: AutoencoderConfig | None = None
-    karnet: KARNetConfig | None = None
-    classifier: ClassifierConfig | None = None
-    waypoints: WaypointConfig | None = None
+    model: ModelConfig  # of the stage's type (MODEL_CONFIGS)
     parents: dict[str, str] = field(default_factory=dict)  # stage -> run folder it started from
+
+    def __post_init__(self) -> None:
+        kind = MODEL_CONFIGS[self.stage]
+        if not isinstance(self.model, kind):
+            raise ConfigError(f"a {self.stage} run holds a {kind.__name__}, got {type(self.model).__name__}")
+
+    def model_of(self, kind: type[M]) -> M:
+        """The model config, as the type the caller's stage holds (a TypeError for another: a bug)."""
+        if not isinstance(self.model, kind):
+            raise TypeError(f"a {self.stage} run holds a {type(self.model).__name__}, not a {kind.__name__}")
+        return self.model

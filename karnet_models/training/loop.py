@@ -1,4 +1,4 @@
-"""The one training loop the three stages share.
+"""The one training loop every stage shares.
 
 A stage is a `Task`: a model, the parameters to optimise, a step function `(model, batch) -> StepResult`
 and the window datasets. `fit` runs `train_one_epoch` and `evaluate` (the torchvision-references split)
@@ -46,7 +46,6 @@ from karnet_models.training.config import (
     LOSS_PICTURE,
     METRICS_FILE,
     RunConfig,
-    Stage,
     TrainConfig,
 )
 from karnet_models.training.run_folder import (
@@ -104,6 +103,7 @@ class Task:
     val_set: Samples | None
     picture: PictureFn | None = None
     select: Select = Select.LOSS
+    unused: bool = False  # some trained parameters may miss a step (a branch whose command is absent)
 
 
 @dataclass(frozen=True)
@@ -279,9 +279,7 @@ def fit(
     pos = Position()
     if checkpoint is not None:
         pos = Position(**restore_checkpoint(task.model, optimizer, scheduler, checkpoint, run_dir))
-    step = distributed.stepper(
-        task.model, task.step, device, place, unused=task.config.stage is Stage.WAYPOINTS
-    )  # waypoints: a batch may lack a command, so its branch gets no gradient
+    step = distributed.stepper(task.model, task.step, device, place, unused=task.unused)
     board = Board(run_dir, fresh=True) if place.main else None  # RUN/tb/, where tensorboard is installed
     on_progress = on_progress if place.main else None
     try:

@@ -1,6 +1,9 @@
 """A run folder on disk: its config.json, its checkpoints and its metrics.csv (names in `config`).
 
 Checkpoints hold only tensors and plain containers, so `torch.load(..., weights_only=True)` reads them.
+A RunConfig is written in the form it had when it held one optional model per stage: the model under its
+stage's key (`config.MODEL_KEYS`), null under the others, so every run folder written before reads as
+it did and a new one has the same bytes.
 Under torchrun rank 0 alone calls what reads or writes here (see `distributed.from_main`).
 """
 
@@ -19,7 +22,7 @@ from torch import nn
 from torch.optim.lr_scheduler import LRScheduler
 
 from karnet_data.config import canonical_json, from_dict, to_dict
-from karnet_data.errors import KarnetError
+from karnet_data.errors import ConfigError, KarnetError
 from karnet_models.errors import RunError
 from karnet_models.training.config import (
     BEST_CHECKPOINT,
@@ -28,10 +31,48 @@ from karnet_models.training.config import (
     LAST_CHECKPOINT,
     METRICS_COLUMNS,
     METRICS_FILE,
+    MODEL_CONFIGS,
+    MODEL_KEYS,
+    DataRef,
     RunConfig,
     Stage,
+    TrainConfig,
 )
 from karnet_models.training.tensorboard import Board
+
+RUN_KEYS = ("stage", "train", "data", "parents", *MODEL_KEYS.values())
+
+
+def config_dict(config: RunConfig) -> dict[str, Any]:
+    """The JSON form of a RunConfig: its model under its stage's key, null under the other stages'."""
+    models = {key: None for key in MODEL_KEYS.values()}
+    models[MODEL_KEYS[config.stage]] = to_dict(config.model)
+    return {
+        "stage": config.stage.value,
+        "train": to_dict(config.train),
+        "data": to_dict(config.data),
+        **models,
+        "parents": to_dict(config.parents),
+    }
+
+
+def config_from_dict(data: Any, where: str) -> RunConfig:
+    """`config_dict` read back; a stage's model left null reads as that stage's defaults."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected an object for RunConfig, got {data!r}")
+    unknown = sorted(set(data) - set(RUN_KEYS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown} for RunConfig")
+    stage = Stage(data["stage"])
+    key, kind = MODEL_KEYS[stage], MODEL_CONFIGS[stage]
+    model = data.get(key)
+    return RunConfig(
+        stage=stage,
+        train=from_dict(TrainConfig, data["train"], where=f"{where}.train"),
+        data=from_dict(DataRef, data["data"], where=f"{where}.data"),
+        model=kind() if model is None else from_dict(kind, model, where=f"{where}.{key}"),
+        parents=dict(data.get("parents", {})),
+    )
 
 
 def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "--model") -> RunConfig:
@@ -44,7 +85,7 @@ def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "
         )
     try:
         data = json.loads(path.read_text())
-        config = from_dict(RunConfig, data["config"], where=str(path))
+        config = config_from_dict(data["config"], where=str(path))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, KarnetError) as err:
         raise RunError(f"{path}: unreadable run config ({err}); train the run again") from None
     if expect is not None and config.stage is not expect:
@@ -111,10 +152,24 @@ def _config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
 
 def identity(config: RunConfig) -> dict[str, Any]:
     """What a resumed run must share with its start: all but where the data and parents were found."""
-    data: dict[str, Any] = to_dict(config)
+    data = config_dict(config)
     data["data"].pop("path")
     data.pop("parents")
     return data
+
+
+def refuse_existing_run(run_dir: Path, resume: bool) -> None:
+    """A fresh run never writes into a folder that holds one; stages that cache features there call this
+    before writing them."""
+    if not resume and (run_dir / CONFIG_FILE).exists():
+        raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose a new --out")
+
+
+def resumed_config(run_dir: Path, stage: Stage, resume: bool) -> RunConfig | None:
+    """With resume, the config of the `stage` run in `run_dir` (None for a fresh run, or none there)."""
+    if resume and (run_dir / CONFIG_FILE).is_file():
+        return read_run_config(run_dir, expect=stage, flag="--out")
+    return None
 
 
 def _refuse_inside_dataset(run_dir: Path, data: str) -> None:
@@ -142,13 +197,12 @@ def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
                 "resume with the same options (or leave them out), or train into a new --out"
             )
         return  # without last.pt (stopped before its first checkpoint) it starts again from step 0
-    if (run_dir / CONFIG_FILE).exists():
-        raise RunError(f"{run_dir} already holds a run; pass --resume to continue it, or choose a new --out")
+    refuse_existing_run(run_dir, resume)
     _refuse_inside_dataset(run_dir, config.data.path)
     run_dir.mkdir(parents=True, exist_ok=True)
     record = {
         "stage": str(config.stage),
-        "config": to_dict(config),
+        "config": config_dict(config),
         "dataset": {
             "path": config.data.path,
             "version_id": config.data.version_id,
@@ -179,7 +233,7 @@ def save_checkpoint(
         "scheduler": scheduler.state_dict(),
         "position": dict(position),
         "rng": rng,
-        "config": to_dict(config),
+        "config": config_dict(config),
     }
     tmp = path.with_suffix(".pt.tmp")
     torch.save(checkpoint, tmp)

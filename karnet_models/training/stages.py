@@ -1,4 +1,5 @@
-"""The three training stages as Tasks for the shared loop, and their entry points.
+"""The autoencoder, KARNet and classifier stages as Tasks for the shared loop, and their entry points
+(the waypoint stage is in waypoints.py; registry.py resolves and dispatches all of them).
 
 train_autoencoder   single frames, reconstruction loss (MS-SSIM or MSE); the decoder's mean-frame offset
                     is set from the train split before the first step
@@ -15,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,8 +34,8 @@ from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.losses import reconstruction_loss
 from karnet_models.metrics import ClassWeights
 from karnet_models.quality import mean_train_frame
-from karnet_models.training.config import CONFIG_FILE, LAST_CHECKPOINT, DataRef, RunConfig, Stage, TrainConfig
-from karnet_models.training.frozen import feature_network
+from karnet_models.training.config import CONFIG_FILE, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.frozen import feature_network, start_weights
 from karnet_models.training.loop import (
     FitResult,
     ProgressFn,
@@ -47,8 +47,13 @@ from karnet_models.training.loop import (
     fit,
     resolve_device,
 )
-from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
-from karnet_models.windows import Batch, FrameIndex, Normaliser, StateForm, WindowDataset
+from karnet_models.training.run_folder import (
+    load_checkpoint,
+    load_weights,
+    read_run_config,
+    refuse_existing_run,
+)
+from karnet_models.windows import Batch, FrameIndex, StateForm, WindowDataset
 
 log = logging.getLogger(__name__)
 
@@ -142,17 +147,6 @@ def _karnet_picture(model: nn.Module, batch: Batch, path: Path) -> None:
 # ---- building runs -------------------------------------------------------------------------------------
 
 
-def _data_ref(
-    dataset: Dataset, normaliser: Normaliser | None = None, state: StateForm = StateForm.PAPER
-) -> DataRef:
-    return DataRef(
-        path=dataset.location,  # the absolute folder, or the URL
-        version_id=dataset.version_id,
-        recipe_id=dataset.recipe_id,
-        normaliser=normaliser or Normaliser.from_dataset(dataset, state),
-    )
-
-
 def _check_images(dataset: Dataset, config: AutoencoderConfig) -> None:
     """The frames must have the autoencoder's channels and at least its side (larger ones are resized)."""
     image = dataset.info.image
@@ -165,33 +159,14 @@ def _check_images(dataset: Dataset, config: AutoencoderConfig) -> None:
         )
 
 
-def _image_size(config: RunConfig) -> int | None:
-    """The side the run's model reads frames at (None: a run that reads no frames)."""
-    if config.autoencoder is not None:
-        return config.autoencoder.image_size
-    if config.karnet is not None:
-        return config.karnet.autoencoder.image_size
-    if config.classifier is not None and config.classifier.karnet is not None:
-        return config.classifier.karnet.autoencoder.image_size
-    return None
-
-
 def _splits(
-    dataset: Dataset, config: RunConfig, *, window: int, images: bool = True
+    dataset: Dataset, config: RunConfig, *, window: int, size: int
 ) -> tuple[WindowDataset, WindowDataset]:
-    """Train and val windows, states as the run's normaliser says, frames at the model's size."""
-    normaliser, size = config.data.normaliser, _image_size(config)
-    train = WindowDataset(
-        dataset, "train", window=window, normaliser=normaliser, images=images, image_size=size
-    )
+    """Train and val windows, states as the run's normaliser says, frames at the model's `size`."""
+    normaliser = config.data.normaliser
+    train = WindowDataset(dataset, "train", window=window, normaliser=normaliser, image_size=size)
     val = WindowDataset(
-        dataset,
-        "validation",
-        window=window,
-        normaliser=normaliser,
-        images=images,
-        image_size=size,
-        index=train.index,
+        dataset, "validation", window=window, normaliser=normaliser, image_size=size, index=train.index
     )
     return train, val
 
@@ -219,10 +194,10 @@ def train_autoencoder(
     dataset = open_dataset(data)
     _check_images(dataset, model)
     train = dataclasses.replace(train, window=1)
-    config = RunConfig(stage=Stage.AE, train=train, data=_data_ref(dataset), autoencoder=model)
+    config = RunConfig(stage=Stage.AE, train=train, data=DataRef.of(dataset), model=model)
     deterministic(train.seed)  # the initial weights follow the seed
     net = Autoencoder(model)
-    train_set, val_set = _splits(dataset, config, window=1)
+    train_set, val_set = _splits(dataset, config, window=1, size=model.image_size)
     if model.mean_offset and len(train_set):  # a resume from last.pt then restores the same values
         net.set_mean_frame(mean_train_frame(dataset, model.image_size))
     task = Task(
@@ -248,10 +223,10 @@ def train_karnet(
     dataset = open_dataset(data)
     if ae is not None:
         parent = read_run_config(ae, expect=Stage.AE, flag="--ae")
-        ae_config, parents = parent.autoencoder or AutoencoderConfig(), {"ae": str(ae)}
+        ae_config, parents = parent.model_of(AutoencoderConfig), {"ae": str(ae)}
     elif resume:
         stored = _stored(out, Stage.KARNET, "--ae")
-        ae_config, parents = (stored.karnet or KARNetConfig()).autoencoder, stored.parents
+        ae_config, parents = stored.model_of(KARNetConfig).autoencoder, stored.parents
     else:
         raise RunError("--ae is required: pass the --out of `karnet train ae`")
     _check_images(dataset, ae_config)
@@ -259,13 +234,13 @@ def train_karnet(
         raise RunError(f"--window {train.window}: KARNet predicts the next frame, give at least 2 frames")
     model = KARNetConfig(autoencoder=ae_config, fusion=fusion, state=state)
     config = RunConfig(
-        stage=Stage.KARNET, train=train, data=_data_ref(dataset, state=state), karnet=model, parents=parents
+        stage=Stage.KARNET, train=train, data=DataRef.of(dataset, state=state), model=model, parents=parents
     )
     deterministic(train.seed)
     net = KARNet(model)
     if ae is not None and not resume:
         load_weights(net.autoencoder, load_checkpoint(ae), ae)
-    train_set, val_set = _splits(dataset, config, window=train.window)
+    train_set, val_set = _splits(dataset, config, window=train.window, size=ae_config.image_size)
     task = Task(config, net, list(net.parameters()), karnet_step(train), train_set, val_set, _karnet_picture)
     return _fit(task, out, runtime or Runtime(), resume, on_progress)
 
@@ -289,8 +264,7 @@ def train_classifier(
     dataset = open_dataset(data)
     runtime = runtime or Runtime()
     stored = _stored(out, Stage.CLASSIFIER, "--karnet") if resume else None
-    if not resume and (out / CONFIG_FILE).exists():  # before extracting anything into it
-        raise RunError(f"{out} already holds a run; pass --resume to continue it, or choose a new --out")
+    refuse_existing_run(out, resume)  # before extracting anything into it
     source = feature_network(dataset, input, karnet=karnet, ae=ae, state=state, stored=stored)
     model = ClassifierConfig(
         input=input,
@@ -301,25 +275,21 @@ def train_classifier(
     config = RunConfig(
         stage=Stage.CLASSIFIER,
         train=train,
-        data=_data_ref(dataset, source.normaliser),
-        classifier=model,
+        data=DataRef.of(dataset, source.normaliser),
+        model=model,
         parents=source.parents,
     )
     deterministic(train.seed)
     net = ActionClassifier(model)
-    if resume and (out / LAST_CHECKPOINT).is_file():
-        load_weights(net, load_checkpoint(out, LAST_CHECKPOINT), out)  # the frozen weights it trained on
-    elif source.weights is not None:
-        source.weights(net)
-    elif net.features is not None:
-        raise RunError(f"{out}: no checkpoint to resume the frozen network from; pass --karnet again")
+    start_weights(net, net.features, source, out, resume=resume)
     net.to(resolve_device(runtime.device))
-    index = FrameIndex(dataset, source.normaliser.state)
+    normaliser = source.normaliser
+    index = FrameIndex(dataset, normaliser.state)
     splits = [
         split_features(
-            net, dataset, split, window=train.window, normaliser=source.normaliser, cache_dir=out, index=index
+            net.frozen, dataset, s, window=train.window, normaliser=normaliser, cache_dir=out, index=index
         )
-        for split in ("train", "validation")
+        for s in ("train", "validation")
     ]
     net.set_scaling(splits[0].features.to(_device(net)))
     weights = torch.tensor(
@@ -343,13 +313,3 @@ def _fit(task: Task, out: Path, runtime: Runtime, resume: bool, on_progress: Pro
         resume=resume,
         on_progress=on_progress,
     )
-
-
-def build_model(config: RunConfig) -> nn.Module:
-    """The model of a run, untrained; load its weights with `load_weights`."""
-    builders: dict[Stage, Callable[[], nn.Module]] = {
-        Stage.AE: lambda: Autoencoder(config.autoencoder or AutoencoderConfig()),
-        Stage.KARNET: lambda: KARNet(config.karnet or KARNetConfig()),
-        Stage.CLASSIFIER: lambda: ActionClassifier(config.classifier or ClassifierConfig()),
-    }
-    return builders[config.stage]()

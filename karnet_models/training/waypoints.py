@@ -21,12 +21,12 @@ from torch import Tensor, nn
 
 from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.stages.targets import Command
-from karnet_models.classifier import ActionClassifier, ClassifierConfig
 from karnet_models.driving.waypoints import WaypointConfig, WaypointNet, waypoint_loss
 from karnet_models.errors import RunError, WindowError
-from karnet_models.features import FEATURES_PATTERN, cached, compute, feature_key
+from karnet_models.features import window_features
 from karnet_models.karnet import KARNetConfig
-from karnet_models.training.config import CONFIG_FILE, LAST_CHECKPOINT, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.config import CONFIG_FILE, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.frozen import karnet_network, recorded_network, start_weights
 from karnet_models.training.loop import (
     FitResult,
     ProgressFn,
@@ -37,7 +37,12 @@ from karnet_models.training.loop import (
     fit,
     resolve_device,
 )
-from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
+from karnet_models.training.run_folder import (
+    load_checkpoint,
+    load_weights,
+    read_run_config,
+    refuse_existing_run,
+)
 from karnet_models.training.tensorboard import add_picture
 from karnet_models.windows import Batch, FrameIndex, Normaliser, WindowDataset
 
@@ -92,15 +97,6 @@ def waypoint_step(config: WaypointConfig) -> StepFn:
     return step
 
 
-def _feature_view(net: WaypointNet) -> ActionClassifier:
-    """The frozen KARNet seen as a `karnet`-input classifier: what karnet_models.features computes from."""
-    if net.features is None or net.config.karnet is None:
-        raise RunError("the waypoint network has no frozen KARNet")
-    view = ActionClassifier(ClassifierConfig(in_features=net.config.in_features, karnet=net.config.karnet))
-    view.features = net.features  # shared, not copied
-    return view
-
-
 def split_set(
     net: WaypointNet, dataset: Dataset, split: str, *, window: int, normaliser: Normaliser, index: FrameIndex,
     cache_dir: Path,
@@ -109,12 +105,11 @@ def split_set(
     windows = WindowDataset(
         dataset, split, window=window, normaliser=normaliser, images=False, index=index, targets=True
     )
-    view = _feature_view(net)
-    size = net.config.karnet.autoencoder.image_size if net.config.karnet is not None else None
-    frames = WindowDataset(dataset, split, window=1, normaliser=normaliser, index=index, image_size=size)
-    key = {**feature_key(view, windows, dataset.version_id, size), "targets": True}
-    path = cache_dir / FEATURES_PATTERN.format(split=split)
-    features = cached(path, key, lambda: compute(view, windows, frames)).features
+    if net.features is None:
+        raise RunError("the waypoint network has no frozen KARNet")
+    features = window_features(
+        net.frozen, dataset, windows, normaliser=normaliser, cache_dir=cache_dir
+    ).features
     targets = windows.targets
     if targets is None:
         raise WindowError(f"{dataset.where}: no driving targets were read")
@@ -140,37 +135,23 @@ def train_waypoints(
 ) -> FitResult:
     """Train the waypoint network's branches on the frozen KARNet of `karnet` (a karnet run)."""
     dataset = open_dataset(data)
-    if not resume and (out / CONFIG_FILE).exists():  # before extracting anything into it
-        raise RunError(f"{out} already holds a run; pass --resume to continue it, or choose a new --out")
+    refuse_existing_run(out, resume)  # before extracting anything into it
     if karnet is not None:
-        parent = read_run_config(karnet, expect=Stage.KARNET, flag="--karnet")
-        karnet_config, normaliser, parents = (
-            parent.karnet or KARNetConfig(),
-            parent.data.normaliser,
-            {"karnet": str(karnet)},
-        )
+        source = karnet_network(karnet, read_run_config(karnet, expect=Stage.KARNET, flag="--karnet"))
     elif resume and (out / CONFIG_FILE).is_file():
         stored = read_run_config(out, expect=Stage.WAYPOINTS, flag="--out")
-        karnet_config = (stored.waypoints or WaypointConfig()).karnet or KARNetConfig()
-        normaliser, parents = stored.data.normaliser, stored.parents
+        source = recorded_network(stored, stored.model_of(WaypointConfig).karnet or KARNetConfig())
     else:
         raise RunError("--karnet is required: pass the --out of `karnet train karnet`")
+    karnet_config, normaliser = source.karnet or KARNetConfig(), source.normaliser
     model = WaypointConfig(in_features=2 * karnet_config.autoencoder.latent_dim, karnet=karnet_config)
-    data_ref = DataRef(
-        path=dataset.location,  # the absolute folder, or the URL
-        version_id=dataset.version_id,
-        recipe_id=dataset.recipe_id,
-        normaliser=normaliser,
-    )
-    config = RunConfig(stage=Stage.WAYPOINTS, train=train, data=data_ref, waypoints=model, parents=parents)
+    config = RunConfig(
+        stage=Stage.WAYPOINTS, train=train, data=DataRef.of(dataset, normaliser), model=model,
+        parents=source.parents,
+    )  # fmt: skip
     deterministic(train.seed)
     net = WaypointNet(model)
-    if resume and (out / LAST_CHECKPOINT).is_file():
-        load_weights(net, load_checkpoint(out, LAST_CHECKPOINT), out)  # the frozen weights it trained on
-    elif karnet is not None and net.features is not None:
-        load_weights(net.features, load_checkpoint(karnet), karnet)
-    else:
-        raise RunError(f"{out}: no checkpoint to resume the frozen KARNet from; pass --karnet again")
+    start_weights(net, net.features, source, out, resume=resume)
     torch_device = resolve_device(device)
     net.to(torch_device)
     index = FrameIndex(dataset, normaliser.state, targets=True)
@@ -180,7 +161,7 @@ def train_waypoints(
     ]
     if len(sets[0]):
         net.set_scaling(sets[0].features.to(torch_device))
-    task = Task(config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1])
+    task = Task(config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1], unused=True)
     result = fit(task, out, device=torch_device, resume=resume, on_progress=on_progress)
     draw_waypoints(net, sets[1] if len(sets[1]) else sets[0], out / WAYPOINTS_PICTURE)
     add_picture(out, out / WAYPOINTS_PICTURE, result.steps)  # also in the TensorBoard events
@@ -221,6 +202,6 @@ def draw_waypoints(net: WaypointNet, samples: WaypointSet, path: Path) -> None:
 def load_waypoint_net(run_dir: Path) -> tuple[WaypointNet, RunConfig]:
     """The trained network of a `karnet train waypoints` run (best.pt, else last.pt), in eval mode."""
     config = read_run_config(run_dir, expect=Stage.WAYPOINTS, flag="--model")
-    net = WaypointNet(config.waypoints or WaypointConfig())
+    net = WaypointNet(config.model_of(WaypointConfig))
     load_weights(net, load_checkpoint(run_dir), run_dir)
     return net.eval(), config

@@ -1,4 +1,5 @@
-"""CliRunner over `karnet train ae | karnet | classifier` and `karnet eval-classifier` on a tiny dataset."""
+"""CliRunner over `karnet train ae | karnet | classifier | waypoints` and `karnet eval-classifier` on a tiny
+dataset."""
 
 from __future__ import annotations
 
@@ -115,6 +116,9 @@ def test_resume_refuses_other_options_and_accepts_the_recorded_ones(runs: dict[s
         (["train", "karnet", "--data", "{data}", "--ae", "{ae}", "--out", "{tmp}/k2", "--window", "12"],
          "train split has 0 window(s) of 12 consecutive frames"),
         (["train", "ae", "--data", "{data}", "--out", "{ae}"], "already holds a run; pass --resume"),
+        (["train", "waypoints", "--data", "{data}", "--karnet", "{karnet}", "--out", "{classifier}"],
+         "already holds a run; pass --resume"),
+        (["train", "waypoints", "--data", "{data}", "--out", "{tmp}/w"], "--karnet is required"),
         (["train", "ae", "--data", "{data}", "--out", "{data}/runs/ae"], "is inside the dataset"),
     ],
 )  # fmt: skip

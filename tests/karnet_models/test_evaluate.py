@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from karnet_models.autoencoder import AutoencoderConfig
-from karnet_models.classifier import ClassifierInput
+from karnet_models.classifier import ClassifierConfig, ClassifierInput
 from karnet_models.errors import RunError, WindowError
 from karnet_models.evaluate import evaluate_classifier
 from karnet_models.features import FeatureSet, SplitFeatures
@@ -148,6 +148,7 @@ def test_best_checkpoint_follows_the_tasks_validation_score(
         stage=Stage.CLASSIFIER,
         train=train,
         data=DataRef(path="x", version_id="v", recipe_id="r", normaliser=normaliser),
+        model=ClassifierConfig(in_features=1),
     )
     model = _Scripted(script)
     task = Task(

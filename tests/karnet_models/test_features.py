@@ -44,7 +44,9 @@ def test_features_once_per_split_equal_the_classifiers_extract_on_each_window(
     dataset = open_dataset(data)
     normaliser = Normaliser.from_dataset(dataset, StateForm.EGO)
     model = _classifier(kind)
-    once = split_features(model, dataset, "train", window=WINDOW, normaliser=normaliser, cache_dir=tmp_path)
+    once = split_features(
+        model.frozen, dataset, "train", window=WINDOW, normaliser=normaliser, cache_dir=tmp_path
+    )
     windows = WindowDataset(dataset, "train", window=WINDOW, normaliser=normaliser, image_size=32)
     batch = collate_windows([windows[i] for i in range(len(windows))])
     with torch.no_grad():
@@ -73,15 +75,15 @@ def test_other_frozen_weights_or_another_state_form_give_other_features(data: Pa
     dataset = open_dataset(data)
     model = _classifier(ClassifierInput.KARNET)
     ego = Normaliser.from_dataset(dataset, StateForm.EGO)
-    first = split_features(model, dataset, "val", window=WINDOW, normaliser=ego, cache_dir=tmp_path)
+    first = split_features(model.frozen, dataset, "val", window=WINDOW, normaliser=ego, cache_dir=tmp_path)
     assert model.features is not None
     with torch.no_grad():
         model.features.fc_out.bias.add_(1.0)  # as if the KARNet checkpoint had changed
-    second = split_features(model, dataset, "val", window=WINDOW, normaliser=ego, cache_dir=tmp_path)
+    second = split_features(model.frozen, dataset, "val", window=WINDOW, normaliser=ego, cache_dir=tmp_path)
     assert not torch.equal(first.features, second.features)  # recomputed, not read back stale
     paper = _classifier(ClassifierInput.EKF, StateForm.PAPER)
     states = Normaliser.from_dataset(dataset, StateForm.PAPER)
-    third = split_features(paper, dataset, "val", window=WINDOW, normaliser=states, cache_dir=tmp_path)
+    third = split_features(paper.frozen, dataset, "val", window=WINDOW, normaliser=states, cache_dir=tmp_path)
     assert third.features.shape[1] == WINDOW * 8
 
 

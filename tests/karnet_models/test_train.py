@@ -12,20 +12,15 @@ import torch
 
 from karnet_data.errors import ConfigError, DatasetError
 from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
-from karnet_models.classifier import ClassifierInput
+from karnet_models.classifier import ClassifierConfig, ClassifierInput
 from karnet_models.errors import RunError, WindowError
-from karnet_models.karnet import Fusion
+from karnet_models.karnet import Fusion, KARNetConfig
 from karnet_models.losses import Loss
 from karnet_models.training.config import RunConfig, Stage, TrainConfig
 from karnet_models.training.loop import Progress
+from karnet_models.training.registry import build_model
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
-from karnet_models.training.stages import (
-    Runtime,
-    build_model,
-    train_autoencoder,
-    train_classifier,
-    train_karnet,
-)
+from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
 from tests.karnet_models.tiny_dataset import EpisodeSpec
 
 SMALL_AE = AutoencoderConfig(widths=(2, 4, 8))  # 32x32 frames: the loop, not the paper's sizes
@@ -153,7 +148,7 @@ def test_run_folder_records_stage_config_dataset_and_parents(small_dataset: Path
         "config.json", "metrics.csv", "last.pt", "best.pt", "loss.png", "frames.png"
     }  # fmt: skip
     config = read_run_config(tmp_path / "k", expect=Stage.KARNET)
-    assert isinstance(config, RunConfig) and config.karnet is not None and config.karnet.fusion is Fusion.LATE
+    assert isinstance(config, RunConfig) and config.model_of(KARNetConfig).fusion is Fusion.LATE
     model = build_model(config)
     load_weights(model, load_checkpoint(tmp_path / "k"), tmp_path / "k")
 
@@ -182,7 +177,7 @@ def test_classifier_trains_on_a_frozen_karnet_and_on_baselines(small_dataset: Pa
         karnet = None if kind is ClassifierInput.EKF else tmp_path / "k"
         train_classifier(small_dataset, run, karnet=karnet, input=kind, train=small, runtime=CPU)
         config = read_run_config(run, expect=Stage.CLASSIFIER)
-        assert config.classifier is not None and config.classifier.input is kind
+        assert config.model_of(ClassifierConfig).input is kind
         weights = load_checkpoint(run)["model"]
         if kind is not ClassifierInput.EKF:
             for name, tensor in frozen.items():
@@ -293,7 +288,7 @@ def test_karnet_records_the_state_form_it_was_fed(small_dataset: Path, tmp_path:
     train_karnet(small_dataset, tmp_path / "k", state=StateForm.EGO, train=_config(max_steps=1, batch_size=4),
                  **kwargs)  # type: ignore[arg-type]  # fmt: skip
     config = read_run_config(tmp_path / "k", expect=Stage.KARNET)
-    assert config.karnet is not None and config.karnet.state is StateForm.EGO
+    assert config.model_of(KARNetConfig).state is StateForm.EGO
     assert config.data.normaliser.state is StateForm.EGO
     with pytest.raises(RunError, match=r"karnet.state = 'ego' \(asked 'paper'\)"):
         train_karnet(small_dataset, tmp_path / "k", train=_config(max_steps=1, batch_size=4), resume=True,

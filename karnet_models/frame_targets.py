@@ -1,4 +1,5 @@
-"""The driving targets of each frame as the window dataset reads them (karnet_data.stages.targets)."""
+"""The driving targets of each frame as `windows` reads them (karnet_data.stages.targets), for the
+waypoint stage."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`karnet train waypoints`: thin over karnet_models.training.waypoints (registered on `train` by app.py)."""
+"""`karnet train waypoints`: the waypoint network's options, thin over karnet_models.training.registry."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from typing import Annotated
 
 import typer
 
-from .common import fails_cleanly
-from .options import (
+from ..common import fails_cleanly
+from ..options import (
     BatchSize,
     CheckpointEvery,
     Data,
@@ -22,7 +22,7 @@ from .options import (
     Seed,
     Window,
 )
-from .train import _progress, _summary, recorded, train_config
+from .shared import progress, runtime, summary
 
 
 @fails_cleanly
@@ -48,16 +48,16 @@ def train_waypoints(
     loss is L1 on the two waypoints (m, the car's frame) plus L1 on the speed ahead (m/s); waypoints.png
     draws predicted against true waypoints of validation windows.
     """
-    from karnet_models.training.config import Stage
-    from karnet_models.training.waypoints import train_waypoints as train
+    from karnet_models.training import registry
 
-    run = recorded(out, Stage.WAYPOINTS, resume)
-    config = train_config(
-        run, epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
-        checkpoint_every=checkpoint_every,
+    options = registry.WaypointOptions(
+        train=registry.TrainOptions(
+            epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
+            checkpoint_every=checkpoint_every,
+        ),
+        karnet=karnet,
     )  # fmt: skip
-    with _progress("train waypoints") as report:
-        result = train(
-            data, out, karnet=karnet, train=config, device=device.value, resume=resume, on_progress=report
-        )
-    _summary(result)
+    job = registry.resolve(options, out, resume=resume)
+    with progress("train waypoints") as report:
+        result = job.run(data, out, runtime=runtime(device), resume=resume, on_progress=report)
+    summary(result)

@@ -1,0 +1,108 @@
+"""`karnet train classifier`: the action classifier's options, thin over karnet_models.training.registry."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ..common import fails_cleanly
+from ..options import (
+    BatchSize,
+    CheckpointEvery,
+    Data,
+    Device,
+    DeviceName,
+    Epochs,
+    InputName,
+    LoaderWorkers,
+    Lr,
+    MaxSteps,
+    Resume,
+    RunOut,
+    Seed,
+    Window,
+)
+from .shared import ClassWeightsName, StateName, given, progress, runtime, summary
+
+
+@fails_cleanly
+def train_classifier(
+    data: Data,
+    out: RunOut,
+    karnet: Annotated[
+        Path | None,
+        typer.Option("--karnet", help="The --out of `karnet train karnet` (not for --input ekf)."),
+    ] = None,
+    ae: Annotated[
+        Path | None,
+        typer.Option(
+            "--ae", help="For --input latent: the --out of `karnet train ae` (instead of --karnet)."
+        ),
+    ] = None,
+    input: Annotated[
+        InputName | None,
+        typer.Option(
+            "--input",
+            # the backslash keeps Rich from reading [predicted next latent, latent] as markup and dropping it
+            help="Features: karnet = \\[predicted next latent, latent]; latent = the autoencoder latent alone; "
+            "ekf = the window's normalised EKF states alone (default karnet).",
+        ),
+    ] = None,
+    state: Annotated[
+        StateName | None,
+        typer.Option(
+            "--state",
+            help="EKF state form of --input ekf: paper = world-frame \\[p, v], ego = vehicle-frame. Left out: "
+            "paper for ekf; karnet and latent read the state form their KARNet was trained with.",
+        ),
+    ] = None,
+    class_weights: Annotated[
+        ClassWeightsName | None,
+        typer.Option(
+            "--class-weights",
+            help="Cross-entropy weights: balanced = N / (K n_c) from the train split (0 for a class it lacks), "
+            "none = all 1 (default balanced).",
+        ),
+    ] = None,
+    eval_every: Annotated[
+        int | None,
+        typer.Option(
+            "--eval-every", min=1, help="Steps between validations; left out, one at the end of every epoch."
+        ),
+    ] = None,
+    epochs: Epochs = None,
+    max_steps: MaxSteps = None,
+    batch_size: BatchSize = None,
+    lr: Lr = None,
+    seed: Seed = None,
+    window: Window = None,
+    checkpoint_every: CheckpointEvery = None,
+    device: Device = DeviceName.AUTO,
+    workers: LoaderWorkers = 0,
+    resume: Resume = False,
+) -> None:
+    """Train the 9-class action classifier (MLP 256-128-128-64-9) on a frozen KARNet.
+
+    Its features are computed once per split from the frozen network and cached in --out
+    (features-SPLIT.pt), so each step trains only the head; best.pt keeps the best validation balanced
+    accuracy.
+    """
+    from karnet_models.classifier import ClassifierInput
+    from karnet_models.metrics import ClassWeights
+    from karnet_models.training import registry
+    from karnet_models.windows import StateForm
+
+    options = registry.ClassifierOptions(
+        train=registry.TrainOptions(
+            epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
+            checkpoint_every=checkpoint_every, eval_every=eval_every,
+        ),
+        karnet=karnet, ae=ae, input=given(input, ClassifierInput), state=given(state, StateForm),
+        class_weights=given(class_weights, ClassWeights),
+    )  # fmt: skip
+    job = registry.resolve(options, out, resume=resume)
+    with progress(f"train classifier ({job.input})") as report:
+        result = job.run(data, out, runtime=runtime(device, workers), resume=resume, on_progress=report)
+    summary(result)

@@ -1,0 +1,83 @@
+"""What the train commands share: the mirrored enums, the progress bar, the summary line, the runtime.
+
+Nothing here imports torch or the libraries at import time, so `karnet --help` stays instant.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from typing import TYPE_CHECKING, TypeVar
+
+import typer
+
+from ..common import progress_bar
+from ..options import DeviceName
+
+if TYPE_CHECKING:
+    from karnet_models.training.loop import FitResult, Progress
+    from karnet_models.training.stages import Runtime
+
+E = TypeVar("E", bound=enum.Enum)
+
+
+class StateName(enum.StrEnum):
+    """karnet_models.windows.StateForm."""
+
+    PAPER = "paper"
+    EGO = "ego"
+
+
+class ClassWeightsName(enum.StrEnum):
+    """karnet_models.metrics.ClassWeights."""
+
+    BALANCED = "balanced"
+    NONE = "none"
+
+
+class LatentName(enum.StrEnum):
+    """karnet_models.autoencoder.Latent."""
+
+    VECTOR = "vector"
+    SPATIAL = "spatial"
+
+
+def given(value: enum.Enum | None, kind: type[E]) -> E | None:
+    """A command-line enum as the library's (None: the option was left out)."""
+    return None if value is None else kind(value.value)
+
+
+def runtime(device: DeviceName, workers: int = 0) -> Runtime:
+    from karnet_models.training.stages import Runtime
+
+    return Runtime(device=device.value, workers=workers)
+
+
+@contextmanager
+def progress(description: str) -> Iterator[Callable[[Progress], None]]:
+    """A progress callback that opens the bar at the first step (when the total is known)."""
+    with ExitStack() as stack:
+        advance: Callable[[int, str], None] | None = None
+        done = 0
+
+        def report(event: Progress) -> None:
+            nonlocal advance, done
+            if advance is None:
+                advance = stack.enter_context(progress_bar(description, event.total))
+            advance(event.step - done, f"epoch {event.epoch}  loss {event.loss:.4f}")
+            done = event.step
+
+        yield report
+
+
+def summary(result: FitResult) -> None:
+    from karnet_models.training.distributed import is_main
+
+    if not is_main():  # under torchrun: one summary, from rank 0
+        return
+    typer.echo(
+        f"{result.run_dir}: {result.steps} steps, {result.epochs} epochs, "
+        f"final loss {result.final_loss:.4f}, best {result.best_loss:.4f}"
+        + ("" if result.best_score is None else f", best val balanced accuracy {result.best_score:.4f}")
+    )
