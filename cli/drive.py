@@ -1,14 +1,14 @@
 """`karnet eval-drive`: closed-loop episodes in highway-env under a built-in policy or a trained model.
 
-The CLI chains the two libraries: the environment comes from karnet_data (sources.highway.closed_loop),
-a trained policy from karnet_models.driving (torch imported lazily, only for --model).
+A thin shell over the experiment layer's closed loop (karnet_models.experiment.closed_loop): the
+options, the policy they name (a trained one from karnet_models.driving, torch imported lazily, only for
+--model) and what is printed.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -19,14 +19,14 @@ from .common import fails_cleanly
 from .options import AsJson
 
 if TYPE_CHECKING:
-    from karnet_data.sources.highway.closed_loop import DriveConfig, EpisodeResult, Policy
+    from karnet_models.experiment.closed_loop.policies import Policy
 
 
 @fails_cleanly
 def eval_drive(
     policy: Annotated[str | None, typer.Option(help="A built-in policy: expert or straight.")] = None,
     model: Annotated[Path | None, typer.Option(help="The --out of `karnet train waypoints`.")] = None,
-    episodes: Annotated[int, typer.Option(help="Episodes to drive.")] = 10,  # closed_loop.EVAL_EPISODES
+    episodes: Annotated[int, typer.Option(help="Episodes to drive.")] = 10,  # episodes.EVAL_EPISODES
     seed: Annotated[int, typer.Option(help="Seed of the episodes' traffic and sensor noise.")] = 0,
     env: Annotated[str, typer.Option("--env", help="highway-env environment id.")] = "racetrack-v0",
     route_m: Annotated[float, typer.Option(help="Route length of an episode, m.")] = 150.0,
@@ -43,12 +43,13 @@ def eval_drive(
 ) -> None:
     """Route completion, collisions and offroad per km, distance and speed: the same seed, the same numbers."""
     from karnet_data.errors import ConfigError
-    from karnet_data.sources.highway.closed_loop import (
-        BUILTIN_POLICIES,
-        DriveConfig,
+    from karnet_models.experiment.closed_loop.environment import DriveConfig
+    from karnet_models.experiment.closed_loop.episodes import (
+        drive_episodes,
         episode_seeds,
         summarise_episodes,
     )
+    from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES
 
     if (policy is None) == (model is None):
         raise ConfigError("give exactly one of --policy expert|straight and --model RUN_FOLDER")
@@ -70,7 +71,7 @@ def eval_drive(
     config = dataclasses.replace(default, highway=highway, route_m=route_m, time_limit_s=time_limit_s)
     seeds = episode_seeds(seed, episodes)
     start = time.perf_counter()
-    results = _drive(chosen, config, seeds, mcap)
+    results = drive_episodes(chosen, config, seeds, mcap=mcap)
     report: dict[str, Any] = {
         "policy": chosen.name,
         "env": env,
@@ -97,24 +98,3 @@ def _model_policy(run: Path) -> Policy:
 
     net, config = load_waypoint_net(run)
     return WaypointPolicy(net, config.data.normaliser, name=f"model {run.name}")
-
-
-def _drive(policy: Policy, config: DriveConfig, seeds: list[int], mcap: Path | None) -> list[EpisodeResult]:
-    """The episodes, each also written to MCAP/episode-K.mcap where --mcap is given."""
-    from karnet_data.sources.highway.closed_loop import Step, run_episode
-
-    if mcap is None:
-        return [run_episode(policy, config, s) for s in seeds]
-    from karnet_data.export.drive_mcap import DriveMcap
-
-    results = []
-    for k, seed in enumerate(seeds):
-        with DriveMcap(mcap / f"episode-{k}.mcap") as out:
-
-            def record(step: Step, out: DriveMcap = out) -> None:
-                out.write(
-                    step, getattr(policy, "last_waypoints", None), getattr(policy, "last_speed_mps", math.nan)
-                )
-
-            results.append(run_episode(policy, config, seed, record))
-    return results

@@ -1,7 +1,8 @@
 """`karnet reproduce`: the paper's comparison (no state / late / early fusion) in one command.
 
-The command chains the two libraries: karnet_data builds (or reuses) the highway dataset, then
-karnet_models trains and scores every model on it; karnet_models never imports ingest.
+A thin shell over the experiment layer (karnet_models.experiment): `recipes` builds (or reuses) the
+highway dataset, `reproduce` or `drive_table` trains and scores every model on it; here the options,
+the progress bars and what is printed.
 """
 
 from __future__ import annotations
@@ -18,52 +19,16 @@ import typer
 from .common import console, fails_cleanly
 
 if TYPE_CHECKING:
-    from karnet_data.sources.highway.rollout import HighwayConfig
+    from rich.progress import TaskID
 
-Notify = Callable[[str], None]
-
-
-def highway_recipe(profile: str) -> HighwayConfig:
-    """The data of a run: the default recipe (12 episodes x 300 frames) for --quick and --standard, else
-    30 x 400 (the paper profile, for a GPU)."""
-    from karnet_data.sources.highway.rollout import HighwayConfig  # cv2 and highway-env: load on use
-
-    return HighwayConfig() if profile in ("quick", "standard") else HighwayConfig(episodes=30, steps=400)
-
-
-# --drive: the recipe's autopilot also gets steering impulses (sources.highway.perturb), so that the data
-# hold drifts and the autopilot's recoveries. Measured with an images-only KARNet (5 episodes): route
-# completion 0.14 without impulses, 0.41 with impulses up to 0.25 rad, 0.26 with up to 0.4 rad.
-DRIVE_STEERING_IMPULSE_RAD = 0.25
-
-
-def drive_recipe(profile: str) -> HighwayConfig:
-    """The data of `--drive`: `highway_recipe` with the autopilot's steering perturbed."""
-    return dataclasses.replace(highway_recipe(profile), steering_impulse_rad=DRIVE_STEERING_IMPULSE_RAD)
-
-
-def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int) -> Path:
-    """Reuse OUT/dataset when its recipe id is the planned one; otherwise (re)build it."""
-    from karnet_data.build.pipeline import build_dataset, planned_recipe_id
-    from karnet_data.format.dataset import open_dataset
-    from karnet_data.sources.highway.rollout import HighwaySource, highway_ingest_config
-
-    path = out / "dataset"
-    source, ingest = HighwaySource(data), highway_ingest_config()
-    planned = planned_recipe_id(source, ingest)
-    if (path / "meta" / "manifest.json").is_file():
-        if open_dataset(path).recipe_id == planned:
-            notify(f"reusing the dataset in {path} (recipe {planned[:12]})")
-            return path
-        notify(f"{path} has another recipe: rebuilding it")
-    else:
-        notify(f"building the dataset in {path} (recipe {planned[:12]})")
-    build_dataset(source, ingest, path, workers=workers, overwrite=True)
-    return path
+    from karnet_models.experiment.reproduce import Notify
+    from karnet_models.experiment.reproduce import Progress as StageBars
+    from karnet_models.training.loop import Progress as Event
+    from karnet_models.training.stages import Runtime
 
 
 @contextmanager
-def stage_bars() -> Iterator[Callable[[str], Callable[[Any], None]]]:
+def stage_bars() -> Iterator[StageBars]:
     """One rich bar per training stage, each opened at its first step (when its total is known)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -76,10 +41,10 @@ def stage_bars() -> Iterator[Callable[[str], Callable[[Any], None]]]:
     )
     with Progress(*columns, console=console) as bars:
 
-        def progress(description: str) -> Callable[[Any], None]:
-            task: Any = None
+        def progress(description: str) -> Callable[[Event], None]:
+            task: TaskID | None = None
 
-            def report(event: Any) -> None:
+            def report(event: Event) -> None:
                 nonlocal task
                 if task is None:
                     task = bars.add_task(description, total=event.total, message="")
@@ -143,20 +108,15 @@ def reproduce(
     import torch
 
     from karnet_data.config import to_dict
-    from karnet_models.experiment.profiles import PROFILES
-    from karnet_models.experiment.report import write_report
-    from karnet_models.experiment.reproduce import run_experiment
+    from karnet_models.experiment.recipes import dataset_for, drive_recipe, highway_recipe
     from karnet_models.training.stages import Runtime
 
     if quick and standard:
         raise typer.BadParameter("give --quick or --standard, not both")
-    profile = "quick" if quick else "standard" if standard else "paper"
-    config = PROFILES[profile]
-    data_config = drive_recipe(profile) if drive else highway_recipe(profile)
-    if seeds is not None:
-        config = dataclasses.replace(config, seeds=seeds)
     if device not in ("auto", "cpu", "cuda"):
         raise typer.BadParameter("--device must be auto, cpu or cuda")
+    profile = "quick" if quick else "standard" if standard else "paper"
+    data_config = drive_recipe(profile) if drive else highway_recipe(profile)
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -165,46 +125,71 @@ def reproduce(
         console.print(f"[bold cyan]reproduce[/] {message}")
 
     data = dataset_for(data_config, out, notify, workers)
-    if drive:
-        _drive_table(
-            profile,
-            seeds,
-            data,
-            out,
-            device,
-            notify,
-            {"data": to_dict(data_config), "threads": threads},
-            start,
-        )
-        return
+    runtime = Runtime(device=device)
     with stage_bars() as progress:
-        results: dict[str, Any] = run_experiment(
-            config, data, out, runtime=Runtime(device=device), notify=notify, progress=progress
-        )
-    results["experiment"]["data"] = to_dict(data_config)  # the whole recipe, data and training, as before
-    results["profile"] = profile
-    results["threads"] = threads
-    results["wall_time_s"] = round(time.perf_counter() - start, 1)
-    report = write_report(results, out)
-    for comparison in results["comparison"].values():
-        typer.echo(comparison["sentence"])
-    typer.echo(f"report: {report}")
-    typer.echo(f"results: {out / 'results.json'} ({results['wall_time_s']} s)")
+        if drive:
+            results = _drive_table(profile, seeds, data, out, runtime, notify, progress)
+            results["data"] = to_dict(data_config)
+        else:
+            results = _fusion_table(profile, seeds, data, out, runtime, notify, progress)
+            results["experiment"]["data"] = to_dict(data_config)  # the whole recipe, data and training
+    results |= {"profile": profile, "threads": threads, "wall_time_s": round(time.perf_counter() - start, 1)}
+    _report(results, out, drive)
+
+
+def _fusion_table(
+    profile: str,
+    seeds: int | None,
+    data: Path,
+    out: Path,
+    runtime: Runtime,
+    notify: Notify,
+    progress: StageBars,
+) -> dict[str, Any]:
+    """The fusion comparison of the profile (experiment.reproduce)."""
+    from karnet_models.experiment.profiles import PROFILES
+    from karnet_models.experiment.reproduce import run_experiment
+
+    config = PROFILES[profile]
+    if seeds is not None:
+        config = dataclasses.replace(config, seeds=seeds)
+    return run_experiment(config, data, out, runtime=runtime, notify=notify, progress=progress)
 
 
 def _drive_table(
-    profile: str, seeds: int | None, data: Path, out: Path, device: str, notify: Notify, extra: dict[str, Any],
-    start: float,
-) -> None:  # fmt: skip
-    """`--drive`: the closed-loop table (cli.reproduce_drive), its report and its wall time."""
+    profile: str,
+    seeds: int | None,
+    data: Path,
+    out: Path,
+    runtime: Runtime,
+    notify: Notify,
+    progress: StageBars,
+) -> dict[str, Any]:
+    """`--drive`: the closed-loop table of the profile (experiment.drive_table)."""
+    from karnet_models.experiment.drive_table import run_drive_experiment
+    from karnet_models.experiment.profiles import DRIVE_PROFILES
+    from karnet_models.experiment.recipes import closed_loop_recipe
+
+    config = DRIVE_PROFILES[profile]
+    if seeds is not None:
+        config = dataclasses.replace(config, seeds=seeds)
+    drive = closed_loop_recipe()
+    return run_drive_experiment(
+        config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress
+    )
+
+
+def _report(results: dict[str, Any], out: Path, drive: bool) -> None:
+    """Write OUT/report.md and OUT/results.json; print the verdicts (or the table) and where they are."""
     from karnet_models.experiment.drive_report import TABLE, write_drive_report
+    from karnet_models.experiment.report import write_report
 
-    from .reproduce_drive import run_drive_table
-
-    with stage_bars() as progress:
-        results = run_drive_table(profile, seeds, data, out, device, notify, progress)
-    results |= extra | {"profile": profile, "wall_time_s": round(time.perf_counter() - start, 1)}
-    report = write_drive_report(results, out)
-    typer.echo(results[TABLE])
+    if drive:
+        report = write_drive_report(results, out)
+        typer.echo(results[TABLE])
+    else:
+        report = write_report(results, out)
+        for comparison in results["comparison"].values():
+            typer.echo(comparison["sentence"])
     typer.echo(f"report: {report}")
     typer.echo(f"results: {out / 'results.json'} ({results['wall_time_s']} s)")

@@ -3,10 +3,9 @@ the waypoint network and the PID, mean ± std over seeds, beside the expert and 
 
 Per seed: the autoencoder; KARNet per state form and fusion mode (fusion none reads no state: trained
 once, shared by both forms); the waypoint network on each frozen KARNet; `episodes` closed-loop
-episodes of each. The episodes are driven by a `DriveFn` that the caller gives (`karnet reproduce
---drive` passes highway-env's closed loop: karnet_models never imports the simulator); it drives the
-same episodes for every policy, so every row is scored on the same traffic and noise. The baselines
-involve no training: driven once, their row has no spread over seeds.
+episodes of each in highway-env (`closed_loop`), the same episodes for every policy, so every row is
+scored on the same traffic and noise. The baselines (`closed_loop.policies.BUILTIN_POLICIES`) involve no
+training: driven once, their row has no spread over seeds.
 
 `run_drive_experiment` returns plain data; `drive_report` writes it for people.
 """
@@ -16,7 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import shutil
-from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,19 +25,22 @@ import torch
 from karnet_data.config import to_dict
 from karnet_data.format.dataset import open_dataset
 from karnet_models.driving.policy import WaypointPolicy
+from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
+from karnet_models.experiment.closed_loop.episodes import drive_episodes, episode_seeds, summarise_episodes
+from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES, Policy
 from karnet_models.experiment.profiles import DriveExperimentConfig
 from karnet_models.experiment.reproduce import FUSIONS, Notify, Progress, with_seed
 from karnet_models.karnet import Fusion
+from karnet_models.training.loop import ProgressFn
 from karnet_models.training.stages import Runtime, train_autoencoder, train_karnet
 from karnet_models.training.waypoints import load_waypoint_net, train_waypoints
 from karnet_models.windows import StateForm
 
 log = logging.getLogger(__name__)
 
-# What a DriveFn returns per policy (closed_loop.summarise_episodes): means over the episodes, and
-# infractions per km over their total distance.
+# A drive's scores (episodes.summarise_episodes): means over the episodes, and infractions per km over
+# their total distance.
 DRIVE_METRICS = ("route_completion", "collisions_per_km", "offroad_per_km", "distance_m", "mean_speed_mps")
-DriveFn = Callable[[Any], Mapping[str, Any]]  # a policy -> the DRIVE_METRICS of its episodes (+ "records")
 
 
 def cell_name(fusion: Fusion, state: StateForm) -> str:
@@ -46,13 +48,26 @@ def cell_name(fusion: Fusion, state: StateForm) -> str:
     return str(fusion) if fusion is Fusion.NONE else f"{fusion}-{state}"
 
 
-def _scores(summary: Mapping[str, Any]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class _Episodes:
+    """The episodes every policy drives: the same seeds in the same closed loop."""
+
+    config: DriveConfig
+    seeds: list[int]
+    notify: Notify
+
+    def scores(self, policy: Policy) -> dict[str, Any]:
+        return _scores(drive_episodes(policy, self.config, self.seeds, notify=self.notify))
+
+
+def _scores(results: list[EpisodeResult]) -> dict[str, Any]:
     """The metrics of one drive, a non-finite one (per km of no distance) as None: JSON has no inf."""
+    summary = summarise_episodes(results)
     out: dict[str, Any] = {}
     for key in DRIVE_METRICS:
         value = float(summary[key])
         out[key] = value if math.isfinite(value) else None
-    out["route_completion_per_episode"] = [float(r["route_completion"]) for r in summary.get("records", [])]
+    out["route_completion_per_episode"] = [float(r.route_completion) for r in results]
     return out
 
 
@@ -81,7 +96,7 @@ class _DriveSeed:
         self.seed, self.config, self.data, self.runs = seed, config, data, runs
         self.runtime, self.progress = runtime, progress
 
-    def _bar(self, what: str) -> Any:
+    def _bar(self, what: str) -> ProgressFn | None:
         return self.progress(f"seed {self.seed} {what}")
 
     def autoencoder(self) -> Path:
@@ -92,7 +107,7 @@ class _DriveSeed:
         )  # fmt: skip
         return run
 
-    def cell(self, ae: Path, fusion: Fusion, state: StateForm, drive: DriveFn) -> dict[str, Any]:
+    def cell(self, ae: Path, fusion: Fusion, state: StateForm, episodes: _Episodes) -> dict[str, Any]:
         """KARNet, the waypoint network on it, its episodes: the cell's scores."""
         name = cell_name(fusion, state)
         karnet, waypoints = self.runs / f"karnet-{name}", self.runs / f"waypoints-{name}"
@@ -106,9 +121,9 @@ class _DriveSeed:
         )  # fmt: skip
         net, run_config = load_waypoint_net(waypoints)
         policy = WaypointPolicy(net, run_config.data.normaliser, name=f"KARNet {name} seed {self.seed}")
-        return _scores(drive(policy)) | {"waypoint_val_loss": float(fit.best_loss)}
+        return episodes.scores(policy) | {"waypoint_val_loss": float(fit.best_loss)}
 
-    def run(self, notify: Notify, drive: DriveFn) -> dict[str, dict[str, Any]]:
+    def run(self, notify: Notify, episodes: _Episodes) -> dict[str, dict[str, Any]]:
         """{state: {fusion: cell}} of this seed."""
         notify(f"seed {self.seed}: autoencoder")
         ae = self.autoencoder()
@@ -121,7 +136,7 @@ class _DriveSeed:
                     by_mode[str(fusion)] = shared
                     continue
                 notify(f"seed {self.seed}: KARNet {cell_name(fusion, state)}, its waypoints, its episodes")
-                by_mode[str(fusion)] = self.cell(ae, fusion, state, drive)
+                by_mode[str(fusion)] = self.cell(ae, fusion, state, episodes)
                 if fusion is Fusion.NONE:
                     shared = by_mode[str(fusion)]
         return out
@@ -133,25 +148,25 @@ def run_drive_experiment(
     out: Path,
     *,
     runtime: Runtime,
-    drive: DriveFn,
-    baselines: Mapping[str, Any],
+    drive: DriveConfig,
     notify: Notify | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
-    """Train and drive every cell of every seed on `data` into OUT/runs, drive each of `baselines`
-    (name -> policy) once; results.json's data."""
+    """Train and drive every cell of every seed on `data` into OUT/runs, in the closed loop `drive`, and
+    drive each built-in policy once; results.json's data."""
     say = notify or log.info
     bars = progress or (lambda _: None)
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
+    episodes = _Episodes(drive, episode_seeds(config.episode_seed, config.episodes), say)
     per_seed = []
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"
         shutil.rmtree(runs, ignore_errors=True)  # a rerun trains afresh: same arguments, same numbers
-        per_seed.append(_DriveSeed(seed, config, data, runs, runtime, bars).run(say, drive))
+        per_seed.append(_DriveSeed(seed, config, data, runs, runtime, bars).run(say, episodes))
     rows = {}
-    for name, policy in baselines.items():
+    for name, make_policy in BUILTIN_POLICIES.items():
         say(f"baseline {name}: {config.episodes} episodes")
-        rows[name] = _scores(drive(policy))
+        rows[name] = episodes.scores(make_policy())
     by_state = {
         state: {mode: aggregate_cells([s[state][mode] for s in per_seed]) for mode in map(str, FUSIONS)}
         for state in map(str, config.states)
@@ -168,4 +183,6 @@ def run_drive_experiment(
         "drive_by_state": by_state,
         "baselines": rows,
         "per_seed": per_seed,
+        "drive": to_dict(drive),
+        "env": drive.highway.env_id,
     }

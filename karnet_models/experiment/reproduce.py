@@ -4,9 +4,9 @@ For each seed: pre-train the autoencoder; for each state form (`ego`, `paper`) t
 late and early from it (fusion none reads no state: trained once, shared by both forms); train a
 classifier on each frozen KARNet; and the baselines: the EKF states alone (per state form), the
 autoencoder latent l_t alone, and the majority class. Everything is scored on the test split of one
-dataset, which the caller built with karnet_data's build API (`karnet reproduce` builds the highway one, or
-reuses it when its recipe id matches): the model library never runs ingest. The seed varies model
-initialisation and data order, never the data. The settings are a profile (`profiles`).
+dataset, given as a folder (`recipes.dataset_for` builds the highway one, or reuses it when its recipe id
+matches). The seed varies model initialisation and data order, never the data. The settings are a
+profile (`profiles`).
 
 `run_experiment` returns the results as plain data; `karnet_models.experiment.report` writes them for people.
 """
@@ -36,6 +36,7 @@ from karnet_models.training.config import BEST_CHECKPOINT, Stage, TrainConfig
 from karnet_models.training.loop import ProgressFn, resolve_device
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
+from karnet_models.windows import StateForm
 
 __all__ = ["PAPER", "QUICK", "STANDARD", "ExperimentConfig", "run_experiment"]
 
@@ -109,7 +110,7 @@ class _Seed:
             "mean_frame_msssim": float(quality["mean_frame_msssim"]),
         }
 
-    def karnet(self, ae: Path, fusion: Fusion, state: Any) -> tuple[Path, dict[str, float]]:
+    def karnet(self, ae: Path, fusion: Fusion, state: StateForm) -> tuple[Path, dict[str, float]]:
         run = (
             self.runs / f"karnet-{fusion}"
             if fusion is Fusion.NONE
@@ -120,7 +121,7 @@ class _Seed:
             runtime=self.runtime, on_progress=self.progress(f"seed {self.seed} karnet {fusion} {state}"),
         )  # fmt: skip
         config = read_run_config(run, expect=Stage.KARNET, flag="--karnet")
-        model = KARNet(config.karnet or KARNetConfig())
+        model = KARNet(config.model_of(KARNetConfig))
         load_weights(model, load_checkpoint(run, BEST_CHECKPOINT), run)
         model.to(resolve_device(self.runtime.device))
         quality = karnet_quality(

@@ -40,7 +40,6 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_data.build.pipeline import build_dataset
     from karnet_data.build.rebuild import rebuild
     from karnet_data.export.sheet import write_sheet
-    from karnet_data.sources.highway.closed_loop import EVAL_EPISODES, EVAL_SEED, DriveConfig
     from karnet_data.sources.highway.rollout import HighwayConfig
     from karnet_data.sources.highway.sensors import SensorConfig
     from karnet_data.sources.rosbag.inspect import inspect_bags
@@ -51,6 +50,8 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.autoencoder import PAPER_WIDTHS, AutoencoderConfig
     from karnet_models.classifier import ClassifierConfig
     from karnet_models.evaluate import evaluate_classifier
+    from karnet_models.experiment.closed_loop.environment import DriveConfig
+    from karnet_models.experiment.closed_loop.episodes import EVAL_EPISODES, EVAL_SEED
     from karnet_models.experiment.profiles import THREADS
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig

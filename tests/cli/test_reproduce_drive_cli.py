@@ -10,13 +10,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from karnet_cli import reproduce as command
-from karnet_cli import reproduce_drive
 from karnet_cli.app import app
-from karnet_data.sources.highway.closed_loop import DriveConfig
 from karnet_data.sources.highway.rollout import HighwayConfig
 from karnet_models.autoencoder import AutoencoderConfig, Latent
-from karnet_models.experiment import profiles
+from karnet_models.experiment import profiles, recipes
+from karnet_models.experiment.closed_loop.environment import DriveConfig
 from karnet_models.experiment.drive_report import drive_table
 from karnet_models.experiment.profiles import (
     DRIVE_QUICK,
@@ -45,8 +43,8 @@ SHORT = DriveConfig(route_m=15.0, time_limit_s=2.0)
 def _reproduce(out: Path, config: DriveExperimentConfig = MICRO) -> tuple[int, str]:
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(profiles.DRIVE_PROFILES, "quick", config)
-        patch.setattr(command, "highway_recipe", lambda profile: MICRO_DATA)  # drive_recipe perturbs it
-        patch.setattr(reproduce_drive, "drive_config_for", lambda profile: SHORT)
+        patch.setattr(recipes, "highway_recipe", lambda profile: MICRO_DATA)  # drive_recipe perturbs it
+        patch.setattr(recipes, "closed_loop_recipe", lambda: SHORT)
         args = ["reproduce", "--drive", "--out", str(out), "--quick", "--device", "cpu"]
         result = CliRunner().invoke(app, args)
     return result.exit_code, result.output
@@ -79,7 +77,7 @@ def test_every_cell_is_trained_and_driven_for_each_seed(drive_run: tuple[Path, s
         assert (out / "runs" / "seed-1" / name / "best.pt").is_file(), name
     assert results["baselines"]["expert"]["route_completion"] >= 0.8  # 15 m in 2 s: it nearly makes it
     assert results["wall_time_s"] > 0 and results["drive"]["route_m"] == 15.0
-    assert results["data"]["steering_impulse_rad"] == command.DRIVE_STEERING_IMPULSE_RAD > 0
+    assert results["data"]["steering_impulse_rad"] == recipes.DRIVE_STEERING_IMPULSE_RAD > 0
 
 
 def test_the_report_holds_the_table_with_the_baselines_and_every_mode(drive_run: tuple[Path, str]) -> None:

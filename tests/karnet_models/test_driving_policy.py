@@ -6,9 +6,10 @@ from typing import Any
 
 import numpy as np
 
-from karnet_data.sources.highway.closed_loop import DriveConfig, Observation, StraightPolicy, run_episode
 from karnet_data.stages.ego import ego_states
 from karnet_models.driving.policy import states_of
+from karnet_models.experiment.closed_loop.environment import DriveConfig, run_episode
+from karnet_models.experiment.closed_loop.policies import Observation, StraightPolicy
 from karnet_models.windows import StateForm
 
 

@@ -9,11 +9,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from karnet_cli import reproduce as command
 from karnet_cli.app import app
 from karnet_data.sources.highway.rollout import HighwayConfig
 from karnet_models.autoencoder import AutoencoderConfig, Latent
-from karnet_models.experiment import profiles
+from karnet_models.experiment import profiles, recipes
 from karnet_models.experiment.profiles import QUICK, STANDARD, ExperimentConfig
 from karnet_models.losses import Loss
 from karnet_models.training.config import TrainConfig
@@ -36,7 +35,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("reproduce") / "quick"
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(profiles.PROFILES, "quick", MICRO)
-        patch.setattr(command, "highway_recipe", lambda profile: MICRO_DATA)
+        patch.setattr(recipes, "highway_recipe", lambda profile: MICRO_DATA)
         result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
     assert result.exit_code == 0, result.output
     return out, result.stdout
@@ -90,7 +89,7 @@ def test_a_rerun_reuses_the_dataset_and_gives_the_same_numbers(quick_run: tuple[
     first = json.loads((out / "results.json").read_text())
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(profiles.PROFILES, "quick", MICRO)
-        patch.setattr(command, "highway_recipe", lambda profile: MICRO_DATA)
+        patch.setattr(recipes, "highway_recipe", lambda profile: MICRO_DATA)
         result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
     assert result.exit_code == 0 and "reusing the dataset" in result.output
     second = json.loads((out / "results.json").read_text())

@@ -30,7 +30,7 @@ from karnet_data.export.mcap import (
     LIBRARY,
     PROFILE,
 )
-from karnet_data.sources.highway.closed_loop import Step
+from karnet_models.experiment.closed_loop.environment import Step
 
 EKF_FIELDS = ("east_m", "north_m", "v_east_mps", "v_north_mps")
 PLAN_FIELDS = ("x1_m", "y1_m", "x2_m", "y2_m", "target_speed_mps")

@@ -1,15 +1,13 @@
-"""Closed-loop driving in highway-env: the ingest camera, sensors and EKF, online, under a policy.
+"""One closed-loop episode in highway-env: the ingest camera, sensors and EKF, online, under a policy.
 
 One episode: reset with a seed, warm up under highway-env's IDM autopilot (traffic settles, the online
 EKF starts), then hand the ego to the policy at the camera rate (the control is held between frames).
-The policy sees what a car would: the last `window` heading-up frames (rendered as ingest renders
-them; the camera starts `window - 1` frames before the hand-over, so the first decision sees a whole
-window like every training window), the online EKF's corrected and predicted state at each frame's
-own time, the newest IMU sample at each (what the vehicle-frame state needs, `stages.ego`), the CAN
-speed and a command (`stages.targets.Command`). The command is the route planner's: the route of an
-episode is the loop of lanes ahead and asks for no lane change, so it is FOLLOW throughout, as in the
-dataset, where LEFT and RIGHT mark the autopilot's lane changes and a curve is FOLLOW. Sensors are
-`sensors.py`'s, drawn one sample at a time.
+The camera starts `window - 1` frames before the hand-over, so the first decision sees a whole window
+like every training window; each frame keeps the online EKF's state at its own time and the newest IMU
+sample then (`policies.Observation`). The command is the route planner's: the route of an episode is
+the loop of lanes ahead and asks for no lane change, so it is FOLLOW throughout, as in the dataset,
+where LEFT and RIGHT mark the autopilot's lane changes and a curve is FOLLOW. Sensors are the highway
+source's `sensors.py`, drawn one sample at a time.
 
 Metrics (from the hand-over): distance_m (path length), route_completion = min(distance / route_m,
 1) until a collision, leaving the road or the time limit, mean_speed_mps, collision, offroad.
@@ -22,11 +20,11 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from karnet_data.records import FloatArray, ImageArray, Int64Array
+from karnet_data.records import FloatArray, ImageArray
 from karnet_data.sources.highway.rollout import (
     START_NS,
     HighwayConfig,
@@ -40,9 +38,7 @@ from karnet_data.sources.highway.rollout import (
 from karnet_data.sources.highway.sensors import can_streams, gnss_stream, imu_stream
 from karnet_data.stages.ekf import EkfConfig, OnlineEkf
 from karnet_data.stages.targets import Command
-
-EVAL_EPISODES = 10  # `karnet eval-drive` defaults
-EVAL_SEED = 0
+from karnet_models.experiment.closed_loop.policies import Control, Controls, Observation, Policy
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -53,46 +49,6 @@ class DriveConfig:
     window: int = 4  # frames per observation (KARNet's T)
     expert_speed_mps: float = 8.0  # the IDM target speed (the middle of ingest's 4-12 m/s)
     ekf: EkfConfig = field(default_factory=lambda: highway_ingest_config().ekf)
-
-
-@dataclass(frozen=True)
-class Observation:
-    frames: list[ImageArray]  # the last `window` frames, oldest first (fewer after a short warm-up)
-    t_ns: Int64Array  # (len(frames),) their stamps
-    corrected: FloatArray  # (len(frames), 4) online EKF [east, north, v_east, v_north]; NaN before start
-    predicted: FloatArray  # (len(frames), 4)
-    imu: FloatArray  # (len(frames), 6) the newest IMU sample at each frame (IMU_COLUMNS); NaN before one
-    gyro_usable: bool  # the EKF integrates the gyro (stages.ego takes the yaw rate from it)
-    speed_mps: float  # CAN
-    command: int  # stages.targets.Command
-    dt_s: float  # control period
-
-
-@dataclass(frozen=True)
-class Control:
-    steering_rad: float  # road-wheel angle, positive left
-    accel_mps2: float
-
-
-class Controls(Protocol):
-    """What a policy returns: `Control`, or any object with these (karnet_models.driving.policy)."""
-
-    @property
-    def steering_rad(self) -> float: ...
-
-    @property
-    def accel_mps2(self) -> float: ...
-
-
-class Policy(Protocol):
-    """Maps an observation to a control. `autopilot` policies leave the ego to highway-env's IDM."""
-
-    name: str
-    autopilot: bool
-
-    def reset(self) -> None: ...
-
-    def act(self, obs: Observation) -> Controls: ...
 
 
 @dataclass(frozen=True)
@@ -110,36 +66,6 @@ class Step:
 Recorder = Callable[[Step], None]
 
 
-class ExpertPolicy:
-    """highway-env's IDM/MOBIL autopilot, the driver of the dataset."""
-
-    name, autopilot = "expert", True
-
-    def reset(self) -> None:
-        return None
-
-    def act(self, obs: Observation) -> Control:
-        return Control(0.0, 0.0)  # unused: the IDM vehicle drives itself
-
-
-class StraightPolicy:
-    """The wheel held at zero, the speed held by a proportional throttle."""
-
-    name, autopilot = "straight", False
-
-    def __init__(self, speed_mps: float = 8.0) -> None:
-        self.speed_mps = speed_mps
-
-    def reset(self) -> None:
-        return None
-
-    def act(self, obs: Observation) -> Control:
-        return Control(0.0, float(np.clip(self.speed_mps - obs.speed_mps, -3.0, 3.0)))
-
-
-BUILTIN_POLICIES = {"expert": ExpertPolicy, "straight": StraightPolicy}
-
-
 @dataclass(frozen=True)
 class EpisodeResult:
     seed: int
@@ -149,12 +75,6 @@ class EpisodeResult:
     collision: bool
     offroad: bool
     duration_s: float
-
-
-def episode_seeds(seed: int, episodes: int) -> list[int]:
-    """The seeds of `episodes` episodes (`karnet eval-drive --seed`): the same for every policy."""
-    children = np.random.SeedSequence(seed).spawn(episodes)
-    return [int(child.generate_state(1)[0]) for child in children]
 
 
 def run_episode(
@@ -301,17 +221,3 @@ def _plain_vehicle(env: Any, ego: Any) -> Any:
     env.road.vehicles[env.road.vehicles.index(ego)] = plain
     env.controlled_vehicles = [plain]
     return plain
-
-
-def summarise_episodes(results: list[EpisodeResult]) -> dict[str, Any]:
-    """The eval-drive metrics: means over episodes, infractions per km over the total distance."""
-    km = sum(r.distance_m for r in results) / 1000.0
-    return {
-        "episodes": len(results),
-        "route_completion": float(np.mean([r.route_completion for r in results])),
-        "collisions_per_km": sum(r.collision for r in results) / km if km else math.inf,
-        "offroad_per_km": sum(r.offroad for r in results) / km if km else math.inf,
-        "distance_m": float(np.mean([r.distance_m for r in results])),
-        "mean_speed_mps": float(np.mean([r.mean_speed_mps for r in results])),
-        "command_names": {c.value: c.name.lower() for c in Command},
-    }

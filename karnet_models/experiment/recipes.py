@@ -1,0 +1,54 @@
+"""What `karnet reproduce` runs on: the data of each profile, the closed loop of `--drive`, the dataset.
+
+The experiment layer chains the two libraries here: karnet_data builds (or reuses) the highway dataset
+of a recipe, which the experiments (`reproduce`, `drive_table`) then train and score on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from karnet_data.build.pipeline import build_dataset, planned_recipe_id
+from karnet_data.format.dataset import open_dataset
+from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
+from karnet_models.experiment.closed_loop.environment import DriveConfig
+from karnet_models.experiment.reproduce import Notify
+
+# --drive: the recipe's autopilot also gets steering impulses (sources.highway.perturb), so that the data
+# hold drifts and the autopilot's recoveries. Measured with an images-only KARNet (5 episodes): route
+# completion 0.14 without impulses, 0.41 with impulses up to 0.25 rad, 0.26 with up to 0.4 rad.
+DRIVE_STEERING_IMPULSE_RAD = 0.25
+
+
+def highway_recipe(profile: str) -> HighwayConfig:
+    """The data of a run: the default recipe (12 episodes x 300 frames) for --quick and --standard, else
+    30 x 400 (the paper profile, for a GPU)."""
+    return HighwayConfig() if profile in ("quick", "standard") else HighwayConfig(episodes=30, steps=400)
+
+
+def drive_recipe(profile: str) -> HighwayConfig:
+    """The data of `--drive`: `highway_recipe` with the autopilot's steering perturbed."""
+    return dataclasses.replace(highway_recipe(profile), steering_impulse_rad=DRIVE_STEERING_IMPULSE_RAD)
+
+
+def closed_loop_recipe() -> DriveConfig:
+    """The closed loop of `--drive`, the same for every profile: `DriveConfig`'s defaults, those of
+    `karnet eval-drive`."""
+    return DriveConfig()
+
+
+def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int) -> Path:
+    """Reuse OUT/dataset when its recipe id is the planned one; otherwise (re)build it."""
+    path = out / "dataset"
+    source, ingest = HighwaySource(data), highway_ingest_config()
+    planned = planned_recipe_id(source, ingest)
+    if (path / "meta" / "manifest.json").is_file():
+        if open_dataset(path).recipe_id == planned:
+            notify(f"reusing the dataset in {path} (recipe {planned[:12]})")
+            return path
+        notify(f"{path} has another recipe: rebuilding it")
+    else:
+        notify(f"building the dataset in {path} (recipe {planned[:12]})")
+    build_dataset(source, ingest, path, workers=workers, overwrite=True)
+    return path
