@@ -36,40 +36,21 @@ class ShardConfig:
 
 
 class ShardWriter:
-    """Buffers rows and writes a row group every `row_group_frames` rows."""
+    """Writes a shard one row group at a time, each from whole columns (`column`, `from_numpy`)."""
 
     def __init__(self, path: Path, config: ShardConfig, schema: pa.Schema = FRAME_SCHEMA) -> None:
         """`schema`: FRAME_SCHEMA, or part of it for an upgraded dataset built before some columns."""
         self._path = path
         self._config = config
         self._schema = schema
-        self._rows: dict[str, list[Any]] = {name: [] for name in schema.names}
         self._writer: pq.ParquetWriter | None = None
         self.rows_written = 0
 
-    def append(self, row: dict[str, Any]) -> None:
-        for name, values in self._rows.items():
-            values.append(row[name])
-        if len(self._rows["t_ns"]) >= self._config.row_group_frames:
-            self._flush()
-
     def write_group(self, columns: dict[str, pa.Array]) -> None:
-        """The next row group from whole columns (`column`, `from_numpy`): the bytes `append` of the same
-        rows gives, when every group but the last has `row_group_frames` rows and nothing is buffered."""
-        if len(self._rows["t_ns"]):
-            raise ValueError("write_group after append: flush the appended rows first")
+        """The next row group (at most `row_group_frames` rows; every group but the last exactly that
+        many, so the bytes depend on the rows alone)."""
         table = pa.Table.from_arrays([columns[f.name] for f in self._schema], schema=self._schema)
         self._write(table)
-
-    def _flush(self) -> None:
-        n = len(self._rows["t_ns"])
-        if n == 0:
-            return
-        table = pa.Table.from_arrays(
-            [column(f.type, self._rows[f.name]) for f in self._schema], schema=self._schema
-        )
-        self._write(table)
-        self._rows = {name: [] for name in self._schema.names}
 
     def _write(self, table: pa.Table) -> None:
         if self._writer is None:
@@ -85,7 +66,6 @@ class ShardWriter:
         self.rows_written += table.num_rows
 
     def close(self) -> None:
-        self._flush()
         if self._writer is not None:
             self._writer.close()
             self._writer = None

@@ -47,11 +47,18 @@ def test_every_column_equals_pa_array() -> None:
         assert repr(ours.to_pylist()) == repr(theirs.to_pylist()), f.name  # repr: nan equals nan
 
 
+def write_rows(path: Path, rows: list[dict[str, Any]], config: ShardConfig) -> None:
+    """`rows` through ShardWriter in row groups of `config.row_group_frames`, columns from `column`."""
+    size = config.row_group_frames
+    with ShardWriter(path, config) as writer:
+        for start in range(0, len(rows), size):
+            part = rows[start : start + size]
+            writer.write_group({f.name: column(f.type, [r[f.name] for r in part]) for f in FRAME_SCHEMA})
+
+
 def test_shard_bytes_equal_a_from_pydict_write(tmp_path: Path) -> None:
     rows, config = _rows(300, seed=1), ShardConfig()
-    with ShardWriter(tmp_path / "ours.parquet", config) as writer:
-        for row in rows:
-            writer.append(row)
+    write_rows(tmp_path / "ours.parquet", rows, config)
     with pq.ParquetWriter(
         tmp_path / "theirs.parquet", FRAME_SCHEMA, compression="zstd", compression_level=3
     ) as w:
@@ -95,10 +102,10 @@ def test_other_values_fall_back_to_pa_array() -> None:
 def test_writing_a_shard_does_not_import_pandas(tmp_path: Path) -> None:
     code = (
         "import sys; from pathlib import Path; "
-        "from karnet_data.format.shards import ShardWriter, ShardConfig; "
-        "from tests.karnet_data.test_shard_columns import _rows; "
-        f"w = ShardWriter(Path({str(tmp_path / 's.parquet')!r}), ShardConfig()); "
-        "[w.append(r) for r in _rows(5)]; w.close(); print('pandas' in sys.modules)"
+        "from karnet_data.format.shards import ShardConfig; "
+        "from tests.karnet_data.test_shard_columns import _rows, write_rows; "
+        f"write_rows(Path({str(tmp_path / 's.parquet')!r}), _rows(5), ShardConfig()); "
+        "print('pandas' in sys.modules)"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"
