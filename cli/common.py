@@ -53,6 +53,7 @@ class Stopped(BaseException):
 
 
 _signalled: list[int] = []  # the stops received while a command runs
+_stop_notes: list[Callable[[], str]] = []  # what a stop kept (`stop_note`), said instead of STOPPED
 
 
 def _raise_stopped(signum: int, frame: FrameType | None) -> None:
@@ -93,6 +94,21 @@ def stops_on_sigterm() -> Iterator[None]:
             signal.signal(signum, handler)
 
 
+@contextmanager
+def stop_note(note: Callable[[], str]) -> Iterator[None]:
+    """While the block runs, a stop says `note()` (what was kept, how to go on: a training run keeps its
+    last checkpoint) instead of "unfinished output was removed"."""
+    _stop_notes.append(note)
+    yield
+    _stop_notes.remove(note)  # on the way out only: a stop reaches `fails_cleanly` with its note still set
+
+
+def _stopped(signal_name: str) -> str:
+    if _stop_notes:
+        return f"stopped by {signal_name}; {_stop_notes[-1]()}"
+    return STOPPED.format(signal=signal_name)
+
+
 def fails_cleanly(func: Callable[P, R]) -> Callable[P, R]:
     """A KarnetError becomes one line on stderr and exit code 1; SIGINT/SIGTERM one line and 130/143.
 
@@ -101,6 +117,7 @@ def fails_cleanly(func: Callable[P, R]) -> Callable[P, R]:
 
     @functools.wraps(func)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        notes = list(_stop_notes)
         try:
             with stops_on_sigterm():
                 return func(*args, **kwargs)
@@ -108,11 +125,13 @@ def fails_cleanly(func: Callable[P, R]) -> Callable[P, R]:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(EXIT_BAD_INPUT) from None
         except KeyboardInterrupt:
-            typer.echo(f"karnet: {STOPPED.format(signal='SIGINT')}", err=True)
+            typer.echo(f"karnet: {_stopped('SIGINT')}", err=True)
             raise typer.Exit(EXIT_SIGINT) from None
         except Stopped:
-            typer.echo(f"karnet: {STOPPED.format(signal='SIGTERM')}", err=True)
+            typer.echo(f"karnet: {_stopped('SIGTERM')}", err=True)
             raise typer.Exit(EXIT_SIGTERM) from None
+        finally:
+            _stop_notes[:] = notes  # a note set inside and left by an exception goes with the command
 
     return wrapper
 

@@ -78,13 +78,19 @@ def _metres(value: Any) -> str:
 @fails_cleanly
 def verify(root: DatasetDir) -> None:
     """Re-hash every file against the manifest; exit 1 naming each bad or missing file."""
+    from karnet_data.errors import KarnetError
     from karnet_data.format.dataset import open_dataset
-    from karnet_data.format.integrity import outside_lines
-    from karnet_data.lineage.manifest import verify as verify_files
+    from karnet_data.format.integrity import verify_lines
 
     ds = open_dataset(location(root), check=False)  # verify reports every problem, not the first
-    problems = outside_lines(ds.store, ds.manifest) + verify_files(ds.store, ds.manifest)
-    if problems:
+    try:
+        rows, unread = ds.episode_rows(), []
+    except KarnetError as err:  # named once here; the files' own lines say whether it was changed
+        rows, unread = None, [str(err)]
+    problems = verify_lines(ds.store, ds.manifest, ds.info, rows)
+    for line in unread:
+        typer.echo(line, err=True)
+    if problems or unread:
         for line in problems:
             typer.echo(ds.show(line), err=True)
         fix = (
@@ -92,7 +98,7 @@ def verify(root: DatasetDir) -> None:
             if ds.store.remote
             else f"rebuild it with `karnet dataset rebuild {ds.where} --out NEW_DIR`"
         )
-        typer.echo(f"error: {ds.where}: {len(problems)} problem(s); {fix}", err=True)
+        typer.echo(f"error: {ds.where}: {len(problems) + len(unread)} problem(s); {fix}", err=True)
         raise typer.Exit(1)
     typer.echo(f"ok: {len(ds.manifest.files)} files match version {ds.version_id}")
 
@@ -220,7 +226,10 @@ def show(
         ),
     ] = None,
     overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="Replace the file at --out if it exists.")
+        bool,
+        typer.Option(
+            "--overwrite", help="Replace a contact sheet karnet drew at --out (never another file)."
+        ),
     ] = False,
     frames: Annotated[int, typer.Option("--frames", min=1, max=40, help="Frames on the sheet.")] = 12,
 ) -> None:

@@ -17,7 +17,7 @@ def eval_classifier(
     data: Data,
     model: Annotated[Path, typer.Option("--model", help="The --out of `karnet train classifier`.")],
     split: Annotated[str, typer.Option(help="train, validation (or val) or test.")] = "test",
-    batch_size: Annotated[int, typer.Option(help="Windows per batch.")] = 64,
+    batch_size: Annotated[int, typer.Option(min=1, help="Windows per batch.")] = 64,
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
     as_json: AsJson = False,

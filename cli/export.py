@@ -39,7 +39,11 @@ def mcap(
         ),
     ] = None,
     overwrite: Annotated[
-        bool, typer.Option("--overwrite", help="Replace .mcap files that already exist at --out.")
+        bool,
+        typer.Option(
+            "--overwrite",
+            help="Replace MCAP files karnet wrote that already exist at --out (never another file).",
+        ),
     ] = False,
 ) -> None:
     """Camera frames (foxglove.CompressedImage), EKF states, IMU, GNSS, vehicle signals and action classes.

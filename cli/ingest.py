@@ -9,6 +9,7 @@ import typer
 
 from .common import console, fails_cleanly, progress_bar
 from .options import (
+    MAX_SEED,
     Attitude,
     AttitudeOpt,
     BagPaths,
@@ -20,16 +21,21 @@ from .options import (
     Mcap,
     Overwrite,
     RayAddress,
+    RayTimeout,
     UseRay,
     View,
     choice,
+    finite,
     metavar,
 )
 
 app = typer.Typer(help="Build a versioned dataset from a source.", no_args_is_help=True)
 
 SplitSeed = Annotated[
-    int, typer.Option("--seed", help="Seed of the train/validation/test assignment of drives.")
+    int,
+    typer.Option(
+        "--seed", min=0, max=MAX_SEED, help="Seed of the train/validation/test assignment of drives."
+    ),
 ]
 
 
@@ -76,7 +82,19 @@ def run_build(
     typer.echo(f"version id: {result.version_id}")
     typer.echo(f"recipe id:  {result.recipe_id}")
     typer.echo(f"episodes:   {len(result.episodes)}, frames: {result.frames}")
+    from karnet_data.stages.plausible import describe
+
+    if implausible := describe(_summed(e.counts for e in result.episodes)):
+        typer.echo(f"dropped:    {implausible} (see meta/info.json repairs)")
     return result
+
+
+def _summed(counts: Any) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for one in counts:
+        for key, value in one.items():
+            total[key] = total.get(key, 0) + int(value)
+    return total
 
 
 @app.command()
@@ -88,7 +106,12 @@ def highway(
         int, typer.Option(min=1, help="Camera frames per episode at --camera-hz (fewer if the ego crashes).")
     ] = 300,
     seed: Annotated[
-        int, typer.Option(help="Seed of the traffic, the autopilot's speed schedule and the sensor noise.")
+        int,
+        typer.Option(
+            min=0,
+            max=MAX_SEED,
+            help="Seed of the traffic, the autopilot's speed schedule and the sensor noise.",
+        ),
     ] = 0,
     env: Annotated[
         str, typer.Option("--env", help="highway-env environment id (racetrack-v0 fills the nine classes).")
@@ -101,14 +124,25 @@ def highway(
             help="heading-up (like a forward camera) or world (top-down, north up).",
         ),
     ] = View.HEADING_UP,
-    gnss_sigma_m: Annotated[float, typer.Option(help="GNSS horizontal noise std in metres.")] = 1.0,
+    start: Annotated[
+        str | None,
+        typer.Option(
+            "--start",
+            help="Where each episode starts: track = a random point of the road network (closed tracks: the "
+            "episodes cover the whole loop), env = where highway-env puts the ego (open roads) "
+            "(default track on racetrack-*, env elsewhere).",
+        ),
+    ] = None,
+    gnss_sigma_m: Annotated[
+        float, typer.Option(callback=finite(above=0.0), help="GNSS horizontal noise std in metres.")
+    ] = 1.0,
     steering_impulse_rad: Annotated[
         float,
         typer.Option(
             min=0.0,
             max=0.5,
             help="Peak road-wheel angle in rad of steering pulses added to the autopilot's, so the "
-            "data hold drifts and their recoveries (0: none; `karnet reproduce --drive` uses 0.25)."
+            "data hold drifts and their recoveries (0: none; `karnet reproduce --drive` uses 0.25).",
         ),
     ] = 0.0,
     workers: BuildWorkers = 1,
@@ -117,11 +151,13 @@ def highway(
     mcap: Mcap = False,
     ray: UseRay = False,
     ray_address: RayAddress = None,
+    ray_timeout_s: RayTimeout = 30.0,
 ) -> None:
     """Simulate highway-env rollouts driven by its IDM/MOBIL autopilot and build a dataset.
 
-    Needs no download. Each episode: a heading-up 256x256 camera at 20 Hz, a 100 Hz IMU, 1 Hz GNSS,
-    steering, acceleration and speed at 50 Hz, all seeded; the first 10 s after reset are dropped.
+    Needs no download. Each episode: a heading-up 256x256 camera at 20 Hz, a 100 Hz IMU, 1 Hz GNSS and
+    a 50 Hz speed report, all seeded, each sample stamped at the end of what it measures; the labels
+    are the autopilot's decisions (at the camera rate) and plans; the first 3 s after reset are dropped.
     """
     from karnet_data.sources.highway.rollout import (
         HighwayConfig,
@@ -131,8 +167,11 @@ def highway(
     )
     from karnet_data.sources.highway.sensors import SensorConfig
 
+    if start is not None and start not in ("track", "env"):
+        raise typer.BadParameter(f"--start {start!r}: choose track or env", param_hint="--start")
     config = HighwayConfig(
         env_id=env,
+        start=start or ("track" if env.startswith("racetrack") else "env"),  # type: ignore[arg-type]
         episodes=episodes,
         steps=steps,
         seed=seed,
@@ -156,7 +195,7 @@ def highway(
         overwrite=overwrite,
         expected_frames=episodes * steps,
         mcap=mcap,
-        ray=_ray(ray, ray_address, workers),
+        ray=_ray(ray, ray_address, workers, ray_timeout_s),
     )
 
 
@@ -178,6 +217,7 @@ def udacity(
     attitude: AttitudeOpt = Attitude.GYRO,
     ray: UseRay = False,
     ray_address: RayAddress = None,
+    ray_timeout_s: RayTimeout = 30.0,
 ) -> None:
     """Build a dataset from Udacity self-driving-car bags with the shipped topic map.
 
@@ -204,7 +244,7 @@ def udacity(
         mcap=mcap,
         ekf=ekf,
         inputs=paths,
-        ray=_ray(ray, ray_address, workers),
+        ray=_ray(ray, ray_address, workers, ray_timeout_s),
     )
 
 
@@ -231,6 +271,7 @@ def rosbag(
     attitude: AttitudeOpt = Attitude.GYRO,
     ray: UseRay = False,
     ray_address: RayAddress = None,
+    ray_timeout_s: RayTimeout = 30.0,
 ) -> None:
     """Build a dataset from any ROS bags that rosbags reads, through a topic map.
 
@@ -260,7 +301,7 @@ def rosbag(
         mcap=mcap,
         ekf=ekf,
         inputs=inputs,
-        ray=_ray(ray, ray_address, workers),
+        ray=_ray(ray, ray_address, workers, ray_timeout_s),
     )
 
 
@@ -288,10 +329,12 @@ def _build(
     )  # fmt: skip
 
 
-def _ray(ray: bool, address: str | None, workers: int) -> Any:
+def _ray(ray: bool, address: str | None, workers: int, timeout_s: float) -> Any:
     """Where `--ray` / `--ray-address` run the drives, or None for the process pool."""
     if not (ray or address):
         return None
     from karnet_data.build.ray_runner import RayCluster
 
-    return RayCluster(address=address, local_cpus=workers if workers > 1 else None)
+    return RayCluster(
+        address=address, local_cpus=workers if workers > 1 else None, connect_timeout_s=timeout_s
+    )

@@ -12,6 +12,7 @@ same test checks that they hold the same values.
 from __future__ import annotations
 
 import enum
+import math
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -20,6 +21,58 @@ from typing import Annotated, TypeVar, cast
 import typer
 
 E = TypeVar("E", bound=enum.Enum)
+MAX_SEED = 2**32 - 1  # every seed consumer (numpy, torch, highway-env) takes a 32-bit seed
+
+
+# --- ranges: every numeric option is checked where it is parsed, a bad value a usage error (exit 2) ---
+# Integers use Typer's min/max; floats also need these callbacks, since nan and inf pass a bare bound.
+
+
+def _flag(param: typer.CallbackParam) -> str:
+    return max(param.opts, key=len)
+
+
+def finite(
+    *, above: float | None = None, at_least: float | None = None
+) -> Callable[[typer.Context, typer.CallbackParam, float | None], float | None]:
+    """A callback refusing nan, inf and values not `above` (or not `at_least`) a bound, naming the flag."""
+
+    def check(ctx: typer.Context, param: typer.CallbackParam, value: float | None) -> float | None:
+        if value is None:
+            return None
+        low_ok = (above is None or value > above) and (at_least is None or value >= at_least)
+        if not (math.isfinite(value) and low_ok):
+            bound = (
+                f" > {above:g}" if above is not None else f" >= {at_least:g}" if at_least is not None else ""
+            )
+            raise typer.BadParameter(f"{_flag(param)} must be a finite number{bound}, got {value}")
+        return value
+
+    return check
+
+
+def power_of_two(
+    minimum: int,
+) -> Callable[[typer.Context, typer.CallbackParam, int | None], int | None]:
+    """A callback refusing an integer that is not a power of two of at least `minimum`."""
+
+    def check(ctx: typer.Context, param: typer.CallbackParam, value: int | None) -> int | None:
+        if value is not None and (value < minimum or value & (value - 1)):
+            raise typer.BadParameter(
+                f"{_flag(param)} must be a power of two >= {minimum} (256, 128, 64 ...), got {value}"
+            )
+        return value
+
+    return check
+
+
+def int_list(ctx: typer.Context, param: typer.CallbackParam, value: str | None) -> str | None:
+    """A callback refusing a list that is not positive integers separated by commas (`16,32,64,64`)."""
+    if value is not None and not re.fullmatch(r"\s*[1-9]\d*\s*(,\s*[1-9]\d*\s*)*", value):
+        raise typer.BadParameter(
+            f"{_flag(param)} must be positive integers separated by commas, e.g. 16,32,64,64, got {value!r}"
+        )
+    return value
 
 
 def choice(enum_type: type[E], flag: str) -> Callable[[str], E]:
@@ -174,6 +227,14 @@ RayAddress = Annotated[
         "Every node needs karnet and the bags at the same path.",
     ),
 ]
+RayTimeout = Annotated[
+    float,
+    typer.Option(
+        "--ray-timeout-s",
+        callback=finite(above=0.0),
+        help="Seconds to wait for --ray-address (or RAY_ADDRESS) to answer before giving up.",
+    ),
+]
 AsJson = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
 
 # --- ROS bags ----------------------------------------------------------------------------------------
@@ -182,7 +243,13 @@ BagPaths = Annotated[
     list[Path], typer.Argument(help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them.")
 ]
 JoinGap = Annotated[
-    float, typer.Option("--join-gap-s", min=0.0, help="Pause (s) that separates two drives in a folder.")
+    float,
+    typer.Option(
+        "--join-gap-s",
+        min=0.0,
+        callback=finite(at_least=0.0),
+        help="Pause (s) that separates two drives in a folder.",
+    ),
 ]
 AttitudeOpt = Annotated[
     Attitude,
@@ -209,14 +276,27 @@ Data = Annotated[
     ),
 ]
 RunOut = Annotated[Path, typer.Option("--out", help="Run folder to create (or to continue with --resume).")]
-Epochs = Annotated[int | None, typer.Option(help="Epochs to train (default 10, or none with --max-steps).")]
-MaxSteps = Annotated[int | None, typer.Option(help="Stop after this many optimiser steps.")]
-BatchSize = Annotated[int | None, typer.Option(help="Windows per batch (default 64).")]
-Lr = Annotated[float | None, typer.Option(help="Adam learning rate, decayed by a cosine (default 1e-3).")]
-Seed = Annotated[int | None, typer.Option(help="Seed of the weights and the batch order (default 0).")]
+Epochs = Annotated[
+    int | None, typer.Option(min=1, help="Epochs to train (default 10, or none with --max-steps).")
+]
+MaxSteps = Annotated[int | None, typer.Option(min=1, help="Stop after this many optimiser steps.")]
+BatchSize = Annotated[int | None, typer.Option(min=1, help="Windows per batch (default 64).")]
+Lr = Annotated[
+    float | None,
+    typer.Option(callback=finite(above=0.0), help="Adam learning rate, decayed by a cosine (default 1e-3)."),
+]
+Seed = Annotated[
+    int | None,
+    typer.Option(min=0, max=MAX_SEED, help="Seed of the weights and the batch order (default 0)."),
+]
 LossOpt = Annotated[LossName | None, typer.Option("--loss", help="Reconstruction loss (default msssim).")]
-Window = Annotated[int | None, typer.Option(help="Frames per window, T (default 4).")]
-CheckpointEvery = Annotated[int | None, typer.Option(help="Steps between last.pt saves (default 500).")]
+Window = Annotated[int | None, typer.Option(min=1, help="Frames per window, T (default 4).")]
+KarnetWindow = Annotated[  # KARNet predicts the next frame: a window holds at least two
+    int | None, typer.Option("--window", min=2, help="Frames per window, T (default 4).")
+]
+CheckpointEvery = Annotated[
+    int | None, typer.Option(min=1, help="Steps between last.pt saves (default 500).")
+]
 Device = Annotated[DeviceName, typer.Option(help="Where to run the model.")]
-LoaderWorkers = Annotated[int, typer.Option(help="Data-loader processes that read and decode frames.")]
+LoaderWorkers = Annotated[int, typer.Option(min=0, help="Data-loader processes that read and decode frames.")]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last.pt.")]

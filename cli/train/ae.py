@@ -21,6 +21,8 @@ from ..options import (
     Resume,
     RunOut,
     Seed,
+    int_list,
+    power_of_two,
 )
 from .shared import LatentName, given, progress, runtime, summary
 
@@ -28,6 +30,7 @@ ImageSizeOpt = Annotated[
     int | None,
     typer.Option(
         "--image-size",
+        callback=power_of_two(8),  # the encoder halves the side down to 4x4
         help="Frame side: 256, 128 or 64, resized at load; the encoder's depth follows (default 256).",
     ),
 ]
@@ -35,6 +38,7 @@ WidthsOpt = Annotated[
     str | None,
     typer.Option(
         "--widths",
+        callback=int_list,
         help="Encoder widths, one per halving down to 4x4, e.g. 16,32,64,64 at 64 px "
         "(default the paper's 2,4,8,16,32,64, its last ones at smaller sizes).",
     ),
@@ -105,6 +109,11 @@ def train_ae(
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     side = job.model.image_size
-    with progress(f"train ae ({side} px, MS-SSIM {msssim_scales(side)} scales)") as report:
+    measure = (
+        f"MS-SSIM {msssim_scales(side)} scales"
+        if job.train.loss is Loss.MSSSIM
+        else str(job.train.loss).upper()
+    )
+    with progress(f"train ae ({side} px, {measure})", out) as report:
         result = job.run(data, out, runtime=runtime(device, workers), resume=resume, on_progress=report)
     summary(result)

@@ -16,6 +16,7 @@ from ..options import (
     DeviceName,
     Epochs,
     FusionName,
+    KarnetWindow,
     LoaderWorkers,
     LossOpt,
     Lr,
@@ -23,7 +24,6 @@ from ..options import (
     Resume,
     RunOut,
     Seed,
-    Window,
 )
 from .shared import StateName, given, progress, runtime, summary
 
@@ -52,7 +52,7 @@ def train_karnet(
     lr: Lr = None,
     seed: Seed = None,
     loss: LossOpt = None,
-    window: Window = None,
+    window: KarnetWindow = None,
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
@@ -72,6 +72,6 @@ def train_karnet(
         ae=ae, fusion=given(fusion, Fusion), state=given(state, StateForm),
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
-    with progress(f"train karnet ({job.fusion}, {job.state} state)") as report:
+    with progress(f"train karnet ({job.fusion}, {job.state} state)", out) as report:
         result = job.run(data, out, runtime=runtime(device, workers), resume=resume, on_progress=report)
     summary(result)

@@ -8,11 +8,12 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
+from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
 
 import typer
 
-from ..common import progress_bar
+from ..common import progress_bar, stop_note
 from ..options import DeviceName
 
 if TYPE_CHECKING:
@@ -55,9 +56,12 @@ def runtime(device: DeviceName, workers: int = 0) -> Runtime:
 
 
 @contextmanager
-def progress(description: str) -> Iterator[Callable[[Progress], None]]:
-    """A progress callback that opens the bar at the first step (when the total is known)."""
+def progress(description: str, out: Path | None = None) -> Iterator[Callable[[Progress], None]]:
+    """A progress callback that opens the bar at the first step (when the total is known); a stop
+    meanwhile says what the run folder `out` kept and how to go on (`resume_note`)."""
     with ExitStack() as stack:
+        if out is not None:
+            stack.enter_context(stop_note(resume_note(out)))
         advance: Callable[[int, str], None] | None = None
         done = 0
 
@@ -71,10 +75,30 @@ def progress(description: str) -> Iterator[Callable[[Progress], None]]:
         yield report
 
 
+def resume_note(out: Path) -> Callable[[], str]:
+    """What a stopped training run kept: its last checkpoint to --resume from, or nothing yet."""
+
+    def note() -> str:
+        if (out / "last.pt").is_file():
+            return f"{out} keeps its last checkpoint (last.pt): continue with the same command and --resume"
+        if (out / "config.json").is_file():
+            return f"{out} holds no checkpoint yet: the same command with --resume starts it again"
+        return f"nothing was kept in {out}: run the same command again"
+
+    return note
+
+
 def summary(result: FitResult) -> None:
     from karnet_models.training.distributed import is_main
 
     if not is_main():  # under torchrun: one summary, from rank 0
+        return
+    if result.already_finished:
+        typer.echo(
+            f"{result.run_dir}: already finished ({result.steps} steps, {result.epochs} epochs), nothing "
+            f"trained; its final loss {result.final_loss:.4f}, best {result.best_loss:.4f}"
+            + ("" if result.best_score is None else f", best val balanced accuracy {result.best_score:.4f}")
+        )
         return
     typer.echo(
         f"{result.run_dir}: {result.steps} steps, {result.epochs} epochs, "

@@ -58,6 +58,6 @@ def train_waypoints(
         karnet=karnet,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
-    with progress("train waypoints") as report:
+    with progress("train waypoints", out) as report:
         result = job.run(data, out, runtime=runtime(device), resume=resume, on_progress=report)
     summary(result)

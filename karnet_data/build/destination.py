@@ -4,20 +4,35 @@ A build never deletes what it did not make. `--out` may be a new path, an empty 
 `--overwrite`) a karnet dataset, recognised by its meta files; any other folder is refused, and so is an
 `--out` that is, holds or lies inside an input (`--overwrite` once deleted the bag being ingested).
 
+A build claims `--out` before it reads anything (`claim`): an exclusive lock on `.NAME.lock` beside it
+(flock, so the kernel drops it with the process, however it dies) and a record of what was there.
+A second build to the same `--out` is refused while the first runs, and the commit (`Claim.commit`)
+replaces only what the claim found: if anything else appeared at `--out` meanwhile (a folder, a file,
+another dataset), the commit fails and leaves it untouched. The final rename never replaces anything
+(renameat2 RENAME_NOREPLACE where the system has it).
+
 The build happens in `.NAME.tmp-PID` beside `--out` and an old dataset is moved to `.NAME.old-PID` while
 the new one takes its place, so only a process killed outright (SIGKILL, power loss) leaves either
-behind; the next build to the same `--out` removes those of processes that no longer run. PIDs are
-those of this machine: two machines building into one shared folder at once is not supported.
+behind; the next build to the same `--out` removes those of processes that no longer run. PIDs and
+locks are those of this machine: two machines building into one shared folder at once is not supported.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import errno
+import fcntl
 import logging
 import os
 import re
+import secrets
 import shutil
+import stat
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from karnet_data.errors import DatasetError
@@ -95,18 +110,187 @@ def temp_folder(target: Path) -> Path:
     return tmp
 
 
-def replace(tmp: Path, target: Path) -> None:
-    """Swap the finished build into place; the old dataset is removed only after the rename."""
-    old = target.parent / f".{target.name}.old-{os.getpid()}"
+@dataclass(frozen=True)
+class Found:
+    """What a path held: its kind in the words messages use, and what identifies it (device, inode;
+    for a dataset also its manifest's inode, size and mtime, which any rewrite of it changes)."""
+
+    kind: str  # "nothing", "a file", "an empty folder", "a dataset", "other files"
+    identity: tuple[int, ...] = ()
+
+
+def found_at(target: Path) -> Found:
     try:
-        if target.exists():
-            target.rename(old)
-        tmp.rename(target)
-    except OSError as err:
-        if old.exists() and not target.exists():
-            old.rename(target)  # put the previous dataset back
-        raise DatasetError(f"{target}: cannot put the new dataset in place ({err.strerror})") from None
-    shutil.rmtree(old, ignore_errors=True)
+        st = target.lstat()
+    except FileNotFoundError:
+        return Found("nothing")
+    if not stat.S_ISDIR(st.st_mode):
+        return Found("a file", (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns))
+    if not any(target.iterdir()):
+        return Found("an empty folder", (st.st_dev, st.st_ino))
+    if is_dataset(target):
+        m = (target / MANIFEST_PATH).stat()
+        return Found("a dataset", (st.st_dev, st.st_ino, m.st_ino, m.st_size, m.st_mtime_ns))
+    return Found("other files", (st.st_dev, st.st_ino))
+
+
+@dataclass
+class Claim:
+    """`target` held by this process for one build: its lock, and what was there when it was claimed."""
+
+    target: Path
+    lock: Path
+    found: Found
+    _fd: int | None = field(default=None, repr=False)
+
+    def commit(self, tmp: Path) -> None:
+        """Put the finished build `tmp` in place of what the claim found; the old dataset is removed only
+        after the rename. Anything else found there now is left untouched and the build refused."""
+        target, before = self.target, self.found
+        if (now := found_at(target)) != before:
+            raise DatasetError(_changed(target, before, now))
+        old = target.parent / f".{target.name}.old-{os.getpid()}"
+        try:
+            if before.kind == "an empty folder":
+                target.rmdir()  # refused if a file appeared since the look above
+            elif before.kind == "a dataset":
+                target.rename(old)
+            rename_noreplace(tmp, target)
+        except OSError as err:
+            _restore(target, old, before)
+            if err.errno in (errno.EEXIST, errno.ENOTEMPTY):
+                raise DatasetError(_changed(target, before, found_at(target))) from None
+            raise DatasetError(f"{target}: cannot put the new dataset in place ({err.strerror})") from None
+        shutil.rmtree(old, ignore_errors=True)
+
+    def release(self) -> None:
+        """Drop the lock (removing its file first, so a process waiting on the old file tries again)."""
+        if self._fd is None:
+            return
+        with contextlib.suppress(OSError):  # a read-only disk: the kernel drops the lock all the same
+            if _same_file(self._fd, self.lock):
+                self.lock.unlink()
+        os.close(self._fd)
+        self._fd = None
+
+
+def claim(out: Path, *, overwrite: bool, inputs: Sequence[Path] = ()) -> Claim:
+    """`out` checked (`check_destination`), locked for this build, cleaned of what killed builds left
+    (`remove_stale`) and checked again under the lock (a build that finished meanwhile may have put a
+    dataset there); what it holds then is recorded."""
+    target = check_destination(out, overwrite=overwrite, inputs=inputs)
+    lock = target.parent / f".{target.name}.lock"
+    fd = _lock(lock, target)
+    try:
+        remove_stale(target)  # may put back a dataset a killed build had moved aside: before the look
+        check_destination(out, overwrite=overwrite, inputs=inputs)
+        return Claim(target, lock, found_at(target), fd)
+    except BaseException:
+        Claim(target, lock, Found("nothing"), fd).release()
+        raise
+
+
+@contextmanager
+def building(out: Path, *, overwrite: bool, inputs: Sequence[Path] = ()) -> Iterator[tuple[Path, Claim]]:
+    """The build's temporary folder and its claim on `out`, made before any source is read; on the way
+    out (also on a stop) the folder is removed and the claim released. Commit with `claim.commit(tmp)`."""
+    claimed = claim(out, overwrite=overwrite, inputs=inputs)
+    try:
+        tmp = temp_folder(claimed.target)
+        try:
+            yield tmp, claimed
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    finally:
+        claimed.release()
+
+
+def _lock(lock: Path, target: Path) -> int:
+    """An exclusive flock on `lock`, holding this pid and a token; a DatasetError if another holds it."""
+    for _ in range(5):
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as err:
+            raise DatasetError(
+                f"{target}: cannot write beside it in {target.parent} ({err.strerror}); choose a writable --out"
+            ) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise DatasetError(
+                f"{target}: another karnet process ({_holder(lock)}) is writing it now; wait for it to "
+                "finish, or choose another --out"
+            ) from None
+        if _same_file(fd, lock):  # not a file its last holder removed between our open and our lock
+            # the pid only names the holder in messages: a full disk fails the build later, in one line
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+                os.write(fd, f"{os.getpid()} {secrets.token_hex(8)}\n".encode())
+            return fd
+        os.close(fd)
+    raise DatasetError(f"{target}: its lock {lock} keeps changing; try again")
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return False
+    mine = os.fstat(fd)
+    return (mine.st_dev, mine.st_ino) == (st.st_dev, st.st_ino)
+
+
+def _holder(lock: Path) -> str:
+    try:
+        pid = lock.read_text().split()[0]
+    except (OSError, IndexError):
+        return "its lock " + str(lock)
+    return f"pid {pid}, lock {lock}"
+
+
+def _changed(target: Path, before: Found, now: Found) -> str:
+    what = f"{now.kind} now" if now.kind != before.kind else f"{now.kind} now, not the same one"
+    return (
+        f"{target}: changed during the build (it held {before.kind} when the build started, {what}); "
+        f"karnet replaces only what it found there, so {target} was left as it is and this build was "
+        "discarded: check it and run the build again"
+    )
+
+
+def _restore(target: Path, old: Path, before: Found) -> None:
+    """After a failed commit: the previous dataset back in place, or the empty folder made again."""
+    if old.exists() and not target.exists():
+        old.rename(target)
+    elif before.kind == "an empty folder" and not os.path.lexists(target):
+        target.mkdir()
+
+
+_RENAME_NOREPLACE = 1
+_AT_FDCWD = -100
+
+
+def rename_noreplace(source: Path, target: Path) -> None:
+    """Rename `source` to `target`, failing with FileExistsError if `target` exists (a plain rename
+    would replace an empty folder or a file there). Atomic through renameat2 on Linux; elsewhere a
+    check just before the rename."""
+    renameat2 = getattr(_libc(), "renameat2", None)
+    if renameat2 is not None:
+        if renameat2(_AT_FDCWD, os.fsencode(source), _AT_FDCWD, os.fsencode(target), _RENAME_NOREPLACE) == 0:
+            return
+        code = ctypes.get_errno()
+        if code not in (errno.ENOSYS, errno.EINVAL):  # no renameat2, or a file system without the flag
+            raise OSError(code, os.strerror(code), str(target))
+    if os.path.lexists(target):
+        raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(target))
+    source.rename(target)
+
+
+def _libc() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return None
 
 
 def remove_stale(target: Path) -> list[Path]:

@@ -11,18 +11,22 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import queue
-import shutil
 import signal
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.context import BaseContext
+from multiprocessing.managers import SyncManager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from karnet_data import FORMAT_VERSION
-from karnet_data.build.destination import check_destination, remove_stale, replace, temp_folder
+from karnet_data.build.destination import building
+from karnet_data.build.lifeline import Lifeline, hold
 from karnet_data.config import canonical_json, to_dict
-from karnet_data.errors import SourceError
+from karnet_data.errors import SourceError, writing
 from karnet_data.format.metadata import (
     ColumnStats,
     DatasetInfo,
@@ -91,12 +95,10 @@ def build_dataset(
 
     `ray`: run the drives as Ray tasks of `threads` CPUs each (default 1) instead (`ray_runner`).
 
-    `out` is checked and its temporary folder made before any drive is read (`destination`).
+    `out` is checked and claimed, and its temporary folder made, before any drive is read; the commit
+    replaces only what the claim found there (`destination`). A full or read-only disk is one line.
     """
-    target = check_destination(out, overwrite=overwrite, inputs=inputs)
-    remove_stale(target)
-    tmp = temp_folder(target)
-    try:
+    with building(out, overwrite=overwrite, inputs=inputs) as (tmp, claim), writing(out, within=tmp):
         drives = list(source.drives())
         if not drives:
             raise SourceError(f"source {source.name!r} has no drives to ingest")
@@ -121,9 +123,7 @@ def build_dataset(
         info = _info(kept, config, source=str(described["name"]), recipe_id=provenance.recipe_id)
         write_meta(tmp, _stats(kept), info, provenance, _episodes(kept))
         manifest = write_card_and_manifest(tmp)  # last: they hash the rest
-        replace(tmp, target)
-    finally:  # also on SIGTERM/SIGINT, which the CLI turns into exceptions
-        shutil.rmtree(tmp, ignore_errors=True)
+        claim.commit(tmp)
     return BuildResult(out, manifest.version_id, provenance.recipe_id, kept)
 
 
@@ -166,8 +166,10 @@ def _run_pool(
     # the stages and the modules of the drives' own classes.
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(_preload(drives))
-    with context.Manager() as manager:  # its server process ignores SIGINT itself
-        pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_ignore_sigint)
+    with _services(context) as (manager, lifeline):
+        pool = ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_start_worker, initargs=(lifeline.read,)
+        )
         stopped = False
         try:
             ticks: Any = manager.Queue()
@@ -193,13 +195,29 @@ def _run_pool(
             pool.shutdown(wait=not stopped, cancel_futures=True)
 
 
+@contextmanager
+def _services(context: BaseContext) -> Iterator[tuple[SyncManager, Lifeline]]:
+    """The pool's Manager (its queue carries the frame counts) and the lifeline every process started
+    for the pool holds, so that all of them die with this one, even after a SIGKILL (lifeline.py)."""
+    lifeline = Lifeline(context)
+    manager = SyncManager(ctx=context)
+    manager.start(hold, (lifeline.read,))  # its server process ignores SIGINT itself
+    try:
+        yield manager, lifeline
+    finally:
+        manager.shutdown()
+        lifeline.close()
+
+
 def _preload(drives: list[IngestDrive]) -> list[str]:
     return sorted({process_drive.__module__, *(type(d).__module__ for d in drives)})
 
 
-def _ignore_sigint() -> None:
-    """In a worker: Ctrl-C reaches the whole process group; the parent alone handles it (and kills us)."""
+def _start_worker(lifeline: Connection) -> None:
+    """In a worker: Ctrl-C reaches the whole process group; the parent alone handles it (and kills us);
+    and the worker goes when the parent does (`lifeline.hold`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    hold(lifeline)
 
 
 def _kill_workers(pool: ProcessPoolExecutor) -> None:

@@ -16,6 +16,12 @@ dataset, whatever else it holds. `Destination` wraps a build whose `--out` is a 
 3. Every file's size is checked against the local build, then the manifest is written and the dataset
    opened as any reader would (its listed sizes and the meta files' sha256).
 
+What the prefix held when the build started is recorded (its listing, the manifest's bytes), and the
+upload refuses to start if it changed meanwhile: a commit never replaces what it did not find. If
+the replacement fails once the old manifest is deleted, the error says so: the prefix is no longer a
+dataset, the new build is whole under the staging prefix (kept), and a rerun of the same command
+finishes the job.
+
 An interrupted publish removes what it uploaded (the new files, or the staging prefix); a process
 killed outright (SIGKILL, power loss) may leave files without a manifest, which are no dataset: the
 next publish refuses them without `--overwrite` ("an unfinished upload") and names any staging prefix
@@ -91,6 +97,7 @@ class Destination:
             return
         self.store = store
         check_remote(store, overwrite=overwrite)
+        self.found = remote_state(store)  # publish refuses to replace anything else
         scratch = scratch_folder(SCRATCH_PREFIX)
         self._cleanup = weakref.finalize(self, shutil.rmtree, scratch, ignore_errors=True)
         self.path, self.where = scratch / "dataset", self.store.where
@@ -100,7 +107,7 @@ class Destination:
         if self.store is None:
             return None
         try:
-            return publish(self.path, self.store, overwrite=self.overwrite)
+            return publish(self.path, self.store, overwrite=self.overwrite, found=self.found)
         finally:
             self._cleanup()
 
@@ -130,24 +137,47 @@ def check_remote(store: Store, *, overwrite: bool) -> bool:
     return True
 
 
-def publish(local: Path, location: str | Store, *, overwrite: bool) -> Upload:
-    """Upload the finished dataset folder `local` to `location` (see the module docstring)."""
+@dataclass(frozen=True)
+class RemoteState:
+    """What a prefix held: every object and its size, and the manifest's bytes (None: no manifest)."""
+
+    sizes: tuple[tuple[str, int], ...]
+    manifest: bytes | None
+
+
+def remote_state(store: Store) -> RemoteState:
+    sizes = store.sizes()
+    manifest = store.read_bytes(MANIFEST_PATH) if MANIFEST_PATH in sizes else None
+    return RemoteState(tuple(sorted(sizes.items())), manifest)
+
+
+def publish(
+    local: Path, location: str | Store, *, overwrite: bool, found: RemoteState | None = None
+) -> Upload:
+    """Upload the finished dataset folder `local` to `location` (see the module docstring); `found`:
+    what the destination held when the build started, which it must still hold."""
     store = open_store(location)
     start = time.perf_counter()
     sizes = {p.relative_to(local).as_posix(): p.stat().st_size for p in local.rglob("*") if p.is_file()}
     if MANIFEST_PATH not in sizes:
         raise PublishError(f"{local}: no {MANIFEST_PATH}; only a finished build is published")
     replace = check_remote(store, overwrite=overwrite)
+    if found is not None and remote_state(store) != found:
+        raise PublishError(
+            f"{store.where}: changed during the build (another upload?); karnet replaces only what it found "
+            "there, so nothing was uploaded: check it and run the build again"
+        )
     staging = _staging(store) if replace else store
     _report_stale(store, staging)
     content = [f for f in sorted(sizes) if f != MANIFEST_PATH]
-    removed = False  # the old dataset is gone: from then on the staged copy is the only whole one
+    removed = False  # the old manifest is gone: from then on the staged copy is the only whole one
     try:
         _upload(local, staging, content)
         _check_sizes(staging, sizes)
         if replace:
-            _remove_old(store)
+            _delete_manifest(store)  # the old dataset stops being one
             removed = True
+            _delete_contents(store)
             _copy(staging, store, content)
             _check_sizes(store, sizes)
         _upload(local, store, [MANIFEST_PATH])  # the commit point
@@ -173,14 +203,24 @@ def publish(local: Path, location: str | Store, *, overwrite: bool) -> Upload:
 
 def _kept(store: Store, staging: Store, why: object) -> str:
     return (
-        f"{store.where}: the old dataset was removed but the new one was not copied into place ({why}); "
-        f"it is whole under {staging.where} (kept): rerun the ingest with --overwrite"
+        f"{store.where}: no longer a dataset (its old manifest was deleted) and the new build was not put in "
+        f"place ({_first_line(why)}); the new build is whole under {staging.where} (kept): rerun the same "
+        "command (with --overwrite) to finish"
     )
 
 
+def _first_line(why: object) -> str:
+    text = str(why).strip()
+    return text.splitlines()[0] if text else type(why).__name__
+
+
 def _unfinished(store: Store) -> bool:
-    """No manifest at `store`: not (yet) a dataset."""
-    return MANIFEST_PATH not in store.list_files()
+    """No manifest at `store` (not, or not yet, a dataset); True too when the store cannot say, so that
+    the staged copy is kept rather than removed on a guess."""
+    try:
+        return MANIFEST_PATH not in store.list_files()
+    except (OSError, pa.ArrowException, DatasetError):
+        return True
 
 
 def _info(store: Store, key: str) -> pafs.FileInfo:
@@ -247,15 +287,19 @@ def _check_sizes(store: Store, expected: dict[str, int]) -> None:
             )
 
 
-def _remove_old(store: Store) -> None:
-    """The old manifest first (the old dataset stops being one), then its other files."""
-    fs = store.filesystem
+def _delete_manifest(store: Store) -> None:
+    """The old manifest, first: a prefix without one is no dataset, so no reader takes a half-replaced one."""
     try:
         if store.is_file(MANIFEST_PATH):
-            fs.delete_file(store.key(MANIFEST_PATH))
-        fs.delete_dir_contents(store.base, missing_dir_ok=True)
+            store.filesystem.delete_file(store.key(MANIFEST_PATH))
     except (OSError, pa.ArrowException) as err:
-        raise _failed(store, "", "delete the old dataset at", err) from None
+        raise _failed(store, "", "delete the old manifest at", err) from None
+
+
+def _delete_contents(store: Store) -> None:
+    """The old dataset's other files (their manifest already gone); a failure is reported by `publish`,
+    which knows the prefix is no longer a dataset."""
+    store.filesystem.delete_dir_contents(store.base, missing_dir_ok=True)
 
 
 def _delete_prefix(store: Store, *, contents: bool = False) -> None:

@@ -18,6 +18,8 @@ import os
 import platform
 import shutil
 import signal
+import socket
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -47,13 +49,20 @@ POLL_S = 0.2  # how often the driver looks at finished tasks and the frame count
 Progress = Callable[[str, int], None]
 
 
+CONNECT_TIMEOUT_S = 30.0  # how long an address may take to answer before the build gives up
+CONNECT_POLL_S = 0.25
+
+
 @dataclass(frozen=True)
 class RayCluster:
     """Where `--ray` runs the drives: `address` (host:port, ray://host:port), else RAY_ADDRESS, else a
-    local instance of `local_cpus` CPUs (None: the cores available to this process), stopped after."""
+    local instance of `local_cpus` CPUs (None: the cores available to this process), stopped after.
+    An address must accept a connection within `connect_timeout_s` (`ray.init` alone waits for ever
+    where nothing listens)."""
 
     address: str | None = None
     local_cpus: int | None = None
+    connect_timeout_s: float = CONNECT_TIMEOUT_S
 
     def resolved_address(self) -> str | None:
         return self.address or os.environ.get("RAY_ADDRESS") or None
@@ -142,6 +151,8 @@ def _init(ray: Any, cluster: RayCluster) -> None:
     """`ray.init`, keeping the caller's signal handlers: ray.init sets its own for SIGTERM (sys.exit)."""
     address = cluster.resolved_address()
     handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    if address:
+        wait_for_address(address, cluster.connect_timeout_s)  # in our own code: a stop ends it at once
     try:
         if address:
             ray.init(address=address, logging_level=logging.WARNING)
@@ -165,6 +176,37 @@ def _init(ray: Any, cluster: RayCluster) -> None:
         raise
     finally:
         _restore(handlers)
+
+
+def wait_for_address(address: str, timeout_s: float) -> None:
+    """Return once `address` (`host:port`, `ray://host:port`) accepts a TCP connection; a ConfigError
+    after `timeout_s` of refusals. `auto` and `local` name no address and pass."""
+    endpoint = _endpoint(address)
+    if endpoint is None:
+        return
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            with socket.create_connection(endpoint, timeout=max(0.05, min(1.0, left))):
+                return
+        except OSError as err:
+            if time.monotonic() + CONNECT_POLL_S > deadline:
+                reason = err.strerror or type(err).__name__
+                raise ConfigError(
+                    f"cannot reach the Ray cluster at {address} (--ray-address, RAY_ADDRESS): nothing "
+                    f"answered at {endpoint[0]}:{endpoint[1]} within {timeout_s:g} s ({reason}); start "
+                    "it (`ray start --head`), fix the address, or wait longer with --ray-timeout-s"
+                ) from None
+        time.sleep(CONNECT_POLL_S)
+
+
+def _endpoint(address: str) -> tuple[str, int] | None:
+    """(host, port) of `host:port` or `ray://host:port`; None for `auto`, `local` or no port."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
 
 
 def _restore(handlers: dict[signal.Signals, Any]) -> None:

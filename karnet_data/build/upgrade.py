@@ -5,15 +5,14 @@ metadata, names the split `validation` (was `val`) and groups shards by split (`
 rows are otherwise the same, so the conversion reads each format-1 shard (its sha256 checked against the
 old manifest), divides it by split into shards written as a build writes them (`frame_rows.write_table`),
 writes the meta files through their records and computes the manifest and version id afresh. Like a
-build, it happens in a temporary folder renamed into place when whole (build.destination); the old
-dataset is only read.
+build, it happens in a temporary folder renamed into place when whole, `--out` claimed first
+(build.destination); the old dataset is only read.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +23,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
-from karnet_data.build.destination import check_destination, remove_stale, replace, temp_folder
-from karnet_data.errors import DatasetError
+from karnet_data.build.destination import building
+from karnet_data.errors import DatasetError, writing
 from karnet_data.format import integrity
 from karnet_data.format.dataset import format_major
 from karnet_data.format.images import image_value
@@ -81,19 +80,14 @@ def upgrade_dataset(old: Path, out: Path, *, overwrite: bool = False) -> Upgrade
     info = DatasetInfo.parse(data, old / INFO_PATH)
     manifest = Manifest.parse(_read_json(old, MANIFEST_PATH), old / MANIFEST_PATH)
     integrity.check_manifest(old, manifest, info.shards, (INFO_PATH, EPISODES_PATH))
-    target = check_destination(out, overwrite=overwrite, inputs=[old])
-    remove_stale(target)
-    tmp = temp_folder(target)
-    try:
+    with building(out, overwrite=overwrite, inputs=[old]) as (tmp, claim), writing(out, within=tmp):
         provenance = Provenance.parse(_read_json(old, PROVENANCE_PATH), old / PROVENANCE_PATH)
         config = ShardConfig(**_recorded_shard_config(provenance))
         rows = enumerate(_episode_rows(old))
         episodes = Episodes(tuple(_upgrade_episode(old, manifest, row, i, tmp, config) for i, row in rows))
         stats = Stats.parse(_read_json(old, STATS_PATH), old / STATS_PATH)
         written = _write_meta(old, tmp, info, stats, provenance, episodes)
-        replace(tmp, target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        claim.commit(tmp)
     return UpgradeResult(out, written.version_id, manifest.version_id, info.frames)
 
 

@@ -21,7 +21,9 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 
-from karnet_data.errors import DatasetError
+from karnet_data.errors import DatasetError, writing
+from karnet_data.export.overwrite import PNG_TEXT, karnet_sheet, refuse_existing
+from karnet_data.files import discard
 from karnet_data.format.dataset import Dataset
 from karnet_data.format.images import decode_image, image_bytes
 from karnet_data.format.metadata import EpisodeRow
@@ -72,21 +74,32 @@ def first_episode(ds: Dataset) -> str:
 def write_sheet(
     ds: Dataset, episode_id: str, out: Path, *, overwrite: bool = False, frames: int = SHEET_FRAMES
 ) -> Path:
-    """Draw the sheet of `episode_id` into `out` (replaced only with `overwrite`, and only once whole)."""
+    """Draw the sheet of `episode_id` into `out`, replaced only once whole and only with `overwrite`:
+    then only a sheet karnet drew (its PNG text says so) or the dataset's own listed sheet, never
+    another file. A full or read-only disk is one WriteError naming `out`."""
     if out.is_dir():
         raise DatasetError(f"{out}: is a folder; pass a file name such as {out / (episode_id + '.png')}")
-    if out.exists() and not overwrite:
-        raise DatasetError(f"{out}: already exists; pass --overwrite to replace it")
+    refuse_existing([out], overwrite, lambda path: karnet_sheet(path) or _listed(ds, path), "a contact sheet")
     view = read_episode(ds, episode_id)
     fig = draw_sheet(view, title=f"{ds.root.name}: episode {episode_id}", frames=frames)
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
-        fig.savefig(tmp, dpi=80, format="png")
-        os.replace(tmp, out)  # a stop mid-write leaves no half picture at `out`
+        with writing(out):
+            out.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(tmp, dpi=80, format="png", metadata=PNG_TEXT)
+            os.replace(tmp, out)  # a stop mid-write leaves no half picture at `out`
     finally:
-        tmp.unlink(missing_ok=True)
+        discard(tmp)
     return out
+
+
+def _listed(ds: Dataset, path: Path) -> bool:
+    """`path` is one of the dataset's own sheets, listed in its manifest (older ones carry no PNG text)."""
+    try:
+        relpath = path.resolve().relative_to(ds.root.resolve()).as_posix()
+    except ValueError:
+        return False
+    return relpath.startswith(f"{SHEETS_DIR}/") and any(e.path == relpath for e in ds.manifest.files)
 
 
 # --- reading --------------------------------------------------------------------------------------

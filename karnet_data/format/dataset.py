@@ -172,8 +172,7 @@ def _read_json(store: Store, relpath: str) -> dict[str, Any]:
         # on object storage a missing manifest is what an interrupted upload leaves
         why = ": an upload that did not finish, or none" if store.remote and relpath == MANIFEST_PATH else ""
         raise DatasetError(
-            f"{store.where}: not a karnet dataset ({relpath} is missing{why}); "
-            f"build one with `karnet ingest highway --out {store.where}`"
+            f"{store.where}: not a karnet dataset ({relpath} is missing{why}); {_build_hint(store)}"
         )
     try:
         data = json.loads(store.read_bytes(relpath))
@@ -182,6 +181,32 @@ def _read_json(store: Store, relpath: str) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: expected a JSON object; rebuild the dataset")
     return data
+
+
+RECORDING_SUFFIXES = (".bag", ".mcap", ".db3")  # what `karnet ingest udacity | rosbag` reads
+
+
+def _build_hint(store: Store) -> str:
+    """How to get a dataset from what is at `store`: an ingest that would not be refused there (one
+    into a file, a folder of recordings or any non-empty folder would be)."""
+    root = store.local
+    if root is None or not root.exists() or (root.is_dir() and not any(root.iterdir())):
+        return f"build one with `karnet ingest highway --out {store.where}`"
+    if _recordings(root):
+        return (
+            f"a recording: build a dataset from it with `karnet ingest udacity {root} --out NEW_DIR` "
+            f"(other cars' bags: `karnet ingest rosbag {root} --topics MAP.toml --out NEW_DIR`)"
+        )
+    return "pass the folder that `karnet ingest` wrote (it holds meta/info.json)"
+
+
+def _recordings(root: Path) -> bool:
+    """A bag or MCAP file, a ROS2 bag folder, or a folder with such files at its top."""
+    if root.is_file():
+        return root.suffix in RECORDING_SUFFIXES
+    if (root / "metadata.yaml").is_file():
+        return True
+    return any(p.suffix in RECORDING_SUFFIXES or (p / "metadata.yaml").is_file() for p in root.iterdir())
 
 
 def format_major(version: object) -> int | None:
@@ -223,16 +248,16 @@ def open_dataset(path: Path | str | Store, *, check: bool = True) -> Dataset:
     """Read a dataset's meta files; raise DatasetError naming what is missing and how to fix it.
 
     `path`: a folder, or a URL pyarrow's file systems read (`s3://bucket/prefix`, format/store.py).
-    check: every file the manifest lists is present, inside the dataset and of its size, and the meta
-    files hash to their recorded sha256. Only `karnet dataset verify` and a rebuild (whose purpose is to
+    check: every file the manifest lists is present, inside the dataset and of its size, the meta
+    files hash to their recorded sha256, and the ids agree with the contents (the version id is the
+    hash of the manifest's list; the shards hold the episodes and frames the episode table says:
+    `integrity.agreement_lines`). Only `karnet dataset verify` and a rebuild (whose purpose is to
     replace a damaged dataset) open without it.
     """
     store = open_store(path)
     if store.local is not None and not store.local.is_dir():
-        root = store.local
-        raise DatasetError(
-            f"{root}: no such dataset folder; build one with `karnet ingest highway --out {root}`"
-        )
+        what = "not a folder" if store.local.exists() else "no such dataset folder"
+        raise DatasetError(f"{store.local}: {what}; {_build_hint(store)}")
     # on object storage the manifest, written last, says whether the upload finished: read it first
     manifest_data = _read_json(store, MANIFEST_PATH) if store.remote else None
     info_data = _read_json(store, INFO_PATH)
@@ -249,6 +274,9 @@ def open_dataset(path: Path | str | Store, *, check: bool = True) -> Dataset:
     if check:
         meta = (INFO_PATH, STATS_PATH, MANIFEST_PATH, PROVENANCE_PATH, EPISODES_PATH)
         integrity.check_manifest(store, manifest, info.shards, meta)
+        rows = Episodes.parse(_read_episodes(store), message_path(store, EPISODES_PATH)).rows
+        if problems := integrity.agreement_lines(store, manifest, info, rows):  # ids bound to contents
+            raise integrity.problem(store, problems[0])  # the first; `karnet dataset verify` lists them all
     # parsed once the manifest has vouched for them: a changed file is named as changed, not as malformed
     return Dataset(
         store=store,

@@ -11,7 +11,7 @@ the file: the pipeline writes them all, hand-made test datasets leave some out.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 
 from karnet_data.config import canonical_json
 from karnet_data.errors import DatasetError
+from karnet_data.files import write_atomically, write_text_atomically
 from karnet_data.format.schema import (
     EPISODE_SCHEMA,
     EPISODES_PATH,
@@ -434,10 +435,17 @@ MetaRecord = DatasetInfo | Stats | Provenance | Manifest | Episodes
 
 
 def write_meta(root: Path, *records: MetaRecord) -> None:
-    """Write each record to its meta file under `root`: canonical JSON, or Parquet for the episodes."""
+    """Write each record to its meta file under `root`: canonical JSON, or Parquet for the episodes.
+
+    Each file is written whole or not at all (`files.write_atomically`): a full disk while a refresh
+    rewrites the manifest of a dataset must not leave it truncated."""
     for record in records:
         path = root / record.PATH
         if isinstance(record, Episodes):
-            pq.write_table(record.to_table(), path, compression="zstd")
+            write_atomically(path, _parquet_writer(record.to_table()))
         else:
-            path.write_text(canonical_json(record.to_json()))
+            write_text_atomically(path, canonical_json(record.to_json()))
+
+
+def _parquet_writer(table: pa.Table) -> Callable[[Path], None]:
+    return lambda path: pq.write_table(table, path, compression="zstd")

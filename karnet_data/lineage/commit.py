@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from karnet_data.errors import DatasetError
+from karnet_data.files import write_text_atomically
 from karnet_data.format.dataset import Dataset, open_dataset, read_content_meta
 from karnet_data.format.metadata import Manifest, write_meta
 from karnet_data.format.schema import CARD_PATH, MANIFEST_PATH, is_derived
@@ -28,7 +29,7 @@ def write_card_and_manifest(root: Path) -> Manifest:
     content = build_manifest(root, exclude_derived=True)
     meta = read_content_meta(root)
     card = render_card(meta, content.version_id, sheet_files(root))
-    (root / CARD_PATH).write_text(card)
+    write_text_atomically(root / CARD_PATH, card)  # a full or read-only disk: one WriteError, no half card
     manifest = with_derived(root, content)  # the content files are hashed once
     write_meta(root, manifest)
     return manifest

@@ -9,19 +9,18 @@
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata
 import platform
-from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from karnet_data import FORMAT_VERSION, __version__
-from karnet_data.config import canonical_json, digest
+from karnet_data.config import digest
+from karnet_data.format.integrity import file_lines, version_id_of
 from karnet_data.format.metadata import FileEntry, Manifest
 from karnet_data.format.schema import MANIFEST_PATH, is_derived
-from karnet_data.format.store import Store, open_store
+from karnet_data.format.store import Store
 from karnet_data.records import sha256_file
 
 # Libraries whose versions can change the bytes written; recorded in provenance and the recipe id.
@@ -65,11 +64,6 @@ def file_entry(root: Path, relpath: str) -> FileEntry:
     return FileEntry(path=relpath, size=path.stat().st_size, sha256=sha256_file(path))
 
 
-def version_id_of(files: Sequence[FileEntry]) -> str:
-    content = [f.to_json() for f in sorted(files, key=lambda f: f.path) if not is_derived(f.path)]
-    return hashlib.sha256(canonical_json(content).encode()).hexdigest()
-
-
 def build_manifest(root: Path, exclude_derived: bool = False) -> Manifest:
     files = [file_entry(root, rel) for rel in list_files(root) if not (exclude_derived and is_derived(rel))]
     return Manifest(format_version=FORMAT_VERSION, version_id=version_id_of(files), files=tuple(files))
@@ -82,23 +76,13 @@ def with_derived(root: Path, content: Manifest) -> Manifest:
 
 
 def verify(root: Path | Store, manifest: Manifest) -> list[str]:
-    """Problems found, one line each naming the file; empty when the dataset matches its manifest.
+    """Problems of the files against the manifest, one line each naming the file (every file re-hashed,
+    `integrity.file_lines`), and of the version id; empty when the dataset matches its manifest.
+    `karnet dataset verify` checks more (`integrity.verify_lines`).
 
     `root`: a folder, or the Store of a dataset on object storage (read through it, one listing).
     """
-    store = open_store(root)
-    problems: list[str] = []
-    recorded = {f.path: f for f in manifest.files}
-    sizes = {rel: size for rel, size in store.sizes().items() if rel != MANIFEST_PATH}
-    for relpath, entry in sorted(recorded.items()):
-        if relpath not in sizes:
-            problems.append(f"{relpath}: missing")
-            continue
-        if sizes[relpath] != entry.size:
-            problems.append(f"{relpath}: size {sizes[relpath]} != recorded {entry.size}")
-        elif store.sha256(relpath) != entry.sha256:
-            problems.append(f"{relpath}: sha256 differs from the manifest (the file was modified)")
-    problems += [f"{relpath}: not in the manifest" for relpath in sorted(set(sizes) - set(recorded))]
-    if version_id_of(list(recorded.values())) != manifest.version_id:
+    problems = file_lines(root, manifest)
+    if version_id_of(manifest.files) != manifest.version_id:
         problems.append(f"{MANIFEST_PATH}: version_id does not match the files it lists")
     return problems

@@ -10,20 +10,27 @@ Under torchrun rank 0 alone calls what reads or writes here (see `distributed.fr
 from __future__ import annotations
 
 import csv
+import errno
+import functools
+import io
 import json
 import os
 import pickle
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Concatenate, ParamSpec, TypeVar
 
 import torch
 from torch import nn
 from torch.optim.lr_scheduler import LRScheduler
 
 from karnet_data.config import canonical_json, from_dict, to_dict
-from karnet_data.errors import ConfigError, KarnetError
+from karnet_data.errors import ConfigError, KarnetError, refused_write, write_error
+from karnet_data.files import discard
+from karnet_data.format.schema import MANIFEST_PATH
 from karnet_models.errors import RunError
+from karnet_models.training import distributed
 from karnet_models.training.config import (
     BEST_CHECKPOINT,
     CHECKPOINT_FORMAT,
@@ -39,6 +46,9 @@ from karnet_models.training.config import (
     TrainConfig,
 )
 from karnet_models.training.tensorboard import Board
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 RUN_KEYS = ("stage", "train", "data", "parents", *MODEL_KEYS.values())
 
@@ -184,8 +194,38 @@ def _refuse_inside_dataset(run_dir: Path, data: str) -> None:
         )
 
 
+def check_run_dir(run_dir: Path, data: str, resume: bool) -> None:
+    """Refuse, before anything is written, an `--out` a run must not write: the working folder (or one
+    holding it), a file, a folder inside the dataset `data`, a folder that holds a run without
+    `resume`, and any non-empty folder that is not a run (its metrics.csv or loss.png are not ours).
+    Every stage calls this first; `prepare_run_dir` again."""
+    if Path.cwd().resolve().is_relative_to(run_dir.resolve()):
+        raise RunError(
+            f"--out {run_dir}: is the working folder (or holds it), and a run fills its folder; pass a new "
+            f"folder such as --out runs/NAME"
+        )
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"--out {run_dir}: exists and is not a folder; choose another --out")
+    if (Path(data) / MANIFEST_PATH).is_file():  # not a dataset: opening it fails first, writing nothing
+        _refuse_inside_dataset(run_dir, data)
+    if (run_dir / CONFIG_FILE).is_file():
+        refuse_existing_run(run_dir, resume)
+    elif run_dir.is_dir() and not all(_cache_left(p) for p in run_dir.iterdir()):
+        raise RunError(
+            f"--out {run_dir}: a non-empty folder that is not a run (no {CONFIG_FILE}); a run is written into "
+            "a new or empty folder, or continued in its own: choose another --out"
+        )
+
+
+def _cache_left(path: Path) -> bool:
+    """A head's feature cache (features-SPLIT.pt), written before config.json: what a run stopped while
+    extracting features leaves, and the same command continues from."""
+    return path.is_file() and path.name.startswith("features-") and path.suffix == ".pt"
+
+
 def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
-    """Check a run to resume against `config`, or create a fresh run folder and its config.json."""
+    """Check a run to resume against `config`, or create a fresh run folder and its config.json (the
+    stages check `--out` first, `check_run_dir`, before they write anything)."""
     if resume:
         if not (run_dir / CONFIG_FILE).is_file():
             raise RunError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); run without --resume")
@@ -235,9 +275,14 @@ def save_checkpoint(
         "rng": rng,
         "config": config_dict(config),
     }
+    buffer = io.BytesIO()  # serialised here, written by Python: a full disk is an OSError with its errno
+    torch.save(checkpoint, buffer)
     tmp = path.with_suffix(".pt.tmp")
-    torch.save(checkpoint, tmp)
-    os.replace(tmp, path)  # a stop mid-write never leaves a broken checkpoint
+    try:
+        tmp.write_bytes(buffer.getbuffer())
+        os.replace(tmp, path)  # a stop mid-write never leaves a broken checkpoint
+    finally:
+        discard(tmp)
 
 
 def open_run(
@@ -312,3 +357,68 @@ class MetricsLog:
                 csv.DictWriter(f, METRICS_COLUMNS).writerow(text)
         if self.board is not None:
             self.board.row(text)  # the text written, so a replay on resume logs the same values
+
+
+# What torch.save says when it writes to a path and the disk refuses (no errno in the text).
+_TORCH_WRITE_FAILED = ("inline_container", "PytorchStreamWriter", "cannot be opened", "file write failed")
+SPACE_MARGIN_BYTES = 1 << 20  # a disk with less than this free counts as full when torch gives no errno
+
+
+@contextmanager
+def writes_run(run_dir: Path) -> Iterator[None]:
+    """A stage's whole run: a full, read-only or forbidden disk becomes one WriteError naming the file
+    (or `run_dir`), and on any failure or stop the run's temporary files (`*.pt.tmp`: a checkpoint or
+    a feature cache being written) are removed. The complete files (last.pt, config.json) stay."""
+    try:
+        yield
+    except (OSError, RuntimeError) as err:
+        _remove_temporaries(run_dir)
+        converted = write_error(err, getattr(err, "filename", None) or run_dir)
+        if (
+            converted is None
+            and isinstance(err, RuntimeError)
+            and any(t in str(err) for t in _TORCH_WRITE_FAILED)
+        ):
+            converted = write_error(_diagnosed(run_dir, err), run_dir)
+        if converted is None:
+            raise
+        raise converted from None
+    except BaseException:
+        _remove_temporaries(run_dir)
+        raise
+
+
+def _remove_temporaries(run_dir: Path) -> None:
+    for tmp in run_dir.glob("*.tmp") if run_dir.is_dir() else ():
+        discard(tmp)
+
+
+def _diagnosed(run_dir: Path, err: RuntimeError) -> OSError:
+    """torch.save to a path reports a refused write without its errno: tell it from the folder."""
+    if refused_write(err) is not None:
+        return OSError(refused_write(err), str(err))
+    try:
+        vfs = os.statvfs(run_dir)
+    except OSError as probe:
+        return probe
+    if vfs.f_flag & os.ST_RDONLY:
+        return OSError(errno.EROFS, os.strerror(errno.EROFS))
+    if not os.access(run_dir, os.W_OK):
+        return OSError(errno.EACCES, os.strerror(errno.EACCES))
+    if vfs.f_bavail * vfs.f_frsize < SPACE_MARGIN_BYTES:
+        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    return OSError(errno.EIO, str(err))  # not the disk's refusal that we can tell: left as it is
+
+
+def run_entry(train: Callable[Concatenate[Path, Path, P], R]) -> Callable[Concatenate[Path, Path, P], R]:
+    """A stage's entry point `train(data, out, ...)`: `--out` checked before anything is written
+    (`check_run_dir`, on rank 0: the others write nothing), and the run's writes guarded (`writes_run`)."""
+
+    @functools.wraps(train)
+    def run(data: Path, out: Path, /, *args: P.args, **kwargs: P.kwargs) -> R:
+        if distributed.is_main():
+            check_run_dir(out, str(data), bool(kwargs.get("resume", False)))
+        with writes_run(out):
+            return train(data, out, *args, **kwargs)
+
+    return run

@@ -42,6 +42,7 @@ from karnet_models.training.run_folder import (
     load_weights,
     read_run_config,
     refuse_existing_run,
+    run_entry,
 )
 from karnet_models.training.tensorboard import add_picture
 from karnet_models.windows import Batch, FrameIndex, Normaliser, WindowDataset
@@ -123,6 +124,7 @@ def split_set(
     )
 
 
+@run_entry
 def train_waypoints(
     data: Path,
     out: Path,

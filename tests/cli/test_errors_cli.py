@@ -100,6 +100,11 @@ def test_export_mcap_refuses_to_overwrite_a_file_without_overwrite(
     code, err = invoke("export", "mcap", tiny_highway, "--episode", episode, "--out", out)
     assert (code, err) == (1, [f"error: {out}: already exists; pass --overwrite to replace it"])
     assert out.read_bytes() == b"someone's file"
+    code, err = invoke("export", "mcap", tiny_highway, "--episode", episode, "--out", out, "--overwrite")
+    assert code == 1 and len(err) == 1 and "is not an MCAP file karnet wrote" in err[0]
+    assert out.read_bytes() == b"someone's file"  # --overwrite replaces karnet's own exports only
+    out.unlink()
+    assert invoke("export", "mcap", tiny_highway, "--episode", episode, "--out", out)[0] == 0
     code, _ = invoke("export", "mcap", tiny_highway, "--episode", episode, "--out", out, "--overwrite")
     assert code == 0 and out.read_bytes()[:5] == b"\x89MCAP"
 

@@ -42,7 +42,7 @@ def test_train_ae_at_a_smaller_size_with_given_widths_and_a_spatial_latent(
     ae = _config(tmp_path / "ae")["autoencoder"]
     assert ae == {"image_size": 32, "in_channels": 1, "latent": "spatial", "latent_dim": 128,
                   "mean_offset": True, "widths": [4, 8, 16]}  # fmt: skip
-    assert "MS-SSIM 2 scales" in result.output
+    assert "train ae (32 px, MSE)" in result.output  # the loss trained with (COMMON's --loss mse)
     again = runner.invoke(app, [*args, "--resume"])  # resumes the recorded model, not the paper's
     assert again.exit_code == 0, again.output
     result = runner.invoke(app, ["train", "karnet", "--data", str(data), "--out", str(tmp_path / "k"),
@@ -64,7 +64,7 @@ def test_image_size_alone_takes_the_paper_s_last_widths(data: Path, tmp_path: Pa
     ("extra", "message"),
     [
         (["--image-size", "64", "--widths", "16,32,64"], "64 px frames take 4 widths"),
-        (["--widths", "16,x"], "give integers separated by commas"),
+        (["--widths", "16,x"], "--widths must be positive integers separated by commas"),
         (["--image-size", "128"], "frames are 64x64 with 1 channel.*smaller --image-size"),
     ],
 )
@@ -74,6 +74,6 @@ def test_bad_world_model_options_are_one_line_errors(
     result = runner.invoke(
         app, ["train", "ae", "--data", str(data), "--out", str(tmp_path / "ae"), *COMMON, *extra]
     )
-    assert result.exit_code == 1
+    assert result.exit_code == (2 if "16,x" in extra else 1)  # a malformed value is a usage error
     assert len(result.stderr.strip().splitlines()) == 1
     assert re.search(message, result.stderr), result.stderr

@@ -86,6 +86,8 @@ class BagSpec:
     imu_swapped: tuple[int, ...] = ()  # swap header stamps of IMU sample i and i + 1
     gnss_gap_s: tuple[float, float] | None = None  # no fixes in [start, end) seconds
     gnss_sigma_m: float = 0.0  # std of the fixes' horizontal noise, per axis
+    gnss_bad_fixes: tuple[tuple[int, float, float], ...] = ()  # (fix index, lat, lon) written instead
+    empty_frames: tuple[int, ...] = ()  # CompressedImage messages with no data bytes
 
 
 @dataclass(frozen=True)
@@ -293,6 +295,8 @@ def _camera_message(
         data = bytes(np.random.default_rng(index).integers(0, 256, len(data), dtype=np.uint8))
     if index in spec.truncated_frames:
         data = data[: len(data) // 2]
+    if index in spec.empty_frames:
+        data = b""
     return m.serialize(
         m.new(
             "sensor_msgs/msg/CompressedImage",
@@ -490,8 +494,9 @@ def _gnss_records(
         east = east + rng.normal(0.0, spec.gnss_sigma_m, len(times))
         north = north + rng.normal(0.0, spec.gnss_sigma_m, len(times))
     out.gnss_t_ns = np.array([_ns(spec, t) for t in times], np.int64)
-    for t, e, n in zip(times, east, north, strict=True):
-        lat, lon = enu_to_latlon(float(e), float(n))
+    bad = {index: (lat, lon) for index, lat, lon in spec.gnss_bad_fixes}
+    for index, (t, e, n) in enumerate(zip(times, east, north, strict=True)):
+        lat, lon = bad.get(index, enu_to_latlon(float(e), float(n)))
         msg = m.new(
             "sensor_msgs/msg/NavSatFix",
             header=m.header(_ns(spec, t), "gps"),

@@ -230,7 +230,7 @@ def test_a_replacement_that_fails_after_the_old_one_is_removed_keeps_the_staged_
         raise OSError("copy refused")
 
     monkeypatch.setattr(publish_module, "_copy", failing)
-    with pytest.raises(PublishError, match=r"the old dataset was removed .* it is whole under .*staging"):
+    with pytest.raises(PublishError, match=r"no longer a dataset .* the new build is whole under .*staging"):
         publish(tiny_highway, url, overwrite=True)
     listing = s3.fs.get_file_info(pafs.FileSelector(f"{BUCKET}/lost", recursive=False))
     (staged,) = [i.path for i in listing if ".hw.staging-" in i.base_name]
@@ -308,3 +308,60 @@ def test_commands_that_write_into_a_dataset_refuse_a_remote_one(s3: S3, args: li
     code, _, err = _invoke(*[a.format(url=url) for a in args])
     assert code == 1 and len(err.splitlines()) == 1
     assert "needs a local dataset folder" in err and "copy the dataset to a local folder first" in err
+
+
+def test_an_endpoint_lost_right_after_the_old_manifest_is_deleted_says_what_state_the_prefix_is_in(
+    s3: S3, tiny_highway: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A store of its own, stopped mid-replacement; moto keeps its objects in this process, so the same
+    store comes back on the same port and the same command finishes the job."""
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0)
+    server.start()
+    host, port = server.get_host_and_port()
+    url = f"s3://{BUCKET}/endpoint-lost/hw?endpoint_override={host}:{port}&scheme=http"
+    publish(tiny_highway, url, overwrite=False)
+    delete_manifest = publish_module._delete_manifest
+
+    def and_the_endpoint_goes(store: Any) -> None:
+        delete_manifest(store)
+        server.stop()
+
+    monkeypatch.setattr(publish_module, "_delete_manifest", and_the_endpoint_goes)
+    where = url.split("?")[0]
+    with pytest.raises(PublishError) as raised:
+        publish(tiny_highway, url, overwrite=True)
+    message = str(raised.value)
+    assert "\n" not in message and "nothing was committed" not in message
+    assert message.startswith(f"{where}?endpoint_override={host}:{port}&scheme=http: no longer a dataset")
+    assert "the new build is whole under s3://karnet/endpoint-lost/.hw.staging-" in message
+    assert message.endswith("(kept): rerun the same command (with --overwrite) to finish")
+    monkeypatch.undo()
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port)
+    server.start()  # the endpoint is back
+    try:
+        with pytest.raises(DatasetError, match=r"meta/manifest\.json is missing"):
+            open_dataset(url)  # as the message said: not a dataset
+        assert publish(tiny_highway, url, overwrite=True).version_id == open_dataset(tiny_highway).version_id
+        assert verify(open_dataset(url).store, open_dataset(url).manifest) == []
+    finally:
+        server.stop()
+
+
+def test_objects_that_appear_at_the_prefix_during_the_build_are_never_replaced(
+    s3: S3, tiny_highway: Path
+) -> None:
+    url = _uploaded(tiny_highway, "raced/hw")
+    destination = Destination(url, overwrite=True)  # the dataset there recorded before the build
+    s3.put("raced/hw/meta/manifest.json", b"another upload's manifest")  # another writer, meanwhile
+    shutil.copytree(tiny_highway, destination.path)
+    with pytest.raises(
+        PublishError, match=r"raced/hw: changed during the build \(another upload\?\); .*nothing was"
+    ):
+        destination.publish()
+    assert s3.get("raced/hw/meta/manifest.json") == b"another upload's manifest"
+    fresh = Destination(f"s3://{BUCKET}/raced/new", overwrite=False)  # an empty prefix, then not empty
+    s3.put("raced/new/data/train/shard-00000.parquet", b"theirs")
+    shutil.copytree(tiny_highway, fresh.path)
+    with pytest.raises(PublishError, match=r"raced/new: already holds an unfinished upload"):
+        fresh.publish()
+    assert s3.get("raced/new/data/train/shard-00000.parquet") == b"theirs"

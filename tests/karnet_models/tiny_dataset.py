@@ -9,7 +9,6 @@ blocks (kept in one shard, under the folder of its first split), and one gap in 
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,8 +21,11 @@ import pyarrow.parquet as pq
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.format.images import image_value
+from karnet_data.format.integrity import version_id_of
+from karnet_data.format.metadata import EpisodeRow, Episodes, FileEntry, write_meta
 from karnet_data.format.schema import (
     EGO_COLUMNS,
+    EPISODES_PATH,
     FRAME_SCHEMA,
     GNSS_FIELDS,
     IMU_FIELDS,
@@ -227,12 +229,28 @@ def write_tiny_dataset(
     _write_json(root / INFO_PATH, info)
     _write_json(root / STATS_PATH, _stats(tables))
     _write_json(root / PROVENANCE_PATH, {"recipe_id": f"tiny-recipe-{seed}", "config": {"seed": seed}})
-    digest = hashlib.sha256()
-    for name in shards:
-        digest.update((root / name).read_bytes())
-    files = [{"path": n, "size": (root / n).stat().st_size, "sha256": sha256_file(root / n)} for n in shards]
-    _write_json(root / MANIFEST_PATH, {"version_id": digest.hexdigest(), "files": files})
+    rows = (_episode_row(i, spec, name) for i, (spec, name) in enumerate(zip(episodes, shards, strict=True)))
+    write_meta(root, Episodes(tuple(rows)))
+    listed = [*shards, INFO_PATH, STATS_PATH, PROVENANCE_PATH, EPISODES_PATH]
+    files = [FileEntry(path=n, size=(root / n).stat().st_size, sha256=sha256_file(root / n)) for n in listed]
+    # the version id as a build computes it: readers check it against the list
+    _write_json(
+        root / MANIFEST_PATH, {"version_id": version_id_of(files), "files": [f.to_json() for f in files]}
+    )
     return root
+
+
+def _episode_row(index: int, spec: EpisodeSpec, shard: str) -> EpisodeRow:
+    """The episode table's row: its one shard (of every split it has frames in) and its frames."""
+    t_start = 1_000_000_000 * (index + 1)
+    return EpisodeRow(
+        episode_id=spec.episode_id, episode_index=index, shards=(shard,), frames=spec.frames,
+        camera_frames=spec.frames, t_start_ns=t_start, t_end_ns=t_start + spec.frames * FRAME_INTERVAL_NS,
+        camera_stamp_source="simulation", split_frames={s: sum(n for x, n in spec.splits if x == s) for s in SPLITS},
+        source_files=(), source_sha256=(), dropped="{}", notes="{}", ekf_position_rmse_m=None,
+        ekf_speed_rmse_mps=None, ekf_fix_residual_rms_m=0.0, gnss_gaps=0, ekf_origin_lat_deg=0.0,
+        ekf_origin_lon_deg=0.0, ekf_origin_alt_m=0.0,
+    )  # fmt: skip
 
 
 def _write_json(path: Path, data: object) -> None:

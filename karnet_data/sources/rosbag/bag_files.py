@@ -64,6 +64,11 @@ def _expand(path: Path) -> list[Path]:
         if path.suffix == ".bag" or path.suffix in ROS2_SUFFIXES:
             return [path]
         raise SourceError(f"{path} is not a bag (.bag, .mcap, .db3 or a ROS2 bag folder)")
+    if not path.is_dir():  # reading a FIFO would block for ever, a device never ends
+        raise SourceError(
+            f"{path} is neither a file nor a folder (a device, FIFO or socket); pass a .bag file, a ROS2 "
+            "bag folder or a folder of bags"
+        )
     if (path / "metadata.yaml").is_file():
         return [path]
     bags = [p for p in _walk(path)]
@@ -78,6 +83,8 @@ def _walk(folder: Path) -> Iterator[Path]:
             yield from ([child] if (child / "metadata.yaml").is_file() else _walk(child))
         elif child.name.endswith(".bag.active"):
             yield from _expand(child)  # raises: an unfinished recording would silently shorten a drive
+        elif not child.is_file():  # a FIFO, device or socket among the bags: never opened
+            continue
         elif child.suffix == ".bag" or (child.suffix in ROS2_SUFFIXES and not _in_ros2_dir(child)):
             yield child
 

@@ -138,6 +138,15 @@ class BagSet:
     def reader(self, path: str) -> Reader1 | Reader2:
         return self._readers[path]
 
+    def span(self, path: str, conn: Connection) -> tuple[int, int]:
+        """First and last receive time of `conn`'s messages in bag `path`: exact for ROS1 (its index),
+        the whole bag's span for ROS2 (rosbags keeps no per-topic times)."""
+        reader = self._readers[path]
+        entries = reader.indexes.get(conn.id) if isinstance(reader, Reader1) else None
+        if entries:
+            return min(e.time for e in entries), max(e.time for e in entries)
+        return int(reader.start_time), int(reader.end_time)
+
     def typestore(self, path: str, conn: Connection) -> Typestore:
         """The typestore of `conn`'s own definition (bag `path`), built once per definition."""
         return self._store(path, conn)

@@ -1,6 +1,6 @@
 """Camera frames: `sensor_msgs/CompressedImage` and `sensor_msgs/Image` messages to grayscale.
 
-JPEG/PNG bytes are decoded with OpenCV (a JPEG without its end marker counts as corrupt); raw
+JPEG/PNG bytes are decoded with OpenCV (a JPEG without its end marker, or no bytes, counts as corrupt); raw
 images are converted by encoding, step and endianness (16-bit images keep their high byte). A
 corrupt frame decodes to None for the caller to count; an unsupported encoding is a SourceError
 that names it and the supported ones.
@@ -43,10 +43,15 @@ SUPPORTED_ENCODINGS = (*_GRAY_CONVERSIONS, *_SIXTEEN_BIT)
 
 def decode_compressed(data: npt.NDArray[np.uint8]) -> ImageArray | None:
     """JPEG/PNG bytes to grayscale; None when corrupt (a JPEG without its end marker is corrupt)."""
-    buf = np.asarray(data, dtype=np.uint8)
+    buf = np.asarray(data, dtype=np.uint8).reshape(-1)
+    if len(buf) == 0:  # an empty message: OpenCV raises on it rather than returning None
+        return None
     if len(buf) >= 2 and buf[0] == 0xFF and buf[1] == 0xD8 and not _has_jpeg_end(buf):
         return None
-    image = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    try:
+        image = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    except cv2.error:  # bytes OpenCV refuses outright: a corrupt frame like any other
+        return None
     return None if image is None else np.ascontiguousarray(image, dtype=np.uint8)
 
 

@@ -36,6 +36,7 @@ from karnet_data.sources.rosbag.camera import (
     decode_raw,
     standard_compressed,
 )
+from karnet_data.sources.rosbag.drive_checks import check_no_overlap, check_numeric_fields
 from karnet_data.sources.rosbag.samples import Samples
 from karnet_data.sources.rosbag.signals import drive_signals
 from karnet_data.sources.rosbag.stamps import CameraPlan, plan_camera
@@ -90,17 +91,25 @@ class RosbagDrive:
         return self._plan(topic, header, receive)
 
     def check_topics(self) -> None:
-        """Fail now, before any message is read, if a required topic is missing or unreadable.
+        """Fail now, before any message is read, if a required topic is missing or unreadable, a field
+        of the map names no number, or two bags hold the same topic over the same time.
 
-        Uses only the bags' connection records, so a bag without GNSS is refused in a moment
+        Uses only the bags' connection records and index, so a bag without GNSS is refused in a moment
         instead of after a pass over every message; the error names the stream, the bags and the
         topics they hold.
         """
         with BagSet([f.path for f in self.files]) as bags:
             topics = bags.topics()
-            self._camera_selection(topics, bags)
-            for name, (spec, conns) in self._stream_selection(topics, bags).items():
-                self._fields(name, spec, conns[0][1])
+            camera = self._camera_selection(topics, bags)
+            selected = self._stream_selection(topics, bags)
+            for name, (spec, conns) in selected.items():
+                fields = self._fields(name, spec, conns[0][1])
+                check_numeric_fields(self.topic_map.name, name, fields, conns, bags)
+            for topic, conns in [
+                *([camera] if camera else []),
+                *((s.topic, c) for s, c in selected.values()),
+            ]:
+                check_no_overlap(topic, conns, bags)
 
     # -- signals -------------------------------------------------------------------------------
 

@@ -2,8 +2,8 @@
 
 Pure: no bag is read here. Each stream's stamps are chosen and cleaned (`stamps`), steering is
 turned from the steering-wheel angle into the road-wheel angle, IMU axes are remapped when the map
-says so, and without an accel stream the longitudinal acceleration is derived from speed when the
-map allows it. Counts and notes say what was dropped and where each stream came from.
+says so, implausible GNSS fixes are dropped (`stages.plausible`), and without an accel stream the
+longitudinal acceleration is derived from speed when the map allows it. Counts and notes say what was dropped and where each stream came from.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from karnet_data.sources.rosbag.samples import Samples
 from karnet_data.sources.rosbag.stamps import CameraPlan, choose_stamps, clean_stream, nonzero_counts
 from karnet_data.sources.rosbag.topic_map import STREAM_COLUMNS, STREAM_NAMES, MapOptions, TopicMap
 from karnet_data.stages.ekf import gnss_gaps, gyro_reads_zero
+from karnet_data.stages.plausible import plausible_fixes
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,8 @@ def drive_signals(
         streams[name] = stream
     _finish_accel(opts, streams, samples, counts, notes)
     if "gnss" in streams:
+        streams["gnss"], dropped = plausible_fixes(streams["gnss"])  # before anything reads a fix
+        counts.update(dropped)
         counts.update(_gnss_gaps(streams["gnss"], opts.gnss_max_gap_s, notes))
     if "imu" in streams:
         _imu_warnings(streams["imu"], notes)

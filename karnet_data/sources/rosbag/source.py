@@ -34,6 +34,7 @@ choice, outliers, order, duplicates) and `camera` (frame decoding). Import each 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -64,8 +65,8 @@ class RosbagSource:
         """`recorded_drives` ({drive id: bag paths}, from a rebuild) replaces the grouping by folder and
         time, so a rebuild gives the recorded drives however the bags are laid out now;
         `expected_sha256` ({sha256: file name}) are the recorded files, each of which must be read."""
-        if not join_gap_s >= 0:
-            raise ConfigError(f"join_gap_s must be >= 0, got {join_gap_s}")
+        if not (join_gap_s >= 0 and math.isfinite(join_gap_s)):  # inf once overflowed when grouping
+            raise ConfigError(f"join_gap_s must be a finite number >= 0, got {join_gap_s}")
         self.inputs = [Path(p) for p in inputs]
         self.topic_map = topic_map
         self.join_gap_s = float(join_gap_s)

@@ -174,6 +174,8 @@ class TopicMap:
 
 def load_topic_map(path: Path) -> TopicMap:
     """Read a topic map TOML file; errors name the file and the bad key."""
+    if path.exists() and not path.is_file() and not path.is_dir():  # a FIFO's read would block
+        raise ConfigError(f"topic map {path} is not a regular file; pass the .toml file to --topics")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
