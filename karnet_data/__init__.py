@@ -7,6 +7,7 @@ shards with a manifest whose sha256 is the dataset version id.
 
 from karnet_data.errors import KarnetError
 
+# The one version source: pyproject.toml reads it (`dynamic = ["version"]`), recipes record it.
 __version__ = "0.1.0"
 FORMAT_VERSION = "2.0"
 

@@ -50,12 +50,13 @@ from karnet_models.training.config import (
 )
 from karnet_models.training.run_folder import (
     MetricsLog,
+    config_dict,
     identity,
     open_run,
     restore_checkpoint,
     save_checkpoint,
 )
-from karnet_models.training.tensorboard import Board
+from karnet_models.training.tensorboard import Board, loss_name
 from karnet_models.windows import Batch, WindowBatches, collate_windows
 
 log = logging.getLogger(__name__)
@@ -128,6 +129,8 @@ class Position:
     best_loss: float = math.inf
     last_eval_step: int = -1
     best_score: float = -math.inf  # balanced accuracy of best.pt where the task selects by it
+    best_step: int = 0  # the step best.pt holds
+    best_confusion: list[int] | None = None  # classifiers: best.pt's validation confusion, row-major
 
 
 @dataclass(frozen=True)
@@ -138,6 +141,7 @@ class FitResult:
     final_loss: float  # validation loss at the end (training loss where there is no validation split)
     best_loss: float
     best_score: float | None = None  # validation balanced accuracy of best.pt (classifiers)
+    already_finished: bool = False  # a resumed run that had done its planned steps: nothing trained
 
 
 def resolve_device(device: str) -> torch.device:
@@ -212,10 +216,13 @@ def train_one_epoch(
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, step: StepFn, batches: Iterable[Batch]) -> dict[str, float]:
+def evaluate(
+    model: nn.Module, step: StepFn, batches: Iterable[Batch]
+) -> tuple[dict[str, float], npt.NDArray[np.int64] | None]:
     """Mean loss over every batch, model in eval mode; for the classifier also accuracy, balanced
-    accuracy and macro F1 over all the windows. Under torchrun each rank reads its share of the batches
-    (`distributed.Strided`) and the sums are added up, so every rank returns the same scores."""
+    accuracy and macro F1 over all the windows, and the (classes, classes) confusion matrix (None for
+    the other stages). Under torchrun each rank reads its share of the batches (`distributed.Strided`)
+    and the sums are added up, so every rank returns the same scores."""
     model.eval()
     # loss sum, windows, correct, batches with a `correct`, batches with predictions, confusion matrix
     totals = np.zeros(5 + NUM_CLASSES * NUM_CLASSES)
@@ -233,11 +240,12 @@ def evaluate(model: nn.Module, step: StepFn, batches: Iterable[Batch]) -> dict[s
     out = {"loss": float(totals[0] / count)}
     if totals[3]:
         out["accuracy"] = float(totals[2] / count)
+    confusion: npt.NDArray[np.int64] | None = None
     if totals[4]:
-        matrix = totals[5:].reshape(NUM_CLASSES, NUM_CLASSES).astype(np.int64)
-        scores = classification_metrics(matrix)
+        confusion = totals[5:].reshape(NUM_CLASSES, NUM_CLASSES).astype(np.int64)
+        scores = classification_metrics(confusion)
         out |= {k: float(scores[k]) for k in ("accuracy", "balanced_accuracy", "macro_f1")}
-    return out
+    return out, confusion
 
 
 def planned_steps(config: TrainConfig, steps_per_epoch: int) -> int:
@@ -280,7 +288,7 @@ def fit(
     if checkpoint is not None:
         pos = Position(**restore_checkpoint(task.model, optimizer, scheduler, checkpoint, run_dir))
     step = distributed.stepper(task.model, task.step, device, place, unused=task.unused)
-    board = Board(run_dir, fresh=True) if place.main else None  # RUN/tb/, where tensorboard is installed
+    board = Board(run_dir, fresh=True, loss=loss_name(task.config)) if place.main else None  # RUN/tb/
     on_progress = on_progress if place.main else None
     try:
         metrics = MetricsLog(run_dir / METRICS_FILE, rows, board, write=place.main)
@@ -300,7 +308,8 @@ def fit(
         def validate() -> float:
             return _evaluate_and_keep(task, val_loader, pos, metrics, run_dir, optimizer, scheduler)
 
-        final_loss = math.nan
+        final_loss = _recorded_final_loss(metrics.rows)  # what a finished run, resumed, reports
+        finished = checkpoint is not None and pos.step >= total
         steps_per_epoch = len(train_batches)
         every = config.eval_every
         started = time.perf_counter()
@@ -327,10 +336,18 @@ def fit(
             _draw(task, metrics, run_dir, pos.step)
         log.info("%s: %d steps in %.1f s", run_dir, pos.step, time.perf_counter() - started)
         best_score = pos.best_score if task.select is Select.BALANCED_ACCURACY and val_loader else None
-        return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss, best_score)
+        if board is not None:
+            _summarise(board, task, pos, final_loss, best_score)
+        return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss, best_score, finished)
     finally:
         if board is not None:
             board.close()
+
+
+def _recorded_final_loss(rows: list[dict[str, str]]) -> float:
+    """The loss of the last evaluation in metrics.csv (NaN before any)."""
+    losses = [float(r["loss"]) for r in rows if r["phase"] == "val" and r["loss"]]
+    return losses[-1] if losses else math.nan
 
 
 def _evaluate_and_keep(
@@ -345,8 +362,9 @@ def _evaluate_and_keep(
     """Validation loss (or the training loss since the last evaluation), and best.pt when the task's
     score improved (the loss where there is no validation split)."""
     first = distributed.from_main(lambda: not (run_dir / BEST_CHECKPOINT).exists())  # as rank 0 sees it
+    matrix = None
     if val_loader is not None:
-        result = evaluate(task.model, task.step, val_loader)
+        result, matrix = evaluate(task.model, task.step, val_loader)
     else:  # the training steps since the last evaluation, read back so a resumed run agrees
         since = [r for r in metrics.rows if r["phase"] == "train" and int(r["step"]) > pos.last_eval_step]
         recent = [float(r["loss"]) for r in since]
@@ -369,8 +387,25 @@ def _evaluate_and_keep(
     pos.best_loss = min(pos.best_loss, result["loss"])
     if better or first:
         pos.best_score = max(pos.best_score, result.get("balanced_accuracy", -math.inf))
+        pos.best_step = pos.step
+        pos.best_confusion = None if matrix is None else [int(n) for n in matrix.ravel()]
         _keep(run_dir / BEST_CHECKPOINT, task, optimizer, scheduler, pos)
     return result["loss"]
+
+
+def _summarise(board: Board, task: Task, pos: Position, final_loss: float, best_score: float | None) -> None:
+    """The run's config and scores as hparams, and a classifier's best.pt confusion matrix, in its
+    TensorBoard events (rank 0, at the end of the run; a resumed run writes them again)."""
+    loss = board.loss
+    scores = {
+        f"final_{loss}": final_loss,
+        f"best_{loss}": pos.best_loss,
+        "best_balanced_accuracy": best_score,
+    }
+    board.summary(config_dict(task.config), scores, pos.step)
+    if pos.best_confusion is not None:
+        matrix = np.array(pos.best_confusion, dtype=np.int64).reshape(NUM_CLASSES, NUM_CLASSES)
+        board.confusion(matrix, pos.best_step, title=f"validation, best.pt (step {pos.best_step})")
 
 
 def _keep(

@@ -36,3 +36,13 @@ def tree(command: object) -> dict[str, object] | None:
 
 def test_the_karnet_app_registers_these_commands() -> None:
     assert tree(typer.main.get_command(app)) == EXPECTED
+
+
+def test_version_prints_the_one_package_version_and_exits_0() -> None:
+    from typer.testing import CliRunner
+
+    from karnet_data import __version__
+
+    result = CliRunner().invoke(app, ["--version"])
+    assert result.exit_code == 0, result.output
+    assert result.output == f"karnet {__version__}\n"
