@@ -66,6 +66,17 @@ def train_classifier(
             "none = all 1 (default balanced).",
         ),
     ] = None,
+    label_ahead_s: Annotated[
+        float | None,
+        typer.Option(
+            "--label-ahead-s",
+            min=0.0,
+            max=10.0,
+            help="Predict the action this many seconds after each window's last frame: 0 = the action at "
+            "the frame, as in the paper; windows whose label lies past their episode's end are left out "
+            "(default 0).",
+        ),
+    ] = None,
     eval_every: Annotated[
         int | None,
         typer.Option(
@@ -100,9 +111,9 @@ def train_classifier(
             checkpoint_every=checkpoint_every, eval_every=eval_every,
         ),
         karnet=karnet, ae=ae, input=given(input, ClassifierInput), state=given(state, StateForm),
-        class_weights=given(class_weights, ClassWeights),
+        class_weights=given(class_weights, ClassWeights), label_ahead_s=label_ahead_s,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
-    with progress(f"train classifier ({job.input})") as report:
+    with progress(f"train classifier ({job.input})", out) as report:
         result = job.run(data, out, runtime=runtime(device, workers), resume=resume, on_progress=report)
     summary(result)

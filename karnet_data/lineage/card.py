@@ -20,8 +20,12 @@ T = TypeVar("T")
 _SOURCE_TEXT = {
     "highway": (
         "Synthetic rollouts of highway-env, driven by its own IDM/MOBIL autopilot in place of the ego "
-        "vehicle; virtual sensors (heading-up camera, IMU, GNSS, steering, acceleration, speed) are "
-        "sampled from the simulated motion with seeded noise."
+        "vehicle, which decides at the camera rate (its action held until the next frame) from a random "
+        "start on the track; virtual sensors (heading-up camera, IMU, GNSS, speed) are sampled from the "
+        "simulated motion with seeded noise, each sample stamped at the end of the interval it measures. "
+        "The labels are the expert's: `steering_rad` and `accel_mps2` are its decision at each frame and "
+        "the driving targets its plan from that frame's state, so steering pulses (where the recipe has "
+        "them) are executed but never labelled."
     ),
     "udacity": "Real driving of the Udacity self-driving car (2016 Lincoln MKZ) from its public ROS1 bags.",
     "rosbag": "Real driving read from ROS bags through a user-supplied topic map.",
@@ -56,12 +60,19 @@ def _recorded(value: T | None, where: str) -> T:
     return value
 
 
+# SPDX id of each source's data: karnet's own rollouts, and the Udacity release (MIT); a user's own bags
+# (`rosbag`) carry terms karnet cannot know.
+LICENSES = {"highway": "mit", "udacity": "mit"}
+OTHER_LICENSE = "other"
+
+
 def _yaml_header(info: DatasetInfo, provenance: Provenance, version_id: str) -> str:
     source = str(info.source)
+    license_id = LICENSES.get(source, OTHER_LICENSE)
     return "\n".join(
         [
             "---",
-            "license: mit" if source == "highway" else "license: other",
+            f"license: {license_id}",
             "pretty_name: karnet " + source + " dataset",
             "task_categories:",
             "- robotics",
@@ -75,6 +86,11 @@ def _yaml_header(info: DatasetInfo, provenance: Provenance, version_id: str) -> 
             "- config_name: default",
             "  data_files:",
             *(f"  - split: {s}\n    path: {DATA_DIR}/{s}/*.parquet" for s in SPLITS),
+            # `datasets.load_dataset(DIR)` fills `info.license` from here (it reads the Hub's top-level
+            # `license` for the Hub's pages only)
+            "dataset_info:",
+            "  config_name: default",
+            f"  license: {license_id}",
             f"karnet_format_version: '{info.format_version}'",
             f"karnet_recipe_id: {provenance.recipe_id}",
             f"karnet_version_id: {version_id}",
@@ -155,12 +171,14 @@ def _episode_table(episodes: Sequence[EpisodeRow]) -> list[str]:
 _EGO_TEXT = (
     "Vehicle-frame state (`karnet_data.stages.ego`), `ego_corrected` and `ego_predicted`: [speed m/s,",
     "longitudinal and lateral acceleration m/s², yaw rate rad/s] (x forward, y left), not normalised.",
-    "`ego_corrected`: |EKF velocity|, the aligned IMU specific force x and y (body frame; the EKF output",
-    "has no attitude), and the IMU z rate, or where the gyro is unused or reads 0 the rate of the EKF",
-    "velocity's heading (backward difference; the first frame after the EKF starts takes the predicted",
-    "step's rate). `ego_predicted`: the EKF's predicted step to the next frame: |predicted velocity|,",
-    "(predicted - corrected velocity) / dt along and across the step's mean heading, and the heading",
-    "change / dt. Below 0.5 m/s the heading of a velocity is held from the last defined one.",
+    "Every state column of a frame uses only samples stamped at or before the frame (`karnet_data.stages.",
+    "observe`, the same code the closed loop runs online). `ego_corrected`: |EKF velocity|, the newest",
+    "IMU specific force x and y (body frame; the EKF output has no attitude), and the IMU z rate, or where",
+    "the gyro is unused or reads 0 the rate of the EKF velocity's heading (backward difference; the first",
+    "frame after the EKF starts takes the predicted step's rate). `ego_predicted`: the EKF's predicted",
+    "step over one camera period P (the median frame interval): |predicted velocity|, (predicted -",
+    "corrected velocity) / P along and across the step's mean heading, and the heading change / P. Below",
+    "0.5 m/s the heading of a velocity is held from the last defined one (before any: the filter's yaw).",
 )
 _SPLIT_TEXT = {
     "time_blocks": "each episode cut by time into contiguous train / validation / test blocks.",
@@ -224,9 +242,11 @@ def render_card(meta: ContentMeta, version_id: str, sheets: Sequence[str] = ()) 
         "",
         *_EGO_TEXT,
         "",
-        "Driving targets (`karnet_data.stages.targets`), from the EKF: `waypoints` [x1, y1, x2, y2], the",
-        "car's EKF position 0.5 s and 1.0 s ahead in the frame of the frame's own EKF pose (x forward, y",
-        "left, m; heading = direction of the EKF velocity); `speed_ahead_mps`, the EKF speed 0.5 s ahead;",
+        "Driving targets (`karnet_data.stages.targets`): `waypoints` [x1, y1, x2, y2] 0.5 s and 1.0 s ahead",
+        "in the car's frame (x forward, y left, m) and `speed_ahead_mps` 0.5 s ahead: from a simulator, its",
+        "expert's plan from the frame's own state (the centre of its target lane at the distance its decided",
+        "acceleration covers); from a real drive, the car's EKF positions ahead in the frame of the frame's",
+        "own EKF pose (heading = direction of the EKF velocity) and the EKF speed;",
         "`command` (0 follow, 1 left, 2 right, 3 straight) over the next 1.0 s: where the source records",
         "lane changes (highway-env), left / right while the ego's target lane lies to that side of it",
         "(the autopilot has decided a lane change) at some step of that second, else follow (a curve is",
@@ -252,7 +272,9 @@ def render_card(meta: ContentMeta, version_id: str, sheets: Sequence[str] = ()) 
         "## Preprocessing",
         "Every signal is aligned to the front-camera stamps (per-signal method and tolerance below); a frame",
         "whose required signal is missing or stale is dropped and counted, optional signals become null.",
-        "Nothing is filled with zero.",
+        "Nothing is filled with zero. The car's measurements (IMU, GNSS, speed) take the newest sample at or",
+        "before the frame (`previous`): never one from after it. The action (steering, acceleration) is the",
+        "label, never an input: interpolated at the frame, or, from a simulator, the expert's decision there.",
         "",
         "Alignment: "
         + ", ".join(

@@ -44,13 +44,20 @@ class SignalAlign:
 
 @dataclass(frozen=True, kw_only=True)
 class AlignConfig:
-    """Per-signal alignment. GNSS (1 Hz) is optional: the EKF carries the state between fixes."""
+    """Per-signal alignment. What a frame's columns mean:
 
-    imu: SignalAlign = SignalAlign(method=AlignMethod.NEAREST, tolerance_ms=25.0)
-    gnss: SignalAlign = SignalAlign(method=AlignMethod.NEAREST, tolerance_ms=1500.0, required=False)
+    - imu, gnss, speed: measurements of the car, inputs of its state: the newest sample at or before the
+      frame (`previous`), never one stamped after it (a sample is stamped at the end of what it measures).
+      GNSS (1 Hz) is optional: the EKF carries the state between fixes.
+    - steering, accel: the driver's action, the label a model predicts (never an input): interpolated at
+      the frame stamp (`linear`).
+    """
+
+    imu: SignalAlign = SignalAlign(method=AlignMethod.PREVIOUS, tolerance_ms=25.0)
+    gnss: SignalAlign = SignalAlign(method=AlignMethod.PREVIOUS, tolerance_ms=1500.0, required=False)
     steering: SignalAlign = SignalAlign(method=AlignMethod.LINEAR, tolerance_ms=100.0)
     accel: SignalAlign = SignalAlign(method=AlignMethod.LINEAR, tolerance_ms=100.0)
-    speed: SignalAlign = SignalAlign(method=AlignMethod.LINEAR, tolerance_ms=100.0)
+    speed: SignalAlign = SignalAlign(method=AlignMethod.PREVIOUS, tolerance_ms=100.0)
 
     def spec(self, signal: str) -> SignalAlign:
         spec: SignalAlign = getattr(self, signal)

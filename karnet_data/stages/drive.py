@@ -29,14 +29,16 @@ from karnet_data.records import Drive, DriveSignals, FloatArray, Int64Array, Sou
 from karnet_data.stages import geo
 from karnet_data.stages.actions import discretise
 from karnet_data.stages.align import AlignResult, align_drive, monotonic_keep, sort_and_dedupe
-from karnet_data.stages.ego import ego_states
-from karnet_data.stages.ekf import EkfResult, EkfSummary, check_sensors, gyro_reads_zero, run_ekf, summarise
+from karnet_data.stages.ego import frame_period_s
+from karnet_data.stages.ekf import EkfResult, EkfSummary, check_sensors, gyro_reads_zero, summarise
 from karnet_data.stages.frame_pool import EncodedFrame, FramePool, IngestDrive, frame_jobs, planned_frames
 from karnet_data.stages.frame_rows import Rows, ShardTarget, move_to_split, write_frames
+from karnet_data.stages.observe import DriveStates, observe_drive
+from karnet_data.stages.plausible import plausible_fixes
 from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import PROVISIONAL, TIME_BLOCKS, assign_episodes, time_block_splits
 from karnet_data.stages.stats import Moments, column_moments
-from karnet_data.stages.targets import LANE_CHANGE_STREAM, driving_targets
+from karnet_data.stages.targets import EXPERT_PLAN_STREAM, LANE_CHANGE_STREAM, driving_targets
 
 log = logging.getLogger(__name__)
 Tick = Callable[[int], None]
@@ -140,14 +142,15 @@ def _process(
     camera_t = signals.camera_t_ns[camera_keep]
     streams, counts = _clean_streams(signals)
     counts["camera_nonmonotonic_or_duplicate"] = int(np.count_nonzero(~camera_keep))
-    ekf = _run_ekf(drive.drive_id, streams, camera_t, config)
+    observed = _observe(drive.drive_id, streams, camera_t, config)
+    ekf = observed.ekf
     aligned = align_drive(camera_t, streams, config.align)
     ekf_ok = ~np.isnan(ekf.corrected).any(axis=1) & ~np.isnan(ekf.predicted).any(axis=1)
     keep = aligned.keep & ekf_ok
     dropped = dict(aligned.dropped)
     dropped["ekf_not_initialised"] = int(np.count_nonzero(aligned.keep & ~ekf_ok))
     span = (int(camera_t[0]), int(camera_t[-1])) if len(camera_t) else (0, 0)
-    rows = _rows(camera_t, keep, aligned, ekf, signals, split_plan, span, config)
+    rows = _rows(camera_t, keep, aligned, observed, signals, split_plan, span, config)
     written_frames = np.zeros(len(signals.camera_t_ns), bool)  # per planned frame: is it written?
     written_frames[np.flatnonzero(camera_keep)[keep]] = True
     want(written_frames)
@@ -159,36 +162,53 @@ def _process(
 
 
 def _clean_streams(signals: DriveSignals) -> tuple[dict[str, Stream], dict[str, int]]:
+    """Every stream sorted and de-duplicated, the GNSS fixes no car could have made dropped (for every
+    source: a bag's were already checked as they were read, so this finds nothing more there)."""
     streams: dict[str, Stream] = {}
     counts = dict(signals.counts)
     for name, stream in sorted(signals.streams.items()):
         clean, repairs = sort_and_dedupe(stream)
+        if name == "gnss":
+            clean, dropped = plausible_fixes(clean)
+            repairs = {**repairs, **dropped}
         streams[name] = clean
         for key, value in repairs.items():
             counts[key] = counts.get(key, 0) + value
     return streams, counts
 
 
-def _run_ekf(
+def _observe(
     drive_id: str, streams: dict[str, Stream], camera_t: Int64Array, config: IngestConfig
-) -> EkfResult:
+) -> DriveStates:
+    """Every camera frame's state from the samples at or before it (stages.observe), over all frames so
+    that a frame dropped by alignment still serves as its neighbour's previous state."""
     check_sensors(streams.get("imu"), streams.get("gnss"), drive_id=drive_id)
     if len(camera_t) == 0:
         raise SourceError(f"{drive_id}: no camera frames; check the camera topic with `karnet inspect`")
-    return run_ekf(streams["imu"], streams["gnss"], camera_t, config.ekf, speed=streams.get("speed"))
+    imu = streams["imu"]
+    return observe_drive(
+        imu,
+        streams["gnss"],
+        camera_t,
+        config.ekf,
+        speed=streams.get("speed"),
+        gyro_usable=config.ekf.attitude == "gyro" and not gyro_reads_zero(imu),
+        period_s=frame_period_s(camera_t),
+    )
 
 
 def _rows(
     camera_t: Int64Array,
     keep: np.ndarray,
     aligned: AlignResult,
-    ekf: EkfResult,
+    observed: DriveStates,
     signals: DriveSignals,
     split_plan: str,
     span: tuple[int, int],
     config: IngestConfig,
 ) -> Rows:
     t = camera_t[keep]
+    ekf = observed.ekf
     steering = aligned.signals["steering"].values[keep, 0]
     accel = aligned.signals["accel"].values[keep, 0]
     imu = aligned.signals["imu"].values[keep, :6]
@@ -201,7 +221,8 @@ def _rows(
         **{name: gnss[:, i] for i, name in enumerate(GNSS_FIELDS)},
         "ekf_corrected": ekf.corrected[keep],
         "ekf_predicted": ekf.predicted[keep],
-        **_ego_columns(camera_t, keep, aligned, ekf, signals, config),
+        "ego_corrected": observed.ego_corrected[keep],
+        "ego_predicted": observed.ego_predicted[keep],
     }
     split = time_block_splits(t, span, config.split) if split_plan == TIME_BLOCKS else [split_plan] * len(t)
     staleness = {name: aligned.signals[name].staleness_ns[keep] for name in ALIGNED_SIGNALS}
@@ -212,26 +233,13 @@ def _rows(
         discretise(steering, accel, config.actions),
         staleness,
         _truth(t, signals, ekf),
-        driving_targets(t, ekf.corrected[keep], signals.streams.get(LANE_CHANGE_STREAM)),
+        driving_targets(
+            t,
+            ekf.corrected[keep],
+            signals.streams.get(LANE_CHANGE_STREAM),
+            signals.streams.get(EXPERT_PLAN_STREAM),
+        ),
     )
-
-
-def _ego_columns(
-    camera_t: Int64Array,
-    keep: np.ndarray,
-    aligned: AlignResult,
-    ekf: EkfResult,
-    signals: DriveSignals,
-    config: IngestConfig,
-) -> dict[str, FloatArray]:
-    """ego_corrected / ego_predicted (stages.ego), computed over every camera frame so that a frame
-    dropped by alignment still serves as its neighbour's previous state, then kept like the rest."""
-    imu = signals.streams["imu"]
-    gyro_usable = config.ekf.attitude == "gyro" and not gyro_reads_zero(imu)
-    corrected, predicted = ego_states(
-        camera_t, ekf.corrected, ekf.predicted, aligned.signals["imu"].values[:, :6], gyro_usable=gyro_usable
-    )
-    return {"ego_corrected": corrected[keep], "ego_predicted": predicted[keep]}
 
 
 def _truth(t: Int64Array, signals: DriveSignals, ekf: EkfResult) -> FloatArray | None:

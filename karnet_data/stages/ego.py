@@ -3,112 +3,112 @@
 Both are `[speed_mps, accel_long_mps2, accel_lat_mps2, yaw_rate_radps]` (schema.EGO_FIELDS): quantities
 that do not depend on where the car is or which way it heads, unlike the world-frame `[p, v]`.
 
-Inputs, per camera frame k of one drive (stamps t_k): the EKF's corrected and predicted
-`[east, north, v_east, v_north]` (`EkfResult`: v^c_k, and v^p_k = v^c_k propagated with the held IMU
-sample to the next frame stamp t_{k+1}; NaN rows before the filter initialised), and the IMU sample
-aligned to the frame (body frame: x forward, y left, z up). `EkfResult` holds no attitude, so
-everything in the vehicle frame comes from the IMU's own axes or from the direction of v.
+Computed frame by frame from what is known at the frame (`EgoTracker.step`, called by
+`stages.observe.FrameObserver` for every camera frame of a drive in time order, offline and online
+alike): the EKF's corrected and predicted `[east, north, v_east, v_north]` at t_k (v^c_k, and v^p_k =
+v^c_k propagated with the held IMU sample one camera period P ahead; NaN before the filter starts),
+the newest IMU sample at or before t_k (body frame: x forward, y left, z up) and the filter's attitude
+yaw. Nothing after t_k enters.
 
 Heading of a velocity: ψ(v) = atan2(v_north, v_east) where |v| >= MIN_SPEED_UPDATE_MPS (0.5 m/s, the
-EKF's own limit below which the direction of v is undefined); below it the last defined heading is held
-(before the first defined one: that first one; a drive that never moves: 0).
+EKF's own limit below which the direction of v is undefined); below it the last defined heading of the
+drive is held, and before the first defined one the filter's attitude yaw stands in (causal; never 0).
 
-ego_predicted[k], the predicted step from t_k to t_{k+1} (Δt_k = t_{k+1} - t_k; the last frame takes
-the median interval, as the EKF does):
+ego_predicted[k], the predicted step over the camera period P:
     speed    = |v^p_k|
     δψ_k     = wrap(ψ(v^p_k) - ψ(v^c_k))          (ψ(v^p_k) := ψ(v^c_k) where |v^p_k| is below the limit)
-    [a_long, a_lat] = R(-(ψ(v^c_k) + δψ_k / 2)) (v^p_k - v^c_k) / Δt_k
-    yaw rate = δψ_k / Δt_k
+    [a_long, a_lat] = R(-(ψ(v^c_k) + δψ_k / 2)) (v^p_k - v^c_k) / P
+    yaw rate = δψ_k / P
 The velocity change is resolved along the step's mean heading: on a circle at constant speed it is
-exactly perpendicular to it, so a_long = 0 and a_lat = 2 |v| sin(δψ/2) / Δt (= v²/R to O((ωΔt)²)).
-No frame needs an earlier one, so the first frame of a drive is not special. A one-frame drive has
-Δt = 0 and no step: its rates are 0.
+exactly perpendicular to it, so a_long = 0 and a_lat = 2 |v| sin(δψ/2) / P (= v²/R to O((ωP)²)).
+A drive of one frame has P = 0 and no step: its rates are 0.
 
 ego_corrected[k], the state at t_k:
     speed    = |v^c_k|
-    a_long, a_lat = IMU specific force f_x, f_y at the frame (no differencing: on a level road gravity
-                    lies along body z, so these are the horizontal acceleration; a road grade adds
-                    g sin(pitch) to f_x)
-    yaw rate = IMU ω_z where the gyro is usable (EKF attitude "gyro" and a gyro that does not read 0);
-               else the velocity heading's rate wrap(ψ(v^c_k) - ψ(v^c_{k-1})) / (t_k - t_{k-1}),
-               and for a frame without a defined previous state (the first after initialisation)
-               the predicted step's yaw rate of that frame (causal; never a silent 0).
+    a_long, a_lat = the IMU's specific force f_x, f_y (no differencing: on a level road gravity lies
+                    along body z, so these are the horizontal acceleration; a grade adds g sin(pitch))
+    yaw rate = the IMU's ω_z where the gyro is usable (EKF attitude "gyro" and a gyro that does not read
+               0); else the velocity heading's rate wrap(ψ(v^c_k) - ψ(v^c_{k-1})) / (t_k - t_{k-1}),
+               and for a frame without a previous state (the first after the filter started) the
+               predicted step's yaw rate (causal; never a silent 0).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from karnet_data.records import FloatArray, Int64Array
 from karnet_data.stages.ekf import MIN_SPEED_UPDATE_MPS, NS_PER_S
 
-_V = slice(2, 4)  # v_east, v_north in an EKF output row
+EGO_SIZE = 4  # [speed_mps, accel_long_mps2, accel_lat_mps2, yaw_rate_radps]
 
 
-def wrap_rad(angle: FloatArray) -> FloatArray:
-    """Angles into [-π, π)."""
-    wrapped: FloatArray = (angle + np.pi) % (2 * np.pi) - np.pi
-    return wrapped
+def wrap_rad(angle: float) -> float:
+    """An angle into [-π, π)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-def frame_intervals_s(t_ns: Int64Array) -> FloatArray:
-    """Interval to the next frame in s; the last frame gets the median (0.0 for a single frame),
-    the same rule as the EKF's predicted state."""
+def frame_period_s(t_ns: Int64Array) -> float:
+    """A drive's camera period P: the median interval between its frames (0.0 for a single frame)."""
     if len(t_ns) < 2:
-        return np.zeros(len(t_ns))
-    dt_ns = np.diff(t_ns)
-    intervals: FloatArray = np.append(dt_ns, np.median(dt_ns)) / NS_PER_S
-    return intervals
+        return 0.0
+    return float(np.median(np.diff(np.asarray(t_ns, np.int64)))) / NS_PER_S
 
 
-def velocity_heading_rad(
-    v: FloatArray, fallback_rad: FloatArray | None = None, min_speed_mps: float = MIN_SPEED_UPDATE_MPS
-) -> FloatArray:
-    """ψ = atan2(v_north, v_east) of each (N, 2) row; where |v| < min_speed_mps (or NaN) the
-    `fallback_rad` of that row, or without one the last defined heading (module docstring)."""
-    speed = np.hypot(v[:, 0], v[:, 1])
-    defined = speed >= min_speed_mps  # False for NaN rows too
-    heading = np.arctan2(v[:, 1], v[:, 0])
-    if fallback_rad is not None:
-        return np.where(defined, heading, fallback_rad)
-    if not defined.any():
-        return np.zeros(len(v))
-    last = np.maximum.accumulate(np.where(defined, np.arange(len(v)), -1))
-    last[last < 0] = int(np.argmax(defined))
-    held: FloatArray = heading[last]
-    return held
+def _heading(v_east: float, v_north: float) -> float | None:
+    """ψ(v), or None where the speed is below the limit (or NaN)."""
+    return math.atan2(v_north, v_east) if math.hypot(v_east, v_north) >= MIN_SPEED_UPDATE_MPS else None
 
 
-def ego_predicted(corrected: FloatArray, predicted: FloatArray, dt_s: FloatArray) -> FloatArray:
-    """(N, 4) predicted step of each frame, from (N, 4) EKF rows and the interval to the next frame."""
-    v_c, v_p = corrected[:, _V], predicted[:, _V]
-    psi_c = velocity_heading_rad(v_c)
-    dpsi = wrap_rad(velocity_heading_rad(v_p, fallback_rad=psi_c) - psi_c)
-    mean_heading = psi_c + dpsi / 2
-    cos, sin = np.cos(mean_heading), np.sin(mean_heading)
-    dv = v_p - v_c
-    step = dt_s > 0
-    per_s = np.divide(1.0, dt_s, out=np.zeros_like(dt_s), where=step)  # no step: rates 0
-    a_long = (cos * dv[:, 0] + sin * dv[:, 1]) * per_s
-    a_lat = (-sin * dv[:, 0] + cos * dv[:, 1]) * per_s
-    out = np.column_stack([np.hypot(v_p[:, 0], v_p[:, 1]), a_long, a_lat, dpsi * per_s])
-    out[~np.isfinite((corrected + predicted).sum(axis=1))] = np.nan  # no state: no step (held ψ aside)
-    return out
+class EgoTracker:
+    """One drive's vehicle-frame states, frame by frame in time order (module docstring)."""
 
+    def __init__(self, *, gyro_usable: bool, period_s: float) -> None:
+        self.gyro_usable = gyro_usable
+        self.period_s = period_s
+        self._held: float | None = None  # the last defined velocity heading
+        self._previous: tuple[int, float] | None = None  # (t_ns, ψ) of the previous frame with a state
 
-def velocity_yaw_rate_radps(t_ns: Int64Array, corrected: FloatArray, first_radps: FloatArray) -> FloatArray:
-    """Backward rate of the corrected velocity's heading; `first_radps` where the previous frame has
-    no state (the first frame, or the first after initialisation)."""
-    psi = velocity_heading_rad(corrected[:, _V])
-    defined = np.isfinite(corrected.sum(axis=1))  # a row with any NaN sums to NaN
-    rate = first_radps.copy()
-    if len(t_ns) < 2:
-        return rate
-    dt_s = np.diff(t_ns) / NS_PER_S
-    both = defined[1:] & defined[:-1] & (dt_s > 0)
-    backward = wrap_rad(np.diff(psi)) / np.where(both, dt_s, 1.0)
-    rate[1:] = np.where(both, backward, first_radps[1:])
-    return rate
+    def step(
+        self, t_ns: int, corrected: FloatArray, predicted: FloatArray, imu: FloatArray, attitude_yaw_rad: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """(ego_corrected, ego_predicted) of the frame at t_ns; NaN rows where the EKF has no state.
+
+        `imu`: the newest `[f_x, f_y, f_z, ω_x, ω_y, ω_z]` at or before t_ns; `attitude_yaw_rad`: the
+        filter's yaw, the heading before the velocity ever defined one.
+        """
+        if not (np.isfinite(corrected).all() and np.isfinite(predicted).all()):
+            nan = np.full(EGO_SIZE, np.nan)
+            return nan, nan.copy()
+        psi_c = self._velocity_heading(corrected, attitude_yaw_rad)
+        psi_p = _heading(float(predicted[2]), float(predicted[3]))
+        dpsi = wrap_rad((psi_c if psi_p is None else psi_p) - psi_c)
+        per_s = 1.0 / self.period_s if self.period_s > 0 else 0.0  # no step: rates 0
+        mean = psi_c + dpsi / 2
+        dv_e, dv_n = float(predicted[2] - corrected[2]), float(predicted[3] - corrected[3])
+        a_long = (math.cos(mean) * dv_e + math.sin(mean) * dv_n) * per_s
+        a_lat = (-math.sin(mean) * dv_e + math.cos(mean) * dv_n) * per_s
+        ego_p = np.array([math.hypot(predicted[2], predicted[3]), a_long, a_lat, dpsi * per_s])
+        yaw = float(imu[5]) if self.gyro_usable else self._heading_rate(t_ns, psi_c, float(ego_p[3]))
+        ego_c = np.array([math.hypot(corrected[2], corrected[3]), float(imu[0]), float(imu[1]), yaw])
+        self._previous = (t_ns, psi_c)
+        return ego_c, ego_p
+
+    def _velocity_heading(self, corrected: FloatArray, attitude_yaw_rad: float) -> float:
+        psi = _heading(float(corrected[2]), float(corrected[3]))
+        if psi is not None:
+            self._held = psi
+            return psi
+        return self._held if self._held is not None else attitude_yaw_rad
+
+    def _heading_rate(self, t_ns: int, psi_c: float, first_radps: float) -> float:
+        """Backward rate of the velocity heading; `first_radps` without a previous state."""
+        if self._previous is None or t_ns <= self._previous[0]:
+            return first_radps
+        t_prev, psi_prev = self._previous
+        return wrap_rad(psi_c - psi_prev) / ((t_ns - t_prev) / NS_PER_S)
 
 
 def ego_states(
@@ -118,14 +118,17 @@ def ego_states(
     imu: FloatArray,
     *,
     gyro_usable: bool,
+    period_s: float,
+    attitude_yaw_rad: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """(ego_corrected, ego_predicted), each (N, 4), for every camera frame of one drive in time order.
-
-    `corrected`/`predicted` are the EKF's (N, 4) rows (NaN before initialisation), `imu` the (N, 6)
-    aligned `[f_x, f_y, f_z, ω_x, ω_y, ω_z]` in the body frame (its rows may be NaN where the frame is
-    dropped by alignment; those rows come out NaN and are dropped with the frame).
-    """
-    predicted_ego = ego_predicted(corrected, predicted, frame_intervals_s(t_ns))
-    yaw = imu[:, 5] if gyro_usable else velocity_yaw_rate_radps(t_ns, corrected, predicted_ego[:, 3])
-    speed = np.hypot(corrected[:, 2], corrected[:, 3])
-    return np.column_stack([speed, imu[:, 0], imu[:, 1], yaw]), predicted_ego
+    """`EgoTracker` over the (N, 4) EKF rows and (N, 6) IMU samples of one drive's frames, in time order
+    (for tests and tools; a drive goes through `stages.observe`). `attitude_yaw_rad` (N,): the filter's
+    yaw per frame (default 0)."""
+    tracker = EgoTracker(gyro_usable=gyro_usable, period_s=period_s)
+    yaw = np.zeros(len(t_ns)) if attitude_yaw_rad is None else attitude_yaw_rad
+    pairs = [
+        tracker.step(int(t_ns[k]), corrected[k], predicted[k], imu[k], float(yaw[k])) for k in range(len(t_ns))
+    ]
+    if not pairs:
+        return np.zeros((0, EGO_SIZE)), np.zeros((0, EGO_SIZE))
+    return np.array([c for c, _ in pairs]), np.array([p for _, p in pairs])

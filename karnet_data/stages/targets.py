@@ -19,6 +19,10 @@ Definitions (recorded in the data card):
   STRAIGHT (going straight through a junction) needs a map with junctions: neither rule derives it, and
   on a highway it has no meaning.
 Frames whose horizon runs past the last frame of the episode get NaN (null in the shard): never zero.
+
+A source that can ask its expert (highway-env, `EXPERT_PLAN_STREAM`) gives the waypoints and the speed
+ahead instead: what the expert plans from the frame's own state (sources.highway.expert), so a frame
+the car drifted into under a perturbation is labelled with the way back, not with the drift.
 """
 
 from __future__ import annotations
@@ -38,6 +42,10 @@ COMMAND_TURN_RAD = 0.2  # ~11°: a racetrack curve turns 0.3-0.8 rad per second,
 NO_COMMAND = -1  # in memory only: the horizon runs past the episode; stored as null
 LANE_CHANGE_STREAM = "lane_change"  # a source's per-step lane-change side (highway-env's rollouts)
 LANE_CHANGE_COLUMNS = ("side",)  # +1: the target lane lies left, -1: right, 0: keeping the lane
+# A simulator's expert plan at each frame (sources.highway.expert): waypoints and speed ahead it means to
+# drive from the frame's state, the targets of a source that can ask its expert.
+EXPERT_PLAN_STREAM = "expert_plan"
+EXPERT_PLAN_COLUMNS = ("wp1_x_m", "wp1_y_m", "wp2_x_m", "wp2_y_m", "speed_ahead_mps")
 
 
 class Command(IntEnum):
@@ -103,12 +111,27 @@ def command_from_lane_changes(t_ns: Int64Array, lane_change: Stream) -> np.ndarr
     return out
 
 
-def driving_targets(t_ns: Int64Array, state: FloatArray, lane_change: Stream | None = None) -> Targets:
-    """Targets of one episode's frames from their EKF state (N, 4) [east, north, v_east, v_north];
-    the command from `lane_change` (LANE_CHANGE_STREAM) where the source gives one, else from heading."""
+def driving_targets(
+    t_ns: Int64Array, state: FloatArray, lane_change: Stream | None = None, plan: Stream | None = None
+) -> Targets:
+    """Targets of one episode's frames from their EKF state (N, 4) [east, north, v_east, v_north], or
+    from the expert's `plan` (EXPERT_PLAN_STREAM) where the source gives one; the command from
+    `lane_change` (LANE_CHANGE_STREAM) where the source gives one, else from heading."""
     t_s = (np.asarray(t_ns, np.int64) - int(t_ns[0])) / 1e9 if len(t_ns) else np.zeros(0)
     heading = np.arctan2(state[:, 3], state[:, 2])
     unwrapped = np.unwrap(heading)  # frames are 50 ms apart: no turn of pi between two of them
+    if plan is not None:
+        waypoints, speed = _planned(t_ns, plan)
+    else:
+        waypoints, speed = _driven(t_s, state, heading)
+    if lane_change is not None:
+        return Targets(waypoints, speed, command_from_lane_changes(t_ns, lane_change))
+    delta = _ahead(t_s, unwrapped, COMMAND_HORIZON_S) - unwrapped
+    return Targets(waypoints, speed, command_from_heading_change(delta))
+
+
+def _driven(t_s: FloatArray, state: FloatArray, heading: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Waypoints and speed ahead from the path the EKF says the car drove."""
     columns = []
     for h in WAYPOINT_HORIZONS_S:
         future = np.column_stack([_ahead(t_s, state[:, i], h) for i in (0, 1)])
@@ -116,10 +139,24 @@ def driving_targets(t_ns: Int64Array, state: FloatArray, lane_change: Stream | N
     waypoints = np.hstack(columns)
     waypoints[np.isnan(waypoints).any(axis=1)] = np.nan  # a target is whole or null
     speed = np.hypot(_ahead(t_s, state[:, 2], SPEED_HORIZON_S), _ahead(t_s, state[:, 3], SPEED_HORIZON_S))
-    if lane_change is not None:
-        return Targets(waypoints, speed, command_from_lane_changes(t_ns, lane_change))
-    delta = _ahead(t_s, unwrapped, COMMAND_HORIZON_S) - unwrapped
-    return Targets(waypoints, speed, command_from_heading_change(delta))
+    return waypoints, speed
+
+
+def _planned(t_ns: Int64Array, plan: Stream) -> tuple[FloatArray, FloatArray]:
+    """The plan made at each frame: its sample nearest the frame stamp, NaN where none lies within a
+    quarter of the shortest frame interval (a frame of a plan sampled at other times)."""
+    t = np.asarray(t_ns, np.int64)
+    n = len(t)
+    out = np.full((n, len(EXPERT_PLAN_COLUMNS)), np.nan)
+    if n == 0 or len(plan) == 0:
+        return out[:, :4], out[:, 4]
+    tolerance = int(np.min(np.diff(t))) // 4 if n > 1 else 10**9
+    after = np.clip(np.searchsorted(plan.t_ns, t), 0, len(plan) - 1)
+    before = np.clip(after - 1, 0, len(plan) - 1)
+    nearest = np.where(np.abs(plan.t_ns[after] - t) <= np.abs(plan.t_ns[before] - t), after, before)
+    close = np.abs(plan.t_ns[nearest] - t) <= tolerance
+    out[close] = plan.values[nearest[close]]
+    return out[:, :4], out[:, 4]
 
 
 def _ahead(t_s: FloatArray, values: FloatArray, horizon_s: float) -> FloatArray:

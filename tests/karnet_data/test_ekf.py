@@ -34,10 +34,10 @@ from karnet_data.stages.ekf import (
     quat_mul,
     quat_to_rot,
     replace_attitude,
-    run_ekf,
     update,
 )
 from karnet_data.stages.geo import enu_to_geodetic, geodetic_to_enu
+from karnet_data.stages.observe import run_ekf
 
 T0_NS = 1_479_424_215_885_702_800  # a 2016 epoch stamp: float seconds would lose ~0.2 µs here
 SIM_ORIGIN = (37.545265, -122.326492, 8.13)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from karnet_data.records import SPEED_COLUMNS, Stream
-from karnet_data.stages.ekf import EkfConfig, run_ekf
+from karnet_data.stages.ekf import EkfConfig
 from karnet_data.stages.ekf.online import OnlineEkf
+from karnet_data.stages.observe import run_ekf
 from tests.karnet_data.test_ekf import synthetic_drive
 
 

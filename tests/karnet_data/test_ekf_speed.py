@@ -54,8 +54,8 @@ def test_ekf_against_the_simulators_truth_on_the_default_recipe(tmp_path, speed_
         sum((e.ekf.speed_rmse_mps or 0) ** 2 * e.ekf.truth_frames for e in result.episodes) / frames
     )
     if speed_sigma is not None:
-        assert pos == pytest.approx(0.774, abs=0.05) and pos < 1.0
-        assert speed == pytest.approx(0.0026, abs=0.002)
+        assert pos == pytest.approx(0.646, abs=0.05) and pos < 1.0
+        assert speed == pytest.approx(0.0095, abs=0.002)
     else:
-        assert pos == pytest.approx(1.596, abs=0.05)
-        assert speed == pytest.approx(0.759, abs=0.05)
+        assert pos == pytest.approx(1.766, abs=0.05)
+        assert speed == pytest.approx(0.893, abs=0.05)

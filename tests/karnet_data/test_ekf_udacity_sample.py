@@ -33,8 +33,9 @@ from karnet_data.records import (
     Int64Array,
     Stream,
 )
-from karnet_data.stages.ekf import EkfConfig, EkfResult, imu_quaternions, quat_to_rot, run_ekf
+from karnet_data.stages.ekf import EkfConfig, EkfResult, imu_quaternions, quat_to_rot
 from karnet_data.stages.geo import geodetic_to_enu
+from karnet_data.stages.observe import run_ekf
 
 SAMPLE_NAME = "udacity_ch03_002_sample.csv"
 # The config that fits this sample: orientation from the message (ENU-to-body), and the noise of its

@@ -65,7 +65,9 @@ def test_imu_measures_gravity_and_the_turn(drive: HighwayDrive) -> None:
     imu = drive.read_signals().streams["imu"]
     assert imu.column("az_mps2").mean() == pytest.approx(GRAVITY_MPS2, abs=0.01)
     traj = drive.rollout().trajectory
-    np.testing.assert_allclose(imu.column("wz_radps"), traj.yaw_rate_radps, atol=0.01)
+    # the sample of step [k, k+1] is stamped at its end, k+1: steps 1 .. K-2 measured, stamps 2 .. K-1
+    np.testing.assert_array_equal(imu.t_ns, traj.t_ns[2:])
+    np.testing.assert_allclose(imu.column("wz_radps"), traj.yaw_rate_radps[1:-1], atol=0.01)
 
 
 def test_left_turns_have_positive_steering_and_positive_yaw_rate() -> None:

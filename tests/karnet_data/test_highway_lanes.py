@@ -33,14 +33,14 @@ def test_rollouts_record_the_side_of_each_step_as_a_stream() -> None:
     drive = HighwaySource(HighwayConfig(episodes=1, steps=20, warmup_s=0.0)).drives()[0]
     signals = drive.read_signals()
     stream = signals.streams[LANE_CHANGE_STREAM]
-    imu = signals.streams["imu"]
     assert stream.columns == LANE_CHANGE_COLUMNS
-    np.testing.assert_array_equal(stream.t_ns, imu.t_ns)  # one value per simulation step
+    np.testing.assert_array_equal(stream.t_ns, drive.rollout().trajectory.t_ns)  # one per simulation step
     assert set(np.unique(stream.values)) <= {-1.0, 0.0, 1.0}
 
 
 def test_the_autopilots_first_lane_change_is_to_its_left_and_it_moves_left() -> None:
-    roll = highway.simulate(HighwayConfig(steps=20, warmup_s=0.0), 0)  # racetrack-v0, env seed 0
+    # racetrack-v0 at highway-env's own start (env seed 0)
+    roll = highway.simulate(HighwayConfig(steps=20, warmup_s=0.0, start="env"), 0)
     changing = np.flatnonzero(roll.lane_change)
     assert (changing[0], changing[-1]) == (9, 48) and (roll.lane_change[changing] == 1).all()
     traj = roll.trajectory

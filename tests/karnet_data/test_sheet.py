@@ -24,10 +24,11 @@ def test_the_gnss_fixes_land_on_the_ekf_track_in_its_own_frame(tiny_highway: Pat
     ds = open_dataset(tiny_highway)
     view = read_episode(ds, first_episode(ds))
     assert len(view.fixes_m) >= 2  # 1 Hz fixes over a short episode
-    # each fix against the nearest EKF position: metres (the fix noise), not the thousands of kilometres
-    # of a fix left in latitude/longitude or converted at another origin
+    # each fix against the nearest EKF position: metres (the fix noise and the filter's first seconds after
+    # a 3-s warm-up), not the thousands of kilometres of a fix left in latitude/longitude or converted at
+    # another origin
     nearest = np.min(np.linalg.norm(view.fixes_m[:, None, :] - view.track_m[None, :, :], axis=2), axis=1)
-    assert float(nearest.max()) < 6.0
+    assert float(nearest.max()) < 15.0 and float(np.median(nearest)) < 3.0
     assert view.t_s[0] == 0.0 and np.all(np.diff(view.t_s) > 0)  # time order across the split shards
     assert len(view.images) == len(view.t_s) == len(view.split)
 

@@ -21,6 +21,7 @@ def ingest_command(described: dict[str, Any], ingest: dict[str, Any]) -> str | N
     flags = {"episodes": config.episodes, "steps": config.steps, "seed": config.seed, "env": config.env_id}
     by_flags = HighwayConfig(
         env_id=config.env_id,
+        start=config.start,
         episodes=config.episodes,
         steps=config.steps,
         seed=config.seed,
@@ -33,4 +34,4 @@ def ingest_command(described: dict[str, Any], ingest: dict[str, Any]) -> str | N
     view = "heading-up" if config.view == "heading_up" else "world"
     words = " ".join(f"--{k} {v}" for k, v in flags.items())
     pulses = f" --steering-impulse-rad {config.steering_impulse_rad}" if config.steering_impulse_rad else ""
-    return f"karnet ingest highway --out DIR {words} --view {view} --gnss-sigma-m {gnss}{pulses}"
+    return f"karnet ingest highway --out DIR {words} --start {config.start} --view {view} --gnss-sigma-m {gnss}{pulses}"

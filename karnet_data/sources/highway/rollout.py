@@ -13,6 +13,7 @@ this module is east-north-up with positive steering to the left (ROS convention)
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import warnings
 from collections.abc import Iterator, Mapping
@@ -33,23 +34,41 @@ import numpy as np
 from karnet_data.config import from_dict, to_dict
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.format.schema import SPLITS
-from karnet_data.records import CameraFrame, DriveSignals, ImageArray, SourceFile, StampSource, Stream
+from karnet_data.records import (
+    ACCEL_COLUMNS,
+    STEERING_COLUMNS,
+    CameraFrame,
+    DriveSignals,
+    FloatArray,
+    ImageArray,
+    Int64Array,
+    SourceFile,
+    StampSource,
+    Stream,
+)
 from karnet_data.sources.base import Source
+from karnet_data.sources.highway.expert import Decision, decide, execute, expert_plan, place_on_track
 from karnet_data.sources.highway.lanes import lane_change_side
 from karnet_data.sources.highway.perturb import steering_impulses
 from karnet_data.sources.highway.sensors import (
     SensorConfig,
     Trajectory,
     camera_stamps,
-    can_streams,
     gnss_stream,
     imu_stream,
+    speed_stream,
     truth_stream,
 )
+from karnet_data.stages.align import AlignConfig, AlignMethod, SignalAlign
 from karnet_data.stages.ekf import EkfConfig
 from karnet_data.stages.recipe import IngestConfig
 from karnet_data.stages.splits import TIME_BLOCKS, SplitConfig, split_method, time_block_splits
-from karnet_data.stages.targets import LANE_CHANGE_COLUMNS, LANE_CHANGE_STREAM
+from karnet_data.stages.targets import (
+    EXPERT_PLAN_COLUMNS,
+    EXPERT_PLAN_STREAM,
+    LANE_CHANGE_COLUMNS,
+    LANE_CHANGE_STREAM,
+)
 
 START_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z: a fixed clock keeps stamps reproducible
 EGO_COLOR = (0, 0, 0)  # black: traffic is light blue; forced so the ego differs in grayscale
@@ -62,16 +81,23 @@ class HighwayConfig:
     episodes: int = 12
     steps: int = 300  # camera frames per episode (fewer if the ego crashes or leaves the road)
     seed: int = 0
-    sim_hz: int = 100  # simulation = IMU rate; the policy runs at the same rate, so actions match motion
-    camera_hz: int = 20
-    warmup_s: float = 10.0  # dropped after reset: traffic settles and the EKF converges (cheap: no rendering)
+    sim_hz: int = 100  # simulation = IMU rate
+    camera_hz: int = 20  # also the expert's decision rate (sources.highway.expert)
+    # dropped after reset: traffic settles and the EKF starts (cheap: no rendering); the closed loop hands
+    # over after the same warm-up, so its first decision meets a state like a dataset's first frame
+    warmup_s: float = 3.0
+    # where the ego starts: "track" = a uniformly random point of the road network (closed tracks such
+    # as racetrack-v0: the episodes cover the whole loop); "env" = where highway-env puts it (open roads)
+    start: Literal["track", "env"] = "track"
     view: Literal["heading_up", "world"] = "heading_up"
     image_px: int = 256
     scaling_px_per_m: float = 5.5
     other_vehicles: int = 8
     target_speed_mps: tuple[float, float] = (4.0, 12.0)  # ego target speed redrawn from U(low, high) ...
     target_speed_every_s: tuple[float, float] = (2.0, 5.0)  # ... every U(low, high) seconds
-    steering_impulse_rad: float = 0.0  # peak of the steering impulses added to the autopilot's (perturb.py)
+    # peak of the steering impulses added to the executed wheel angle (perturb.py): executed, never
+    # labelled (the labels stay the expert's decisions and plans at the states the pulses lead to)
+    steering_impulse_rad: float = 0.0
     sensors: SensorConfig = SensorConfig()
 
     def __post_init__(self) -> None:
@@ -96,6 +122,8 @@ class _Rollout:
     frames: list[ImageArray]
     crashed: bool
     lane_change: np.ndarray  # per step: lanes.lane_change_side of the ego after it acted
+    decisions: FloatArray  # (steps, 2) the expert's held decision per step: steering, accel (ROS axes)
+    plans: FloatArray  # (frames, len(EXPERT_PLAN_COLUMNS)) the expert's plan at each rendered frame
 
 
 class HighwayDrive:
@@ -134,7 +162,15 @@ class HighwayDrive:
         streams = {
             "imu": imu_stream(roll.trajectory, sim_hz, sensors, rng),
             "gnss": gnss_stream(roll.trajectory, sim_hz, sensors, rng),
-            **can_streams(roll.trajectory, sim_hz, sensors),
+            "speed": speed_stream(roll.trajectory, sim_hz, sensors),
+            **_decision_streams(roll, self.config),
+            EXPERT_PLAN_STREAM: Stream(
+                EXPERT_PLAN_STREAM,
+                roll.trajectory.t_ns[roll.frame_steps],
+                roll.plans,
+                EXPERT_PLAN_COLUMNS,
+                StampSource.SIMULATION,
+            ),
             LANE_CHANGE_STREAM: Stream(  # the simulator's route and lane changes: the targets' command
                 LANE_CHANGE_STREAM,
                 roll.trajectory.t_ns.copy(),
@@ -150,8 +186,9 @@ class HighwayDrive:
             truth=truth_stream(roll.trajectory, roll.frame_steps, camera_t),
             truth_origin_lla=sensors.origin_lla,
             notes={
-                "accel_source": "simulator applied acceleration",
-                "steering_source": "simulator road-wheel angle",
+                "accel_source": "the expert's decision at each frame (highway-env IDM, held to the next)",
+                "steering_source": "the expert's road-wheel angle at each frame; perturbations not labelled",
+                "targets_source": "the expert's plan from each frame's state (sources.highway.expert)",
             },
             counts={"crashed_episodes": int(roll.crashed)},
         )
@@ -181,6 +218,12 @@ class HighwayDrive:
         }
 
 
+def recipe_seeds(config: HighwayConfig) -> list[int]:
+    """The seed of each episode of a recipe: children of the recipe's seed, in episode order."""
+    children = np.random.SeedSequence(config.seed).spawn(config.episodes)
+    return [int(child.generate_state(1)[0]) for child in children]
+
+
 class HighwaySource:
     name = "highway"
 
@@ -188,9 +231,7 @@ class HighwaySource:
         self.config = config
 
     def drives(self) -> list[HighwayDrive]:
-        children = np.random.SeedSequence(self.config.seed).spawn(self.config.episodes)
-        seeds = [int(child.generate_state(1)[0]) for child in children]
-        return [HighwayDrive(self.config, i, seed) for i, seed in enumerate(seeds)]
+        return [HighwayDrive(self.config, i, seed) for i, seed in enumerate(recipe_seeds(self.config))]
 
     def describe(self) -> dict[str, Any]:
         described: dict[str, Any] = to_dict(self.config)
@@ -228,7 +269,9 @@ def highway_ingest_config(gnss_sigma_m: float = 1.0) -> IngestConfig:
     0.80 m with these.
     """
     ekf = EkfConfig(accel_noise_mps2=1.0, init_yaw_sigma_rad=0.3, gnss_sigma_m=gnss_sigma_m)
-    return IngestConfig(ekf=ekf)
+    # the labels are the expert's decisions, one per frame at its render time: the nearest is that one
+    label = SignalAlign(method=AlignMethod.NEAREST, tolerance_ms=25.0)
+    return IngestConfig(ekf=ekf, align=dataclasses.replace(AlignConfig(), steering=label, accel=label))
 
 
 def source_from_description(described: dict[str, Any], _located: Mapping[str, Path]) -> Source:
@@ -314,22 +357,37 @@ def simulate(config: HighwayConfig, seed: int) -> _Rollout:
             env.close()
 
 
-def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -> _Rollout:
+def start_episode(env: Any, config: HighwayConfig, seed: int) -> None:
+    """Reset with the episode's seed and, for `start="track"`, move the ego to its seeded start."""
     env.reset(seed=seed % 2**31)
+    if config.start == "track":
+        place_on_track(env, np.random.default_rng([seed, 3]))
+
+
+def decision_step(k: int, config: HighwayConfig) -> bool:
+    """Whether the expert decides at step k: at the camera rate, in phase with the frames."""
+    return (k - round(config.warmup_s * config.sim_hz)) % (config.sim_hz // config.camera_hz) == 0
+
+
+def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -> _Rollout:
+    start_episode(env, config, seed)
     ego = autopilot(env, rng, config)
     every = config.sim_hz // config.camera_hz
     warmup = round(config.warmup_s * config.sim_hz)
     total = warmup + config.steps * every
     dt = 1.0 / config.sim_hz
-    log = np.full((total, 7), np.nan)  # x, y, heading, speed, steering, acceleration, beta (sim axes)
+    # x, y, heading, speed, executed steering and acceleration, beta, then the held decision (sim axes)
+    log = np.full((total, 9), np.nan)
     lanes = np.zeros(total, np.int8)
     impulses = steering_impulses(
         total, config.sim_hz, config.steering_impulse_rad, np.random.default_rng([seed, 2])
     )
     frame_steps: list[int] = []
     frames: list[ImageArray] = []
+    plans: list[FloatArray] = []
     next_change = 0
     crashed = False
+    decision: Decision | None = None
     for k in range(total):
         if k >= next_change:
             ego.target_speed = float(rng.uniform(*config.target_speed_mps))
@@ -337,23 +395,39 @@ def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -
         log[k, :4] = (*ego.position, ego.heading, ego.speed)
         frame = render_camera(env, ego, config) if k >= warmup and (k - warmup) % every == 0 else None
         env.road.act()  # what AbstractEnv._simulate does for one step, minus the unused observation
-        if impulses[k]:
-            ego.action["steering"] = float(ego.action["steering"]) + impulses[k]
+        if decision is None or decision_step(k, config):
+            decision = decide(ego)
+        plan = expert_plan(env.road, ego, decision) if frame is not None else None
+        execute(ego, decision, float(impulses[k]))
         lanes[k] = lane_change_side(env.road, ego)  # the lane it steers to in this step
         env.road.step(dt)
         steering = float(ego.action["steering"])
-        log[k, 4:] = (steering, float(ego.action["acceleration"]), np.arctan(0.5 * np.tan(steering)))
+        log[k, 4:7] = (steering, float(ego.action["acceleration"]), np.arctan(0.5 * np.tan(steering)))
+        log[k, 7:] = (decision.steering, decision.acceleration)
         if ego.crashed or not ego.on_road:
             crashed = True
             log, lanes = log[:k], lanes[:k]  # the step that crashed and everything after it are dropped
             break
-        if frame is not None:
+        if frame is not None and plan is not None:
             frame_steps.append(k)
             frames.append(frame)
-    if len(log) < 2:
+            plans.append(plan)
+    if len(log) < 3:
         raise SourceError(f"highway episode seed {seed}: the ego crashed immediately; try another --seed")
     steps = np.asarray(frame_steps, np.int64)
-    return _Rollout(trajectory(log, config, dt), steps, frames, crashed, lanes)
+    decisions = np.column_stack([-log[:, 7], log[:, 8]])  # ROS axes: steering positive left
+    plan_rows = np.array(plans, np.float64) if plans else np.zeros((0, len(EXPERT_PLAN_COLUMNS)))
+    return _Rollout(trajectory(log[:, :7], config, dt), steps, frames, crashed, lanes, decisions, plan_rows)
+
+
+def _decision_streams(roll: _Rollout, config: HighwayConfig) -> dict[str, Stream]:
+    """The labels: the expert's steering and acceleration at each of its decisions (one per frame)."""
+    k = np.flatnonzero([decision_step(i, config) for i in range(len(roll.decisions))])
+    t: Int64Array = roll.trajectory.t_ns[k]
+    return {
+        "steering": Stream("steering", t, roll.decisions[k, :1], STEERING_COLUMNS, StampSource.SIMULATION),
+        "accel": Stream("accel", t, roll.decisions[k, 1:], ACCEL_COLUMNS, StampSource.SIMULATION),
+    }
 
 
 def trajectory(log: np.ndarray, config: HighwayConfig, dt: float) -> Trajectory:

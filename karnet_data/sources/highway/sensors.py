@@ -2,8 +2,8 @@
 
 The simulator gives, per simulation step, the ego's planar state in east-north-up metres. From it come
 an IMU (specific force in the body frame including gravity, angular rate) at the simulation rate, GNSS
-fixes (latitude, longitude, altitude around an origin) at a low rate, and steering, acceleration and
-speed at a CAN-bus rate. All noise is drawn from one seeded generator, so a rollout is reproducible.
+fixes (latitude, longitude, altitude around an origin) at a low rate, and the speed at a CAN-bus rate.
+A sample is stamped at the end of the interval it measures (an instant's fix or speed at that instant). All noise is drawn from one seeded generator, so a rollout is reproducible.
 """
 
 from __future__ import annotations
@@ -14,11 +14,9 @@ import numpy as np
 
 from karnet_data.errors import ConfigError
 from karnet_data.records import (
-    ACCEL_COLUMNS,
     GNSS_COLUMNS,
     IMU_COLUMNS,
     SPEED_COLUMNS,
-    STEERING_COLUMNS,
     TRUTH_COLUMNS,
     FloatArray,
     Int64Array,
@@ -66,21 +64,29 @@ class Trajectory:
 
 
 def imu_stream(traj: Trajectory, sim_hz: int, config: SensorConfig, rng: np.random.Generator) -> Stream:
-    """Specific force f = Rᵀ(a − g) and angular rate, in the body frame (x forward, y left, z up)."""
+    """Specific force f = Rᵀ(a − g) and angular rate, in the body frame (x forward, y left, z up).
+
+    A sample measures the motion over one step [k, k+1] and is stamped at its end, k+1, as a real IMU
+    stamps the interval it integrated. highway-env's kinematic model moves at a constant velocity within
+    a step (`velocity_mps[k]`, set by the action taken at k), so the acceleration of step [k, k+1] is the
+    change of velocity at its start: (velocity[k] - velocity[k-1]) / dt. A frame rendered at step k (its
+    action decided right after it) therefore sees no sample of that action. K trajectory rows give K - 2
+    samples, stamped at steps 2 .. K-1.
+    """
     dt = 1.0 / sim_hz
-    accel_world = np.zeros_like(traj.velocity_mps)
-    accel_world[:-1] = np.diff(traj.velocity_mps, axis=0) / dt
-    accel_world[-1] = accel_world[-2] if len(accel_world) > 1 else 0.0
-    c, s = np.cos(traj.yaw_rad), np.sin(traj.yaw_rad)
+    steps = np.arange(1, len(traj.t_ns) - 1)  # the step [k, k+1] each sample measures
+    accel_world = (traj.velocity_mps[steps] - traj.velocity_mps[steps - 1]) / dt
+    c, s = np.cos(traj.yaw_rad[steps]), np.sin(traj.yaw_rad[steps])
     f_x = c * accel_world[:, 0] + s * accel_world[:, 1]
     f_y = -s * accel_world[:, 0] + c * accel_world[:, 1]
-    f_z = np.full(len(c), GRAVITY_MPS2)
-    n = len(traj.t_ns)
-    clean = np.column_stack([f_x, f_y, f_z, np.zeros(n), np.zeros(n), traj.yaw_rate_radps])
+    n = len(steps)
+    clean = np.column_stack(
+        [f_x, f_y, np.full(n, GRAVITY_MPS2), np.zeros(n), np.zeros(n), traj.yaw_rate_radps[steps]]
+    )
     bias = np.array([*config.imu_accel_bias_mps2, *config.imu_gyro_bias_radps])
     sigma = np.array([config.imu_accel_noise_mps2] * 3 + [config.imu_gyro_noise_radps] * 3)
     values = clean + bias + rng.normal(size=clean.shape) * sigma
-    return Stream("imu", traj.t_ns.copy(), values, IMU_COLUMNS, StampSource.SIMULATION)
+    return Stream("imu", traj.t_ns[steps + 1].copy(), values, IMU_COLUMNS, StampSource.SIMULATION)
 
 
 def gnss_stream(traj: Trajectory, sim_hz: int, config: SensorConfig, rng: np.random.Generator) -> Stream:
@@ -97,20 +103,11 @@ def gnss_stream(traj: Trajectory, sim_hz: int, config: SensorConfig, rng: np.ran
     return Stream("gnss", traj.t_ns[idx], lla, GNSS_COLUMNS, StampSource.SIMULATION)
 
 
-def can_streams(traj: Trajectory, sim_hz: int, config: SensorConfig) -> dict[str, Stream]:
-    """Steering, acceleration and speed as the car's own reports: exact, at the CAN rate."""
+def speed_stream(traj: Trajectory, sim_hz: int, config: SensorConfig) -> Stream:
+    """The car's own speed report (CAN): exact, at the CAN rate, the speed at each instant it is sent."""
     every = max(1, round(sim_hz / config.can_hz))
     idx = np.arange(0, len(traj.t_ns), every)
-    t = traj.t_ns[idx]
-
-    def stream(name: str, values: FloatArray, columns: tuple[str, ...]) -> Stream:
-        return Stream(name, t, values[idx, None], columns, StampSource.SIMULATION)
-
-    return {
-        "steering": stream("steering", traj.steering_rad, STEERING_COLUMNS),
-        "accel": stream("accel", traj.accel_mps2, ACCEL_COLUMNS),
-        "speed": stream("speed", traj.speed_mps, SPEED_COLUMNS),
-    }
+    return Stream("speed", traj.t_ns[idx], traj.speed_mps[idx, None], SPEED_COLUMNS, StampSource.SIMULATION)
 
 
 def truth_stream(traj: Trajectory, frame_steps: Int64Array, camera_t_ns: Int64Array) -> Stream:

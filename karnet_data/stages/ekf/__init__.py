@@ -6,7 +6,8 @@ filter     the pure propagate / predict / update functions, equations in their d
 checks     what the filter needs of its inputs; GNSS gaps and a zero gyro, the one definition
 initial    the first state, from a chord between two fixes
 online     OnlineEkf: the filter one sample at a time (the only implementation)
-run        run_ekf: a recorded drive fed to OnlineEkf in event order, and its EkfResult
+result     EkfResult: a drive's per-frame states (`stages.observe.run_ekf` feeds a recorded drive to
+           OnlineEkf in event order)
 summary    EkfSummary: one episode's EKF figures for the meta files
 """
 
@@ -26,8 +27,8 @@ from karnet_data.stages.ekf.filter import (
 )
 from karnet_data.stages.ekf.initial import Initial, gnss_covariance, imu_quaternions, initialise
 from karnet_data.stages.ekf.online import OUTPUT_INDEX, OnlineEkf
+from karnet_data.stages.ekf.result import EkfResult, log_summary
 from karnet_data.stages.ekf.rotations import quat_exp, quat_from_yaw, quat_mul, quat_to_rot, skew
-from karnet_data.stages.ekf.run import EkfResult, run_ekf
 from karnet_data.stages.ekf.summary import EkfSummary, summarise
 
 __all__ = [
@@ -50,6 +51,7 @@ __all__ = [
     "gyro_reads_zero",
     "imu_quaternions",
     "initialise",
+    "log_summary",
     "predict",
     "propagate",
     "quat_exp",
@@ -57,7 +59,6 @@ __all__ = [
     "quat_mul",
     "quat_to_rot",
     "replace_attitude",
-    "run_ekf",
     "skew",
     "summarise",
     "update",

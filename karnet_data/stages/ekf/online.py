@@ -1,7 +1,8 @@
-"""The error-state EKF one sample at a time: the only implementation, offline (`run_ekf`) and online.
+"""The error-state EKF one sample at a time: the only implementation, offline and online
+(`stages.observe` feeds it, a recorded drive in event order or a car sample by sample).
 
 Feed samples in time order; at equal stamps IMU first, then GNSS, then speed, then any `state_at`
-(the order `run_ekf` uses). Before the start (see `initialise`) IMU samples and fixes are buffered
+(the order `stages.observe.run_ekf` uses). Before the start (see `initialise`) IMU samples and fixes are buffered
 and speed reports ignored; at the first fix that makes `start_at` succeed the filter starts there,
 and every later sample
 
@@ -73,7 +74,7 @@ class OnlineEkf:
         enu = geo.geodetic_to_enu(np.array([lla[0]]), np.array([lla[1]]), np.array([lla[2]]), self.origin_lla)
         self.gnss_enu(t_ns, enu[0])
 
-    # --- prepared samples (run_ekf converts whole streams at once) --------------------------------
+    # --- prepared samples (stages.observe converts whole streams at once) --------------------------------
 
     def imu_sample(self, t_ns: int, f_body: FloatArray, w_body: FloatArray, q: FloatArray | None) -> None:
         """An IMU sample: specific force, angular rate (unused with an orientation q), orientation."""
@@ -119,6 +120,13 @@ class OnlineEkf:
             else self._x
         )
         return x[OUTPUT_INDEX], propagate(x, self._f, self._w, ahead_s)[OUTPUT_INDEX]
+
+    def attitude_yaw_rad(self) -> float | None:
+        """The yaw of the filter's orientation (counter-clockwise from east), or None before the start."""
+        if self.start_ns is None:
+            return None
+        w, x, y, z = (float(c) for c in self._x[6:10])
+        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
     # --- internals --------------------------------------------------------------------------------
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from karnet_data.records import FloatArray
-from karnet_data.stages.ekf.run import EkfResult
+from karnet_data.stages.ekf.result import EkfResult
 
 
 @dataclass(frozen=True, kw_only=True)
