@@ -11,12 +11,12 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from .common import fails_cleanly
-from .options import AsJson
+from .options import MAX_SEED, AsJson, finite
 
 if TYPE_CHECKING:
     from karnet_models.experiment.closed_loop.policies import Policy
@@ -24,14 +24,21 @@ if TYPE_CHECKING:
 
 @fails_cleanly
 def eval_drive(
-    policy: Annotated[str | None, typer.Option(help="A built-in policy: expert or straight.")] = None,
+    policy: Annotated[
+        str | None, typer.Option(help="A built-in policy: expert, oracle, copycat or straight.")
+    ] = None,
     model: Annotated[Path | None, typer.Option(help="The --out of `karnet train waypoints`.")] = None,
-    episodes: Annotated[int, typer.Option(help="Episodes to drive.")] = 10,  # episodes.EVAL_EPISODES
-    seed: Annotated[int, typer.Option(help="Seed of the episodes' traffic and sensor noise.")] = 0,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to drive.")] = 10,  # episodes.EVAL_EPISODES
+    seed: Annotated[
+        int, typer.Option(min=0, max=MAX_SEED, help="Seed of the episodes' traffic and sensor noise.")
+    ] = 0,
     env: Annotated[str, typer.Option("--env", help="highway-env environment id.")] = "racetrack-v0",
-    route_m: Annotated[float, typer.Option(help="Route length of an episode, m.")] = 150.0,
+    route_m: Annotated[
+        float, typer.Option(callback=finite(above=0.0), help="Route length of an episode, m.")
+    ] = 150.0,
     time_limit_s: Annotated[
-        float, typer.Option(help="Time limit of an episode after the hand-over, s.")
+        float,
+        typer.Option(callback=finite(above=0.0), help="Time limit of an episode after the hand-over, s."),
     ] = 40.0,
     mcap: Annotated[
         Path | None,
@@ -39,20 +46,26 @@ def eval_drive(
             "--mcap", help="Write each episode to DIR/episode-K.mcap for Foxglove (not --policy expert)."
         ),
     ] = None,
+    data: Annotated[
+        str | None,
+        typer.Option(
+            "--data",
+            help="The dataset the model learned from: no evaluation episode may be one of its episodes "
+            "(default: the one --model recorded).",
+        ),
+    ] = None,
     as_json: AsJson = False,
 ) -> None:
-    """Route completion, collisions and offroad per km, distance and speed: the same seed, the same numbers."""
+    """Route completion and infractions per km with 95 % intervals, distance and speed: the same seed, the
+    same numbers. Evaluation seeds come from their own stream and are checked against the training
+    episodes of the model's dataset; each episode starts at a random point of the track."""
     from karnet_data.errors import ConfigError
     from karnet_models.experiment.closed_loop.environment import DriveConfig
-    from karnet_models.experiment.closed_loop.episodes import (
-        drive_episodes,
-        episode_seeds,
-        summarise_episodes,
-    )
+    from karnet_models.experiment.closed_loop.episodes import evaluate_policy
     from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES
 
     if (policy is None) == (model is None):
-        raise ConfigError("give exactly one of --policy expert|straight and --model RUN_FOLDER")
+        raise ConfigError(f"give exactly one of --policy {'|'.join(BUILTIN_POLICIES)} and --model RUN_FOLDER")
     if episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
     chosen: Policy
@@ -61,7 +74,8 @@ def eval_drive(
             raise ConfigError(f"unknown --policy {policy!r}; choose one of {', '.join(BUILTIN_POLICIES)}")
         chosen = BUILTIN_POLICIES[policy]()
     elif model is not None:
-        chosen = _model_policy(model)
+        chosen, recorded = _model_policy(model)
+        data = data if data is not None else recorded
     if mcap is not None and chosen.autopilot:
         raise ConfigError(
             f"--mcap records a policy's decisions; --policy {policy} leaves the car to highway-env"
@@ -69,32 +83,26 @@ def eval_drive(
     default = DriveConfig()
     highway = dataclasses.replace(default.highway, env_id=env)
     config = dataclasses.replace(default, highway=highway, route_m=route_m, time_limit_s=time_limit_s)
-    seeds = episode_seeds(seed, episodes)
     start = time.perf_counter()
-    results = drive_episodes(chosen, config, seeds, mcap=mcap)
-    report: dict[str, Any] = {
-        "policy": chosen.name,
-        "env": env,
-        "seed": seed,
-        **summarise_episodes(results),
-        "records": [dataclasses.asdict(r) for r in results],
-    }
+    report = evaluate_policy(chosen, config, seed=seed, episodes=episodes, dataset=data, mcap=mcap)
     wall_s = time.perf_counter() - start
     if as_json:
         typer.echo(json.dumps(report, sort_keys=True))
     else:
         typer.echo(
-            f"{chosen.name} on {env}: route completion {report['route_completion']:.3f}, collisions/km "
+            f"{chosen.name} on {env}: route completion {report['route_completion']:.3f} "
+            f"[{report['route_completion_ci'][0]:.3f}, {report['route_completion_ci'][1]:.3f}], collisions/km "
             f"{report['collisions_per_km']:.2f}, offroad/km {report['offroad_per_km']:.2f}, distance "
             f"{report['distance_m']:.1f} m, speed {report['mean_speed_mps']:.2f} m/s ({episodes} episodes)"
         )
     typer.echo(f"({wall_s:.1f} s)", err=True)
 
 
-def _model_policy(run: Path) -> Policy:
-    """The waypoint network of a `karnet train waypoints` run, its frozen KARNet and the PID."""
+def _model_policy(run: Path) -> tuple[Policy, str]:
+    """The waypoint network of a `karnet train waypoints` run, its frozen KARNet and the PID; and the
+    dataset it recorded."""
     from karnet_models.driving.policy import WaypointPolicy
     from karnet_models.training.waypoints import load_waypoint_net
 
     net, config = load_waypoint_net(run)
-    return WaypointPolicy(net, config.data.normaliser, name=f"model {run.name}")
+    return WaypointPolicy(net, config.data.normaliser, name=f"model {run.name}"), config.data.path

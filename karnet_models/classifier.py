@@ -35,6 +35,7 @@ class ClassifierConfig:
     num_classes: int = NUM_CLASSES
     karnet: KARNetConfig | None = None  # the frozen feature network; None for `ekf`
     class_weights: ClassWeights = ClassWeights.BALANCED  # of the cross-entropy, from the train split
+    label_ahead_s: float = 0.0  # the class predicted: the action this many seconds after the window
 
 
 def in_features(kind: ClassifierInput, karnet: KARNetConfig | None, window: int, state_dim: int = 4) -> int:

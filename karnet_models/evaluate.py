@@ -19,6 +19,7 @@ from karnet_data.config import canonical_json
 from karnet_data.format.dataset import open_dataset
 from karnet_data.format.schema import SPLITS, split_name
 from karnet_data.stages.actions import class_table
+from karnet_models.baselines import learning_free_baselines
 from karnet_models.classifier import ActionClassifier, ClassifierConfig
 from karnet_models.errors import WindowError
 from karnet_models.features import SplitFeatures, split_features, window_labels
@@ -70,18 +71,21 @@ def evaluate_classifier(
     model.to(resolve_device(runtime.device))
     normaliser, window = config.data.normaliser, config.train.window
     index = FrameIndex(dataset, normaliser.state)
+    ahead = classifier.label_ahead_s
     features = split_features(
-        model.frozen, dataset, split, window=window, normaliser=normaliser, cache_dir=model_dir, index=index
+        model.frozen, dataset, split, window=window, normaliser=normaliser, cache_dir=model_dir, index=index,
+        label_ahead_s=ahead,
+    )  # fmt: skip
+    windows = WindowDataset(
+        dataset, split, window=window, normaliser=normaliser, images=False, index=index, label_ahead_s=ahead
     )
     if len(features.labels) == 0:
-        WindowDataset(
-            dataset, split, window=window, normaliser=normaliser, images=False, index=index
-        ).require(1, "evaluation")
+        windows.require(1, "evaluation")
     true = features.labels.numpy().astype(np.int64)
     predicted = predict(model, features, batch_size=batch_size)
     matrix = confusion_matrix(true, predicted, classifier.num_classes)
     train_windows = WindowDataset(
-        dataset, "train", window=window, normaliser=normaliser, images=False, index=index
+        dataset, "train", window=window, normaliser=normaliser, images=False, index=index, label_ahead_s=ahead
     )
     majority = majority_class_metrics(window_labels(train_windows), true, classifier.num_classes)
     warnings = []
@@ -104,6 +108,8 @@ def evaluate_classifier(
         "class_labels": [str(row["label"]) for row in class_table()],
         **classification_metrics(matrix),
         "majority_class": {k: majority[k] for k in ("class", "accuracy", "balanced_accuracy", "macro_f1")},
+        "label_ahead_s": ahead,
+        "baselines": learning_free_baselines(dataset, windows, true, classifier.num_classes),
         "true": true.tolist(),
         "predicted": predicted.tolist(),
     }

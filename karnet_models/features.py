@@ -107,8 +107,8 @@ class SplitFeatures:
 
 
 def window_labels(windows: WindowDataset) -> npt.NDArray[np.int64]:
-    """The label of every window (its last frame's class), without reading a picture."""
-    return np.asarray(windows.index.label[windows.starts + windows.window - 1], dtype=np.int64)
+    """The label of every window (`WindowDataset.labels`), without reading a picture."""
+    return windows.labels()
 
 
 def _window_states(windows: WindowDataset) -> tuple[Tensor, Tensor]:
@@ -196,6 +196,8 @@ def feature_key(frozen: FrozenFeatures, windows: WindowDataset, dataset_version:
     }
     if windows.targets is not None:  # only the windows whose last frame has driving targets
         key["targets"] = True
+    if windows.label_ahead_s:  # other labels, and the windows whose label lies past the end dropped
+        key["label_ahead_s"] = windows.label_ahead_s
     return key
 
 
@@ -213,7 +215,8 @@ def cached(path: Path, key: Mapping[str, object], make: Callable[[], SplitFeatur
         return result
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".pt.tmp")
-    torch.save({"key": text, "features": result.features, "labels": result.labels}, tmp)
+    with tmp.open("wb") as handle:  # a file object: a full disk surfaces as OSError with its errno
+        torch.save({"key": text, "features": result.features, "labels": result.labels}, handle)
     tmp.replace(path)
     log.info("%s: %d windows in %.1f s", path, len(result.labels), time.perf_counter() - started)
     return result
@@ -259,9 +262,13 @@ def split_features(
     normaliser: Normaliser,
     cache_dir: Path,
     index: FrameIndex | None = None,
+    label_ahead_s: float = 0.0,
 ) -> SplitFeatures:
     """The features of every window of `split`, from OUT/features-<split>.pt when its key still holds."""
-    windows = WindowDataset(dataset, split, window=window, normaliser=normaliser, images=False, index=index)
+    windows = WindowDataset(
+        dataset, split, window=window, normaliser=normaliser, images=False, index=index,
+        label_ahead_s=label_ahead_s,
+    )  # fmt: skip
     return window_features(frozen, dataset, windows, normaliser=normaliser, cache_dir=cache_dir)
 
 

@@ -14,14 +14,15 @@ import pyarrow as pa
 class WindowTargets:
     """The driving targets per frame (karnet_data.stages.targets); NaN / -1 where null."""
 
-    waypoints: npt.NDArray[np.float64]  # (N, 4) [x1, y1, x2, y2], m, the frame's own EKF pose frame
+    waypoints: npt.NDArray[np.float64]  # (N, 4) [x1, y1, x2, y2], m, in the car's frame at the frame
     speed_ahead_mps: npt.NDArray[np.float64]  # (N,)
     command: npt.NDArray[np.int64]  # (N,)
 
     @staticmethod
     def from_table(table: pa.Table) -> WindowTargets:
         waypoints = table["waypoints"].combine_chunks()
-        values = np.asarray(waypoints.values.to_numpy(zero_copy_only=False), np.float64).reshape(-1, 4)
+        # a copy: without nulls pyarrow hands out a read-only view of its buffer
+        values = np.array(waypoints.values.to_numpy(zero_copy_only=False), np.float64).reshape(-1, 4)
         values[np.asarray(waypoints.is_null().to_numpy(zero_copy_only=False))] = np.nan
         speed = np.asarray(table["speed_ahead_mps"].to_numpy(zero_copy_only=False), np.float64)
         command = table["command"].fill_null(-1).to_numpy().astype(np.int64)

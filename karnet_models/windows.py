@@ -4,7 +4,8 @@ The index is built once from the small columns (episode, time, split, label, EKF
 read a row group at a time when a window first needs them, decoded, and kept in a small LRU. A window
 never crosses an episode, a split change (long real drives are split into contiguous time blocks) or a
 gap in `t_ns` larger than `gap_factor` times the episode's median frame interval. Its label is the
-action class of its last frame; its EKF states, in the chosen `StateForm`, are normalised with the
+action class of its last frame (or, with `label_ahead_s`, of the frame that many seconds later in the same
+segment: what the driver does next); its EKF states, in the chosen `StateForm`, are normalised with the
 training statistics; its frames can be resized at load (`image_size`, cv2.INTER_AREA).
 
 `WindowBatches` orders the windows for one epoch from (seed, epoch) alone and groups them by row group
@@ -15,6 +16,7 @@ read; it can start part-way into an epoch, which is how a resumed run sees the b
 from __future__ import annotations
 
 import enum
+import itertools
 import logging
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -187,6 +189,26 @@ def window_starts(segment: npt.NDArray[np.int64], window: int) -> npt.NDArray[np
     return np.asarray(first[segment[first] == segment[first + window - 1]], dtype=np.int64)
 
 
+def rows_ahead(
+    t_ns: npt.NDArray[np.int64], segment: npt.NDArray[np.int64], ahead_s: float
+) -> npt.NDArray[np.int64]:
+    """Per row r, the row `ahead_s` seconds later in its segment (r itself for 0), or -1 where the
+    segment ends first: the seconds become frames at the segment's own median frame interval, so a
+    horizon means the same time at any camera rate."""
+    rows = np.arange(len(t_ns), dtype=np.int64)
+    if ahead_s == 0:
+        return rows
+    out = np.full(len(t_ns), -1, dtype=np.int64)
+    bounds = np.flatnonzero(np.r_[True, segment[1:] != segment[:-1], True])
+    for start, end in itertools.pairwise(bounds):
+        if end - start < 2:
+            continue
+        step = max(1, round(ahead_s * 1e9 / float(np.median(np.diff(t_ns[start:end])))))
+        later = rows[start:end] + step
+        out[start:end] = np.where(later < end, later, -1)
+    return out
+
+
 def _list_column(column: object) -> npt.NDArray[np.float64]:
     """A fixed-size list<float64>[4] column as an (N, 4) array."""
     values = column.flatten().to_numpy()  # type: ignore[attr-defined]
@@ -215,6 +237,7 @@ class WindowDataset(TorchDataset[Batch]):
         index: FrameIndex | None = None,
         image_size: int | None = None,
         targets: bool = False,
+        label_ahead_s: float = 0.0,
     ) -> None:
         split = split_name(split)  # `val`, format 1's name, still accepted
         if split not in SPLITS:
@@ -241,11 +264,18 @@ class WindowDataset(TorchDataset[Batch]):
             )
         self.resize_to = image_size
         index = self.index
-        starts = window_starts(segments(index.episode_id, index.t_ns, index.split, gap_factor), window)
+        segment = segments(index.episode_id, index.t_ns, index.split, gap_factor)
+        starts = window_starts(segment, window)
         self.starts = starts[index.split[starts] == split]  # first frame of each window
         self.targets = index.targets if targets else None  # items carry their last frame's targets
         if self.targets is not None:  # windows whose last frame has no target (the episode's end) go
             self.starts = self.starts[self.targets.valid()[self.starts + window - 1]]
+        if label_ahead_s < 0:
+            raise WindowError(f"label_ahead_s must be >= 0, got {label_ahead_s}")
+        self.label_ahead_s = label_ahead_s
+        label_rows = rows_ahead(index.t_ns, segment, label_ahead_s)[self.starts + window - 1]
+        self.starts = self.starts[label_rows >= 0]  # a label past its segment's end: no window
+        self.label_rows = label_rows[label_rows >= 0]  # the frame whose action each window is labelled with
         self.cache_row_groups = cache_row_groups
         self.images = images  # False: items carry an empty `frames` (inputs that need no pictures)
         self._cache: OrderedDict[tuple[int, int], npt.NDArray[np.uint8]] = OrderedDict()
@@ -263,6 +293,17 @@ class WindowDataset(TorchDataset[Batch]):
                 f"(`karnet ingest highway --out DIR --episodes N --steps M`) or pass a smaller --batch-size"
             )
 
+    def labels(self) -> npt.NDArray[np.int64]:
+        """The label of every window: the action class `label_ahead_s` after its last frame."""
+        return np.asarray(self.index.label[self.label_rows], dtype=np.int64)
+
+    def previous_labels(self) -> npt.NDArray[np.int64]:
+        """The action of the frame before each window's last one: the newest action a model could have
+        seen done (the "repeat the previous action" baseline); a window of one frame has none."""
+        if self.window < 2:
+            raise WindowError("the previous action needs windows of at least 2 frames")
+        return np.asarray(self.index.label[self.starts + self.window - 2], dtype=np.int64)
+
     def groups(self) -> npt.NDArray[np.int64]:
         """Row-group id of each window's first frame (what `WindowBatches` groups by)."""
         return np.asarray(self.index.group_id[self.starts], dtype=np.int64)
@@ -278,7 +319,7 @@ class WindowDataset(TorchDataset[Batch]):
             "frames": frames,
             "state_c": torch.from_numpy(states[:, :STATE_DIM].copy()),
             "state_p": torch.from_numpy(states[:, STATE_DIM:].copy()),
-            "label": torch.tensor(int(self.index.label[rows.stop - 1])),
+            "label": torch.tensor(int(self.index.label[self.label_rows[i]])),
         }
         if self.targets is not None:
             last = rows.stop - 1

@@ -1,9 +1,9 @@
 """A driving policy from the world model: frames and EKF states -> KARNet -> waypoints -> PID -> controls.
 
 Each control period: the observation's window of frames (oldest first, resized to the autoencoder's
-side as at training) and its online EKF states in the form the KARNet trained on (`paper`: the EKF's
-[p, v] as they are; `ego`: the vehicle-frame state, computed by `karnet_data.stages.ego` from the
-online EKF and the newest IMU sample at each frame, the dataset's own code), normalised with the
+side as at training) and each frame's state in the form the KARNet trained on (`paper`: the EKF's
+[p, v]; `ego`: the vehicle-frame state), both made online by `karnet_data.stages.observe`, the code that
+made the dataset's columns, normalised with the
 statistics it trained on (a state before the filter started, NaN, enters as the mean, 0), give
 `[l̂_{t+1}, l_t]`; the command picks
 the branch; the PID steers towards waypoint `waypoint_index` (the authors took the second, 1.0 s ahead)
@@ -21,7 +21,6 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from karnet_data.stages.ego import ego_states
 from karnet_models.driving.pid import PidConfig, PidController
 from karnet_models.driving.waypoints import WaypointNet
 from karnet_models.errors import RunError
@@ -35,19 +34,16 @@ class Observation(Protocol):
     def frames(self) -> Sequence[npt.NDArray[np.uint8]]: ...  # (H, W) each, oldest first
 
     @property
-    def t_ns(self) -> npt.NDArray[np.int64]: ...  # (T,)
-
-    @property
     def corrected(self) -> npt.NDArray[np.float64]: ...  # (T, 4) [east, north, v_east, v_north]
 
     @property
     def predicted(self) -> npt.NDArray[np.float64]: ...
 
     @property
-    def imu(self) -> npt.NDArray[np.float64]: ...  # (T, 6) body-frame [f_x, f_y, f_z, ω_x, ω_y, ω_z]
+    def ego_corrected(self) -> npt.NDArray[np.float64]: ...  # (T, 4) the same state in the car's frame
 
     @property
-    def gyro_usable(self) -> bool: ...
+    def ego_predicted(self) -> npt.NDArray[np.float64]: ...
 
     @property
     def speed_mps(self) -> float: ...
@@ -66,9 +62,10 @@ class Control:
 
 
 def states_of(obs: Observation, form: StateForm) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """The (T, 4) corrected and predicted states of the window in `form`, unnormalised."""
+    """The (T, 4) corrected and predicted states of the window in `form`, unnormalised: each frame's own,
+    as the dataset's columns hold them (stages.observe made both)."""
     if form is StateForm.EGO:
-        return ego_states(obs.t_ns, obs.corrected, obs.predicted, obs.imu, gyro_usable=obs.gyro_usable)
+        return obs.ego_corrected, obs.ego_predicted
     return obs.corrected, obs.predicted
 
 

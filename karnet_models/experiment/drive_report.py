@@ -19,6 +19,8 @@ FIGURES = "figures"
 MODES = {"none": "no EKF state", "late": "late fusion", "early": "early fusion"}
 BASELINES = {
     "expert": "expert: highway-env's IDM/MOBIL autopilot (the dataset's driver)",
+    "oracle": "oracle: the expert's lane-centre plan through the models' PID",
+    "copycat": "copycat: the car's current arc extended, through the PID",
     "straight": "straight: the wheel held at 0, speed held",
 }
 TABLE = "drive_table"  # results.json key of the table's text, as report.md shows it
@@ -35,7 +37,8 @@ def _number(values: dict[str, Any], key: str, digits: int, spread: bool) -> str:
 
 def _rows(results: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     """(label, values) of every row: the baselines, then KARNet (none once, then per state form)."""
-    rows = [(BASELINES.get(name, name), values) for name, values in results["baselines"].items()]
+    names = sorted(results["baselines"], key=lambda n: list(BASELINES).index(n) if n in BASELINES else len(BASELINES))
+    rows = [(BASELINES.get(name, name), results["baselines"][name]) for name in names]  # BASELINES' order
     states = [
         results["default_state"],
         *(s for s in results["drive_by_state"] if s != results["default_state"]),
@@ -49,17 +52,28 @@ def _rows(results: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     return rows
 
 
+def _interval(values: dict[str, Any], key: str, digits: int) -> str:
+    low_high = values.get(f"{key}_ci")
+    if not low_high or any(v is None or v != v or v == float("inf") for v in low_high):
+        return ""
+    return f"[{low_high[0]:.{digits}f}, {low_high[1]:.{digits}f}]"
+
+
 def drive_table(results: dict[str, Any]) -> list[str]:
     """The closed-loop table in Markdown."""
     lines = [
-        "| policy | route completion | collisions / km | offroad / km | distance m | speed m/s | waypoint val L1 |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| policy | route completion | 95 % interval | infractions / km | 95 % interval | collisions / km "
+        "| offroad / km | distance m | speed m/s | waypoint val L1 |",
+        "|---|---:|---|---:|---|---:|---:|---:|---:|---:|",
     ]
     for label, values in _rows(results):
         trained = "route_completion_mean" in values
         spread = trained and results["seeds"] > 1  # one seed has no spread to show
         cells = [
             _number(values, "route_completion", 3, spread),
+            _interval(values, "route_completion", 3),
+            _number(values, "infractions_per_km", 2, spread),
+            _interval(values, "infractions_per_km", 2),
             _number(values, "collisions_per_km", 2, spread),
             _number(values, "offroad_per_km", 2, spread),
             _number(values, "distance_m", 1, spread),
@@ -96,10 +110,14 @@ def write_drive_report(results: dict[str, Any], out: Path) -> Path:
         "",
         f"Profile `{results.get('profile', 'custom')}`, {results['seeds']} seed(s): model initialisation and data",
         f"order vary, the data and the episodes do not. {results['episodes']} closed-loop episodes per policy on",
-        f"{results.get('env', 'highway-env')}, the same ones for every row (episode seed {config['episode_seed']}).",
+        f"{results.get('env', 'highway-env')}, the same ones for every row (episode seed {config['episode_seed']}),",
+        "each starting at a random point of the track; no evaluation episode is a training episode (their seeds",
+        f"are disjoint: {len(results.get('eval_seeds', []))} evaluation against {len(results.get('train_seeds', []))} "
+        "training seeds, both listed in `results.json`).",
         "KARNet rows: the mean over episodes, then the mean ± standard deviation of that over seeds (each",
-        "seed's and each episode's value is in `results.json`); the baselines are trained on nothing and",
-        "driven once. A KARNet without EKF state reads no state, so one run serves both forms.",
+        "seed's and each episode's value is in `results.json`); the 95 % intervals resample seeds and episodes",
+        "(bootstrap). The reference rows are trained on nothing and driven once. A KARNet without EKF state",
+        "reads no state, so one run serves both forms. An infraction is a collision or leaving the road.",
         "",
         *table,
         "",

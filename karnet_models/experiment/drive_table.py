@@ -26,10 +26,17 @@ from karnet_data.config import to_dict
 from karnet_data.format.dataset import open_dataset
 from karnet_models.driving.policy import WaypointPolicy
 from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
-from karnet_models.experiment.closed_loop.episodes import drive_episodes, episode_seeds, summarise_episodes
+from karnet_models.experiment.closed_loop.episodes import (
+    check_disjoint,
+    drive_episodes,
+    episode_seeds,
+    summarise_episodes,
+    train_seeds,
+)
 from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES, Policy
 from karnet_models.experiment.profiles import DriveExperimentConfig
 from karnet_models.experiment.reproduce import FUSIONS, Notify, Progress, with_seed
+from karnet_models.experiment.stats import drive_intervals
 from karnet_models.karnet import Fusion
 from karnet_models.training.loop import ProgressFn
 from karnet_models.training.stages import Runtime, train_autoencoder, train_karnet
@@ -40,7 +47,11 @@ log = logging.getLogger(__name__)
 
 # A drive's scores (episodes.summarise_episodes): means over the episodes, and infractions per km over
 # their total distance.
-DRIVE_METRICS = ("route_completion", "collisions_per_km", "offroad_per_km", "distance_m", "mean_speed_mps")
+DRIVE_METRICS = (
+    "route_completion", "infractions_per_km", "collisions_per_km", "offroad_per_km", "distance_m",
+    "mean_speed_mps",
+)  # fmt: skip
+RECORD_KEYS = ("seed", "route_completion", "distance_m", "collision", "offroad")  # per episode
 
 
 def cell_name(fusion: Fusion, state: StateForm) -> str:
@@ -68,7 +79,13 @@ def _scores(results: list[EpisodeResult]) -> dict[str, Any]:
         value = float(summary[key])
         out[key] = value if math.isfinite(value) else None
     out["route_completion_per_episode"] = [float(r.route_completion) for r in results]
+    out["episode_records"] = [{k: getattr(r, k) for k in RECORD_KEYS} for r in results]
     return out
+
+
+def with_intervals(values: dict[str, Any], per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """`values` with the 95 % intervals of route completion and infractions/km over seeds and episodes."""
+    return values | drive_intervals([cell["episode_records"] for cell in per_seed])
 
 
 def aggregate_cells(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
@@ -157,7 +174,9 @@ def run_drive_experiment(
     say = notify or log.info
     bars = progress or (lambda _: None)
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
-    episodes = _Episodes(drive, episode_seeds(config.episode_seed, config.episodes), say)
+    evaluation, trained = episode_seeds(config.episode_seed, config.episodes), train_seeds(ds)
+    check_disjoint(evaluation, trained)
+    episodes = _Episodes(drive, evaluation, say)
     per_seed = []
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"
@@ -166,9 +185,15 @@ def run_drive_experiment(
     rows = {}
     for name, make_policy in BUILTIN_POLICIES.items():
         say(f"baseline {name}: {config.episodes} episodes")
-        rows[name] = episodes.scores(make_policy())
+        scores = episodes.scores(make_policy())
+        rows[name] = with_intervals(scores, [scores])
     by_state = {
-        state: {mode: aggregate_cells([s[state][mode] for s in per_seed]) for mode in map(str, FUSIONS)}
+        state: {
+            mode: with_intervals(
+                aggregate_cells([s[state][mode] for s in per_seed]), [s[state][mode] for s in per_seed]
+            )
+            for mode in map(str, FUSIONS)
+        }
         for state in map(str, config.states)
     }
     return {
@@ -185,4 +210,6 @@ def run_drive_experiment(
         "per_seed": per_seed,
         "drive": to_dict(drive),
         "env": drive.highway.env_id,
+        "eval_seeds": evaluation,
+        "train_seeds": trained,
     }

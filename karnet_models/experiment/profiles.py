@@ -47,6 +47,8 @@ class ExperimentConfig:
     quality_windows: int | None = None  # test windows scored for MS-SSIM (None: all of them)
     bootstrap: int = 2000  # resamples of the paired differences
     bootstrap_block: int = 20  # consecutive test windows resampled together (1 s at 20 fps)
+    # the classes predicted: the action this many seconds after each window (0 first: the paper's task)
+    label_ahead_s: tuple[float, ...] = (0.0,)
 
 
 PAPER = ExperimentConfig()
@@ -67,6 +69,7 @@ STANDARD = ExperimentConfig(
     karnet=TrainConfig(epochs=None, max_steps=500, batch_size=16, lr=1e-3, loss=Loss.MSE, eval_every=50),
     classifier=CLASSIFIER,
     quality_windows=None,
+    label_ahead_s=(0.0, 0.5),  # the action at the frame (the paper's task) and half a second later
 )
 
 PROFILES = {"quick": QUICK, "standard": STANDARD, "paper": PAPER}
@@ -102,6 +105,6 @@ DRIVE_STANDARD = DriveExperimentConfig(
     ae=STANDARD.ae,
     karnet=STANDARD.karnet,
     waypoints=TrainConfig(epochs=None, max_steps=3000, batch_size=64, lr=1e-3, eval_every=250),
-    episodes=10,
+    episodes=20,  # per policy: enough for a 95 % interval on route completion
 )
 DRIVE_PROFILES = {"quick": DRIVE_QUICK, "standard": DRIVE_STANDARD, "paper": DRIVE_PAPER}

@@ -21,10 +21,18 @@ from karnet_models.experiment.reproduce import Notify
 DRIVE_STEERING_IMPULSE_RAD = 0.25
 
 
+# --standard: enough test data to trust a class: 70 episodes of 5 s give the 70/15/15 split at least 10
+# test episodes (the splitter puts every class the data has into every split), each starting at its own
+# point of the track; 7,000 frames in all.
+STANDARD_DATA = HighwayConfig(episodes=70, steps=100)
+
+
 def highway_recipe(profile: str) -> HighwayConfig:
-    """The data of a run: the default recipe (12 episodes x 300 frames) for --quick and --standard, else
-    30 x 400 (the paper profile, for a GPU)."""
-    return HighwayConfig() if profile in ("quick", "standard") else HighwayConfig(episodes=30, steps=400)
+    """The data of a run: the default recipe (12 episodes x 300 frames) for --quick, STANDARD_DATA for
+    --standard, else 30 x 400 (the paper profile, for a GPU)."""
+    if profile == "quick":
+        return HighwayConfig()
+    return STANDARD_DATA if profile == "standard" else HighwayConfig(episodes=30, steps=400)
 
 
 def drive_recipe(profile: str) -> HighwayConfig:

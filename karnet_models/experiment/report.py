@@ -28,6 +28,8 @@ BASELINE_ROWS = {
     "ekf_only_paper": "EKF states alone (paper)",
     "latent_only": "autoencoder latent l_t alone",
     "majority_class": "majority class of the train split",
+    "previous_action": "repeat the previous frame's action (learning-free)",
+    "state_rule": "the action the vehicle-frame state implies (learning-free rule)",
 }
 METRICS = ("balanced_accuracy", "macro_f1", "accuracy")
 
@@ -165,13 +167,17 @@ def _quality(results: dict[str, Any]) -> list[str]:
     ]
 
 
-def _differences(results: dict[str, Any]) -> list[str]:
+def _differences(
+    results: dict[str, Any], title: str = "## Paired differences (test balanced accuracy)"
+) -> list[str]:
     lines = [
-        "## Paired differences (test balanced accuracy)",
+        title,
         "",
         "Mean over seeds of the difference between two models scored on the same test windows; 95 % interval",
         "from a bootstrap over seeds and blocks of consecutive test windows (fixed generator seed). An interval",
-        "that holds 0 is a tie. `ekf_only` is the EKF-states-alone baseline of the same state form.",
+        "that holds 0 is a tie. `ekf_only` is the EKF-states-alone baseline of the same state form;",
+        "`previous_action` and `state_rule` the learning-free answers: a positive difference is a model's gain",
+        "over them.",
         "",
         "| state | difference | estimate | 95 % interval |",
         "|---|---|---:|---|",
@@ -183,6 +189,24 @@ def _differences(results: dict[str, Any]) -> list[str]:
                 f"| {state} | {a} − {b} | {d['difference']:+.3f} | [{d['low']:+.3f}, {d['high']:+.3f}] |"
             )
     return [*lines, ""]
+
+
+def _horizons(results: dict[str, Any]) -> list[str]:
+    """A table and the paired differences of every label horizon after the first."""
+    lines: list[str] = []
+    for key, horizon in list(results.get("label_ahead", {}).items())[1:]:
+        scores = {**horizon, "default_state": results["default_state"]}
+        lines += [
+            f"## Predicting the action {key} s ahead",
+            "",
+            f"The same world models; the classifiers (and the baselines) predict the action {key} s after each",
+            f"window's last frame instead of at it ({horizon['test_windows']} test windows).",
+            "",
+            *_table(scores),
+            "",
+            *_differences(scores, f"### Paired differences, the action {key} s ahead"),
+        ]
+    return lines
 
 
 def _confusions(figures: Path, results: dict[str, Any]) -> list[str]:
@@ -224,6 +248,7 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
         f"![scores]({FIGURES}/scores.png)",
         "",
         *_differences(results),
+        *_horizons(results),
         *_quality(results),
         "## The data",
         "",

@@ -57,6 +57,11 @@ def _scores(report: dict[str, Any]) -> dict[str, Any]:
     return {m: report[m] for m in METRICS} | {"confusion_matrix": report["confusion_matrix"]}
 
 
+def horizon_key(ahead_s: float) -> str:
+    """How results.json names a label horizon: "0.5" (seconds)."""
+    return f"{ahead_s:g}"
+
+
 class _Seed:
     """The runs of one seed, in OUT/runs/seed-N/<run>."""
 
@@ -71,26 +76,33 @@ class _Seed:
     ) -> None:
         self.seed, self.config, self.data, self.runs = seed, config, data, runs
         self.runtime, self.progress = runtime, progress
-        self.predictions: dict[str, list[int]] = {}
-        self.true: list[int] = []
-        self.majority: dict[str, Any] = {}
+        # per label horizon: each model's test predictions, the true classes, the majority-class row
+        self.predictions: dict[str, dict[str, list[int]]] = {}
+        self.true: dict[str, list[int]] = {}
+        self.majority: dict[str, dict[str, Any]] = {}
+        self.learning_free: dict[str, dict[str, Any]] = {}  # evaluate's baselines of each horizon
         self.mean_frame: torch.Tensor | None = None  # the mean train frame, the MS-SSIM floor
 
     def _train(self, config: TrainConfig) -> TrainConfig:
         return with_seed(config, self.seed)
 
-    def classify(self, name: str, **options: Any) -> dict[str, Any]:
-        """Train classifier-<name>, score it on the test split, keep its per-window predictions."""
-        run = self.runs / f"classifier-{name}"
+    def classify(self, name: str, ahead_s: float, **options: Any) -> dict[str, Any]:
+        """Train classifier-<name> (for the action `ahead_s` later), score it on the test split, keep its
+        per-window predictions."""
+        key = horizon_key(ahead_s)
+        run = self.runs / (f"classifier-{name}" if ahead_s == 0 else f"classifier-{name}-ahead{key}s")
         train_classifier(
             self.data, run, train=self._train(self.config.classifier), class_weights=self.config.class_weights,
-            runtime=self.runtime, on_progress=self.progress(f"seed {self.seed} classifier {name}"), **options,
+            label_ahead_s=ahead_s, runtime=self.runtime,
+            on_progress=self.progress(f"seed {self.seed} classifier {name}" + (f" +{key} s" if ahead_s else "")),
+            **options,
         )  # fmt: skip
         report = evaluate_classifier(
             run, self.data, split="test", batch_size=self.config.eval_batch_size, runtime=self.runtime
         )
-        self.predictions[name] = report["predicted"]
-        self.true, self.majority = report["true"], report["majority_class"]
+        self.predictions.setdefault(key, {})[name] = report["predicted"]
+        self.true[key], self.majority[key] = report["true"], report["majority_class"]
+        self.learning_free[key] = report["baselines"]
         return _scores(report)
 
     def autoencoder(self) -> tuple[Path, dict[str, float]]:
@@ -132,32 +144,60 @@ class _Seed:
         return run, {("msssim" if k == "msssim_mean" else k): float(quality[k]) for k in keys}
 
     def run(self, notify: Notify) -> dict[str, Any]:
-        """Every model of the seed; test scores per state form and fusion mode, and per baseline."""
+        """Every model of the seed: the world models once, then per label horizon the classifiers and
+        baselines; test scores per horizon, state form and fusion mode, and per baseline."""
         notify(f"seed {self.seed}: autoencoder")
         self.mean_frame = mean_train_frame(self.data, self.config.autoencoder.image_size)
         ae, ae_quality = self.autoencoder()
-        results: dict[str, Any] = {"fusion_by_state": {}, "baselines": {}, "autoencoder": ae_quality}
-        shared: dict[str, Any] = {}
+        karnets: dict[tuple[str, str], tuple[Path, dict[str, float]]] = {}
+        for state in self.config.states:
+            for fusion in FUSIONS:
+                if fusion is Fusion.NONE and karnets:
+                    continue  # images only: the same run for every state form
+                notify(f"seed {self.seed}: KARNet fusion {fusion} ({state} state)")
+                karnets[(str(state), str(fusion))] = self.karnet(ae, fusion, state)
+        horizons = {
+            horizon_key(ahead): self._classifiers(ae, karnets, ahead, notify)
+            for ahead in self.config.label_ahead_s
+        }
+        first = horizons[horizon_key(self.config.label_ahead_s[0])]
+        return {**first, "autoencoder": ae_quality, "label_ahead": horizons}
+
+    def _classifiers(
+        self,
+        ae: Path,
+        karnets: dict[tuple[str, str], tuple[Path, dict[str, float]]],
+        ahead: float,
+        notify: Notify,
+    ) -> dict[str, Any]:
+        """The classifier of every KARNet and the baselines, for the action `ahead` seconds later."""
+        when = f" (the action {horizon_key(ahead)} s ahead)" if ahead else ""
+        results: dict[str, Any] = {"fusion_by_state": {}, "baselines": {}}
         for state in self.config.states:
             by_mode = results["fusion_by_state"].setdefault(str(state), {})
             for fusion in FUSIONS:
-                if fusion is Fusion.NONE and shared:  # images only: the same run for every state form
-                    by_mode[str(fusion)] = shared
+                if fusion is Fusion.NONE and str(state) != str(self.config.states[0]):  # reads no state
+                    by_mode[str(fusion)] = results["fusion_by_state"][str(self.config.states[0])][str(fusion)]
                     continue
-                notify(f"seed {self.seed}: KARNet fusion {fusion} ({state} state), then its classifier")
-                run, quality = self.karnet(ae, fusion, state)
+                run, quality = karnets[(str(state), str(fusion))]
                 name = str(fusion) if fusion is Fusion.NONE else f"{fusion}-{state}"
-                by_mode[str(fusion)] = self.classify(name, karnet=run, input=ClassifierInput.KARNET) | quality
-                shared = by_mode[str(fusion)] if fusion is Fusion.NONE else shared
-            notify(f"seed {self.seed}: baseline EKF states alone ({state})")
+                notify(f"seed {self.seed}: classifier on KARNet {name}{when}")
+                by_mode[str(fusion)] = (
+                    self.classify(name, ahead, karnet=run, input=ClassifierInput.KARNET) | quality
+                )
+            notify(f"seed {self.seed}: baseline EKF states alone ({state}){when}")
             results["baselines"][f"ekf_only_{state}"] = self.classify(
-                f"ekf_only_{state}", karnet=None, input=ClassifierInput.EKF, state=state
+                f"ekf_only_{state}", ahead, karnet=None, input=ClassifierInput.EKF, state=state
             )
-        notify(f"seed {self.seed}: baseline autoencoder latent alone")
+        notify(f"seed {self.seed}: baseline autoencoder latent alone{when}")
         results["baselines"]["latent_only"] = self.classify(
-            "latent_only", karnet=None, ae=ae, input=ClassifierInput.LATENT
+            "latent_only", ahead, karnet=None, ae=ae, input=ClassifierInput.LATENT
         )
-        results["baselines"]["majority_class"] = {m: self.majority[m] for m in METRICS}
+        key = horizon_key(ahead)
+        results["baselines"]["majority_class"] = {m: self.majority[key][m] for m in METRICS}
+        for name, scores in self.learning_free[key].items():  # previous_action, state_rule
+            results["baselines"][name] = {m: scores[m] for m in METRICS}
+            self.predictions[key][name] = scores["predicted"]
         return results
 
 
@@ -175,25 +215,55 @@ def aggregate(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _comparison(seeds: list[_Seed], config: ExperimentConfig) -> dict[str, Any]:
-    """Paired differences with intervals and the order sentence, per state form."""
-    true = np.asarray(seeds[0].true, dtype=np.int64)
+LEARNING_FREE = ("previous_action", "state_rule")  # the easy answers every model is paired against
+
+
+def _comparison(seeds: list[_Seed], config: ExperimentConfig, key: str) -> dict[str, Any]:
+    """Paired differences with intervals and the order sentence, per state form, for one label horizon:
+    the modes against each other, against the EKF state alone, and against the learning-free answers."""
+    true = np.asarray(seeds[0].true[key], dtype=np.int64)
     out: dict[str, Any] = {}
     for state in config.states:
-        names = {"none": "none", "late": f"late-{state}", "early": f"early-{state}"}
-        predictions = {
-            mode: np.asarray([s.predictions[name] for s in seeds], dtype=np.int64)
-            for mode, name in names.items()
+        names = {
+            "none": "none",
+            "late": f"late-{state}",
+            "early": f"early-{state}",
+            "ekf_only": f"ekf_only_{state}",
+            **{name: name for name in LEARNING_FREE},
         }
-        predictions["ekf_only"] = np.asarray(
-            [s.predictions[f"ekf_only_{state}"] for s in seeds], dtype=np.int64
-        )
-        pairs = (*PAIRS, ("late", "ekf_only"), ("early", "ekf_only"))
+        predictions = {
+            short: np.asarray([s.predictions[key][name] for s in seeds], dtype=np.int64)
+            for short, name in names.items()
+        }
+        gains = [(mode, easy) for mode in ("none", "late", "early") for easy in LEARNING_FREE]
+        pairs = (*PAIRS, ("late", "ekf_only"), ("early", "ekf_only"), *gains)
         differences = paired_differences(
             true, predictions, pairs, resamples=config.bootstrap, block=config.bootstrap_block
         )
         out[str(state)] = {"differences": differences, **order_sentence(str(state), differences)}
     return out
+
+
+def _horizon(
+    per_seed: list[dict[str, Any]], seeds: list[_Seed], config: ExperimentConfig, key: str
+) -> dict[str, Any]:
+    """Scores over seeds of one label horizon: per state form and mode, per baseline, and the pairs."""
+    by_state = {
+        state: {
+            mode: aggregate([s["label_ahead"][key]["fusion_by_state"][state][mode] for s in per_seed])
+            for mode in map(str, FUSIONS)
+        }
+        for state in map(str, config.states)
+    }
+    names = per_seed[0]["label_ahead"][key]["baselines"]
+    baselines = {n: aggregate([s["label_ahead"][key]["baselines"][n] for s in per_seed]) for n in names}
+    return {
+        "label_ahead_s": float(key),
+        "test_windows": len(seeds[0].true[key]),
+        "fusion_by_state": by_state,
+        "baselines": baselines,
+        "comparison": _comparison(seeds, config, key),
+    }
 
 
 def run_experiment(
@@ -205,7 +275,10 @@ def run_experiment(
     notify: Notify | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
-    """Train and score every model of every seed on the dataset `data` into OUT/runs; results.json's data."""
+    """Train and score every model of every seed on the dataset `data` into OUT/runs; results.json's data.
+
+    The top-level scores are those of the first label horizon (0 s: the paper's task); every horizon's
+    are under `label_ahead.<seconds>`."""
     say = notify or log.info
     bars = progress or (lambda _: None)
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
@@ -216,18 +289,12 @@ def run_experiment(
         seeds.append(_Seed(seed, config, data, runs, runtime, bars))
         per_seed.append(seeds[-1].run(say))
     default = str(config.states[0])
-    by_state = {
-        state: {
-            mode: aggregate([s["fusion_by_state"][state][mode] for s in per_seed])
-            for mode in map(str, FUSIONS)
-        }
-        for state in map(str, config.states)
+    horizons = {
+        horizon_key(a): _horizon(per_seed, seeds, config, horizon_key(a)) for a in config.label_ahead_s
     }
-    baselines = {
-        name: aggregate([s["baselines"][name] for s in per_seed]) for name in per_seed[0]["baselines"]
-    }
+    first = horizons[horizon_key(config.label_ahead_s[0])]
+    by_state, comparison = first["fusion_by_state"], first["comparison"]
     autoencoder = aggregate([s["autoencoder"] for s in per_seed])
-    comparison = _comparison(seeds, config)
     karnets = [m for state in by_state.values() for m in state.values()]
     return {
         "seeds": config.seeds,
@@ -236,9 +303,11 @@ def run_experiment(
         "dataset": {**ds.summary(), "recipe": ds.provenance},
         "versions": {"torch": torch.__version__, **ds.provenance["versions"]},
         "default_state": default,
+        "label_ahead_s": first["label_ahead_s"],
         "fusion": by_state[default],
         "fusion_by_state": by_state,
-        "baselines": baselines,
+        "baselines": first["baselines"],
+        "label_ahead": horizons,
         "autoencoder": autoencoder | {"mean_frame_msssim": autoencoder["mean_frame_msssim_mean"]},
         "copy_last_msssim": float(np.mean([m["copy_last_msssim_mean"] for m in karnets])),
         "mean_frame_msssim": float(np.mean([m["mean_frame_msssim_mean"] for m in karnets])),

@@ -115,3 +115,31 @@ def order_sentence(state: str, differences: Mapping[str, Mapping[str, float]]) -
         f"(test balanced accuracy, 95 % bootstrap interval). What the data support: {'; '.join(supported)}."
     )
     return {"order_early_late_none_held": held, "verdicts": verdicts, "sentence": sentence}
+
+
+def drive_intervals(
+    per_seed: Sequence[Sequence[Mapping[str, Any]]], *, resamples: int = 2000, seed: int = 0
+) -> dict[str, list[float]]:
+    """95 % bootstrap intervals of route completion (the mean over episodes) and infractions per km
+    (collisions and leaving the road over the km driven), from each seed's episode records
+    (`route_completion`, `distance_m`, `collision`, `offroad`): the seeds are resampled, then the
+    episodes within each, with a fixed generator so a rerun gives the same interval."""
+    rng = np.random.default_rng(seed)
+    tables = [
+        np.array(
+            [[r["route_completion"], r["distance_m"], float(r["collision"] or r["offroad"])] for r in episodes]
+        )
+        for episodes in per_seed
+    ]
+    completion, per_km = [], []
+    for _ in range(resamples):
+        rows = np.vstack(
+            [tables[i][rng.integers(0, len(tables[i]), len(tables[i]))] for i in rng.integers(0, len(tables), len(tables))]
+        )
+        completion.append(rows[:, 0].mean())
+        km = rows[:, 1].sum() / 1000.0
+        per_km.append(rows[:, 2].sum() / km if km > 0 else np.inf)
+    return {
+        "route_completion_ci": [float(np.percentile(completion, 2.5)), float(np.percentile(completion, 97.5))],
+        "infractions_per_km_ci": [float(np.percentile(per_km, 2.5)), float(np.percentile(per_km, 97.5))],
+    }

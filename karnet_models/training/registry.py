@@ -182,14 +182,15 @@ class ClassifierJob:
     input: ClassifierInput
     state: StateForm | None  # None: the frozen KARNet's form (paper for `ekf`); see training.frozen
     class_weights: ClassWeights
+    label_ahead_s: float = 0.0
 
     def run(
         self, data: Path, out: Path, *, runtime: Runtime, resume: bool, on_progress: ProgressFn | None
     ) -> FitResult:
         return train_classifier(
             data, out, karnet=self.karnet, ae=self.ae, input=self.input, state=self.state,
-            class_weights=self.class_weights, train=self.train, runtime=runtime, resume=resume,
-            on_progress=on_progress,
+            class_weights=self.class_weights, label_ahead_s=self.label_ahead_s, train=self.train,
+            runtime=runtime, resume=resume, on_progress=on_progress,
         )  # fmt: skip
 
 
@@ -202,6 +203,7 @@ class ClassifierOptions:
     input: ClassifierInput | None = None
     state: StateForm | None = None
     class_weights: ClassWeights | None = None
+    label_ahead_s: float | None = None
 
     def resolve(self, recorded: RunConfig | None) -> ClassifierJob:
         base = recorded.model_of(ClassifierConfig) if recorded is not None else ClassifierConfig()
@@ -212,6 +214,7 @@ class ClassifierOptions:
             input=self.input if self.input is not None else base.input,
             state=self.state,
             class_weights=self.class_weights if self.class_weights is not None else base.class_weights,
+            label_ahead_s=self.label_ahead_s if self.label_ahead_s is not None else base.label_ahead_s,
         )
 
 

@@ -52,6 +52,7 @@ from karnet_models.training.run_folder import (
     load_weights,
     read_run_config,
     refuse_existing_run,
+    run_entry,
 )
 from karnet_models.windows import Batch, FrameIndex, StateForm, WindowDataset
 
@@ -178,6 +179,7 @@ def _stored(out: Path, stage: Stage, flag: str) -> RunConfig:
     return read_run_config(out, expect=stage, flag="--out")
 
 
+@run_entry
 def train_autoencoder(
     data: Path,
     out: Path,
@@ -206,6 +208,7 @@ def train_autoencoder(
     return _fit(task, out, runtime, resume, on_progress)
 
 
+@run_entry
 def train_karnet(
     data: Path,
     out: Path,
@@ -245,6 +248,7 @@ def train_karnet(
     return _fit(task, out, runtime or Runtime(), resume, on_progress)
 
 
+@run_entry
 def train_classifier(
     data: Path,
     out: Path,
@@ -254,13 +258,15 @@ def train_classifier(
     input: ClassifierInput = ClassifierInput.KARNET,
     state: StateForm | None = None,
     class_weights: ClassWeights = ClassWeights.BALANCED,
+    label_ahead_s: float = 0.0,
     train: TrainConfig,
     runtime: Runtime | None = None,
     resume: bool = False,
     on_progress: ProgressFn | None = None,
 ) -> FitResult:
     """Train the MLP on features of a frozen KARNet (`karnet`), of an autoencoder (`latent`, from an ae or
-    a karnet run) or on the window's EKF states (`ekf`, in `state`); features once per split, cached."""
+    a karnet run) or on the window's EKF states (`ekf`, in `state`); features once per split, cached.
+    `label_ahead_s`: the class to predict is the action that many seconds after each window's last frame."""
     dataset = open_dataset(data)
     runtime = runtime or Runtime()
     stored = _stored(out, Stage.CLASSIFIER, "--karnet") if resume else None
@@ -271,6 +277,7 @@ def train_classifier(
         in_features=in_features(input, source.karnet, train.window),
         karnet=source.karnet,
         class_weights=class_weights,
+        label_ahead_s=label_ahead_s,
     )
     config = RunConfig(
         stage=Stage.CLASSIFIER,
@@ -287,7 +294,8 @@ def train_classifier(
     index = FrameIndex(dataset, normaliser.state)
     splits = [
         split_features(
-            net.frozen, dataset, s, window=train.window, normaliser=normaliser, cache_dir=out, index=index
+            net.frozen, dataset, s, window=train.window, normaliser=normaliser, cache_dir=out, index=index,
+            label_ahead_s=label_ahead_s,
         )
         for s in ("train", "validation")
     ]

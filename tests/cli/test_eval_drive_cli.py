@@ -22,6 +22,9 @@ def test_eval_drive_straight_is_deterministic_and_reports_every_metric() -> None
     for key in ("route_completion", "collisions_per_km", "offroad_per_km", "distance_m", "mean_speed_mps"):
         assert key in first
     assert len(first["records"]) == 1 and first["policy"] == "straight"
+    low, high = first["route_completion_ci"]
+    assert low <= first["route_completion"] <= high and first["train_seeds"] == []  # trained on nothing
+    assert [r["seed"] for r in first["records"]] == first["eval_seeds"]
 
 
 def test_the_expert_completes_short_routes() -> None:
@@ -62,6 +65,8 @@ def test_eval_drive_model_drives_a_short_episode_end_to_end_deterministically(wa
     first, second = (json.loads(r.stdout.strip().splitlines()[-1]) for r in runs)
     assert first == second
     assert first["policy"] == "model wp" and first["records"][0]["duration_s"] > 0
+    # the model's dataset is hand-made (no recorded simulator seeds): nothing to collide with
+    assert first["train_seeds"] == [] and len(first["eval_seeds"]) == 1
 
 
 def test_a_karnet_trained_on_ego_states_drives_too(tmp_path: Path) -> None:
@@ -86,3 +91,22 @@ def test_eval_drive_refuses_mcap_for_the_autopilot(tmp_path: Path) -> None:
     args = ["eval-drive", "--policy", "expert", *SHORT, "--mcap", str(tmp_path)]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 1 and "--mcap records a policy's decisions" in result.output
+
+
+def test_eval_drive_lists_the_training_seeds_of_a_highway_dataset_and_avoids_them(tiny_highway: Path) -> None:
+    from karnet_data.sources.highway.rollout import HighwayConfig, recipe_seeds
+    from tests.conftest import TINY_HIGHWAY
+
+    args = ["eval-drive", "--policy", "straight", *SHORT, "--data", str(tiny_highway)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["train_seeds"] == recipe_seeds(HighwayConfig(**TINY_HIGHWAY))
+    assert not set(report["eval_seeds"]) & set(report["train_seeds"])
+
+
+def test_the_oracle_and_the_copycat_are_built_in_policies() -> None:
+    for name in ("oracle", "copycat"):
+        result = CliRunner().invoke(app, ["eval-drive", "--policy", name, *SHORT])
+        assert result.exit_code == 0, result.output
+        assert json.loads(result.stdout.strip().splitlines()[-1])["policy"] == name

@@ -38,6 +38,7 @@ def default_of(func: Callable[..., Any], name: str) -> Any:
 def expected_defaults() -> dict[tuple[str, str], Any]:
     """(command, parameter) -> the library default the command must show."""
     from karnet_data.build.pipeline import build_dataset
+    from karnet_data.build.ray_runner import RayCluster
     from karnet_data.build.rebuild import rebuild
     from karnet_data.export.sheet import write_sheet
     from karnet_data.sources.highway.rollout import HighwayConfig
@@ -97,6 +98,8 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train ae", "mean_offset"): "on" if AutoencoderConfig().mean_offset else "off",
         ("train classifier", "input"): ClassifierConfig().input,
         ("train classifier", "class_weights"): ClassifierConfig().class_weights,
+        ("train classifier", "label_ahead_s"): ClassifierConfig().label_ahead_s,
+        ("ingest highway", "start"): f"{highway.start} on racetrack-*, env elsewhere",
         ("eval-drive", "episodes"): EVAL_EPISODES,
         ("eval-drive", "seed"): EVAL_SEED,
         ("eval-drive", "env"): DriveConfig().highway.env_id,
@@ -106,6 +109,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     for command in ("ingest highway", "ingest udacity", "ingest rosbag"):
         # frame_pool.threads_per_worker, what build_dataset's threads=None means
         expected[(command, "threads")] = "the cores available to the process divided among --workers"
+        expected[(command, "ray_timeout_s")] = RayCluster().connect_timeout_s
     for command in ("ingest udacity", "ingest rosbag"):
         expected |= {
             (command, "workers"): build_workers,
@@ -130,7 +134,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     expected |= {
         ("train waypoints", option): value
         for (command, option), value in expected.items()
-        if command == "train classifier" and option not in ("workers", "input", "class_weights")
+        if command == "train classifier" and option not in ("workers", "input", "class_weights", "label_ahead_s")
     }  # the waypoint stage: the classifier's training options, without its loader workers and inputs
     return expected
 
@@ -186,7 +190,7 @@ def test_the_highway_help_states_the_recipe_it_runs() -> None:
         f"{config.image_px}x{config.image_px} camera at {config.camera_hz} Hz",
         f"a {config.sim_hz} Hz IMU",
         f"{sensors.gnss_hz:g} Hz GNSS",
-        f"speed at {sensors.can_hz} Hz",
+        f"{sensors.can_hz} Hz speed report",
         f"the first {config.warmup_s:g} s after reset are dropped",
     ):
         assert phrase in text

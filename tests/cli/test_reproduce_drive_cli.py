@@ -63,7 +63,15 @@ def test_every_cell_is_trained_and_driven_for_each_seed(drive_run: tuple[Path, s
     results = json.loads((out / "results.json").read_text())
     assert results["experiment"] == "drive" and results["profile"] == "quick" and results["episodes"] == 1
     assert set(results["drive_by_state"]) == {"ego", "paper"}
-    assert set(results["baselines"]) == {"expert", "straight"}
+    assert set(results["baselines"]) == {"expert", "oracle", "copycat", "straight"}
+    assert (
+        results["eval_seeds"]
+        and results["train_seeds"]
+        and not set(results["eval_seeds"]) & set(results["train_seeds"])
+    )  # no evaluation episode is a training episode
+    for values in results["baselines"].values():
+        low, high = values["route_completion_ci"]
+        assert low <= values["route_completion"] <= high and "infractions_per_km" in values
     for state in ("ego", "paper"):
         for mode in ("none", "late", "early"):
             cell = results["drive_by_state"][state][mode]
@@ -71,6 +79,7 @@ def test_every_cell_is_trained_and_driven_for_each_seed(drive_run: tuple[Path, s
             assert len(per_seed) == 2 and all(0.0 <= v <= 1.0 for v in per_seed)
             assert cell["route_completion_mean"] == pytest.approx(sum(per_seed) / 2)
             assert {"offroad_per_km_mean", "distance_m_std", "waypoint_val_loss_mean"} <= set(cell)
+            assert {"route_completion_ci", "infractions_per_km_mean", "infractions_per_km_ci"} <= set(cell)
     # none reads no state: one run serves both forms
     assert results["drive_by_state"]["paper"]["none"] == results["drive_by_state"]["ego"]["none"]
     for name in ("ae", "karnet-none", "karnet-late-ego", "waypoints-early-paper"):
@@ -86,13 +95,13 @@ def test_the_report_holds_the_table_with_the_baselines_and_every_mode(drive_run:
     table = json.loads((out / "results.json").read_text())["drive_table"]
     assert table in report and "| policy | route completion |" in output
     rows = [line for line in table.splitlines()[2:]]
-    assert len(rows) == 7  # expert, straight, none, late / early x ego / paper
-    assert rows[0].startswith("| expert") and rows[1].startswith("| straight")
-    assert rows[2].startswith("| KARNet, no EKF state") and rows[3].startswith("| KARNet, late fusion (ego)")
+    assert len(rows) == 9  # expert, oracle, copycat, straight, none, late / early x ego / paper
+    assert [r.split(":")[0] for r in rows[:4]] == ["| expert", "| oracle", "| copycat", "| straight"]
+    assert rows[4].startswith("| KARNet, no EKF state") and rows[5].startswith("| KARNet, late fusion (ego)")
     reread = json.loads((out / "results.json").read_text())  # sorted keys: the rows keep their order
     assert drive_table(reread) == table.splitlines()
     assert " ± " not in "".join(drive_table(reread | {"seeds": 1}))  # one seed has no spread
-    assert "KARNet, early fusion (paper)" in table and " ± " in rows[2]
+    assert "KARNet, early fusion (paper)" in table and " ± " in rows[4]
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
     assert len(links) == 5 and all((out / link).is_file() for link in links)  # waypoints.png per cell
 

@@ -1,4 +1,4 @@
-"""The model policy's state features: online, the dataset's own ego computation (stages.ego)."""
+"""The closed loop's observations (each frame's state as the dataset computes it) and the reference policies."""
 
 from __future__ import annotations
 
@@ -6,10 +6,14 @@ from typing import Any
 
 import numpy as np
 
-from karnet_data.stages.ego import ego_states
 from karnet_models.driving.policy import states_of
 from karnet_models.experiment.closed_loop.environment import DriveConfig, run_episode
-from karnet_models.experiment.closed_loop.policies import Observation, StraightPolicy
+from karnet_models.experiment.closed_loop.policies import (
+    Observation,
+    OraclePolicy,
+    StraightPolicy,
+    arc_waypoints,
+)
 from karnet_models.windows import StateForm
 
 
@@ -29,23 +33,30 @@ def _episode() -> list[Observation]:
     return [obs for obs in policy.seen if not np.isnan(obs.corrected).any()]
 
 
-def test_ego_states_of_each_window_are_those_of_the_whole_drive_as_the_dataset_computes_them() -> None:
+def test_each_frame_keeps_the_state_it_had_when_it_was_observed() -> None:
     seen = _episode()
-    assert len(seen) >= 30 and all(obs.gyro_usable for obs in seen)
-    t = np.array([obs.t_ns[-1] for obs in seen])
-    whole = ego_states(
-        t,
-        np.array([obs.corrected[-1] for obs in seen]),
-        np.array([obs.predicted[-1] for obs in seen]),
-        np.array([obs.imu[-1] for obs in seen]),
-        gyro_usable=True,
-    )  # what stages.drive computes over an episode's frames
+    assert len(seen) >= 30
+    newest = [states_of(obs, StateForm.EGO) for obs in seen]  # (T, 4) corrected, predicted per window
     for k, obs in enumerate(seen[3:], start=3):
         corrected, predicted = states_of(obs, StateForm.EGO)  # the window of frames k-3 .. k
-        np.testing.assert_allclose(corrected, whole[0][k - 3 : k + 1], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(predicted, whole[1][k - 3 : k + 1], rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(corrected, np.array([newest[j][0][-1] for j in range(k - 3, k + 1)]))
+        np.testing.assert_array_equal(predicted, np.array([newest[j][1][-1] for j in range(k - 3, k + 1)]))
     speeds = np.array([obs.speed_mps for obs in seen])
-    assert np.abs(whole[0][:, 0] - speeds).max() < 0.5  # the EKF's speed against the CAN speed
+    ekf_speed = np.array([state[0][-1, 0] for state in newest])
+    assert np.abs(ekf_speed - speeds).max() < 0.5  # the EKF's speed against the CAN speed
+
+
+def test_the_copycat_extends_the_current_arc() -> None:
+    np.testing.assert_allclose(arc_waypoints(10.0, 0.0), [[5.0, 0.0], [10.0, 0.0]])
+    radius = 20.0
+    points = arc_waypoints(10.0, 10.0 / radius)  # a left turn of radius 20 m
+    np.testing.assert_allclose(np.hypot(points[:, 0], points[:, 1] - radius), radius)  # on the circle
+    assert (points[:, 1] > 0).all()
+
+
+def test_the_oracle_completes_a_route_through_the_models_pid() -> None:
+    result = run_episode(OraclePolicy(), DriveConfig(route_m=60.0, time_limit_s=10.0), seed=4)
+    assert result.route_completion == 1.0 and not result.offroad
 
 
 def test_paper_states_are_the_online_ekf_rows_as_they_are() -> None:

@@ -5,10 +5,14 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from karnet_data.sources.highway.rollout import HighwayConfig
+import pytest
+
+from karnet_data.errors import ConfigError
+from karnet_data.sources.highway.rollout import HighwayConfig, recipe_seeds
 from karnet_models.experiment import recipes
 from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
-from karnet_models.experiment.closed_loop.episodes import episode_seeds, summarise_episodes
+from karnet_models.experiment.closed_loop.episodes import check_disjoint, episode_seeds, summarise_episodes
+from karnet_models.experiment.stats import drive_intervals
 
 
 def test_the_drive_recipe_is_the_highway_recipe_with_the_measured_steering_impulses() -> None:
@@ -16,7 +20,8 @@ def test_the_drive_recipe_is_the_highway_recipe_with_the_measured_steering_impul
         drive = recipes.drive_recipe(profile)
         assert drive.steering_impulse_rad == recipes.DRIVE_STEERING_IMPULSE_RAD > 0
         assert dataclasses.replace(drive, steering_impulse_rad=0.0) == recipes.highway_recipe(profile)
-    assert recipes.highway_recipe("quick") == recipes.highway_recipe("standard") == HighwayConfig()
+    assert recipes.highway_recipe("quick") == HighwayConfig()
+    assert recipes.highway_recipe("standard") == HighwayConfig(episodes=70, steps=100)  # >= 10 test episodes
     assert (recipes.highway_recipe("paper").episodes, recipes.highway_recipe("paper").steps) == (30, 400)
 
 
@@ -42,3 +47,25 @@ def test_infractions_are_counted_per_km_of_all_episodes_together() -> None:
     assert summary["episodes"] == 2 and summary["collisions_per_km"] == 1 / 0.2
     assert summary["route_completion"] == (1.0 + 1 / 3) / 2 and summary["offroad_per_km"] == 0.0
     assert math.isinf(summarise_episodes([_result(0.0)])["collisions_per_km"])  # no distance, no rate
+
+
+def test_evaluation_seeds_are_never_a_training_episodes_seed() -> None:
+    evaluation = set(episode_seeds(0, 200)) | set(episode_seeds(7, 200))
+    for recipe_seed in range(20):  # the recipes people build: --seed 0.. with up to 500 episodes
+        trained = recipe_seeds(HighwayConfig(seed=recipe_seed, episodes=500))
+        assert evaluation.isdisjoint(trained)
+        check_disjoint(sorted(evaluation), trained)
+    assert episode_seeds(0, 5) != recipe_seeds(HighwayConfig(seed=0, episodes=5))  # the old stream's clash
+    with pytest.raises(ConfigError, match="training episodes of the dataset; pass another --seed"):
+        check_disjoint([1, 2, 3], [3, 4])
+
+
+def test_drive_intervals_cover_the_mean_and_shrink_with_more_episodes() -> None:
+    rng = [0.2, 1.0, 0.6, 0.9, 0.4, 1.0, 0.7, 0.3]
+    few = [[{"route_completion": r, "distance_m": 150 * r, "collision": r < 0.5, "offroad": False} for r in rng]]
+    many = [few[0] * 5]
+    low, high = drive_intervals(few)["route_completion_ci"]
+    assert low < sum(rng) / len(rng) < high
+    wide, narrow = high - low, (lambda ci: ci[1] - ci[0])(drive_intervals(many)["route_completion_ci"])
+    assert narrow < wide
+    assert drive_intervals(few) == drive_intervals(few)  # a fixed generator: the same interval

@@ -27,6 +27,7 @@ MICRO = ExperimentConfig(
     eval_batch_size=8,
     quality_windows=8,
     bootstrap=50,
+    label_ahead_s=(0.0, 0.1),  # two frames: the micro episodes' test blocks are short
 )
 
 
@@ -48,7 +49,22 @@ def test_results_hold_every_mode_state_and_baseline_for_each_seed(quick_run: tup
     assert set(results["fusion_by_state"]) == {"ego", "paper"}
     assert results["fusion"] == results["fusion_by_state"]["ego"]
     assert set(results["fusion"]) == {"none", "late", "early"}
-    assert set(results["baselines"]) == {"ekf_only_ego", "ekf_only_paper", "latent_only", "majority_class"}
+    easy = {"previous_action", "state_rule"}
+    assert (
+        set(results["baselines"])
+        == {"ekf_only_ego", "ekf_only_paper", "latent_only", "majority_class"} | easy
+    )
+    for name in easy:  # the learning-free answers, each with its spread over seeds
+        assert {"balanced_accuracy_mean", "balanced_accuracy_std", "accuracy_mean"} <= set(
+            results["baselines"][name]
+        )
+    assert set(results["label_ahead"]) == {"0", "0.1"} and results["label_ahead_s"] == 0.0
+    ahead = results["label_ahead"]["0.1"]
+    assert (
+        ahead["label_ahead_s"] == 0.1 and ahead["test_windows"] < results["label_ahead"]["0"]["test_windows"]
+    )
+    assert set(ahead["baselines"]) == set(results["baselines"])
+    assert results["label_ahead"]["0"]["fusion_by_state"] == results["fusion_by_state"]
     for mode in results["fusion"].values():
         assert len(mode["balanced_accuracy_per_seed"]) == 2
         assert mode["balanced_accuracy_mean"] == pytest.approx(sum(mode["balanced_accuracy_per_seed"]) / 2)
@@ -68,7 +84,14 @@ def test_the_report_states_a_verdict_with_intervals_for_each_state_form(quick_ru
     report = (out / "report.md").read_text()
     for state in ("ego", "paper"):
         comparison = results["comparison"][state]
-        for pair in ("late-none", "early-late", "early-none", "late-ekf_only"):
+        for pair in (
+            "late-none",
+            "early-late",
+            "early-none",
+            "late-ekf_only",
+            "early-previous_action",
+            "none-state_rule",
+        ):
             d = comparison["differences"][pair]
             assert d["low"] <= d["high"] and d["seeds"] == 2
         assert comparison["sentence"] in report and comparison["sentence"] in " ".join(stdout.split())
@@ -93,7 +116,7 @@ def test_a_rerun_reuses_the_dataset_and_gives_the_same_numbers(quick_run: tuple[
         result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
     assert result.exit_code == 0 and "reusing the dataset" in result.output
     second = json.loads((out / "results.json").read_text())
-    for key in ("fusion_by_state", "baselines", "autoencoder", "comparison"):
+    for key in ("fusion_by_state", "baselines", "autoencoder", "comparison", "label_ahead"):
         assert second[key] == first[key], key
 
 
@@ -104,6 +127,7 @@ def test_the_profiles_fit_their_budgets_and_keep_the_paper_head() -> None:
         assert profile.classifier.max_steps == 3000 and profile.classifier.eval_every == 100
         assert profile.classifier.batch_size == 64 and profile.classifier.lr == 1e-3
     assert QUICK.autoencoder.image_size == STANDARD.autoencoder.image_size == 64
+    assert STANDARD.label_ahead_s == (0.0, 0.5) and QUICK.label_ahead_s == (0.0,)
     assert ExperimentConfig().autoencoder == AutoencoderConfig()  # the paper's, for a GPU
 
 

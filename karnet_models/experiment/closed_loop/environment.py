@@ -1,13 +1,23 @@
-"""One closed-loop episode in highway-env: the ingest camera, sensors and EKF, online, under a policy.
+"""One closed-loop episode in highway-env: the ingest camera, sensors and state, online, under a policy.
 
-One episode: reset with a seed, warm up under highway-env's IDM autopilot (traffic settles, the online
-EKF starts), then hand the ego to the policy at the camera rate (the control is held between frames).
-The camera starts `window - 1` frames before the hand-over, so the first decision sees a whole window
-like every training window; each frame keeps the online EKF's state at its own time and the newest IMU
-sample then (`policies.Observation`). The command is the route planner's: the route of an episode is
-the loop of lanes ahead and asks for no lane change, so it is FOLLOW throughout, as in the dataset,
-where LEFT and RIGHT mark the autopilot's lane changes and a curve is FOLLOW. Sensors are the highway
-source's `sensors.py`, drawn one sample at a time.
+One episode: reset with a seed and start where ingest starts an episode (`rollout.start_episode`: a
+random point of the track), warm up under highway-env's IDM autopilot for the same `warmup_s` as ingest
+(traffic settles, the online EKF starts; the expert decides at the camera rate, as in the data), then
+hand the ego to the policy, which decides at the camera rate (the control is held between frames). The
+camera starts `window - 1` frames before the hand-over, so the first decision sees a whole window like
+every training window.
+
+What each frame knows comes from `stages.observe.FrameObserver`, the code that makes the dataset's state
+columns: the sensors of `sources.highway.sensors` are drawn one sample at a time and fed as they would
+arrive (an IMU sample stamped at the end of the step it measures), and the frame's state is asked at its
+stamp. The command is the route planner's: the route of an episode is the loop of lanes ahead and asks
+for no lane change, so it is FOLLOW throughout, as in the dataset, where LEFT and RIGHT mark the
+autopilot's lane changes and a curve is FOLLOW.
+
+The expert stays on board after the hand-over as a shadow (the IDM vehicle, moved to the car's state at
+each decision and asked, never driven): `Observation.expert_plan` is its plan from the state the policy
+reached (`sources.highway.expert.expert_plan`), what the oracle follows and DAgger labels with; no
+trained model reads it.
 
 Metrics (from the hand-over): distance_m (path length), route_completion = min(distance / route_m,
 1) until a collision, leaving the road or the time limit, mean_speed_mps, collision, offroad.
@@ -25,25 +35,29 @@ from typing import Any
 import numpy as np
 
 from karnet_data.records import FloatArray, ImageArray
+from karnet_data.sources.highway.expert import Decision, decide, execute, expert_plan
 from karnet_data.sources.highway.rollout import (
     START_NS,
     HighwayConfig,
     autopilot,
+    decision_step,
     highway_ingest_config,
     make_env,
     render_camera,
     restored_vehicle_classes,
+    start_episode,
     trajectory,
 )
-from karnet_data.sources.highway.sensors import can_streams, gnss_stream, imu_stream
-from karnet_data.stages.ekf import EkfConfig, OnlineEkf
+from karnet_data.sources.highway.sensors import gnss_stream, imu_stream
+from karnet_data.stages.ekf import EkfConfig
+from karnet_data.stages.observe import FrameObserver, FrameState
 from karnet_data.stages.targets import Command
 from karnet_models.experiment.closed_loop.policies import Control, Controls, Observation, Policy
 
 
 @dataclass(frozen=True, kw_only=True)
 class DriveConfig:
-    highway: HighwayConfig = HighwayConfig(warmup_s=3.0)
+    highway: HighwayConfig = HighwayConfig()  # ingest's defaults: the same start, warm-up and sensors
     route_m: float = 150.0  # the fixed route length of an episode
     time_limit_s: float = 40.0  # after the hand-over
     window: int = 4  # frames per observation (KARNet's T)
@@ -96,9 +110,7 @@ class _Frame:
 
     t_ns: int
     image: ImageArray
-    corrected: FloatArray  # (4,) the online EKF at t_ns; NaN before it started
-    predicted: FloatArray  # (4,)
-    imu: FloatArray  # (6,) the newest IMU sample then
+    state: FrameState
 
 
 class _Episode:
@@ -107,19 +119,23 @@ class _Episode:
     ) -> None:
         hw = config.highway
         self.env, self.policy, self.config, self.seed, self.record = env, policy, config, seed, record
-        env.reset(seed=seed % 2**31)
+        start_episode(env, hw, seed)
         self.ego = autopilot(env, np.random.default_rng([seed, 0]), hw)
         self.ego.target_speed = config.expert_speed_mps
+        self.expert = self.ego  # the IDM vehicle: the driver until the hand-over, then the shadow
         self.rng = np.random.default_rng([seed, 1])  # sensor noise
-        self.ekf = OnlineEkf(config.ekf)
         self.dt_s = 1.0 / hw.sim_hz
         self.dt_ns = round(self.dt_s * 1e9)
         self.every = hw.sim_hz // hw.camera_hz
+        self.observer = FrameObserver(
+            config.ekf, period_s=self.every * self.dt_s, gyro_usable=config.ekf.attitude == "gyro"
+        )  # the simulated IMU always has a working gyro
         self.gnss_every = max(1, round(hw.sim_hz / hw.sensors.gnss_hz))
         self.can_every = max(1, round(hw.sim_hz / hw.sensors.can_hz))
-        self.log: list[list[float]] = []  # rollout._run's columns, sim axes
+        self.log: list[list[float]] = []  # rollout.trajectory's columns, sim axes
         self.frames: deque[_Frame] = deque(maxlen=config.window)
-        self.last_imu: FloatArray = np.full(6, np.nan)  # the newest sample the EKF has had
+        self.decision: Decision | None = None
+        self.plan = np.full(5, np.nan)
 
     def run(self) -> EpisodeResult:
         warmup = round(self.config.highway.warmup_s / self.dt_s)
@@ -127,25 +143,30 @@ class _Episode:
         distance = 0.0
         control: Controls = Control(0.0, 0.0)
         first_frame = warmup - (self.config.window - 1) * self.every  # a full window at the hand-over
+        driven = not self.policy.autopilot
         k = 0
         for k in range(limit):
-            if k == warmup and not self.policy.autopilot:
+            if k == warmup and driven:
                 self.ego = _plain_vehicle(self.env, self.ego)
-            frame_due = k >= first_frame and (k - warmup) % self.every == 0
-            if frame_due and not self.policy.autopilot:  # the autopilot needs no camera
-                self._observe(k)
-                if k >= warmup:
-                    control = self._decide(k)
             ego = self.ego
             state = [*ego.position, ego.heading, ego.speed]
+            self._sense(k, state)
+            if driven and k >= first_frame and (k - warmup) % self.every == 0:  # the expert needs no camera
+                self._observe(k)
+                if k >= warmup:
+                    self._ask_expert()
+                    control = self._decide(k)
             self.env.road.act()
-            if k >= warmup and not self.policy.autopilot:
+            if k < warmup or not driven:
+                if self.decision is None or decision_step(k, self.config.highway):
+                    self.decision = decide(ego)
+                execute(ego, self.decision)  # the expert, at the camera rate as in the data
+            else:
                 ego.action = {"steering": -control.steering_rad, "acceleration": control.accel_mps2}
             steering = float(ego.action["steering"])
             self.log.append(
                 [*state, steering, float(ego.action["acceleration"]), math.atan(0.5 * math.tan(steering))]
             )
-            self._sense(k)
             self.env.road.step(self.dt_s)
             if k >= warmup:
                 distance += float(np.hypot(*(ego.position - state[:2])))
@@ -165,28 +186,40 @@ class _Episode:
     def _observe(self, k: int) -> None:
         """Render frame k into the window with what is known at its time."""
         t_ns = START_NS + k * self.dt_ns
-        # Each frame keeps the EKF state of its own time, as the dataset's forward pass has it: asked
-        # later, the filter would answer with its newer state (it only propagates forward).
-        state = self.ekf.state_at(t_ns, self.every * self.dt_s)
-        nan = np.full(4, np.nan)
-        corrected, predicted = (nan, nan) if state is None else state
         image = render_camera(self.env, self.ego, self.config.highway)
-        self.frames.append(_Frame(t_ns, image, corrected, predicted, self.last_imu))
+        self.frames.append(_Frame(t_ns, image, self.observer.frame(t_ns)))
+
+    def _ask_expert(self) -> None:
+        """The shadow expert moved to the car's state and asked for its decision and plan (not driven)."""
+        expert, ego, road = self.expert, self.ego, self.env.road
+        if expert is not ego:
+            expert.position, expert.heading, expert.speed = ego.position.copy(), ego.heading, ego.speed
+            expert.on_state_update()
+            at = road.vehicles.index(ego)
+            road.vehicles[at] = expert  # it must not see the car it shadows as traffic
+            try:
+                expert.act()
+            finally:
+                road.vehicles[at] = ego
+            expert.timer += self.every * self.dt_s  # its lane-change clock runs while it is not stepped
+        self.plan = expert_plan(road, expert, decide(expert))
 
     def _decide(self, k: int) -> Controls:
         """The policy's control from the window ending at frame k (just observed)."""
         t_ns = START_NS + k * self.dt_ns
         frames = list(self.frames)
+        states = [f.state for f in frames]
         obs = Observation(
             frames=[f.image for f in frames],
             t_ns=np.array([f.t_ns for f in frames], np.int64),
-            corrected=np.array([f.corrected for f in frames]),
-            predicted=np.array([f.predicted for f in frames]),
-            imu=np.array([f.imu for f in frames]),
-            gyro_usable=self.config.ekf.attitude == "gyro",  # the simulated IMU always has a gyro
+            corrected=np.array([s.corrected for s in states]),
+            predicted=np.array([s.predicted for s in states]),
+            ego_corrected=np.array([s.ego_corrected for s in states]),
+            ego_predicted=np.array([s.ego_predicted for s in states]),
             speed_mps=float(self.ego.speed),
             command=int(Command.FOLLOW),  # the route's: see the module docstring
             dt_s=self.every * self.dt_s,
+            expert_plan=self.plan.copy(),
         )
         control = self.policy.act(obs)
         if self.record is not None:
@@ -194,21 +227,19 @@ class _Episode:
             self.record(step)
         return control
 
-    def _sense(self, k: int) -> None:
-        """Sample k-1's sensors, complete once step k's action is known (IMU: velocity k-1 -> k)."""
-        if k == 0:
-            return
-        traj = trajectory(np.array(self.log[-2:]), self.config.highway, self.dt_s)
-        t_ns = START_NS + (k - 1) * self.dt_ns
-        sensors = self.config.highway.sensors
-        self.last_imu = imu_stream(traj, self.config.highway.sim_hz, sensors, self.rng).values[0]
-        self.ekf.imu(t_ns, self.last_imu)
-        if (k - 1) % self.gnss_every == 0:
-            lla = gnss_stream(traj, self.config.highway.sim_hz, sensors, self.rng).values[0]
-            self.ekf.gnss(t_ns, (float(lla[0]), float(lla[1]), float(lla[2])))
-        if (k - 1) % self.can_every == 0:
-            speed = can_streams(traj, self.config.highway.sim_hz, sensors)["speed"].values[0, 0]
-            self.ekf.speed(t_ns, float(speed))
+    def _sense(self, k: int, state: list[float]) -> None:
+        """The samples stamped at step k, as ingest draws them: the IMU of step [k-1, k] (complete now that
+        step k-1 is driven), and the fix and speed report of the state at k."""
+        hw, sensors, t_ns = self.config.highway, self.config.highway.sensors, START_NS + k * self.dt_ns
+        now = np.array([[*state, math.nan, math.nan, math.nan]])
+        if len(self.log) >= 2:
+            rows = trajectory(np.vstack([np.array(self.log[-2:]), now]), hw, self.dt_s)
+            self.observer.imu(t_ns, imu_stream(rows, hw.sim_hz, sensors, self.rng).values[0])
+        if k % self.gnss_every == 0:
+            lla = gnss_stream(trajectory(now, hw, self.dt_s), hw.sim_hz, sensors, self.rng).values[0]
+            self.observer.gnss(t_ns, (float(lla[0]), float(lla[1]), float(lla[2])))
+        if k % self.can_every == 0:
+            self.observer.speed(t_ns, float(state[3]))
 
 
 def _plain_vehicle(env: Any, ego: Any) -> Any:

@@ -1,11 +1,16 @@
 """The episodes of `karnet eval-drive` and of the drive table: their seeds, driving them, their summary.
 
 Every policy is driven on the same seeds (`episode_seeds`), so every row of a comparison meets the same
-traffic and sensor noise.
+traffic and sensor noise, and none is a seed any training episode used (`check_disjoint` against the
+dataset's `train_seeds`). An episode starts at a random point of the track (`rollout.start_episode`), so
+the hand-overs spread around the whole loop, as the dataset's episodes do. An infraction is a collision
+or leaving the road (each ends the episode): `infractions_per_km` counts them per km driven, as the
+paper's CARLA table does.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -13,19 +18,45 @@ from typing import Any
 
 import numpy as np
 
+from karnet_data.config import from_dict
+from karnet_data.errors import ConfigError
+from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.sources.highway.rollout import HighwayConfig, recipe_seeds
 from karnet_data.stages.targets import Command
 from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult, Step, run_episode
 from karnet_models.experiment.closed_loop.episode_mcap import DriveMcap
 from karnet_models.experiment.closed_loop.policies import Policy
+from karnet_models.experiment.stats import drive_intervals
 
 EVAL_EPISODES = 10  # `karnet eval-drive` defaults
 EVAL_SEED = 0
+# Evaluation episodes draw from a seed stream of their own ("eval"), never from a dataset's
+# (`SeedSequence(recipe seed).spawn`), so no evaluation replays a training episode's traffic.
+EVAL_STREAM = 0x6576616C
 
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
-    """The seeds of `episodes` episodes (`karnet eval-drive --seed`): the same for every policy."""
-    children = np.random.SeedSequence(seed).spawn(episodes)
+    """The seeds of `episodes` evaluation episodes (`karnet eval-drive --seed`): the same for every policy."""
+    children = np.random.SeedSequence([EVAL_STREAM, seed]).spawn(episodes)
     return [int(child.generate_state(1)[0]) for child in children]
+
+
+def train_seeds(ds: Dataset) -> list[int]:
+    """The episode seeds a highway dataset's recipe simulated ([] for a source without seeds)."""
+    source = ds.recipe.source or {}
+    if source.get("name") != "highway":
+        return []
+    fields = {k: v for k, v in source.items() if k != "name"}
+    return recipe_seeds(from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source"))
+
+
+def check_disjoint(eval_seeds: list[int], trained: list[int]) -> None:
+    """Refuse evaluation seeds that a training episode used."""
+    shared = sorted(set(eval_seeds) & set(trained))
+    if shared:
+        raise ConfigError(
+            f"evaluation seeds {shared[:3]} are training episodes of the dataset; pass another --seed"
+        )
 
 
 def drive_episodes(
@@ -61,6 +92,34 @@ def _episode(policy: Policy, config: DriveConfig, seed: int, mcap: Path | None) 
         return run_episode(policy, config, seed, record)
 
 
+def evaluate_policy(
+    policy: Policy,
+    config: DriveConfig,
+    *,
+    seed: int,
+    episodes: int,
+    dataset: Path | str | None = None,
+    mcap: Path | None = None,
+) -> dict[str, Any]:
+    """`karnet eval-drive`'s report: the episodes of `seed`, checked against the training seeds of
+    `dataset` (the one the policy learned from, when it learned), their summary and 95 % intervals."""
+    evaluation = episode_seeds(seed, episodes)
+    trained = train_seeds(open_dataset(dataset)) if dataset is not None else []
+    check_disjoint(evaluation, trained)
+    results = drive_episodes(policy, config, evaluation, mcap=mcap)
+    records = [dataclasses.asdict(r) for r in results]
+    return {
+        "policy": policy.name,
+        "env": config.highway.env_id,
+        "seed": seed,
+        **summarise_episodes(results),
+        **drive_intervals([records]),
+        "eval_seeds": evaluation,
+        "train_seeds": trained,
+        "records": records,
+    }
+
+
 def summarise_episodes(results: list[EpisodeResult]) -> dict[str, Any]:
     """The eval-drive metrics: means over episodes, infractions per km over the total distance."""
     km = sum(r.distance_m for r in results) / 1000.0
@@ -69,6 +128,7 @@ def summarise_episodes(results: list[EpisodeResult]) -> dict[str, Any]:
         "route_completion": float(np.mean([r.route_completion for r in results])),
         "collisions_per_km": sum(r.collision for r in results) / km if km else math.inf,
         "offroad_per_km": sum(r.offroad for r in results) / km if km else math.inf,
+        "infractions_per_km": sum(r.collision or r.offroad for r in results) / km if km else math.inf,
         "distance_m": float(np.mean([r.distance_m for r in results])),
         "mean_speed_mps": float(np.mean([r.mean_speed_mps for r in results])),
         "command_names": {c.value: c.name.lower() for c in Command},
