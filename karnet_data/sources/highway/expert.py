@@ -92,7 +92,10 @@ def place_on_track(env: Any, rng: np.random.Generator) -> bool:
         lane = road.network.get_lane(index)
         s = float(rng.uniform(0.0, lane.length))
         position = np.asarray(lane.position(s, 0.0), np.float64)
-        if all(np.linalg.norm(position - p) >= MIN_CLEARANCE_M for p in others):
+        # highway-env reads a point back by its angle on an arc, which wraps near the end of a long
+        # one: keep only points whose lane coordinates read back (the car would be "off road" there)
+        readable = abs(float(lane.local_coordinates(position)[0]) - s) < 0.5 and lane.on_lane(position)
+        if readable and all(np.linalg.norm(position - p) >= MIN_CLEARANCE_M for p in others):
             ego.position, ego.heading = position, float(lane.heading_at(s))
             ego.lane_index, ego.lane = index, lane
             ego.target_lane_index = index

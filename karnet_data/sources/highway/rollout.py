@@ -346,22 +346,36 @@ def autopilot(env: Any, rng: np.random.Generator, config: HighwayConfig) -> Any:
     return auto
 
 
+START_ATTEMPTS = 4  # starts tried for an episode whose ego crashes before its first frame
+
+
 def simulate(config: HighwayConfig, seed: int) -> _Rollout:
-    """Run one episode: record the ego state every step and render every camera step."""
-    rng = np.random.default_rng([seed, 0])
+    """Run one episode: record the ego state every step and render every camera step.
+
+    An ego that crashes during the warm-up, before any frame (a start in front of faster traffic),
+    starts again elsewhere: the next of START_ATTEMPTS seeded starts, so the episode still has frames
+    and the same seed still gives the same episode."""
     with restored_vehicle_classes():
         env = make_env(config)
         try:
-            return _run(env.unwrapped, config, seed, rng)
+            for attempt in range(START_ATTEMPTS):
+                rollout = _run(env.unwrapped, config, seed, np.random.default_rng([seed, 0]), attempt)
+                if rollout.frames:
+                    return rollout
         finally:
             env.close()
+    raise SourceError(
+        f"highway episode seed {seed}: the ego crashed before its first frame from {START_ATTEMPTS} starts; "
+        "try another --seed"
+    )
 
 
-def start_episode(env: Any, config: HighwayConfig, seed: int) -> None:
-    """Reset with the episode's seed and, for `start="track"`, move the ego to its seeded start."""
+def start_episode(env: Any, config: HighwayConfig, seed: int, attempt: int = 0) -> None:
+    """Reset with the episode's seed and, for `start="track"`, move the ego to its seeded start (the
+    `attempt`-th one)."""
     env.reset(seed=seed % 2**31)
     if config.start == "track":
-        place_on_track(env, np.random.default_rng([seed, 3]))
+        place_on_track(env, np.random.default_rng([seed, 3] if attempt == 0 else [seed, 3, attempt]))
 
 
 def decision_step(k: int, config: HighwayConfig) -> bool:
@@ -369,8 +383,8 @@ def decision_step(k: int, config: HighwayConfig) -> bool:
     return (k - round(config.warmup_s * config.sim_hz)) % (config.sim_hz // config.camera_hz) == 0
 
 
-def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator) -> _Rollout:
-    start_episode(env, config, seed)
+def _run(env: Any, config: HighwayConfig, seed: int, rng: np.random.Generator, attempt: int = 0) -> _Rollout:
+    start_episode(env, config, seed, attempt)
     ego = autopilot(env, rng, config)
     every = config.sim_hz // config.camera_hz
     warmup = round(config.warmup_s * config.sim_hz)
