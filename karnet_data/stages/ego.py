@@ -72,7 +72,12 @@ class EgoTracker:
         self._previous: tuple[int, float] | None = None  # (t_ns, ψ) of the previous frame with a state
 
     def step(
-        self, t_ns: int, corrected: FloatArray, predicted: FloatArray, imu: FloatArray, attitude_yaw_rad: float
+        self,
+        t_ns: int,
+        corrected: FloatArray,
+        predicted: FloatArray,
+        imu: FloatArray,
+        attitude_yaw_rad: float,
     ) -> tuple[FloatArray, FloatArray]:
         """(ego_corrected, ego_predicted) of the frame at t_ns; NaN rows where the EKF has no state.
 
@@ -127,7 +132,8 @@ def ego_states(
     tracker = EgoTracker(gyro_usable=gyro_usable, period_s=period_s)
     yaw = np.zeros(len(t_ns)) if attitude_yaw_rad is None else attitude_yaw_rad
     pairs = [
-        tracker.step(int(t_ns[k]), corrected[k], predicted[k], imu[k], float(yaw[k])) for k in range(len(t_ns))
+        tracker.step(int(t_ns[k]), corrected[k], predicted[k], imu[k], float(yaw[k]))
+        for k in range(len(t_ns))
     ]
     if not pairs:
         return np.zeros((0, EGO_SIZE)), np.zeros((0, EGO_SIZE))

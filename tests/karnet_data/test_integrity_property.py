@@ -41,7 +41,12 @@ def caught(root: Path, relpath: str) -> str:
     return " ".join(lines)
 
 
-@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(data=st.data())
 def test_a_flipped_bit_anywhere_is_named(damaged: Path, data: st.DataObject) -> None:
     files = [f for f in listed(damaged) if f != MANIFEST_PATH]

@@ -62,7 +62,9 @@ def test_evaluation_seeds_are_never_a_training_episodes_seed() -> None:
 
 def test_drive_intervals_cover_the_mean_and_shrink_with_more_episodes() -> None:
     rng = [0.2, 1.0, 0.6, 0.9, 0.4, 1.0, 0.7, 0.3]
-    few = [[{"route_completion": r, "distance_m": 150 * r, "collision": r < 0.5, "offroad": False} for r in rng]]
+    few = [
+        [{"route_completion": r, "distance_m": 150 * r, "collision": r < 0.5, "offroad": False} for r in rng]
+    ]
     many = [few[0] * 5]
     low, high = drive_intervals(few)["route_completion_ci"]
     assert low < sum(rng) / len(rng) < high

@@ -84,7 +84,9 @@ def place_on_track(env: Any, rng: np.random.Generator) -> bool:
     """Move the ego (before the autopilot takes it) to a uniformly random point of the road network, at
     least MIN_CLEARANCE_M from every other vehicle; False (left where it was) when no such point is found."""
     road, ego = env.road, env.vehicle
-    lanes = [(a, b, i) for a, ends in road.network.graph.items() for b, ls in ends.items() for i in range(len(ls))]
+    lanes = [
+        (a, b, i) for a, ends in road.network.graph.items() for b, ls in ends.items() for i in range(len(ls))
+    ]
     lengths = np.array([road.network.get_lane(index).length for index in lanes])
     others = [v.position for v in road.vehicles if v is not ego]
     for _ in range(START_TRIES):

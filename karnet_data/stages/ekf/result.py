@@ -30,7 +30,9 @@ class EkfResult:
     fix_residual_rms_m: float  # horizontal, posterior at each update fix; 0.0 without updates
 
 
-def log_summary(imu: Stream, gnss: Stream, frame_t_ns: Int64Array, result: EkfResult, config: EkfConfig) -> None:
+def log_summary(
+    imu: Stream, gnss: Stream, frame_t_ns: Int64Array, result: EkfResult, config: EkfConfig
+) -> None:
     logger.info(
         "EKF (%s): %d IMU samples, %d of %d fixes used, %d frame(s) before initialisation, "
         "fix residual RMS %.2f m, %d GNSS gap(s) over %.1f s (longest %.1f s)",
