@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal
 import typer
 
 from .common import console, fails_cleanly, progress_bar
+from .help_text import App
 from .options import (
     MAX_SEED,
     Attitude,
@@ -29,7 +30,7 @@ from .options import (
     metavar,
 )
 
-app = typer.Typer(help="Build a versioned dataset from a source.", no_args_is_help=True)
+app = App(help="Build a versioned dataset from a source.", no_args_is_help=True)
 
 SplitSeed = Annotated[
     int,
@@ -114,23 +115,55 @@ def highway(
         ),
     ] = 0,
     env: Annotated[
-        str, typer.Option("--env", help="highway-env environment id (racetrack-v0 fills the nine classes).")
+        str,
+        typer.Option(
+            "--env", metavar="ID", help="highway-env environment id (racetrack-v0 fills the nine classes)."
+        ),
     ] = "racetrack-v0",
     view: Annotated[
         View,
         typer.Option(
             parser=choice(View, "--view"),
             metavar=metavar(View),
-            help="heading-up (like a forward camera) or world (top-down, north up).",
+            help="heading-up (top-down, the heading up), world (top-down, north up) or front (a pinhole "
+            "camera on the car, looking ahead: road, lane markings, other cars, horizon and sky).",
         ),
     ] = View.HEADING_UP,
+    camera_height_m: Annotated[
+        float | None,
+        typer.Option(
+            min=0.2,
+            max=10.0,
+            help="--view front: the camera's height above the road in m.",
+            show_default="1.5",
+        ),
+    ] = None,
+    camera_pitch_deg: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=20.0,
+            help="--view front: the camera's downward pitch in degrees.",
+            show_default="3.0",
+        ),
+    ] = None,
+    camera_hfov_deg: Annotated[
+        float | None,
+        typer.Option(
+            min=10.0,
+            max=150.0,
+            help="--view front: the horizontal (and, the frame square, vertical) field of view in degrees ",
+            show_default="60.0",
+        ),
+    ] = None,
     start: Annotated[
         str | None,
         typer.Option(
             "--start",
+            metavar="<track|env>",
             help="Where each episode starts: track = a random point of the road network (closed tracks: the "
-            "episodes cover the whole loop), env = where highway-env puts the ego (open roads) "
-            "(default track on racetrack-*, env elsewhere).",
+            "episodes cover the whole loop), env = where highway-env puts the ego (open roads).",
+            show_default="track on racetrack-*, env elsewhere",
         ),
     ] = None,
     gnss_sigma_m: Annotated[
@@ -159,6 +192,7 @@ def highway(
     a 50 Hz speed report, all seeded, each sample stamped at the end of what it measures; the labels
     are the autopilot's decisions (at the camera rate) and plans; the first 3 s after reset are dropped.
     """
+    from karnet_data.sources.highway.front_camera import FrontCameraConfig
     from karnet_data.sources.highway.rollout import (
         HighwayConfig,
         HighwaySource,
@@ -169,13 +203,24 @@ def highway(
 
     if start is not None and start not in ("track", "env"):
         raise typer.BadParameter(f"--start {start!r}: choose track or env", param_hint="--start")
+    camera = (camera_height_m, camera_pitch_deg, camera_hfov_deg)
+    if any(value is not None for value in camera) and view is not View.FRONT:
+        raise typer.BadParameter("the --camera-* options set the forward camera: add --view front")
+    default = FrontCameraConfig()
     config = HighwayConfig(
         env_id=env,
         start=start or ("track" if env.startswith("racetrack") else "env"),  # type: ignore[arg-type]
         episodes=episodes,
         steps=steps,
         seed=seed,
-        view="heading_up" if view is View.HEADING_UP else "world",
+        view={View.HEADING_UP: "heading_up", View.WORLD: "world", View.FRONT: "front"}[view],  # type: ignore[arg-type]
+        front=FrontCameraConfig(
+            height_m=default.height_m if camera_height_m is None else camera_height_m,
+            pitch_deg=default.pitch_deg if camera_pitch_deg is None else camera_pitch_deg,
+            hfov_deg=default.hfov_deg if camera_hfov_deg is None else camera_hfov_deg,
+        )
+        if view is View.FRONT
+        else None,
         steering_impulse_rad=steering_impulse_rad,
         sensors=SensorConfig(gnss_sigma_m=gnss_sigma_m),
     )
@@ -260,7 +305,8 @@ def rosbag(
     ],
     out: DatasetOut,
     camera: Annotated[
-        str | None, typer.Option("--camera", help="A camera choice of the topic map, if it has any.")
+        str | None,
+        typer.Option("--camera", metavar="NAME", help="A camera choice of the topic map, if it has any."),
     ] = None,
     join_gap_s: JoinGap = 5.0,
     workers: BuildWorkers = 1,

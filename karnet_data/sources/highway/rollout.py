@@ -3,7 +3,8 @@
 The ego vehicle is replaced by an IDM/MOBIL vehicle (highway-env's autopilot, like the CARLA autopilot in
 the paper), whose target speed is redrawn every few seconds so that it brakes and accelerates; on the
 racetrack it also steers through the curves, which fills the nine action classes. Each simulation step
-is one IMU sample; every few steps a heading-up "front camera" frame is rendered. Virtual sensors
+is one IMU sample; every few steps a camera frame is rendered (`view`: highway-env's top-down render,
+heading-up or north-up, or a forward pinhole camera on the ego, front_camera.py). Virtual sensors
 (`sensors.py`) turn the motion into the same streams a real bag gives, so the sim takes the same path;
 one more stream, the ego's lane changes (`lanes.py`), is what the targets' command comes from.
 
@@ -48,6 +49,7 @@ from karnet_data.records import (
 )
 from karnet_data.sources.base import Source
 from karnet_data.sources.highway.expert import Decision, decide, execute, expert_plan, place_on_track
+from karnet_data.sources.highway.front_camera import FrontCameraConfig, render_front
 from karnet_data.sources.highway.lanes import lane_change_side
 from karnet_data.sources.highway.perturb import steering_impulses
 from karnet_data.sources.highway.sensors import (
@@ -89,8 +91,11 @@ class HighwayConfig:
     # where the ego starts: "track" = a uniformly random point of the road network (closed tracks such
     # as racetrack-v0: the episodes cover the whole loop); "env" = where highway-env puts it (open roads)
     start: Literal["track", "env"] = "track"
-    view: Literal["heading_up", "world"] = "heading_up"
+    # heading_up / world: highway-env's top-down render (rotated heading-up, or north-up); front: a
+    # pinhole camera on the ego (front_camera.py), whose settings are `front`
+    view: Literal["heading_up", "world", "front"] = "heading_up"
     image_px: int = 256
+    front: FrontCameraConfig | None = None  # view "front" only; None there: the defaults at image_px
     scaling_px_per_m: float = 5.5
     other_vehicles: int = 8
     target_speed_mps: tuple[float, float] = (4.0, 12.0)  # ego target speed redrawn from U(low, high) ...
@@ -113,6 +118,14 @@ class HighwayConfig:
             raise ConfigError(f"steering_impulse_rad must be in 0..0.5, got {self.steering_impulse_rad}")
         if not 0 < self.target_speed_mps[0] <= self.target_speed_mps[1]:
             raise ConfigError(f"target_speed_mps must be 0 < low <= high, got {self.target_speed_mps}")
+        if self.view != "front" and self.front is not None:
+            raise ConfigError(f"front (the forward camera's settings) is for view 'front', not {self.view!r}")
+        if self.view == "front" and self.front is None:
+            object.__setattr__(self, "front", FrontCameraConfig(image_px=self.image_px))  # recorded whole
+        if self.front is not None and self.front.image_px != self.image_px:
+            raise ConfigError(
+                f"front.image_px ({self.front.image_px}) must equal image_px ({self.image_px}): one frame size"
+            )
 
 
 @dataclass(frozen=True)
@@ -235,6 +248,8 @@ class HighwaySource:
 
     def describe(self) -> dict[str, Any]:
         described: dict[str, Any] = to_dict(self.config)
+        if described["front"] is None:  # a top-down view: its recipe (and id) as before the forward camera
+            del described["front"]
         return described
 
 
@@ -465,6 +480,9 @@ def trajectory(log: np.ndarray, config: HighwayConfig, dt: float) -> Trajectory:
 
 
 def render_camera(env: Any, ego: Any, config: HighwayConfig) -> ImageArray:
+    """The ego's camera frame in the recipe's view: (image_px, image_px) uint8 grayscale."""
+    if config.front is not None:  # view "front": drawn from the road and vehicles, no render of the env
+        return render_front(env.road, ego, config.front)
     rgb = env.render()
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     if not gray.any():

@@ -50,6 +50,24 @@ def train_seeds(ds: Dataset) -> list[int]:
     return recipe_seeds(from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source"))
 
 
+def dataset_camera(config: DriveConfig, ds: Dataset) -> DriveConfig:
+    """The closed loop with the camera a highway dataset recorded (its view, forward camera and frame
+    size), so a policy sees frames like those it learned from; other sources leave `config` as it is."""
+    source = ds.recipe.source or {}
+    if source.get("name") != "highway":
+        return config
+    fields = {k: v for k, v in source.items() if k != "name"}
+    recorded = from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source")
+    highway = dataclasses.replace(
+        config.highway,
+        view=recorded.view,
+        front=recorded.front,
+        image_px=recorded.image_px,
+        scaling_px_per_m=recorded.scaling_px_per_m,
+    )
+    return dataclasses.replace(config, highway=highway)
+
+
 def check_disjoint(eval_seeds: list[int], trained: list[int]) -> None:
     """Refuse evaluation seeds that a training episode used."""
     shared = sorted(set(eval_seeds) & set(trained))
@@ -102,9 +120,13 @@ def evaluate_policy(
     mcap: Path | None = None,
 ) -> dict[str, Any]:
     """`karnet eval-drive`'s report: the episodes of `seed`, checked against the training seeds of
-    `dataset` (the one the policy learned from, when it learned), their summary and 95 % intervals."""
+    `dataset` (the one the policy learned from, when it learned; its camera too), their summary and 95 %
+    intervals."""
     evaluation = episode_seeds(seed, episodes)
-    trained = train_seeds(open_dataset(dataset)) if dataset is not None else []
+    trained: list[int] = []
+    if dataset is not None:
+        ds = open_dataset(dataset)
+        trained, config = train_seeds(ds), dataset_camera(config, ds)
     check_disjoint(evaluation, trained)
     results = drive_episodes(policy, config, evaluation, mcap=mcap)
     records = [dataclasses.asdict(r) for r in results]
