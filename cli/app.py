@@ -8,11 +8,12 @@ from typing import Annotated
 
 import typer
 
-from . import dataset, drive, evaluate, export, ingest, reproduce, train
+from . import dataset, drive, evaluate, export, ingest, reproduce, train, world
 from . import inspect as inspect_cmd
 from .common import OneLineUsageGroup
+from .help_text import App
 
-app = typer.Typer(
+app = App(
     name="karnet",
     help=(
         "Driving logs into versioned KARNet datasets, and the KARNet world model trained on them.\n\n"
@@ -56,6 +57,7 @@ app.add_typer(export.app, name="export")
 app.add_typer(train.app, name="train")
 app.command("eval-classifier")(evaluate.eval_classifier)
 app.command("eval-drive")(drive.eval_drive)
+app.command("eval-world-model")(world.eval_world_model)
 app.command("inspect")(inspect_cmd.inspect)
 app.command("reproduce")(reproduce.reproduce)
 

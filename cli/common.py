@@ -33,11 +33,13 @@ from typer._click.exceptions import (
     ClickException,
     MissingParameter,
     NoArgsIsHelpError,
+    NoSuchOption,
     UsageError,
 )
-from typer.core import TyperGroup
 
 from karnet_data.errors import KarnetError
+
+from .help_text import HelpGroup, close_options
 
 P = ParamSpec("P")
 R = TypeVar("R")
@@ -136,7 +138,7 @@ def fails_cleanly(func: Callable[P, R]) -> Callable[P, R]:
     return wrapper
 
 
-class OneLineUsageGroup(TyperGroup):
+class OneLineUsageGroup(HelpGroup):
     """The root command group: a usage error is one line and exit 2, not Typer's boxed panel."""
 
     def main(
@@ -170,6 +172,8 @@ class OneLineUsageGroup(TyperGroup):
 def usage_line(err: UsageError) -> str:
     """`karnet ingest highway: --episodes must be >= 1, got 0`, naming the command and its --help."""
     command = err.ctx.command_path if err.ctx is not None else "karnet"
+    if isinstance(err, NoSuchOption):  # only a close match, never an unrelated one (help_text.py)
+        err.possibilities = close_options(err.option_name, err.ctx)
     message = err.format_message()
     if isinstance(err, BadParameter):
         message = _bad_parameter(err)

@@ -10,12 +10,13 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from .common import fails_cleanly, progress_bar
-from .options import AsJson, BuildWorkers, DatasetDir, Overwrite, is_remote, location
+from .help_text import App
+from .options import AsJson, BuildWorkers, DatasetDir, LocalDatasetDir, Overwrite, is_remote, location
 
 if TYPE_CHECKING:
     from karnet_data.build.rebuild import RebuildResult
 
-app = typer.Typer(help="Inspect, verify and compare datasets.", no_args_is_help=True)
+app = App(help="Inspect, verify and compare datasets.", no_args_is_help=True)
 
 
 @app.command()
@@ -106,8 +107,16 @@ def verify(root: DatasetDir) -> None:
 @app.command()
 @fails_cleanly
 def diff(
-    dir_a: Annotated[str, typer.Argument(help="The first dataset (A): a folder or a URL.")],
-    dir_b: Annotated[str, typer.Argument(help="The second dataset (B): a folder or a URL.")],
+    dir_a: Annotated[
+        str,
+        typer.Argument(metavar="A", help="The first dataset: a folder, or a URL such as s3://bucket/prefix."),
+    ],
+    dir_b: Annotated[
+        str,
+        typer.Argument(
+            metavar="B", help="The second dataset: a folder, or a URL such as s3://bucket/prefix."
+        ),
+    ],
     as_json: AsJson = False,
 ) -> None:
     """Say what differs: recipe settings, episodes, files, summary and statistics.
@@ -129,7 +138,7 @@ def diff(
 @app.command()
 @fails_cleanly
 def rebuild(
-    root: DatasetDir,
+    root: LocalDatasetDir,
     check: Annotated[
         bool,
         typer.Option("--check", help="Rebuild into a scratch folder next to DIR, compare, and remove it."),
@@ -143,7 +152,8 @@ def rebuild(
         Path | None,
         typer.Option(
             "--sources",
-            help="Folder holding the source files (searched recursively); default: next to DIR.",
+            help="Folder holding the source files (searched recursively).",
+            show_default="the folder that holds DIR, and the folders below it",
         ),
     ] = None,
 ) -> None:
@@ -199,7 +209,7 @@ def _change_words(kind: str) -> str:
 
 @app.command()
 @fails_cleanly
-def card(root: DatasetDir) -> None:
+def card(root: LocalDatasetDir) -> None:
     """Regenerate the data card (README.md) from the meta files and print its path."""
     from karnet_data.format.schema import CARD_PATH
     from karnet_data.lineage.commit import refresh_derived
@@ -212,9 +222,12 @@ def card(root: DatasetDir) -> None:
 @app.command()
 @fails_cleanly
 def show(
-    root: DatasetDir,
+    root: LocalDatasetDir,
     episode: Annotated[
-        str | None, typer.Option("--episode", "-e", help="The episode id; default: the first episode.")
+        str | None,
+        typer.Option(
+            "--episode", "-e", metavar="ID", help="The episode to draw.", show_default="the first episode"
+        ),
     ] = None,
     out: Annotated[
         Path | None,
@@ -259,7 +272,7 @@ def show(
 @app.command()
 @fails_cleanly
 def upgrade(
-    root: DatasetDir,
+    root: LocalDatasetDir,
     out: Annotated[Path, typer.Option("--out", "-o", help="The new folder for the converted dataset.")],
     overwrite: Overwrite = False,
 ) -> None:

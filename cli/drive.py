@@ -25,14 +25,17 @@ if TYPE_CHECKING:
 @fails_cleanly
 def eval_drive(
     policy: Annotated[
-        str | None, typer.Option(help="A built-in policy: expert, oracle, copycat or straight.")
+        str | None,
+        typer.Option(metavar="NAME", help="A built-in policy: expert, oracle, copycat or straight."),
     ] = None,
     model: Annotated[Path | None, typer.Option(help="The --out of `karnet train waypoints`.")] = None,
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to drive.")] = 10,  # episodes.EVAL_EPISODES
     seed: Annotated[
         int, typer.Option(min=0, max=MAX_SEED, help="Seed of the episodes' traffic and sensor noise.")
     ] = 0,
-    env: Annotated[str, typer.Option("--env", help="highway-env environment id.")] = "racetrack-v0",
+    env: Annotated[
+        str, typer.Option("--env", metavar="ID", help="highway-env environment id.")
+    ] = "racetrack-v0",
     route_m: Annotated[
         float, typer.Option(callback=finite(above=0.0), help="Route length of an episode, m.")
     ] = 150.0,
@@ -50,8 +53,9 @@ def eval_drive(
         str | None,
         typer.Option(
             "--data",
-            help="The dataset the model learned from: no evaluation episode may be one of its episodes "
-            "(default: the one --model recorded).",
+            metavar="DIR|URL",
+            help="The dataset the model learned from: no evaluation episode may be one of its episodes.",
+            show_default="the one --model recorded",
         ),
     ] = None,
     as_json: AsJson = False,

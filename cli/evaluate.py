@@ -16,7 +16,9 @@ from .options import AsJson, Data, Device, DeviceName, LoaderWorkers
 def eval_classifier(
     data: Data,
     model: Annotated[Path, typer.Option("--model", help="The --out of `karnet train classifier`.")],
-    split: Annotated[str, typer.Option(help="train, validation (or val) or test.")] = "test",
+    split: Annotated[
+        str, typer.Option(metavar="<train|validation|test>", help="The split to score (val: validation).")
+    ] = "test",
     batch_size: Annotated[int, typer.Option(min=1, help="Windows per batch.")] = 64,
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,

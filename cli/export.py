@@ -8,12 +8,13 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from .common import fails_cleanly, progress_bar
-from .options import DatasetDir, is_remote
+from .help_text import App
+from .options import LocalDatasetDir, is_remote
 
 if TYPE_CHECKING:
     from karnet_data.format.dataset import Dataset
 
-app = typer.Typer(help="Export a dataset for viewing in other tools.", no_args_is_help=True)
+app = App(help="Export a dataset for viewing in other tools.", no_args_is_help=True)
 
 
 @app.callback()
@@ -24,9 +25,9 @@ def _group() -> None:
 @app.command()
 @fails_cleanly
 def mcap(
-    root: DatasetDir,
+    root: LocalDatasetDir,
     episode: Annotated[
-        str | None, typer.Option("--episode", "-e", help="Export this episode id only.")
+        str | None, typer.Option("--episode", "-e", metavar="ID", help="Export this episode only.")
     ] = None,
     all_episodes: Annotated[bool, typer.Option("--all", help="Export every episode.")] = False,
     out: Annotated[

@@ -2,8 +2,8 @@
 
 The defaults here are literals on purpose: the libraries' config modules import pyarrow or torch, and
 `karnet --help` must stay instant. tests/cli/test_help_defaults.py compares every default a command
-shows (its `[default: ...]` or a "(default ...)" in its help) with the config dataclass it comes from,
-so a literal cannot drift from the code.
+shows (its `[default: ...]`: the option's default, or its `show_default` words where it defaults to None)
+with the config dataclass it comes from, so a literal cannot drift from the code.
 
 The Enums mirror `karnet_models` ones (`Fusion`, `ClassifierInput`, `Loss`) for the same reason; the
 same test checks that they hold the same values.
@@ -101,6 +101,7 @@ class View(enum.StrEnum):
 
     HEADING_UP = "heading-up"
     WORLD = "world"
+    FRONT = "front"
 
 
 class Camera(enum.StrEnum):
@@ -175,14 +176,20 @@ def dataset_location(text: str) -> Path:
 DatasetDir = Annotated[
     str,
     typer.Argument(
-        help="A dataset written by `karnet ingest`: a folder, or a URL such as s3://bucket/prefix."
+        metavar="DIR|URL",
+        help="A dataset written by `karnet ingest`: a folder, or a URL such as s3://bucket/prefix.",
     ),
+]
+LocalDatasetDir = Annotated[  # the commands that write into or beside a dataset, or read it as files
+    str,
+    typer.Argument(metavar="DIR", help="A dataset written by `karnet ingest`: a local folder (not a URL)."),
 ]
 DatasetOut = Annotated[
     str,
     typer.Option(
         "--out",
         "-o",
+        metavar="DIR|URL",
         help="Dataset to create: a folder, or a URL such as s3://bucket/prefix (built locally, then "
         "uploaded with its manifest last); refused if it exists, see --overwrite.",
     ),
@@ -195,8 +202,8 @@ BuildThreads = Annotated[
     typer.Option(
         "--threads",
         min=1,
-        help="Threads per worker for the frame work (decode, square, encode); output is identical "
-        "(default the cores available to the process divided among --workers).",
+        help="Threads per worker for the frame work (decode, square, encode); output is identical.",
+        show_default="the cores available to the process divided among --workers",
     ),
 ]
 Overwrite = Annotated[
@@ -240,7 +247,8 @@ AsJson = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
 # --- ROS bags ----------------------------------------------------------------------------------------
 
 BagPaths = Annotated[
-    list[Path], typer.Argument(help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them.")
+    list[Path],
+    typer.Argument(metavar="BAG", help="ROS1 .bag files, ROS2 bag folders, .mcap files, or folders of them."),
 ]
 JoinGap = Annotated[
     float,
@@ -264,38 +272,45 @@ AttitudeOpt = Annotated[
 
 # --- training and evaluation -------------------------------------------------------------------------
 # Tunable options default to None so that `--resume` can take them from the run folder (see train/);
-# the help names the default of a fresh run.
+# `show_default` names the default of a fresh run, shown as `[default: ...]` (help_text.py).
 
 Data = Annotated[
     Path,
     typer.Option(
         "--data",
         parser=dataset_location,
-        metavar="PATH|URL",
+        metavar="DIR|URL",
         help="Dataset written by `karnet ingest`: a folder, or a URL such as s3://bucket/prefix.",
     ),
 ]
 RunOut = Annotated[Path, typer.Option("--out", help="Run folder to create (or to continue with --resume).")]
 Epochs = Annotated[
-    int | None, typer.Option(min=1, help="Epochs to train (default 10, or none with --max-steps).")
+    int | None, typer.Option(min=1, help="Epochs to train.", show_default="10, or none with --max-steps")
 ]
 MaxSteps = Annotated[int | None, typer.Option(min=1, help="Stop after this many optimiser steps.")]
-BatchSize = Annotated[int | None, typer.Option(min=1, help="Windows per batch (default 64).")]
+BatchSize = Annotated[int | None, typer.Option(min=1, help="Windows per batch.", show_default="64")]
+FrameBatchSize = Annotated[  # the autoencoder trains on single frames
+    int | None, typer.Option("--batch-size", min=1, help="Frames per batch.", show_default="64")
+]
 Lr = Annotated[
     float | None,
-    typer.Option(callback=finite(above=0.0), help="Adam learning rate, decayed by a cosine (default 1e-3)."),
+    typer.Option(
+        callback=finite(above=0.0), help="Adam learning rate, decayed by a cosine.", show_default="1e-3"
+    ),
 ]
 Seed = Annotated[
     int | None,
-    typer.Option(min=0, max=MAX_SEED, help="Seed of the weights and the batch order (default 0)."),
+    typer.Option(min=0, max=MAX_SEED, help="Seed of the weights and the batch order.", show_default="0"),
 ]
-LossOpt = Annotated[LossName | None, typer.Option("--loss", help="Reconstruction loss (default msssim).")]
-Window = Annotated[int | None, typer.Option(min=1, help="Frames per window, T (default 4).")]
+LossOpt = Annotated[
+    LossName | None, typer.Option("--loss", help="Reconstruction loss.", show_default="msssim")
+]
+Window = Annotated[int | None, typer.Option(min=1, help="Frames per window, T.", show_default="4")]
 KarnetWindow = Annotated[  # KARNet predicts the next frame: a window holds at least two
-    int | None, typer.Option("--window", min=2, help="Frames per window, T (default 4).")
+    int | None, typer.Option("--window", min=2, help="Frames per window, T.", show_default="4")
 ]
 CheckpointEvery = Annotated[
-    int | None, typer.Option(min=1, help="Steps between last.pt saves (default 500).")
+    int | None, typer.Option(min=1, help="Steps between last.pt saves.", show_default="500")
 ]
 Device = Annotated[DeviceName, typer.Option(help="Where to run the model.")]
 LoaderWorkers = Annotated[int, typer.Option(min=0, help="Data-loader processes that read and decode frames.")]

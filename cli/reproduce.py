@@ -71,9 +71,9 @@ def reproduce(
         help="At most 90 minutes on a 2-core CPU: the --quick sizes trained longer, 3 seeds.",
     ),
     seeds: int | None = typer.Option(
-        None, min=1, help="Seeds (default 1 with --quick, 3 with --standard, else 5)."
+        None, min=1, help="Seeds.", show_default="1 with --quick, 3 with --standard, else 5"
     ),
-    device: str = typer.Option("auto", help="auto, cpu or cuda."),
+    device: str = typer.Option("auto", metavar="<auto|cpu|cuda>", help="Where to run the models."),
     workers: int = typer.Option(1, "--workers", "-j", min=1, help="Processes for the dataset build."),
     drive: bool = typer.Option(
         False,

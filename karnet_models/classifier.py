@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from karnet_data.format.schema import NUM_CLASSES
-from karnet_models.features import FeatureInput, FrozenFeatures, feature_width
+from karnet_models.features import FeatureInput, FrozenFeatures, feature_width, robust_scaling
 from karnet_models.karnet import KARNet, KARNetConfig
 from karnet_models.metrics import ClassWeights
 
@@ -62,9 +62,10 @@ class ActionClassifier(nn.Module):
         self.register_buffer("feature_std", torch.ones(config.in_features))
 
     def set_scaling(self, features: Tensor) -> None:
-        """Z-score the head's input with the mean and std of (N, F) train features."""
-        self.feature_mean.copy_(features.mean(dim=0))
-        self.feature_std.copy_(features.std(dim=0).clamp_min(1e-6))  # a constant feature is only centred
+        """Z-score the head's input with the (N, F) train features' robust scaling (`robust_scaling`)."""
+        mean, std = robust_scaling(features)
+        self.feature_mean.copy_(mean)
+        self.feature_std.copy_(std)
 
     def train(self, mode: bool = True) -> ActionClassifier:
         super().train(mode)

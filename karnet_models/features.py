@@ -40,7 +40,7 @@ from torch.utils.data import Dataset as TorchDataset
 from karnet_data.config import canonical_json
 from karnet_data.format.dataset import Dataset
 from karnet_models.errors import WindowError
-from karnet_models.karnet import KARNet, KARNetConfig
+from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.windows import (
     STATE_DIM,
     Batch,
@@ -54,7 +54,7 @@ from karnet_models.windows import (
 log = logging.getLogger(__name__)
 
 FEATURES_PATTERN = "features-{split}.pt"
-FEATURES_FORMAT = 1
+FEATURES_FORMAT = 2  # 2: fused modes' features hold the state beside the latents
 
 
 class FeatureInput(enum.StrEnum):
@@ -66,11 +66,29 @@ class FeatureInput(enum.StrEnum):
 def feature_width(
     kind: FeatureInput, karnet: KARNetConfig | None, window: int, state_dim: int = STATE_DIM
 ) -> int:
-    """Features per window: T x [s^c, s^p] for `ekf`, else one (`latent`) or two (`karnet`) latents."""
+    """Features per window: T x [s^c, s^p] for `ekf`, one latent for `latent`, and for `karnet` two
+    latents, plus [s^c_t, s^p_t] where the KARNet fuses the state (`sees_state`)."""
     if kind is FeatureInput.EKF:
         return window * 2 * state_dim
-    latent = (karnet or KARNetConfig()).autoencoder.latent_dim
-    return 2 * latent if kind is FeatureInput.KARNET else latent
+    config = karnet or KARNetConfig()
+    latent = config.autoencoder.latent_dim
+    if kind is FeatureInput.LATENT:
+        return latent
+    return 2 * latent + (2 * state_dim if sees_state(config) else 0)
+
+
+def sees_state(karnet: KARNetConfig) -> bool:
+    """Whether a head on this KARNet reads the state it fused beside its latents: every fused mode."""
+    return karnet.fusion is not Fusion.NONE
+
+
+def robust_scaling(features: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and std of (N, F) train features for a head's z-score, the std floored at a tenth of the
+    median one: a feature nearly constant in train (a barely trained encoder has many) would otherwise
+    scale its noise on other data by up to 1e6 (measured on the waypoint head: val L1 27 m, train 0.3 m)."""
+    std = features.std(dim=0).nan_to_num(1.0) if len(features) > 1 else torch.ones(features.shape[1])
+    floor = max(1e-6, 0.1 * float(std.median())) if std.numel() else 1e-6
+    return features.mean(dim=0), std.clamp_min(floor)
 
 
 @dataclass(frozen=True)
@@ -96,7 +114,9 @@ class FrozenFeatures:
         if self.input is FeatureInput.LATENT:
             return latents[:, -1]
         predicted = self.network.predict_latents(latents, state_c, state_p)
-        return torch.cat([predicted[:, -1], latents[:, -1]], dim=-1)  # (B, 2L): [l̂_{t+1}, l_t]
+        return with_state(
+            torch.cat([predicted[:, -1], latents[:, -1]], dim=-1), state_c, state_p, self.network.config
+        )  # (B, 2L [+ 2S]): [l̂_{t+1}, l_t (, s^c_t, s^p_t)]
 
 
 @dataclass(frozen=True)
@@ -167,7 +187,15 @@ def compute(
         for i in range(0, len(windowed), batch_size)
     ]
     features = torch.cat([torch.cat(predicted), windowed[:, -1]], dim=-1)  # (W, 2L): [l̂_{t+1}, l_t]
-    return SplitFeatures(windows.split, features, labels)
+    return SplitFeatures(windows.split, with_state(features, state_c, state_p, net.config), labels)
+
+
+def with_state(features: Tensor, state_c: Tensor, state_p: Tensor, karnet: KARNetConfig) -> Tensor:
+    """`features` with the last frame's normalised [s^c_t, s^p_t] beside them where the KARNet fuses the
+    state: the head then sees what the model fused, not only what survives in a 64-px frame ahead."""
+    if not sees_state(karnet):
+        return features
+    return torch.cat([features, state_c[:, -1].float(), state_p[:, -1].float()], dim=-1)
 
 
 def weights_digest(module: nn.Module | None) -> str:

@@ -177,6 +177,11 @@ def msssim_weights(scales: int) -> tuple[float, ...]:
 def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0, scales: int | None = None) -> Tensor:
     """Mean MS-SSIM of (N, C, H, W) predictions `x` against targets `y` (no gradient to `y`), over
     `scales` scales (None: as many as the size allows, see `msssim_scales`)."""
+    return ms_ssim_each(x, y, data_range, scales).mean()
+
+
+def ms_ssim_each(x: Tensor, y: Tensor, data_range: float = 1.0, scales: int | None = None) -> Tensor:
+    """(N,) MS-SSIM of each image of `x` against its target in `y` (mean over channels)."""
     if x.shape != y.shape or x.ndim != 4:
         raise ValueError(f"ms_ssim needs two (N, C, H, W) tensors of one shape, got {x.shape}, {y.shape}")
     levels = msssim_scales(min(x.shape[-2:])) if scales is None else scales
@@ -196,7 +201,9 @@ def ms_ssim(x: Tensor, y: Tensor, data_range: float = 1.0, scales: int | None = 
         y = F.avg_pool2d(y, kernel_size=2, padding=padding)
     terms.append(torch.relu(_ssim(x, y, c1, c2)))
     weights = x.new_tensor(weights_used)
-    return torch.prod(torch.stack(terms) ** weights[:, None, None], dim=0).mean()  # (levels, N, C) -> ()
+    return torch.prod(torch.stack(terms) ** weights[:, None, None], dim=0).mean(
+        dim=1
+    )  # (levels, N, C) -> (N,)
 
 
 def reconstruction_loss(kind: Loss, predicted: Tensor, target: Tensor) -> Tensor:

@@ -8,8 +8,7 @@ so only an option given on the command line can disagree with the run being resu
 
 from __future__ import annotations
 
-import typer
-
+from ..help_text import App
 from .ae import train_ae
 from .classifier import train_classifier
 from .karnet import train_karnet
@@ -18,7 +17,7 @@ from .waypoints import train_waypoints
 
 __all__ = ["ClassWeightsName", "LatentName", "StateName", "app"]
 
-app = typer.Typer(
+app = App(
     help="Train the autoencoder, then KARNet from it, then the action classifier on a frozen KARNet.",
     no_args_is_help=True,
 )

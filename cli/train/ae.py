@@ -8,12 +8,12 @@ import typer
 
 from ..common import fails_cleanly
 from ..options import (
-    BatchSize,
     CheckpointEvery,
     Data,
     Device,
     DeviceName,
     Epochs,
+    FrameBatchSize,
     LoaderWorkers,
     LossOpt,
     Lr,
@@ -24,14 +24,15 @@ from ..options import (
     int_list,
     power_of_two,
 )
-from .shared import LatentName, given, progress, runtime, summary
+from .shared import InitOpt, LatentName, given, progress, runtime, summary
 
 ImageSizeOpt = Annotated[
     int | None,
     typer.Option(
         "--image-size",
         callback=power_of_two(8),  # the encoder halves the side down to 4x4
-        help="Frame side: 256, 128 or 64, resized at load; the encoder's depth follows (default 256).",
+        help="Frame side: 256, 128 or 64, resized at load; the encoder's depth follows.",
+        show_default="256",
     ),
 ]
 WidthsOpt = Annotated[
@@ -39,24 +40,25 @@ WidthsOpt = Annotated[
     typer.Option(
         "--widths",
         callback=int_list,
-        help="Encoder widths, one per halving down to 4x4, e.g. 16,32,64,64 at 64 px "
-        "(default the paper's 2,4,8,16,32,64, its last ones at smaller sizes).",
+        metavar="W,W,...",
+        help="Encoder widths, one per halving down to 4x4, e.g. 16,32,64,64 at 64 px.",
+        show_default="the paper's 2,4,8,16,32,64, its last ones at smaller sizes",
     ),
 ]
 LatentOpt = Annotated[
     LatentName | None,
     typer.Option(
         "--latent",
-        help="vector = the paper's 128x1x1; spatial = the 4x4 map squeezed to 8x4x4 (default vector).",
+        help="vector = the paper's 128x1x1; spatial = the 4x4 map squeezed to 8x4x4.",
+        show_default="vector",
     ),
 ]
 MeanOffsetOpt = Annotated[
     bool | None,
     typer.Option(
         "--mean-offset/--no-mean-offset",
-        help="Decoder output = sigmoid(out + logit(mean training frame)), so it starts at the mean frame "
-        "(default on).",
-        show_default=False,
+        help="Decoder output = sigmoid(out + logit(mean training frame)), so it starts at the mean frame.",
+        show_default="mean-offset",
     ),
 ]
 
@@ -78,7 +80,7 @@ def train_ae(
     out: RunOut,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
-    batch_size: BatchSize = None,
+    batch_size: FrameBatchSize = None,
     lr: Lr = None,
     seed: Seed = None,
     loss: LossOpt = None,
@@ -90,6 +92,7 @@ def train_ae(
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
     resume: Resume = False,
+    init: InitOpt = None,
 ) -> None:
     """Pre-train the autoencoder (1x256x256 <-> 128, or smaller frames) on single frames of the train split.
 
@@ -105,7 +108,7 @@ def train_ae(
             loss=given(loss, Loss), checkpoint_every=checkpoint_every,
         ),
         image_size=image_size, widths=parse_widths(widths), latent=given(latent, Latent),
-        mean_offset=mean_offset,
+        mean_offset=mean_offset, init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     side = job.model.image_size

@@ -24,7 +24,7 @@ from ..options import (
     Seed,
     Window,
 )
-from .shared import ClassWeightsName, StateName, given, progress, runtime, summary
+from .shared import ClassWeightsName, InitOpt, StateName, given, progress, runtime, summary
 
 
 @fails_cleanly
@@ -47,7 +47,8 @@ def train_classifier(
             "--input",
             # the backslash keeps Rich from reading [predicted next latent, latent] as markup and dropping it
             help="Features: karnet = \\[predicted next latent, latent]; latent = the autoencoder latent alone; "
-            "ekf = the window's normalised EKF states alone (default karnet).",
+            "ekf = the window's normalised EKF states alone.",
+            show_default="karnet",
         ),
     ] = None,
     state: Annotated[
@@ -63,7 +64,8 @@ def train_classifier(
         typer.Option(
             "--class-weights",
             help="Cross-entropy weights: balanced = N / (K n_c) from the train split (0 for a class it lacks), "
-            "none = all 1 (default balanced).",
+            "none = all 1.",
+            show_default="balanced",
         ),
     ] = None,
     label_ahead_s: Annotated[
@@ -73,14 +75,17 @@ def train_classifier(
             min=0.0,
             max=10.0,
             help="Predict the action this many seconds after each window's last frame: 0 = the action at "
-            "the frame, as in the paper; windows whose label lies past their episode's end are left out "
-            "(default 0).",
+            "the frame, as in the paper; windows whose label lies past their episode's end are left out.",
+            show_default="0",
         ),
     ] = None,
     eval_every: Annotated[
         int | None,
         typer.Option(
-            "--eval-every", min=1, help="Steps between validations; left out, one at the end of every epoch."
+            "--eval-every",
+            min=1,
+            help="Steps between validations.",
+            show_default="one at the end of every epoch",
         ),
     ] = None,
     epochs: Epochs = None,
@@ -93,6 +98,7 @@ def train_classifier(
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
     resume: Resume = False,
+    init: InitOpt = None,
 ) -> None:
     """Train the 9-class action classifier (MLP 256-128-128-64-9) on a frozen KARNet.
 
@@ -111,7 +117,7 @@ def train_classifier(
             checkpoint_every=checkpoint_every, eval_every=eval_every,
         ),
         karnet=karnet, ae=ae, input=given(input, ClassifierInput), state=given(state, StateForm),
-        class_weights=given(class_weights, ClassWeights), label_ahead_s=label_ahead_s,
+        class_weights=given(class_weights, ClassWeights), label_ahead_s=label_ahead_s, init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     with progress(f"train classifier ({job.input})", out) as report:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 from pathlib import Path
 from typing import Annotated
 
@@ -25,16 +26,24 @@ from ..options import (
     RunOut,
     Seed,
 )
-from .shared import StateName, given, progress, runtime, summary
+from .shared import InitOpt, StateName, given, progress, runtime, summary
 
 StateOpt = Annotated[
     StateName | None,
     typer.Option(
         "--state",
         help="EKF state form: paper = world-frame \\[p, v] as in the paper (keep it where fidelity matters); "
-        "ego = vehicle-frame \\[speed, a_long, a_lat, yaw rate] (default paper).",
+        "ego = vehicle-frame \\[speed, a_long, a_lat, yaw rate].",
+        show_default="paper",
     ),
 ]
+
+
+class PredictName(enum.StrEnum):
+    """karnet_models.karnet.Predict."""
+
+    CHANGE = "change"
+    ABSOLUTE = "absolute"
 
 
 @fails_cleanly
@@ -43,9 +52,47 @@ def train_karnet(
     out: RunOut,
     ae: Annotated[Path | None, typer.Option("--ae", help="The --out of `karnet train ae`.")] = None,
     fusion: Annotated[
-        FusionName | None, typer.Option(help="Where the EKF state enters (default early).")
+        FusionName | None, typer.Option(help="Where the EKF state enters.", show_default="early")
     ] = None,
     state: StateOpt = None,
+    predict: Annotated[
+        PredictName | None,
+        typer.Option(
+            "--predict",
+            help="change = the next latent as the last one plus a learnt change that starts at zero (it "
+            "starts at copying the last frame); absolute = the paper's next latent from the GRU alone.",
+            show_default="change",
+        ),
+    ] = None,
+    horizon: Annotated[
+        int | None,
+        typer.Option(
+            "--horizon",
+            min=1,
+            max=1000,
+            help="The last N frames of each --window are predicted open loop, the model's own predictions "
+            "fed back (1 = each frame from the true one before it, the paper).",
+            show_default="1",
+        ),
+    ] = None,
+    freeze_autoencoder: Annotated[
+        bool | None,
+        typer.Option(
+            "--freeze-autoencoder/--train-autoencoder",
+            help="Train the GRU alone on the pre-trained autoencoder, or the autoencoder along with it ",
+            show_default="train-autoencoder",
+        ),
+    ] = None,
+    reconstruction_weight: Annotated[
+        float | None,
+        typer.Option(
+            "--reconstruction-weight",
+            min=0.0,
+            max=100.0,
+            help="Weight of the frames' own reconstruction in the loss while the autoencoder trains along ",
+            show_default="1 for a fresh run, 0 when frozen",
+        ),
+    ] = None,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
     batch_size: BatchSize = None,
@@ -57,9 +104,11 @@ def train_karnet(
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
     resume: Resume = False,
+    init: InitOpt = None,
 ) -> None:
-    """Train KARNet: the pre-trained autoencoder (not frozen) and the GRU, on windows of T frames."""
-    from karnet_models.karnet import Fusion
+    """Train KARNet: the GRU on the pre-trained autoencoder (trained along, or frozen), on windows of T
+    frames whose last --horizon frames it predicts open loop."""
+    from karnet_models.karnet import Fusion, Predict
     from karnet_models.losses import Loss
     from karnet_models.training import registry
     from karnet_models.windows import StateForm
@@ -67,9 +116,11 @@ def train_karnet(
     options = registry.KARNetOptions(
         train=registry.TrainOptions(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,
-            loss=given(loss, Loss), window=window, checkpoint_every=checkpoint_every,
+            loss=given(loss, Loss), window=window, checkpoint_every=checkpoint_every, horizon=horizon,
+            freeze_autoencoder=freeze_autoencoder, reconstruction_weight=reconstruction_weight,
         ),
-        ae=ae, fusion=given(fusion, Fusion), state=given(state, StateForm),
+        ae=ae, fusion=given(fusion, Fusion), state=given(state, StateForm), predict=given(predict, Predict),
+        init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     with progress(f"train karnet ({job.fusion}, {job.state} state)", out) as report:

@@ -9,7 +9,7 @@ import enum
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Annotated, TypeVar
 
 import typer
 
@@ -21,6 +21,15 @@ if TYPE_CHECKING:
     from karnet_models.training.stages import Runtime
 
 E = TypeVar("E", bound=enum.Enum)
+
+InitOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--init",
+        help="Fine-tune: start from the weights (best.pt) of this run of the same stage; the model options "
+        "left out are its own, those given must agree. A --resume continues from its own last.pt.",
+    ),
+]
 
 
 class StateName(enum.StrEnum):

@@ -22,7 +22,7 @@ from ..options import (
     Seed,
     Window,
 )
-from .shared import progress, runtime, summary
+from .shared import InitOpt, progress, runtime, summary
 
 
 @fails_cleanly
@@ -41,6 +41,7 @@ def train_waypoints(
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
     resume: Resume = False,
+    init: InitOpt = None,
 ) -> None:
     """Train the waypoint network (four command branches, GRU of 64) on a frozen KARNet.
 
@@ -55,7 +56,7 @@ def train_waypoints(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
             checkpoint_every=checkpoint_every,
         ),
-        karnet=karnet,
+        karnet=karnet, init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     with progress("train waypoints", out) as report:

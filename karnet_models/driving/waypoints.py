@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from karnet_data.stages.targets import WAYPOINT_HORIZONS_S, Command
-from karnet_models.features import FeatureInput, FrozenFeatures
+from karnet_models.features import FeatureInput, FrozenFeatures, robust_scaling
 from karnet_models.karnet import KARNet, KARNetConfig
 
 NUM_COMMANDS = len(Command)
@@ -101,12 +101,10 @@ class WaypointNet(nn.Module):
         return list(self.branches.parameters())
 
     def set_scaling(self, features: Tensor) -> None:
-        """Z-score with the (N, F) train features' mean and std. The std is floored at a tenth of the
-        median one: a feature nearly constant in train (a barely trained encoder has many) would
-        otherwise scale its noise on other drives by 1e6 (measured: val L1 27 m against train 0.3 m)."""
-        std = features.std(dim=0).nan_to_num(1.0)
-        self.feature_mean.copy_(features.mean(dim=0))
-        self.feature_std.copy_(std.clamp_min(max(1e-6, 0.1 * float(std.median()))))
+        """Z-score with the (N, F) train features' robust scaling (`features.robust_scaling`)."""
+        mean, std = robust_scaling(features)
+        self.feature_mean.copy_(mean)
+        self.feature_std.copy_(std)
 
     def train(self, mode: bool = True) -> WaypointNet:
         super().train(mode)

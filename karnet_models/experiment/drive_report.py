@@ -37,7 +37,9 @@ def _number(values: dict[str, Any], key: str, digits: int, spread: bool) -> str:
 
 def _rows(results: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     """(label, values) of every row: the baselines, then KARNet (none once, then per state form)."""
-    names = sorted(results["baselines"], key=lambda n: list(BASELINES).index(n) if n in BASELINES else len(BASELINES))
+    names = sorted(
+        results["baselines"], key=lambda n: list(BASELINES).index(n) if n in BASELINES else len(BASELINES)
+    )
     rows = [(BASELINES.get(name, name), results["baselines"][name]) for name in names]  # BASELINES' order
     states = [
         results["default_state"],

@@ -19,6 +19,7 @@ training as the profile of the same name, then the waypoint network (head only, 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from karnet_models.autoencoder import AutoencoderConfig, Latent
@@ -26,6 +27,7 @@ from karnet_models.losses import Loss
 from karnet_models.metrics import ClassWeights
 from karnet_models.training.config import TrainConfig
 from karnet_models.windows import StateForm
+from karnet_models.world_model import HORIZONS
 
 # torch threads of `karnet reproduce`: these models are small, and on a 2-core machine shared with anything
 # else two threads wait at every op for the one that was descheduled (an AE step: 2.5 s with 2, 0.15 s with 1).
@@ -49,26 +51,51 @@ class ExperimentConfig:
     bootstrap_block: int = 20  # consecutive test windows resampled together (1 s at 20 fps)
     # the classes predicted: the action this many seconds after each window (0 first: the paper's task)
     label_ahead_s: tuple[float, ...] = (0.0,)
+    horizons: tuple[int, ...] = HORIZONS  # frames ahead the world model is scored at (open loop)
+    world_model_windows: int | None = None  # test windows scored at the horizons (None: all)
+    compare_absolute: bool = False  # also the paper's absolute prediction (images only), for the report
 
 
 PAPER = ExperimentConfig()
+
+# KARNet in the CPU profiles: the GRU alone on the frozen autoencoder (the pictures stay the pretrained
+# ones, and the AE's reconstruction is the ceiling of every prediction), the last 10 frames (0.5 s at
+# 20 fps) of each 12-frame window rolled out from its own predictions, where copying the last frame
+# falls off. Pixel MSE, as the CPU autoencoder trains (at 64 px MS-SSIM's coarsest scale is 4 px wide);
+# the report scores MS-SSIM. 8 windows of 12 frames a step: about the frames of the paper's 16 windows
+# of 4, so about its cost per step.
+OPEN_LOOP = TrainConfig(
+    epochs=None,
+    max_steps=500,
+    batch_size=8,
+    lr=2e-3,
+    loss=Loss.MSE,
+    eval_every=50,
+    window=12,
+    horizon=10,
+    freeze_autoencoder=True,
+)
 
 QUICK = ExperimentConfig(
     seeds=1,
     autoencoder=CPU_AUTOENCODER,
     ae=TrainConfig(epochs=None, max_steps=2000, batch_size=32, lr=2e-3, loss=Loss.MSE, eval_every=250),
-    karnet=TrainConfig(epochs=None, max_steps=200, batch_size=16, lr=1e-3, loss=Loss.MSE, eval_every=50),
+    karnet=dataclasses.replace(OPEN_LOOP, max_steps=200),
     classifier=CLASSIFIER,
     quality_windows=300,
+    world_model_windows=200,
+    compare_absolute=True,
 )
 
 STANDARD = ExperimentConfig(
     seeds=3,
     autoencoder=CPU_AUTOENCODER,
     ae=TrainConfig(epochs=None, max_steps=4000, batch_size=32, lr=2e-3, loss=Loss.MSE, eval_every=250),
-    karnet=TrainConfig(epochs=None, max_steps=500, batch_size=16, lr=1e-3, loss=Loss.MSE, eval_every=50),
+    karnet=OPEN_LOOP,
     classifier=CLASSIFIER,
     quality_windows=None,
+    world_model_windows=400,
+    compare_absolute=True,
     label_ahead_s=(0.0, 0.5),  # the action at the frame (the paper's task) and half a second later
 )
 

@@ -46,9 +46,9 @@ def closed_loop_recipe() -> DriveConfig:
     return DriveConfig()
 
 
-def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int) -> Path:
-    """Reuse OUT/dataset when its recipe id is the planned one; otherwise (re)build it."""
-    path = out / "dataset"
+def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int, name: str = "dataset") -> Path:
+    """Reuse OUT/<name> when its recipe id is the planned one; otherwise (re)build it."""
+    path = out / name
     source, ingest = HighwaySource(data), highway_ingest_config()
     planned = planned_recipe_id(source, ingest)
     if (path / "meta" / "manifest.json").is_file():

@@ -209,6 +209,67 @@ def _horizons(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+WORLD_BASELINES = {
+    "copy_last": "copy the last frame",
+    "latent_copy": "the last frame's own reconstruction (the latent copied)",
+    "ae_ceiling": "the target's own reconstruction (the autoencoder's ceiling)",
+    "ego_warp": "the last frame moved by the EKF's motion (physics only)",
+}
+
+
+def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]:
+    """The world model at horizons: a table of MS-SSIM per series, the paired differences, pictures."""
+    world = results.get("world_model") or {}
+    if not world:
+        return []
+    horizons, seconds = world["horizons"], world["horizons_s"]
+    head = " | ".join(f"{h} ({s:.2f} s)" for h, s in zip(horizons, seconds, strict=True))
+    lines = [
+        "## The world model at horizons (test split, MS-SSIM, open loop)",
+        "",
+        "Each KARNet reads 4 frames, then feeds its own predictions back and is scored on the frames that many",
+        f"steps ahead ({world['windows']} test windows spread over the split; mean ± std over seeds).",
+        "",
+        f"| series | {head} |",
+        "|---|" + "---:|" * len(horizons),
+    ]
+
+    def row(label: str, values: dict[str, Any]) -> str:
+        cells = [
+            f"{values[f'horizon_{h}']['msssim_mean']:.3f} ± {values[f'horizon_{h}']['msssim_std']:.3f}"
+            for h in horizons
+        ]
+        return f"| {label} | {' | '.join(cells)} |"
+
+    models = [
+        k
+        for k in world
+        if k not in ("horizons", "horizons_s", "windows", "baselines", "comparison", "compared_horizon")
+    ]
+    lines += [row(f"KARNet {name}", world[name]) for name in models]
+    lines += [row(f"baseline: {WORLD_BASELINES.get(b, b)}", v) for b, v in world["baselines"].items()]
+    at = world["compared_horizon"]
+    lines += [
+        "",
+        f"### Paired differences at {at} frames (MS-SSIM; 95 % bootstrap over seeds and windows)",
+        "",
+        "| state | difference | estimate | 95 % interval |",
+        "|---|---|---:|---|",
+    ]
+    for state, pairs in world["comparison"].items():
+        for pair, d in pairs.items():
+            a, b = pair.split(" vs ")
+            lines.append(
+                f"| {state} | {a} − {b} | {d['difference']:+.3f} | [{d['low']:+.3f}, {d['high']:+.3f}] |"
+            )
+    runs = out / "runs" / "seed-0"
+    for run in sorted(runs.glob("karnet-*")) if runs.is_dir() else []:
+        if (run / "world-model.png").is_file():
+            shutil.copyfile(run / "world-model.png", figures / f"{run.name}-world-model.png")
+            lines.append(f"![{run.name} at horizons]({FIGURES}/{run.name}-world-model.png)")
+    return [*lines, ""]
+
+
 def _confusions(figures: Path, results: dict[str, Any]) -> list[str]:
     lines = ["## Confusion matrices (test split, summed over seeds)", ""]
     labels = [str(row["label"]) for row in class_table()]
@@ -235,6 +296,7 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
         "# karnet reproduce: does the EKF state help KARNet, and where?",
         "",
         *(f"- {c['sentence']}" for c in results["comparison"].values()),
+        *(f"- {c['parts']['sentence']}" for c in results["comparison"].values() if "parts" in c),
         "",
         f"Profile `{profile}`: test split of one highway-env dataset, {results['seeds']} seed(s) (model",
         "initialisation and data order vary, the data do not). Every figure is the mean ± standard deviation",
@@ -250,6 +312,7 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
         *_differences(results),
         *_horizons(results),
         *_quality(results),
+        *_world_model(results, out, figures),
         "## The data",
         "",
         *data_lines(data, ekf),

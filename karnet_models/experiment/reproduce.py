@@ -29,14 +29,21 @@ from karnet_models.autoencoder import Autoencoder
 from karnet_models.classifier import ClassifierInput
 from karnet_models.evaluate import evaluate_classifier
 from karnet_models.experiment.profiles import PAPER, QUICK, STANDARD, ExperimentConfig
-from karnet_models.experiment.stats import PAIRS, order_sentence, paired_differences
-from karnet_models.karnet import Fusion, KARNet, KARNetConfig
+from karnet_models.experiment.stats import (
+    PAIRS,
+    order_sentence,
+    paired_differences,
+    paired_score_differences,
+    parts_sentence,
+)
+from karnet_models.karnet import Fusion, KARNet, KARNetConfig, Predict
 from karnet_models.quality import autoencoder_quality, karnet_quality, mean_train_frame
 from karnet_models.training.config import BEST_CHECKPOINT, Stage, TrainConfig
 from karnet_models.training.loop import ProgressFn, resolve_device
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
-from karnet_models.windows import StateForm
+from karnet_models.windows import Normaliser, StateForm
+from karnet_models.world_model import WindowScores, horizon_scores, horizon_strip
 
 __all__ = ["PAPER", "QUICK", "STANDARD", "ExperimentConfig", "run_experiment"]
 
@@ -55,6 +62,15 @@ def with_seed(config: TrainConfig, seed: int) -> TrainConfig:
 
 def _scores(report: dict[str, Any]) -> dict[str, Any]:
     return {m: report[m] for m in METRICS} | {"confusion_matrix": report["confusion_matrix"]}
+
+
+WORLD_PICTURE = "world-model.png"
+
+
+def world_name(fusion: Fusion, state: StateForm, predict: Predict = Predict.CHANGE) -> str:
+    """A KARNet's name in the runs and the world-model results: `none`, `late-ego`, `none-absolute`..."""
+    name = str(fusion) if fusion is Fusion.NONE else f"{fusion}-{state}"
+    return name if predict is Predict.CHANGE else f"{name}-{predict}"
 
 
 def horizon_key(ahead_s: float) -> str:
@@ -82,6 +98,8 @@ class _Seed:
         self.majority: dict[str, dict[str, Any]] = {}
         self.learning_free: dict[str, dict[str, Any]] = {}  # evaluate's baselines of each horizon
         self.mean_frame: torch.Tensor | None = None  # the mean train frame, the MS-SSIM floor
+        self.ae_model: Autoencoder | None = None  # the pre-trained autoencoder: the baselines' decoder
+        self.world: dict[str, WindowScores] = {}  # each KARNet's open-loop scores at the horizons
 
     def _train(self, config: TrainConfig) -> TrainConfig:
         return with_seed(config, self.seed)
@@ -114,6 +132,7 @@ class _Seed:
         model = Autoencoder(self.config.autoencoder)
         load_weights(model, load_checkpoint(run, BEST_CHECKPOINT), run)
         model.to(resolve_device(self.runtime.device))
+        self.ae_model = model
         quality = autoencoder_quality(
             model, self.data, "test", max_frames=self.config.quality_windows, mean_frame=self.mean_frame
         )
@@ -122,15 +141,15 @@ class _Seed:
             "mean_frame_msssim": float(quality["mean_frame_msssim"]),
         }
 
-    def karnet(self, ae: Path, fusion: Fusion, state: StateForm) -> tuple[Path, dict[str, float]]:
-        run = (
-            self.runs / f"karnet-{fusion}"
-            if fusion is Fusion.NONE
-            else self.runs / f"karnet-{fusion}-{state}"
-        )
+    def karnet(
+        self, ae: Path, fusion: Fusion, state: StateForm, predict: Predict = Predict.CHANGE
+    ) -> tuple[Path, dict[str, float]]:
+        name = world_name(fusion, state, predict)
+        run = self.runs / f"karnet-{name}"
         train_karnet(
-            self.data, run, ae=ae, fusion=fusion, state=state, train=self._train(self.config.karnet),
-            runtime=self.runtime, on_progress=self.progress(f"seed {self.seed} karnet {fusion} {state}"),
+            self.data, run, ae=ae, fusion=fusion, state=state, predict=predict,
+            train=self._train(self.config.karnet), runtime=self.runtime,
+            on_progress=self.progress(f"seed {self.seed} karnet {name}"),
         )  # fmt: skip
         config = read_run_config(run, expect=Stage.KARNET, flag="--karnet")
         model = KARNet(config.model_of(KARNetConfig))
@@ -141,7 +160,21 @@ class _Seed:
             max_windows=self.config.quality_windows, mean_frame=self.mean_frame,
         )  # fmt: skip
         keys = ("msssim_mean", "copy_last_msssim", "mean_frame_msssim")
+        self._world_model(name, model, config.data.normaliser, run)
         return run, {("msssim" if k == "msssim_mean" else k): float(quality[k]) for k in keys}
+
+    def _world_model(self, name: str, model: KARNet, normaliser: Normaliser, run: Path) -> None:
+        """The KARNet rolled open loop at the horizons, its pictures drawn for seed 0."""
+        dataset = open_dataset(self.data)
+        fill = float(self.mean_frame.mean()) if self.mean_frame is not None else 0.5
+        self.world[name] = horizon_scores(
+            model, dataset, "test", normaliser=normaliser, autoencoder=self.ae_model,
+            horizons=self.config.horizons, max_windows=self.config.world_model_windows, fill=fill,
+        )  # fmt: skip
+        if self.seed == 0:
+            horizon_strip(
+                model, dataset, run / WORLD_PICTURE, normaliser=normaliser, horizons=self.config.horizons
+            )
 
     def run(self, notify: Notify) -> dict[str, Any]:
         """Every model of the seed: the world models once, then per label horizon the classifiers and
@@ -156,12 +189,16 @@ class _Seed:
                     continue  # images only: the same run for every state form
                 notify(f"seed {self.seed}: KARNet fusion {fusion} ({state} state)")
                 karnets[(str(state), str(fusion))] = self.karnet(ae, fusion, state)
+        if self.config.compare_absolute:  # the paper's form of the prediction, images only, beside it
+            notify(f"seed {self.seed}: KARNet fusion none, the paper's absolute prediction")
+            self.karnet(ae, Fusion.NONE, self.config.states[0], Predict.ABSOLUTE)
         horizons = {
             horizon_key(ahead): self._classifiers(ae, karnets, ahead, notify)
             for ahead in self.config.label_ahead_s
         }
         first = horizons[horizon_key(self.config.label_ahead_s[0])]
-        return {**first, "autoencoder": ae_quality, "label_ahead": horizons}
+        world = {name: scores.summary() for name, scores in self.world.items()}
+        return {**first, "autoencoder": ae_quality, "label_ahead": horizons, "world_model": world}
 
     def _classifiers(
         self,
@@ -240,7 +277,12 @@ def _comparison(seeds: list[_Seed], config: ExperimentConfig, key: str) -> dict[
         differences = paired_differences(
             true, predictions, pairs, resamples=config.bootstrap, block=config.bootstrap_block
         )
-        out[str(state)] = {"differences": differences, **order_sentence(str(state), differences)}
+        parts = parts_sentence(str(state), differences)
+        out[str(state)] = {
+            "differences": differences,
+            **order_sentence(str(state), differences),
+            "parts": parts,
+        }
     return out
 
 
@@ -294,6 +336,7 @@ def run_experiment(
     }
     first = horizons[horizon_key(config.label_ahead_s[0])]
     by_state, comparison = first["fusion_by_state"], first["comparison"]
+    world = world_model_results(seeds, config)
     autoencoder = aggregate([s["autoencoder"] for s in per_seed])
     karnets = [m for state in by_state.values() for m in state.values()]
     return {
@@ -308,6 +351,7 @@ def run_experiment(
         "fusion_by_state": by_state,
         "baselines": first["baselines"],
         "label_ahead": horizons,
+        "world_model": world,
         "autoencoder": autoencoder | {"mean_frame_msssim": autoencoder["mean_frame_msssim_mean"]},
         "copy_last_msssim": float(np.mean([m["copy_last_msssim_mean"] for m in karnets])),
         "mean_frame_msssim": float(np.mean([m["mean_frame_msssim_mean"] for m in karnets])),
@@ -318,3 +362,61 @@ def run_experiment(
         },
         "per_seed": per_seed,
     }
+
+
+COMPARED_HORIZON = 10  # frames (0.5 s at 20 Hz): where the world model's modes are compared
+
+
+def world_model_results(seeds: list[_Seed], config: ExperimentConfig) -> dict[str, Any]:
+    """The KARNets and the baselines at every horizon, mean ± std over seeds, and paired differences
+    with 95 % intervals at COMPARED_HORIZON (or the nearest scored one): the modes against each other
+    and against copying the last frame and the ego-motion warp, per state form."""
+    first = seeds[0].world
+    if not first:
+        return {}
+    sample = next(iter(first.values()))
+    names = list(first)
+    out: dict[str, Any] = {
+        "horizons": list(sample.horizons),
+        "horizons_s": [h * sample.frame_interval_s for h in sample.horizons],
+        "windows": len(sample.model),
+    }
+    series = {name: np.stack([s.world[name].model for s in seeds]) for name in names}  # (S, W, H)
+    series |= {b: np.stack([s.world[names[0]].baselines[b] for s in seeds]) for b in sample.baselines}
+    for name in names:
+        out[name] = _horizon_means(series[name], sample.horizons)
+    out["baselines"] = {b: _horizon_means(series[b], sample.horizons) for b in sample.baselines}
+    at = min(range(len(sample.horizons)), key=lambda i: abs(sample.horizons[i] - COMPARED_HORIZON))
+    out["compared_horizon"] = sample.horizons[at]
+    out["comparison"] = {
+        str(state): paired_score_differences(
+            {k: v[:, :, at] for k, v in series.items()},
+            _world_pairs([n for n in names if n == "none" or n.endswith(f"-{state}")], list(sample.baselines))
+            + ([("none", "none-absolute")] if "none-absolute" in names else []),
+            resamples=config.bootstrap,
+        )
+        for state in config.states
+    }
+    return out
+
+
+def _horizon_means(values: np.ndarray, horizons: tuple[int, ...]) -> dict[str, Any]:
+    """{"horizon_<n>": {"msssim_mean", "msssim_std", "msssim_per_seed"}} of (S, W, H) scores."""
+    out: dict[str, Any] = {}
+    for i, h in enumerate(horizons):
+        per_seed = values[:, :, i].mean(axis=1)
+        out[f"horizon_{h}"] = {
+            "msssim_mean": float(per_seed.mean()),
+            "msssim_std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
+            "msssim_per_seed": per_seed.tolist(),
+        }
+    return out
+
+
+def _world_pairs(models: list[str], baselines: list[str]) -> list[tuple[str, str]]:
+    """Each fused mode against no state, early against late, and every model against the easy answers."""
+    fused = [m for m in models if m != "none"]
+    pairs = [(m, "none") for m in fused]
+    early, late = [m for m in fused if m.startswith("early")], [m for m in fused if m.startswith("late")]
+    pairs += [(e, lt) for e in early for lt in late]
+    return pairs + [(m, b) for m in models for b in baselines if b in ("copy_last", "ego_warp")]

@@ -117,6 +117,22 @@ def order_sentence(state: str, differences: Mapping[str, Mapping[str, float]]) -
     return {"order_early_late_none_held": held, "verdicts": verdicts, "sentence": sentence}
 
 
+def parts_sentence(state: str, differences: Mapping[str, Mapping[str, float]]) -> dict[str, Any]:
+    """Whether each fused mode scores at least its own parts, the EKF state alone and the images alone
+    (KARNet none): below a part only where the difference's whole 95 % interval lies below 0."""
+    below = {
+        mode: [part for part in ("ekf_only", "none") if verdict(differences[f"{mode}-{part}"]) == "<"]
+        for mode in ("late", "early")
+    }
+    said = [f"{m} below {' and '.join(p)}" for m, p in below.items() if p]
+    held = not said
+    sentence = (
+        f"State `{state}`: every fused mode at least its parts (state alone, images alone) "
+        f"{'held' if held else 'did not hold: ' + '; '.join(said)}."
+    )
+    return {"fused_at_least_parts_held": held, "below": below, "sentence": sentence}
+
+
 def drive_intervals(
     per_seed: Sequence[Sequence[Mapping[str, Any]]], *, resamples: int = 2000, seed: int = 0
 ) -> dict[str, list[float]]:
@@ -127,19 +143,61 @@ def drive_intervals(
     rng = np.random.default_rng(seed)
     tables = [
         np.array(
-            [[r["route_completion"], r["distance_m"], float(r["collision"] or r["offroad"])] for r in episodes]
+            [
+                [r["route_completion"], r["distance_m"], float(r["collision"] or r["offroad"])]
+                for r in episodes
+            ]
         )
         for episodes in per_seed
     ]
     completion, per_km = [], []
     for _ in range(resamples):
         rows = np.vstack(
-            [tables[i][rng.integers(0, len(tables[i]), len(tables[i]))] for i in rng.integers(0, len(tables), len(tables))]
+            [
+                tables[i][rng.integers(0, len(tables[i]), len(tables[i]))]
+                for i in rng.integers(0, len(tables), len(tables))
+            ]
         )
         completion.append(rows[:, 0].mean())
         km = rows[:, 1].sum() / 1000.0
         per_km.append(rows[:, 2].sum() / km if km > 0 else np.inf)
     return {
-        "route_completion_ci": [float(np.percentile(completion, 2.5)), float(np.percentile(completion, 97.5))],
+        "route_completion_ci": [
+            float(np.percentile(completion, 2.5)),
+            float(np.percentile(completion, 97.5)),
+        ],
         "infractions_per_km_ci": [float(np.percentile(per_km, 2.5)), float(np.percentile(per_km, 97.5))],
     }
+
+
+def paired_score_differences(
+    scores: Mapping[str, FloatArray],
+    pairs: Sequence[tuple[str, str]],
+    *,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> dict[str, dict[str, Any]]:
+    """{"a vs b": {"difference", "low", "high"}}: the mean over seeds and windows of a - b for (S, W) arrays
+    of per-window scores (MS-SSIM at one horizon) scored on the same windows, with a 95 % bootstrap
+    interval resampling seeds and windows together (fixed generator: a rerun gives the same interval).
+    The windows were spread evenly over the split, so they are resampled one by one."""
+    rng = np.random.default_rng(seed)
+    first = next(iter(scores.values()))
+    seeds, windows = first.shape
+    draws: dict[str, list[float]] = {f"{a} vs {b}": [] for a, b in pairs}
+    for _ in range(resamples):
+        s, w = rng.integers(0, seeds, seeds), rng.integers(0, windows, windows)
+        for a, b in pairs:
+            draws[f"{a} vs {b}"].append(float((scores[a][s][:, w] - scores[b][s][:, w]).mean()))
+    out = {}
+    for a, b in pairs:
+        low, high = np.percentile(draws[f"{a} vs {b}"], [2.5, 97.5])
+        out[f"{a} vs {b}"] = {
+            "difference": float((scores[a] - scores[b]).mean()),
+            "low": float(low),
+            "high": float(high),
+            "resamples": resamples,
+            "seeds": seeds,
+            "windows": windows,
+        }
+    return out

@@ -73,14 +73,34 @@ class TrainConfig:
     checkpoint_every: int = 500  # steps between last.pt saves (and at every epoch end)
     eval_every: int | None = None  # steps between validations; None: at the end of every epoch
     bucket_row_groups: int = 8  # row groups shuffled together (see WindowBatches)
+    # KARNet: the last `horizon` frames of each window are predicted open loop (the network's own
+    # predictions fed back); 1 = every frame predicted from the true one before it (the paper)
+    horizon: int = 1
+    freeze_autoencoder: bool = False  # KARNet: train the GRU alone on the pre-trained autoencoder
+    reconstruction_weight: float = 0.0  # KARNet: weight of the frames' own reconstruction in the loss
 
     def __post_init__(self) -> None:
         if self.epochs is None and self.max_steps is None:
             raise ConfigError("give --epochs or --max-steps (or both)")
-        for name in ("epochs", "max_steps", "batch_size", "window", "checkpoint_every", "eval_every"):
+        for name in (
+            "epochs",
+            "max_steps",
+            "batch_size",
+            "window",
+            "checkpoint_every",
+            "eval_every",
+            "horizon",
+        ):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+        if self.horizon >= self.window and self.horizon > 1:
+            raise ConfigError(
+                f"--horizon {self.horizon} leaves no context frame in a --window of {self.window}; "
+                f"pass --window {self.horizon + 4} (4 frames of context) or more"
+            )
+        if not self.reconstruction_weight >= 0:
+            raise ConfigError(f"--reconstruction-weight must be >= 0, got {self.reconstruction_weight}")
         if not self.lr > 0 or self.lr_final < 0:
             raise ConfigError(
                 f"--lr must be positive and lr_final non-negative, got {self.lr}, {self.lr_final}"
@@ -108,17 +128,30 @@ class DataRef:
 
 
 @dataclass(frozen=True, kw_only=True)
+class InitRef:
+    """The run a fine-tuned run started from (`--init`, training.finetune): its folder and the version id
+    of the dataset it was trained on."""
+
+    run: str
+    version_id: str
+
+
+@dataclass(frozen=True, kw_only=True)
 class RunConfig:
     stage: Stage
     train: TrainConfig
     data: DataRef
     model: ModelConfig  # of the stage's type (MODEL_CONFIGS)
     parents: dict[str, str] = field(default_factory=dict)  # stage -> run folder it started from
+    init: InitRef | None = None  # --init: the run of the same stage whose weights it started from
 
     def __post_init__(self) -> None:
         kind = MODEL_CONFIGS[self.stage]
         if not isinstance(self.model, kind):
             raise ConfigError(f"a {self.stage} run holds a {kind.__name__}, got {type(self.model).__name__}")
+        if self.init is not None and self.parents.get("init") != self.init.run:
+            # the lineage names every run it started from: the init run beside --ae / --karnet
+            object.__setattr__(self, "parents", {**self.parents, "init": self.init.run})
 
     def model_of(self, kind: type[M]) -> M:
         """The model config, as the type the caller's stage holds (a TypeError for another: a bug)."""

@@ -48,6 +48,7 @@ from karnet_models.training.config import (
     RunConfig,
     TrainConfig,
 )
+from karnet_models.training.finetune import check_init, load_init
 from karnet_models.training.run_folder import (
     MetricsLog,
     config_dict,
@@ -271,7 +272,11 @@ def fit(
     distributed.agree({**identity(task.config), "resume": resume})
     distributed.check_batch(config.batch_size, place)
     task.train_set.require(config.batch_size, f"one training batch (--batch-size {config.batch_size})")
+    if not (resume and (run_dir / LAST_CHECKPOINT).is_file()):
+        check_init(task.config)  # a run that starts: its --init must agree before its folder is written
     checkpoint, rows = distributed.from_main(lambda: open_run(run_dir, task.config, resume))
+    if checkpoint is None:
+        load_init(task.model, task.config)  # --init: the weights it starts from (a resume keeps last.pt)
     deterministic(config.seed)
     task.model = distributed.sync_batchnorm(task.model.to(device), device, place)
     train_batches = WindowBatches(

@@ -23,10 +23,12 @@ from torch import nn
 from karnet_models.autoencoder import Autoencoder, AutoencoderConfig, Latent, widths_for
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput
 from karnet_models.driving.waypoints import WaypointNet
-from karnet_models.karnet import Fusion, KARNet, KARNetConfig
+from karnet_models.errors import RunError
+from karnet_models.karnet import Fusion, KARNet, KARNetConfig, Predict
 from karnet_models.losses import Loss
 from karnet_models.metrics import ClassWeights
-from karnet_models.training.config import RunConfig, Stage, TrainConfig
+from karnet_models.training.config import InitRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.finetune import init_run
 from karnet_models.training.loop import FitResult, ProgressFn
 from karnet_models.training.run_folder import resumed_config
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
@@ -74,6 +76,9 @@ class TrainOptions:
     loss: Loss | None = None
     checkpoint_every: int | None = None
     eval_every: int | None = None
+    horizon: int | None = None
+    freeze_autoencoder: bool | None = None
+    reconstruction_weight: float | None = None
 
     def resolve(self, recorded: TrainConfig | None) -> TrainConfig:
         given: dict[str, Any] = {
@@ -88,6 +93,21 @@ def _train(options: TrainOptions, recorded: RunConfig | None) -> TrainConfig:
     return options.resolve(recorded.train if recorded is not None else None)
 
 
+def _start(
+    init: Path | None, recorded: RunConfig | None, stage: Stage
+) -> tuple[InitRef | None, RunConfig | None]:
+    """The run of `--init` (or the one a resumed run recorded), and the config whose model the options
+    left out come from: the resumed run's, else the init run's (so `--init RUN` alone agrees with RUN),
+    else None (the defaults). Training options never come from the init run."""
+    if init is None:
+        return (recorded.init if recorded is not None else None), recorded
+    ref, parent = init_run(init, stage)
+    return ref, recorded or parent
+
+
+KARNET_RECONSTRUCTION_WEIGHT = 1.0  # a fresh KARNet run's, where its autoencoder is not frozen
+
+
 # ---- ae ----------------------------------------------------------------------------------------------
 
 
@@ -95,13 +115,14 @@ def _train(options: TrainOptions, recorded: RunConfig | None) -> TrainConfig:
 class AutoencoderJob:
     train: TrainConfig
     model: AutoencoderConfig
+    init: InitRef | None = None
 
     def run(
         self, data: Path, out: Path, *, runtime: Runtime, resume: bool, on_progress: ProgressFn | None
     ) -> FitResult:
         return train_autoencoder(
             data, out, train=self.train, model=self.model, runtime=runtime, resume=resume,
-            on_progress=on_progress,
+            on_progress=on_progress, init=self.init,
         )  # fmt: skip
 
 
@@ -113,13 +134,15 @@ class AutoencoderOptions:
     widths: tuple[int, ...] | None = None
     latent: Latent | None = None
     mean_offset: bool | None = None
+    init: Path | None = None
 
     def resolve(self, recorded: RunConfig | None) -> AutoencoderJob:
         """The paper's autoencoder (or the resumed run's) with the options given. Widths alone set the
         size (one per halving down to 4x4); a size alone takes the paper's last widths (the base's own
         where the size is the base's)."""
         train = _train(self.train, recorded)
-        base = recorded.model_of(AutoencoderConfig) if recorded is not None else AutoencoderConfig()
+        init, based = _start(self.init, recorded, self.stage)
+        base = based.model_of(AutoencoderConfig) if based is not None else AutoencoderConfig()
         given, size = self.widths, self.image_size
         if size is None:
             size = 4 << len(given) if given else base.image_size
@@ -131,7 +154,7 @@ class AutoencoderOptions:
         if self.mean_offset is not None:
             changes["mean_offset"] = self.mean_offset
         model = dataclasses.replace(base, image_size=0, **changes)  # 0: the size follows the widths
-        return AutoencoderJob(train=train, model=model)
+        return AutoencoderJob(train=train, model=model, init=init)
 
 
 # ---- karnet ------------------------------------------------------------------------------------------
@@ -143,13 +166,15 @@ class KARNetJob:
     ae: Path | None  # None: resumed, the recorded autoencoder
     fusion: Fusion
     state: StateForm
+    predict: Predict = Predict.CHANGE
+    init: InitRef | None = None
 
     def run(
         self, data: Path, out: Path, *, runtime: Runtime, resume: bool, on_progress: ProgressFn | None
     ) -> FitResult:
         return train_karnet(
-            data, out, ae=self.ae, fusion=self.fusion, state=self.state, train=self.train, runtime=runtime,
-            resume=resume, on_progress=on_progress,
+            data, out, ae=self.ae, fusion=self.fusion, state=self.state, predict=self.predict,
+            train=self.train, runtime=runtime, resume=resume, on_progress=on_progress, init=self.init,
         )  # fmt: skip
 
 
@@ -160,14 +185,27 @@ class KARNetOptions:
     ae: Path | None = None
     fusion: Fusion | None = None
     state: StateForm | None = None
+    predict: Predict | None = None
+    init: Path | None = None
 
     def resolve(self, recorded: RunConfig | None) -> KARNetJob:
-        base = recorded.model_of(KARNetConfig) if recorded is not None else KARNetConfig()
+        if self.init is not None and self.ae is not None:
+            raise RunError(
+                f"--init {self.init} starts the whole KARNet, its autoencoder included: leave --ae out"
+            )
+        init, based = _start(self.init, recorded, self.stage)
+        base = based.model_of(KARNetConfig) if based is not None else KARNetConfig()
+        train = _train(self.train, recorded)
+        if recorded is None and self.train.reconstruction_weight is None and not train.freeze_autoencoder:
+            # a fresh run whose autoencoder learns along keeps to its pictures (karnet_step)
+            train = dataclasses.replace(train, reconstruction_weight=KARNET_RECONSTRUCTION_WEIGHT)
         return KARNetJob(
-            train=_train(self.train, recorded),
+            train=train,
             ae=self.ae,
             fusion=self.fusion if self.fusion is not None else base.fusion,
             state=self.state if self.state is not None else base.state,
+            predict=self.predict if self.predict is not None else base.predict,
+            init=init,
         )
 
 
@@ -183,6 +221,7 @@ class ClassifierJob:
     state: StateForm | None  # None: the frozen KARNet's form (paper for `ekf`); see training.frozen
     class_weights: ClassWeights
     label_ahead_s: float = 0.0
+    init: InitRef | None = None
 
     def run(
         self, data: Path, out: Path, *, runtime: Runtime, resume: bool, on_progress: ProgressFn | None
@@ -190,7 +229,7 @@ class ClassifierJob:
         return train_classifier(
             data, out, karnet=self.karnet, ae=self.ae, input=self.input, state=self.state,
             class_weights=self.class_weights, label_ahead_s=self.label_ahead_s, train=self.train,
-            runtime=runtime, resume=resume, on_progress=on_progress,
+            runtime=runtime, resume=resume, on_progress=on_progress, init=self.init,
         )  # fmt: skip
 
 
@@ -204,9 +243,11 @@ class ClassifierOptions:
     state: StateForm | None = None
     class_weights: ClassWeights | None = None
     label_ahead_s: float | None = None
+    init: Path | None = None
 
     def resolve(self, recorded: RunConfig | None) -> ClassifierJob:
-        base = recorded.model_of(ClassifierConfig) if recorded is not None else ClassifierConfig()
+        init, based = _start(self.init, recorded, self.stage)
+        base = based.model_of(ClassifierConfig) if based is not None else ClassifierConfig()
         return ClassifierJob(
             train=_train(self.train, recorded),
             karnet=self.karnet,
@@ -215,6 +256,7 @@ class ClassifierOptions:
             state=self.state,
             class_weights=self.class_weights if self.class_weights is not None else base.class_weights,
             label_ahead_s=self.label_ahead_s if self.label_ahead_s is not None else base.label_ahead_s,
+            init=init,
         )
 
 
@@ -225,13 +267,14 @@ class ClassifierOptions:
 class WaypointJob:
     train: TrainConfig
     karnet: Path | None  # None: resumed, the recorded KARNet
+    init: InitRef | None = None
 
     def run(
         self, data: Path, out: Path, *, runtime: Runtime, resume: bool, on_progress: ProgressFn | None
     ) -> FitResult:
         return train_waypoints(  # precomputed features in memory: no loader workers to start
             data, out, karnet=self.karnet, train=self.train, device=runtime.device, resume=resume,
-            on_progress=on_progress,
+            on_progress=on_progress, init=self.init,
         )  # fmt: skip
 
 
@@ -240,9 +283,11 @@ class WaypointOptions:
     stage: ClassVar[Stage] = Stage.WAYPOINTS
     train: TrainOptions = field(default_factory=TrainOptions)
     karnet: Path | None = None
+    init: Path | None = None
 
     def resolve(self, recorded: RunConfig | None) -> WaypointJob:
-        return WaypointJob(train=_train(self.train, recorded), karnet=self.karnet)
+        init, _ = _start(self.init, recorded, self.stage)
+        return WaypointJob(train=_train(self.train, recorded), karnet=self.karnet, init=init)
 
 
 # ---- the table -----------------------------------------------------------------------------------------

@@ -41,6 +41,7 @@ from karnet_models.training.config import (
     MODEL_CONFIGS,
     MODEL_KEYS,
     DataRef,
+    InitRef,
     RunConfig,
     Stage,
     TrainConfig,
@@ -50,19 +51,22 @@ from karnet_models.training.tensorboard import Board
 P = ParamSpec("P")
 R = TypeVar("R")
 
-RUN_KEYS = ("stage", "train", "data", "parents", *MODEL_KEYS.values())
+RUN_KEYS = ("stage", "train", "data", "parents", "init", *MODEL_KEYS.values())
 
 
 def config_dict(config: RunConfig) -> dict[str, Any]:
     """The JSON form of a RunConfig: its model under its stage's key, null under the other stages'."""
     models = {key: None for key in MODEL_KEYS.values()}
     models[MODEL_KEYS[config.stage]] = to_dict(config.model)
+    # `init` only where a run was fine-tuned (--init): every other run's config.json keeps its bytes
+    init = {} if config.init is None else {"init": to_dict(config.init)}
     return {
         "stage": config.stage.value,
         "train": to_dict(config.train),
         "data": to_dict(config.data),
         **models,
         "parents": to_dict(config.parents),
+        **init,
     }
 
 
@@ -75,14 +79,26 @@ def config_from_dict(data: Any, where: str) -> RunConfig:
         raise ConfigError(f"{where}: unknown key(s) {unknown} for RunConfig")
     stage = Stage(data["stage"])
     key, kind = MODEL_KEYS[stage], MODEL_CONFIGS[stage]
-    model = data.get(key)
+    model = _recorded_karnets(data.get(key))
     return RunConfig(
         stage=stage,
         train=from_dict(TrainConfig, data["train"], where=f"{where}.train"),
         data=from_dict(DataRef, data["data"], where=f"{where}.data"),
         model=kind() if model is None else from_dict(kind, model, where=f"{where}.{key}"),
         parents=dict(data.get("parents", {})),
+        init=None if data.get("init") is None else from_dict(InitRef, data["init"], where=f"{where}.init"),
     )
+
+
+def _recorded_karnets(model: Any) -> Any:
+    """A recorded model config with every KARNet in it that predates `predict` read as the paper's
+    form, the one it was trained with (the field's default is the predicted change since then)."""
+    if not isinstance(model, dict):
+        return model
+    out = {k: _recorded_karnets(v) for k, v in model.items()}
+    if "fusion" in out and "hidden_dim" in out and "predict" not in out:
+        out["predict"] = "absolute"
+    return out
 
 
 def read_run_config(run_dir: Path, *, expect: Stage | None = None, flag: str = "--model") -> RunConfig:
@@ -165,6 +181,8 @@ def identity(config: RunConfig) -> dict[str, Any]:
     data = config_dict(config)
     data["data"].pop("path")
     data.pop("parents")
+    if "init" in data:
+        data["init"].pop("run")  # where the init run was found; its dataset version must agree
     return data
 
 

@@ -3,8 +3,9 @@
 
 train_autoencoder   single frames, reconstruction loss (MS-SSIM or MSE); the decoder's mean-frame offset
                     is set from the train split before the first step
-train_karnet        windows of T frames; the AE from an `ae` run (not frozen) plus the GRU, fed the EKF
-                    state in the chosen form (paper or ego); loss on every predicted frame 2..T
+train_karnet        windows of W frames; the AE from an `ae` run (trained along, or frozen) plus the GRU,
+                    fed the EKF state in the chosen form (paper or ego); loss on every predicted frame
+                    2..W, the last `horizon` of them predicted open loop
 train_classifier    the MLP on features of windows of T frames, computed once per split from a frozen
                     KARNet (or autoencoder, for `--input latent`; none for `--input ekf`) and cached in
                     the run folder; class-weighted cross-entropy, best.pt at the best val balanced accuracy
@@ -30,11 +31,12 @@ from karnet_models.autoencoder import Autoencoder, AutoencoderConfig
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput, in_features
 from karnet_models.errors import RunError
 from karnet_models.features import FeatureSet, split_features
-from karnet_models.karnet import Fusion, KARNet, KARNetConfig
+from karnet_models.karnet import Fusion, KARNet, KARNetConfig, Predict
 from karnet_models.losses import reconstruction_loss
 from karnet_models.metrics import ClassWeights
 from karnet_models.quality import mean_train_frame
-from karnet_models.training.config import CONFIG_FILE, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.config import CONFIG_FILE, DataRef, InitRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.finetune import init_model
 from karnet_models.training.frozen import feature_network, start_weights
 from karnet_models.training.loop import (
     FitResult,
@@ -89,12 +91,28 @@ def autoencoder_step(config: TrainConfig) -> StepFn:
 
 
 def karnet_step(config: TrainConfig) -> StepFn:
+    """The loss on every predicted frame 2..W of a window of W frames: the first W - horizon from the
+    true frame before them, the last `horizon` open loop (`KARNet.rollout`); plus, while the autoencoder
+    learns too, `reconstruction_weight` times its reconstruction of the W frames, so that the encoder and
+    decoder keep to pictures while the GRU pulls on them."""
+
     def step(model: nn.Module, batch: Batch) -> StepResult:
-        frames, state_c, state_p = _inputs(batch, _device(model))  # (B, T, 1, H, W), (B, T, 4) x2
+        frames, state_c, state_p = _inputs(batch, _device(model))  # (B, W, 1, H, W), (B, W, 4) x2
         if not isinstance(model, KARNet):
             raise TypeError("karnet_step needs a KARNet")
-        predicted = model.predict_frames(frames, state_c, state_p)  # (B, T-1, 1, H, W)
-        loss = reconstruction_loss(config.loss, predicted.flatten(0, 1), frames[:, 1:].flatten(0, 1))
+        rebuild = config.reconstruction_weight > 0 and not model.frozen_autoencoder
+        seen = frames if rebuild else frames[:, :-1]  # the last frame is only a target, unless rebuilt
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not model.frozen_autoencoder):
+            latents = model.encode(seen)  # (B, W or W-1, L)
+        context = frames.shape[1] - config.horizon
+        w = frames.shape[1] - 1
+        predicted = model.rollout(latents[:, :w], state_c[:, :w], state_p[:, :w], context=context)
+        decoded = model.autoencoder.decode(predicted.flatten(0, 1))  # frames 2..W
+        loss = reconstruction_loss(config.loss, decoded, frames[:, 1:].flatten(0, 1))
+        if rebuild:
+            own = model.autoencoder.decode(latents.flatten(0, 1))
+            weight = config.reconstruction_weight
+            loss = loss + weight * reconstruction_loss(config.loss, own, frames.flatten(0, 1))
         return StepResult(loss, len(frames))
 
     return step
@@ -189,6 +207,7 @@ def train_autoencoder(
     runtime: Runtime | None = None,
     resume: bool = False,
     on_progress: ProgressFn | None = None,
+    init: InitRef | None = None,
 ) -> FitResult:
     """Pre-train the autoencoder on single frames of the train split."""
     runtime = runtime or Runtime()
@@ -196,7 +215,7 @@ def train_autoencoder(
     dataset = open_dataset(data)
     _check_images(dataset, model)
     train = dataclasses.replace(train, window=1)
-    config = RunConfig(stage=Stage.AE, train=train, data=DataRef.of(dataset), model=model)
+    config = RunConfig(stage=Stage.AE, train=train, data=DataRef.of(dataset), model=model, init=init)
     deterministic(train.seed)  # the initial weights follow the seed
     net = Autoencoder(model)
     train_set, val_set = _splits(dataset, config, window=1, size=model.image_size)
@@ -217,12 +236,15 @@ def train_karnet(
     fusion: Fusion,
     train: TrainConfig,
     state: StateForm = StateForm.PAPER,
+    predict: Predict = Predict.CHANGE,
     runtime: Runtime | None = None,
     resume: bool = False,
     on_progress: ProgressFn | None = None,
+    init: InitRef | None = None,
 ) -> FitResult:
-    """Train the autoencoder of an `ae` run together with the GRU (the autoencoder is not frozen),
-    the EKF state entering in `state` form."""
+    """Train the GRU on the autoencoder of an `ae` run (trained with it, or frozen with
+    `train.freeze_autoencoder`), the EKF state entering in `state` form, the last `train.horizon` frames
+    of each window predicted open loop; `predict` is the form of the prediction (karnet.Predict)."""
     dataset = open_dataset(data)
     if ae is not None:
         parent = read_run_config(ae, expect=Stage.AE, flag="--ae")
@@ -230,21 +252,29 @@ def train_karnet(
     elif resume:
         stored = _stored(out, Stage.KARNET, "--ae")
         ae_config, parents = stored.model_of(KARNetConfig).autoencoder, stored.parents
+    elif init is not None:  # --init: the whole KARNet, its autoencoder too, from that run (training.finetune)
+        ae_config, parents = init_model(init, KARNetConfig).autoencoder, {}
     else:
         raise RunError("--ae is required: pass the --out of `karnet train ae`")
     _check_images(dataset, ae_config)
     if train.window < 2:
         raise RunError(f"--window {train.window}: KARNet predicts the next frame, give at least 2 frames")
-    model = KARNetConfig(autoencoder=ae_config, fusion=fusion, state=state)
+    model = KARNetConfig(autoencoder=ae_config, fusion=fusion, state=state, predict=predict)
     config = RunConfig(
-        stage=Stage.KARNET, train=train, data=DataRef.of(dataset, state=state), model=model, parents=parents
-    )
+        stage=Stage.KARNET, train=train, data=DataRef.of(dataset, state=state), model=model, parents=parents,
+        init=init,
+    )  # fmt: skip
     deterministic(train.seed)
     net = KARNet(model)
     if ae is not None and not resume:
         load_weights(net.autoencoder, load_checkpoint(ae), ae)
+    trained = list(net.parameters())
+    if train.freeze_autoencoder:  # the GRU and its two layers learn; the pictures stay the ae run's
+        net.frozen_autoencoder = True
+        net.autoencoder.requires_grad_(False)
+        trained = [p for name, p in net.named_parameters() if not name.startswith("autoencoder.")]
     train_set, val_set = _splits(dataset, config, window=train.window, size=ae_config.image_size)
-    task = Task(config, net, list(net.parameters()), karnet_step(train), train_set, val_set, _karnet_picture)
+    task = Task(config, net, trained, karnet_step(train), train_set, val_set, _karnet_picture)
     return _fit(task, out, runtime or Runtime(), resume, on_progress)
 
 
@@ -263,6 +293,7 @@ def train_classifier(
     runtime: Runtime | None = None,
     resume: bool = False,
     on_progress: ProgressFn | None = None,
+    init: InitRef | None = None,
 ) -> FitResult:
     """Train the MLP on features of a frozen KARNet (`karnet`), of an autoencoder (`latent`, from an ae or
     a karnet run) or on the window's EKF states (`ekf`, in `state`); features once per split, cached.
@@ -285,6 +316,7 @@ def train_classifier(
         data=DataRef.of(dataset, source.normaliser),
         model=model,
         parents=source.parents,
+        init=init,
     )
     deterministic(train.seed)
     net = ActionClassifier(model)
@@ -294,7 +326,13 @@ def train_classifier(
     index = FrameIndex(dataset, normaliser.state)
     splits = [
         split_features(
-            net.frozen, dataset, s, window=train.window, normaliser=normaliser, cache_dir=out, index=index,
+            net.frozen,
+            dataset,
+            s,
+            window=train.window,
+            normaliser=normaliser,
+            cache_dir=out,
+            index=index,
             label_ahead_s=label_ahead_s,
         )
         for s in ("train", "validation")

@@ -23,9 +23,9 @@ from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.stages.targets import Command
 from karnet_models.driving.waypoints import WaypointConfig, WaypointNet, waypoint_loss
 from karnet_models.errors import RunError, WindowError
-from karnet_models.features import window_features
+from karnet_models.features import FeatureInput, feature_width, window_features
 from karnet_models.karnet import KARNetConfig
-from karnet_models.training.config import CONFIG_FILE, DataRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.config import CONFIG_FILE, DataRef, InitRef, RunConfig, Stage, TrainConfig
 from karnet_models.training.frozen import karnet_network, recorded_network, start_weights
 from karnet_models.training.loop import (
     FitResult,
@@ -134,6 +134,7 @@ def train_waypoints(
     device: str = "auto",
     resume: bool = False,
     on_progress: ProgressFn | None = None,
+    init: InitRef | None = None,
 ) -> FitResult:
     """Train the waypoint network's branches on the frozen KARNet of `karnet` (a karnet run)."""
     dataset = open_dataset(data)
@@ -146,10 +147,11 @@ def train_waypoints(
     else:
         raise RunError("--karnet is required: pass the --out of `karnet train karnet`")
     karnet_config, normaliser = source.karnet or KARNetConfig(), source.normaliser
-    model = WaypointConfig(in_features=2 * karnet_config.autoencoder.latent_dim, karnet=karnet_config)
+    width = feature_width(FeatureInput.KARNET, karnet_config, train.window)  # [l̂, l_t (, the fused state)]
+    model = WaypointConfig(in_features=width, karnet=karnet_config)
     config = RunConfig(
         stage=Stage.WAYPOINTS, train=train, data=DataRef.of(dataset, normaliser), model=model,
-        parents=source.parents,
+        parents=source.parents, init=init,
     )  # fmt: skip
     deterministic(train.seed)
     net = WaypointNet(model)

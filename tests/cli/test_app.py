@@ -22,6 +22,7 @@ EXPECTED = {
     "train": {"ae": None, "karnet": None, "classifier": None, "waypoints": None},
     "eval-classifier": None,
     "eval-drive": None,
+    "eval-world-model": None,
     "inspect": None,
     "reproduce": None,
 }

@@ -1,9 +1,9 @@
 """Help that cannot drift: every default a command shows is the default of the code it runs.
 
-A shown default is an option's `[default: X]` (the click parameter's default) or a "(default X)" in
-its help, for the options that default to None so that `--resume` can fill them. Each is compared with
-the config dataclass field (or library signature) it comes from; an option that shows a default not
-listed here fails until it is.
+A shown default is an option's `[default: X]`: the click parameter's default, or its `show_default`
+text for the options that default to None so that `--resume` can fill them (a default in the help's
+prose is refused by tests/cli/test_help_reads_well.py). Each is compared with the config dataclass field
+(or library signature) it comes from; an option that shows a default not listed here fails until it is.
 """
 
 from __future__ import annotations
@@ -28,11 +28,15 @@ from karnet_cli import train as train_cli
 from karnet_cli.app import app
 
 ROOT = typer.main.get_command(app)
-HELP_DEFAULT = re.compile(r"\(default ([^)]*)\)")
 
 
 def default_of(func: Callable[..., Any], name: str) -> Any:
     return inspect.signature(func).parameters[name].default
+
+
+def described(words: str, default: Any) -> Any:
+    """What an option shows for a library default of None: `words`, which say what None does there."""
+    return words if default is None else default
 
 
 def expected_defaults() -> dict[tuple[str, str], Any]:
@@ -41,6 +45,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_data.build.ray_runner import RayCluster
     from karnet_data.build.rebuild import rebuild
     from karnet_data.export.sheet import write_sheet
+    from karnet_data.sources.highway.front_camera import FrontCameraConfig
     from karnet_data.sources.highway.rollout import HighwayConfig
     from karnet_data.sources.highway.sensors import SensorConfig
     from karnet_data.sources.rosbag.inspect import inspect_bags
@@ -57,7 +62,9 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig
     from karnet_models.training.config import TrainConfig
+    from karnet_models.training.registry import KARNET_RECONSTRUCTION_WEIGHT
     from karnet_models.training.stages import Runtime
+    from karnet_models.world_model import HORIZONS, evaluate_world_model
 
     highway, train, runtime = HighwayConfig(), TrainConfig(), Runtime()
     build_workers = default_of(build_dataset, "workers")
@@ -73,9 +80,13 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("ingest highway", "workers"): build_workers,
         ("ingest udacity", "camera"): default_of(UdacitySource, "camera"),
         ("ingest udacity", "join_gap_s"): default_of(UdacitySource, "join_gap_s"),
+        ("dataset show", "episode"): "the first episode",  # the command's first_episode(ds)
         ("ingest rosbag", "join_gap_s"): default_of(RosbagSource, "join_gap_s"),
         ("inspect", "join_gap_s"): default_of(inspect_bags, "join_gap_s"),
         ("dataset rebuild", "workers"): default_of(rebuild, "workers"),
+        ("dataset rebuild", "sources"): described(
+            "the folder that holds DIR, and the folders below it", default_of(rebuild, "sources")
+        ),
         ("dataset show", "frames"): default_of(write_sheet, "frames"),
         ("eval-classifier", "split"): default_of(evaluate_classifier, "split"),
         ("eval-classifier", "batch_size"): default_of(evaluate_classifier, "batch_size"),
@@ -89,22 +100,41 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("reproduce", "threads"): THREADS,
         ("train karnet", "fusion"): KARNetConfig().fusion,
         ("train karnet", "state"): KARNetConfig().state,
+        ("train karnet", "predict"): KARNetConfig().predict,
+        ("train karnet", "horizon"): train.horizon,
+        ("train karnet", "freeze_autoencoder"): "freeze-autoencoder"
+        if train.freeze_autoencoder
+        else "train-autoencoder",
+        (
+            "train karnet",
+            "reconstruction_weight",
+        ): f"{KARNET_RECONSTRUCTION_WEIGHT:g} for a fresh run, 0 when frozen",
+        ("ingest highway", "camera_height_m"): FrontCameraConfig().height_m,
+        ("ingest highway", "camera_pitch_deg"): FrontCameraConfig().pitch_deg,
+        ("ingest highway", "camera_hfov_deg"): FrontCameraConfig().hfov_deg,
+        ("eval-world-model", "split"): default_of(evaluate_world_model, "split"),
+        ("eval-world-model", "horizons"): ",".join(map(str, HORIZONS)),
+        ("eval-world-model", "context"): default_of(evaluate_world_model, "context"),
+        ("eval-world-model", "max_windows"): "all",
+        ("eval-world-model", "device"): default_of(evaluate_world_model, "device"),
         ("train ae", "image_size"): AutoencoderConfig().image_size,
         (
             "train ae",
             "widths",
         ): f"the paper's {','.join(map(str, PAPER_WIDTHS))}, its last ones at smaller sizes",
         ("train ae", "latent"): AutoencoderConfig().latent,
-        ("train ae", "mean_offset"): "on" if AutoencoderConfig().mean_offset else "off",
+        ("train ae", "mean_offset"): "mean-offset" if AutoencoderConfig().mean_offset else "no-mean-offset",
         ("train classifier", "input"): ClassifierConfig().input,
         ("train classifier", "class_weights"): ClassifierConfig().class_weights,
         ("train classifier", "label_ahead_s"): ClassifierConfig().label_ahead_s,
+        ("train classifier", "eval_every"): described("one at the end of every epoch", train.eval_every),
         ("ingest highway", "start"): f"{highway.start} on racetrack-*, env elsewhere",
         ("eval-drive", "episodes"): EVAL_EPISODES,
         ("eval-drive", "seed"): EVAL_SEED,
         ("eval-drive", "env"): DriveConfig().highway.env_id,
         ("eval-drive", "route_m"): DriveConfig().route_m,
         ("eval-drive", "time_limit_s"): DriveConfig().time_limit_s,
+        ("eval-drive", "data"): "the one --model recorded",  # read from the model's run folder
     }
     for command in ("ingest highway", "ingest udacity", "ingest rosbag"):
         # frame_pool.threads_per_worker, what build_dataset's threads=None means
@@ -134,7 +164,8 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     expected |= {
         ("train waypoints", option): value
         for (command, option), value in expected.items()
-        if command == "train classifier" and option not in ("workers", "input", "class_weights", "label_ahead_s")
+        if command == "train classifier"
+        and option not in ("workers", "input", "class_weights", "label_ahead_s", "eval_every")
     }  # the waypoint stage: the classifier's training options, without its loader workers and inputs
     return expected
 
@@ -152,13 +183,12 @@ def shown_defaults() -> dict[tuple[str, str], Any]:
     shown: dict[tuple[str, str], Any] = {}
     for path, command in commands():
         for param in command.params:
-            help_text = getattr(param, "help", None) or ""
             if param.name == "help" or (getattr(param, "is_flag", False) and param.default is False):
                 continue  # off switches show no value
             if param.default is not None and not param.required:
                 shown[(path, str(param.name))] = param.default
-            elif match := HELP_DEFAULT.search(help_text):
-                shown[(path, str(param.name))] = match.group(1)
+            elif isinstance(getattr(param, "show_default", None), str):
+                shown[(path, str(param.name))] = getattr(param, "show_default")  # noqa: B009
     return shown
 
 

@@ -10,6 +10,7 @@ from karnet_models.experiment.stats import (
     balanced_accuracies,
     order_sentence,
     paired_differences,
+    parts_sentence,
     verdict,
 )
 from karnet_models.metrics import balanced_accuracy, confusion_matrix
@@ -89,3 +90,18 @@ def test_the_sentence_names_a_tie_and_what_the_data_support() -> None:
     )
     assert "What the data support: early and late tie; late > none; early > none." in tie["sentence"]
     assert tie["verdicts"] == {"early-late": "=", "late-none": ">"}
+
+
+def test_a_fused_mode_is_below_its_parts_only_where_the_whole_interval_is() -> None:
+    differences = {
+        "late-ekf_only": _interval(-0.02, -0.06, 0.01),  # a tie: not below
+        "late-none": _interval(0.10, 0.04, 0.15),
+        "early-ekf_only": _interval(-0.09, -0.14, -0.03),  # below the state alone
+        "early-none": _interval(0.05, 0.01, 0.09),
+    }
+    parts = parts_sentence("ego", differences)
+    assert not parts["fused_at_least_parts_held"]
+    assert parts["below"] == {"late": [], "early": ["ekf_only"]}
+    assert parts["sentence"].endswith("did not hold: early below ekf_only.")
+    differences["early-ekf_only"] = _interval(-0.01, -0.05, 0.02)
+    assert parts_sentence("ego", differences)["fused_at_least_parts_held"]

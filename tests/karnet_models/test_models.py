@@ -63,8 +63,11 @@ def test_karnet_parameter_counts_per_fusion_mode(fusion: str, parameters: int) -
 
 
 def _small_karnet(fusion: Fusion) -> KARNet:
+    """A small KARNet as training leaves it: the change layer moved from its zero start."""
     torch.manual_seed(0)
-    return KARNet(KARNetConfig(autoencoder=AutoencoderConfig(widths=(2, 4)), fusion=fusion)).eval()
+    model = KARNet(KARNetConfig(autoencoder=AutoencoderConfig(widths=(2, 4)), fusion=fusion)).eval()
+    torch.nn.init.normal_(model.fc_out.weight, std=0.1)
+    return model
 
 
 @pytest.mark.parametrize("fusion", list(Fusion))
@@ -103,15 +106,20 @@ def test_late_fusion_feeds_the_predicted_state_after_the_gru() -> None:
 
 @pytest.mark.parametrize(
     ("kind", "features", "parameters"),
-    [("karnet", 256, 58_249), ("latent", 128, 41_865), ("ekf", 32, 29_577)],
+    [
+        ("karnet", 264, 59_273),  # early fusion: [l̂_{t+1}, l_t] and the fused state [s^c_t, s^p_t]
+        ("karnet-none", 256, 58_249),  # no state fused: [l̂_{t+1}, l_t]
+        ("latent", 128, 41_865),
+        ("ekf", 32, 29_577),
+    ],
 )
 def test_classifier_head_is_an_mlp_from_its_input_through_128_128_64_to_9(
     kind: str, features: int, parameters: int
 ) -> None:
-    source = ClassifierInput(kind)
-    karnet = (
-        None if source is ClassifierInput.EKF else KARNetConfig(autoencoder=AutoencoderConfig(widths=(2, 4)))
-    )
+    source = ClassifierInput(kind.removesuffix("-none"))
+    fusion = Fusion.NONE if kind.endswith("-none") else Fusion.EARLY
+    ae = AutoencoderConfig(widths=(2, 4))
+    karnet = None if source is ClassifierInput.EKF else KARNetConfig(autoencoder=ae, fusion=fusion)
     assert in_features(source, karnet, window=4) == features
     model = ActionClassifier(ClassifierConfig(input=source, in_features=features, karnet=karnet))
     widths = [m.out_features for m in model.head if isinstance(m, nn.Linear)]

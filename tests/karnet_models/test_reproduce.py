@@ -28,6 +28,9 @@ MICRO = ExperimentConfig(
     quality_windows=8,
     bootstrap=50,
     label_ahead_s=(0.0, 0.1),  # two frames: the micro episodes' test blocks are short
+    horizons=(1, 2),
+    world_model_windows=6,
+    compare_absolute=True,
 )
 
 
@@ -76,6 +79,31 @@ def test_results_hold_every_mode_state_and_baseline_for_each_seed(quick_run: tup
     # none reads no state: one run serves both forms
     assert results["fusion_by_state"]["paper"]["none"] == results["fusion"]["none"]
     assert results["dataset"]["version_id"] in (out / "report.md").read_text()
+
+
+def test_the_world_model_is_scored_at_each_horizon_beside_its_baselines(quick_run: tuple[Path, str]) -> None:
+    out, _ = quick_run
+    world = json.loads((out / "results.json").read_text())["world_model"]
+    assert world["horizons"] == [1, 2] and world["compared_horizon"] == 2
+    for mode in ("none", "late-ego", "early-ego", "late-paper", "early-paper", "none-absolute"):
+        for h in (1, 2):
+            cell = world[mode][f"horizon_{h}"]
+            assert 0.0 < cell["msssim_mean"] <= 1.0 and len(cell["msssim_per_seed"]) == 2
+    assert set(world["baselines"]) >= {
+        "copy_last",
+        "latent_copy",
+        "ae_ceiling",
+        "ego_warp",
+    }  # a heading-up recipe
+    for state in ("ego", "paper"):
+        pairs = world["comparison"][state]
+        assert {"late-" + state + " vs none", "early-" + state + " vs copy_last", "none vs ego_warp"} <= set(
+            pairs
+        )
+        assert all(d["low"] <= d["high"] for d in pairs.values())
+    assert "none vs none-absolute" in world["comparison"]["ego"]
+    report = (out / "report.md").read_text()
+    assert "## The world model at horizons" in report and "karnet-none-world-model.png" in report
 
 
 def test_the_report_states_a_verdict_with_intervals_for_each_state_form(quick_run: tuple[Path, str]) -> None:

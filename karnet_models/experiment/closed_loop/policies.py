@@ -125,7 +125,9 @@ class _Planner:
             self.pid = PidController(obs.dt_s, self.pid_config)
         self.last_waypoints, self.last_speed_mps = self.plan(obs)
         target = self.last_waypoints[min(WAYPOINT_INDEX, len(self.last_waypoints) - 1)]
-        steering, accel = self.pid.step((float(target[0]), float(target[1])), self.last_speed_mps, obs.speed_mps)
+        steering, accel = self.pid.step(
+            (float(target[0]), float(target[1])), self.last_speed_mps, obs.speed_mps
+        )
         return Control(steering, accel)
 
 
