@@ -65,7 +65,8 @@ def eval_world_model(
     """MS-SSIM of KARNet's open-loop predictions at each horizon against copying the last frame, the latent
     copied, the autoencoder's ceiling and the last frame moved by the EKF's motion (heading-up highway
     data); writes RUN/world-model-SPLIT.json and a picture of true against predicted frames."""
-    from karnet_models.world_model import HORIZONS, evaluate_world_model
+    from karnet_models.evaluate import evaluate_world_model
+    from karnet_models.world_model import HORIZONS
 
     if horizons is not None and horizons_s is not None:
         raise typer.BadParameter("give --horizons or --horizons-s, not both", param_hint="--horizons")

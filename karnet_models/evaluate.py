@@ -1,4 +1,4 @@
-"""Scoring a trained classifier on a dataset split.
+"""Scoring a trained run on a dataset split: a classifier, or KARNet as a world model at horizons.
 
 `evaluate_classifier` writes `eval-<split>.json` (scores, the per-window true and predicted classes, and the
 majority-class row: always the train split's commonest class) and `confusion-<split>.png` into the
@@ -19,10 +19,12 @@ from karnet_data.config import canonical_json
 from karnet_data.format.dataset import open_dataset
 from karnet_data.format.schema import SPLITS, split_name
 from karnet_data.stages.actions import class_table
+from karnet_models import world_model
 from karnet_models.baselines import learning_free_baselines
 from karnet_models.classifier import ActionClassifier, ClassifierConfig
 from karnet_models.errors import WindowError
 from karnet_models.features import SplitFeatures, split_features, window_labels
+from karnet_models.karnet import KARNet, KARNetConfig
 from karnet_models.metrics import (
     IntArray,
     classification_metrics,
@@ -121,4 +123,58 @@ def evaluate_classifier(
         f"accuracy {report['accuracy']:.3f}"
     )
     confusion(matrix, report["class_labels"], model_dir / f"confusion-{split}.png", title=title)
+    return report
+
+
+def evaluate_world_model(
+    run_dir: Any,
+    data: Any,
+    *,
+    split: str = "test",
+    horizons: tuple[int, ...] = world_model.HORIZONS,
+    horizons_s: tuple[float, ...] | None = None,
+    context: int = world_model.CONTEXT,
+    max_windows: int | None = None,
+    device: str = "auto",
+) -> dict[str, Any]:
+    """Score the KARNet of a `karnet train karnet` run at the horizons (frames, or `horizons_s` seconds
+    at the dataset's camera rate) on `split`; write RUN/world-model-<split>.json and .png; return it."""
+    config = read_run_config(run_dir, expect=Stage.KARNET, flag="--model")
+    dataset = open_dataset(data)
+    if horizons_s is not None:
+        horizons = world_model.to_frames(horizons_s, dataset.info.fps)
+    model = KARNet(config.model_of(KARNetConfig))
+    load_weights(model, load_checkpoint(run_dir, BEST_CHECKPOINT), run_dir)
+    model.to(resolve_device(device))
+    normaliser = config.data.normaliser
+    scores = world_model.horizon_scores(
+        model,
+        dataset,
+        split,
+        normaliser=normaliser,
+        horizons=horizons,
+        context=context,
+        max_windows=max_windows,
+    )
+    report: dict[str, Any] = {
+        "model": str(run_dir),
+        "split": split,
+        "context": context,
+        "dataset": {"path": str(data), "version_id": dataset.version_id},
+        "trained_on": config.data.version_id,
+        "fusion": str(model.config.fusion),
+        "state": str(model.config.state),
+        "predict": str(model.config.predict),
+        **scores.summary(),
+    }
+    (run_dir / f"world-model-{split}.json").write_text(canonical_json(report))
+    world_model.horizon_strip(
+        model,
+        dataset,
+        run_dir / f"world-model-{split}.png",
+        split=split,
+        normaliser=normaliser,
+        horizons=horizons,
+        context=context,
+    )
     return report

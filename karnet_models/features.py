@@ -39,6 +39,7 @@ from torch.utils.data import Dataset as TorchDataset
 
 from karnet_data.config import canonical_json
 from karnet_data.format.dataset import Dataset
+from karnet_data.format.schema import NUM_CLASSES
 from karnet_models.errors import WindowError
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig
 from karnet_models.windows import (
@@ -272,6 +273,10 @@ class FeatureSet(TorchDataset[Batch]):
     def groups(self) -> npt.NDArray[np.int64]:
         # every window its own group: the loop's batches become a plain shuffle (no images to cache)
         return np.arange(len(self.labels), dtype=np.int64)
+
+    def label_counts(self) -> tuple[str, npt.NDArray[np.int64]]:
+        """The windows of each of the nine action classes (the loop's `Labelled`)."""
+        return "classes", np.bincount(self.labels.numpy(), minlength=NUM_CLASSES).astype(np.int64)
 
     def require(self, count: int, what: str) -> None:
         if len(self) < count:

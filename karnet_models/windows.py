@@ -6,7 +6,9 @@ never crosses an episode, a split change (long real drives are split into contig
 gap in `t_ns` larger than `gap_factor` times the episode's median frame interval. Its label is the
 action class of its last frame (or, with `label_ahead_s`, of the frame that many seconds later in the same
 segment: what the driver does next); its EKF states, in the chosen `StateForm`, are normalised with the
-training statistics; its frames can be resized at load (`image_size`, cv2.INTER_AREA).
+training statistics; its frames can be resized at load (`image_size`, cv2.INTER_AREA). `offsets` picks
+some of a window's frames (frames before its last one), `WindowDataset.at_seconds` the same in seconds at
+the camera rate, like LeRobot's `delta_timestamps`.
 
 `WindowBatches` orders the windows for one epoch from (seed, epoch) alone and groups them by row group
 (shuffled groups, shuffled windows within a bucket of groups), so the LRU holds what the next batches
@@ -18,9 +20,11 @@ from __future__ import annotations
 import enum
 import itertools
 import logging
+import math
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -43,6 +47,8 @@ log = logging.getLogger(__name__)
 INDEX_COLUMNS = ("episode_id", "t_ns", "split", "action_class")
 STATE_DIM = 4
 Batch = dict[str, Tensor]
+# An offset in seconds within 1 % of a frame of a whole number of frames is that frame; others refused.
+OFFSET_TOLERANCE_FRAMES = 0.01
 
 
 class StateForm(enum.StrEnum):
@@ -209,6 +215,37 @@ def rows_ahead(
     return out
 
 
+def frame_offsets(offsets_s: Sequence[float], fps: float, where: str) -> tuple[int, ...]:
+    """Seconds from a window's last frame as whole frames at the camera rate `fps`; a WindowError for an
+    offset between two frames, naming the nearest ones that are not."""
+    if not fps > 0:
+        raise WindowError(f"{where}: meta/info.json gives no camera rate (fps {fps}); give window= in frames")
+    out = []
+    for offset_s in offsets_s:
+        frames = offset_s * fps
+        if abs(frames - round(frames)) > OFFSET_TOLERANCE_FRAMES:
+            low, high = math.floor(frames), math.ceil(frames)
+            raise WindowError(
+                f"{where}: offset {offset_s:g} s is {frames:.3g} frames at {fps:g} fps, not a whole number; "
+                f"the nearest are {low / fps:g} s ({low} frames) and {high / fps:g} s ({high} frames)"
+            )
+        out.append(round(frames))
+    return tuple(out)
+
+
+def _picks(offsets: Sequence[int] | None, window: int) -> npt.NDArray[np.int64]:
+    """The rows of a window an item carries: `offsets` from its last frame (None: every row)."""
+    if offsets is None:
+        return np.arange(window, dtype=np.int64)
+    picks = np.asarray(offsets, dtype=np.int64) + window - 1
+    if not len(picks) or (picks < 0).any() or (picks >= window).any() or (np.diff(picks) <= 0).any():
+        raise WindowError(
+            f"offsets {list(offsets)}: frames from the window's last (labelled) one must increase, each in "
+            f"{1 - window}..0 for a window of {window} frames"
+        )
+    return picks
+
+
 def _list_column(column: object) -> npt.NDArray[np.float64]:
     """A fixed-size list<float64>[4] column as an (N, 4) array."""
     values = column.flatten().to_numpy()  # type: ignore[attr-defined]
@@ -222,6 +259,7 @@ class WindowDataset(TorchDataset[Batch]):
     (None: as stored). `index` shares one FrameIndex between the splits of a dataset (it is built from
     the whole dataset, for one state form). `targets=True` adds the driving targets of the window's last
     frame, `waypoints` (4,) float32, `speed_ahead` () and `command` () int64, and skips windows without.
+    `offsets` (frames from the last one, e.g. (-10, -5, 0)) makes T the frames picked, not `window`.
     """
 
     def __init__(
@@ -238,6 +276,7 @@ class WindowDataset(TorchDataset[Batch]):
         image_size: int | None = None,
         targets: bool = False,
         label_ahead_s: float = 0.0,
+        offsets: Sequence[int] | None = None,
     ) -> None:
         split = split_name(split)  # `val`, format 1's name, still accepted
         if split not in SPLITS:
@@ -247,6 +286,7 @@ class WindowDataset(TorchDataset[Batch]):
         self.root = dataset.where  # as messages name it: the folder, or the URL
         self.split = split
         self.window = window
+        self.picks = _picks(offsets, window)  # rows of a window that an item carries
         if index is not None and index.state is not normaliser.state:
             raise WindowError(
                 f"the shared frame index holds {index.state} states, the normaliser {normaliser.state}"
@@ -281,6 +321,27 @@ class WindowDataset(TorchDataset[Batch]):
         self._cache: OrderedDict[tuple[int, int], npt.NDArray[np.uint8]] = OrderedDict()
         self._files: dict[int, pq.ParquetFile] = {}
 
+    @classmethod
+    def at_seconds(
+        cls,
+        dataset: Dataset,
+        split: str,
+        offsets_s: Sequence[float],
+        *,
+        normaliser: Normaliser,
+        **options: Any,
+    ) -> WindowDataset:
+        """Windows whose items carry the frames `offsets_s` seconds from their last (labelled) frame, e.g.
+        (-1.0, -0.5, 0.0), each a whole number of frames at the dataset's camera rate (meta/info.json's
+        fps); `options` as the constructor's."""
+        if not offsets_s or max(offsets_s) > 0:
+            raise WindowError(
+                f"offsets_s {list(offsets_s)}: seconds before (or at, 0) each window's last frame, so each <= 0"
+            )
+        offsets = frame_offsets(offsets_s, dataset.info.fps, dataset.where)
+        window = 1 - min(offsets)
+        return cls(dataset, split, window=window, normaliser=normaliser, offsets=offsets, **options)
+
     def __len__(self) -> int:
         return len(self.starts)
 
@@ -309,12 +370,12 @@ class WindowDataset(TorchDataset[Batch]):
         return np.asarray(self.index.group_id[self.starts], dtype=np.int64)
 
     def __getitem__(self, i: int) -> Batch:
-        rows = range(int(self.starts[i]), int(self.starts[i]) + self.window)
+        rows = self.starts[i] + self.picks  # every row of the window, or those `offsets` picked
         if self.images:
-            frames = torch.from_numpy(np.stack([self._image(row) for row in rows])[:, None])  # (T, 1, H, W)
+            frames = torch.from_numpy(np.stack([self._image(int(r)) for r in rows])[:, None])  # (T, 1, H, W)
         else:
             frames = torch.zeros(0, dtype=torch.uint8)
-        states = self.states[rows.start : rows.stop]  # (T, 8)
+        states = self.states[rows]  # (T, 8), a copy
         item = {
             "frames": frames,
             "state_c": torch.from_numpy(states[:, :STATE_DIM].copy()),
@@ -322,7 +383,7 @@ class WindowDataset(TorchDataset[Batch]):
             "label": torch.tensor(int(self.index.label[self.label_rows[i]])),
         }
         if self.targets is not None:
-            last = rows.stop - 1
+            last = int(self.starts[i]) + self.window - 1
             item["waypoints"] = torch.tensor(self.targets.waypoints[last], dtype=torch.float32)  # (4,)
             item["speed_ahead"] = torch.tensor(float(self.targets.speed_ahead_mps[last]))
             item["command"] = torch.tensor(int(self.targets.command[last]))

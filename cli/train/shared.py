@@ -98,19 +98,22 @@ def resume_note(out: Path) -> Callable[[], str]:
 
 
 def summary(result: FitResult) -> None:
+    """The run's scores in one line, then each warning on what they are worth (the loop logged them at the
+    start too, long before a user reads the scores)."""
     from karnet_models.training.distributed import is_main
 
     if not is_main():  # under torchrun: one summary, from rank 0
         return
+    best = "" if result.best_score is None else f", best val balanced accuracy {result.best_score:.4f}"
     if result.already_finished:
         typer.echo(
             f"{result.run_dir}: already finished ({result.steps} steps, {result.epochs} epochs), nothing "
-            f"trained; its final loss {result.final_loss:.4f}, best {result.best_loss:.4f}"
-            + ("" if result.best_score is None else f", best val balanced accuracy {result.best_score:.4f}")
+            f"trained; its final loss {result.final_loss:.4f}, best {result.best_loss:.4f}{best}"
         )
-        return
-    typer.echo(
-        f"{result.run_dir}: {result.steps} steps, {result.epochs} epochs, "
-        f"final loss {result.final_loss:.4f}, best {result.best_loss:.4f}"
-        + ("" if result.best_score is None else f", best val balanced accuracy {result.best_score:.4f}")
-    )
+    else:
+        typer.echo(
+            f"{result.run_dir}: {result.steps} steps, {result.epochs} epochs, "
+            f"final loss {result.final_loss:.4f}, best {result.best_loss:.4f}{best}"
+        )
+    for line in result.warnings:
+        typer.echo(f"warning: {line}", err=True)

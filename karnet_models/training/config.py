@@ -3,7 +3,9 @@
 A run folder holds:
 
     RUN/config.json   stage, the whole RunConfig (its model under the stage's key, see run_folder),
-                      dataset version and recipe ids, parent runs
+                      dataset version and recipe ids, parent runs, and beside them the provenance
+                      (karnet, torch and Python versions, device, command line, git commit; never
+                      part of the run's identity, see training.provenance)
     RUN/metrics.csv   one row per training step and per evaluation
     RUN/last.pt       weights, optimiser, scheduler, position (epoch, step), RNG state, config
     RUN/best.pt       the same at the best validation score: the lowest loss (ae, karnet), the highest

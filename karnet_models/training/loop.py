@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, cast
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -49,6 +49,7 @@ from karnet_models.training.config import (
     TrainConfig,
 )
 from karnet_models.training.finetune import check_init, load_init
+from karnet_models.training.provenance import run_provenance
 from karnet_models.training.run_folder import (
     MetricsLog,
     config_dict,
@@ -61,6 +62,9 @@ from karnet_models.training.tensorboard import Board, loss_name
 from karnet_models.windows import Batch, WindowBatches, collate_windows
 
 log = logging.getLogger(__name__)
+
+# Fewer validation windows and one window moves a head's score by over 3 %: best.pt is picked by chance.
+MIN_VALIDATION_WINDOWS = 32
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,15 @@ class Samples(Protocol):
     def groups(self) -> npt.NDArray[np.int64]: ...
 
     def require(self, count: int, what: str) -> None: ...
+
+
+@runtime_checkable
+class Labelled(Protocol):
+    """A head's samples (the classifier's, the waypoint network's): every window carries a class."""
+
+    def label_counts(self) -> tuple[str, npt.NDArray[np.int64]]:
+        """What the classes are ("classes", "commands") and the windows of each, every class counted."""
+        ...
 
 
 class Select(enum.StrEnum):
@@ -143,6 +156,7 @@ class FitResult:
     best_loss: float
     best_score: float | None = None  # validation balanced accuracy of best.pt (classifiers)
     already_finished: bool = False  # a resumed run that had done its planned steps: nothing trained
+    warnings: tuple[str, ...] = ()  # why best.pt may say little (`split_warnings`), for the summary
 
 
 def resolve_device(device: str) -> torch.device:
@@ -249,6 +263,25 @@ def evaluate(
     return out, confusion
 
 
+def split_warnings(val: Samples | None, select: Select) -> list[str]:
+    """Why a head's best.pt may say little: its validation split `val` holds fewer than two classes, or
+    too few windows to select on by `select` (a split with none already warns in `fit`)."""
+    if not isinstance(val, Labelled) or len(val) == 0:
+        return []
+    score = "best val balanced accuracy" if select is Select.BALANCED_ACCURACY else "best val loss"
+    kind, counts = val.label_counts()
+    present = int(np.count_nonzero(counts))
+    out = []
+    if present < 2:
+        out.append(f"validation holds {present} of {len(counts)} {kind}: {score} says little")
+    if len(val) < MIN_VALIDATION_WINDOWS:
+        out.append(
+            f"validation holds {len(val)} windows (fewer than {MIN_VALIDATION_WINDOWS}): {score} picks "
+            "best.pt by chance; build a larger dataset"
+        )
+    return out
+
+
 def planned_steps(config: TrainConfig, steps_per_epoch: int) -> int:
     limits = [config.max_steps] if config.max_steps is not None else []
     if config.epochs is not None:
@@ -274,7 +307,11 @@ def fit(
     task.train_set.require(config.batch_size, f"one training batch (--batch-size {config.batch_size})")
     if not (resume and (run_dir / LAST_CHECKPOINT).is_file()):
         check_init(task.config)  # a run that starts: its --init must agree before its folder is written
-    checkpoint, rows = distributed.from_main(lambda: open_run(run_dir, task.config, resume))
+    warnings = split_warnings(task.val_set, task.select)
+    for line in warnings if place.main else ():
+        log.warning("%s: %s", run_dir, line)
+    provenance = run_provenance(device, task.config.data.version_id, warnings)
+    checkpoint, rows = distributed.from_main(lambda: open_run(run_dir, task.config, resume, provenance))
     if checkpoint is None:
         load_init(task.model, task.config)  # --init: the weights it starts from (a resume keeps last.pt)
     deterministic(config.seed)
@@ -343,7 +380,9 @@ def fit(
         best_score = pos.best_score if task.select is Select.BALANCED_ACCURACY and val_loader else None
         if board is not None:
             _summarise(board, task, pos, final_loss, best_score)
-        return FitResult(run_dir, pos.step, pos.epoch, final_loss, pos.best_loss, best_score, finished)
+        return FitResult(
+            run_dir, pos.step, pos.epoch, final_loss, pos.best_loss, best_score, finished, tuple(warnings)
+        )
     finally:
         if board is not None:
             board.close()

@@ -241,9 +241,12 @@ def _cache_left(path: Path) -> bool:
     return path.is_file() and path.name.startswith("features-") and path.suffix == ".pt"
 
 
-def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
+def prepare_run_dir(
+    run_dir: Path, config: RunConfig, resume: bool, provenance: Mapping[str, Any] | None = None
+) -> None:
     """Check a run to resume against `config`, or create a fresh run folder and its config.json (the
-    stages check `--out` first, `check_run_dir`, before they write anything)."""
+    stages check `--out` first, `check_run_dir`, before they write anything). `provenance` (what made
+    the run, see `provenance.py`) goes beside the config, or under "resumes" for a resume."""
     if resume:
         if not (run_dir / CONFIG_FILE).is_file():
             raise RunError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); run without --resume")
@@ -254,6 +257,8 @@ def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
                 f"{run_dir}: cannot resume, the run was started with {'; '.join(differences)}; "
                 "resume with the same options (or leave them out), or train into a new --out"
             )
+        if provenance is not None:
+            _record_resume(run_dir / CONFIG_FILE, provenance)
         return  # without last.pt (stopped before its first checkpoint) it starts again from step 0
     refuse_existing_run(run_dir, resume)
     _refuse_inside_dataset(run_dir, config.data.path)
@@ -267,8 +272,16 @@ def prepare_run_dir(run_dir: Path, config: RunConfig, resume: bool) -> None:
             "recipe_id": config.data.recipe_id,
         },
         "parents": dict(config.parents),
+        **({} if provenance is None else {"provenance": dict(provenance)}),
     }
     (run_dir / CONFIG_FILE).write_text(canonical_json(record))
+
+
+def _record_resume(path: Path, provenance: Mapping[str, Any]) -> None:
+    """Append a resume's provenance to config.json; never read back, so the config stays as it was."""
+    record = json.loads(path.read_text())
+    record.setdefault("resumes", []).append(dict(provenance))
+    path.write_text(canonical_json(record))
 
 
 def save_checkpoint(
@@ -304,11 +317,11 @@ def save_checkpoint(
 
 
 def open_run(
-    run_dir: Path, config: RunConfig, resume: bool
+    run_dir: Path, config: RunConfig, resume: bool, provenance: Mapping[str, Any] | None = None
 ) -> tuple[dict[str, Any] | None, list[dict[str, str]]]:
     """`prepare_run_dir`, then what a resume continues from: last.pt and the metrics rows logged up to
     it (None and no rows for a fresh run, or one stopped before its first checkpoint)."""
-    prepare_run_dir(run_dir, config, resume)
+    prepare_run_dir(run_dir, config, resume, provenance)
     if not (resume and (run_dir / LAST_CHECKPOINT).is_file()):
         return None, []
     checkpoint = read_checkpoint(run_dir / LAST_CHECKPOINT, RESUME_KEYS)

@@ -76,6 +76,10 @@ class WaypointSet:
     def groups(self) -> npt.NDArray[np.int64]:
         return np.arange(len(self), dtype=np.int64)  # no images to cache: a plain shuffle
 
+    def label_counts(self) -> tuple[str, npt.NDArray[np.int64]]:
+        """The windows of each command (the loop's `Labelled`): a branch never validated says little."""
+        return "commands", np.bincount(self.command.numpy(), minlength=len(Command)).astype(np.int64)
+
     def require(self, count: int, what: str) -> None:
         if len(self) < count:
             raise WindowError(

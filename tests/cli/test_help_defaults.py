@@ -55,7 +55,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_data.stages.splits import SplitConfig
     from karnet_models.autoencoder import PAPER_WIDTHS, AutoencoderConfig
     from karnet_models.classifier import ClassifierConfig
-    from karnet_models.evaluate import evaluate_classifier
+    from karnet_models.evaluate import evaluate_classifier, evaluate_world_model
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import EVAL_EPISODES, EVAL_SEED
     from karnet_models.experiment.profiles import THREADS
@@ -64,7 +64,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.training.config import TrainConfig
     from karnet_models.training.registry import KARNET_RECONSTRUCTION_WEIGHT
     from karnet_models.training.stages import Runtime
-    from karnet_models.world_model import HORIZONS, evaluate_world_model
+    from karnet_models.world_model import HORIZONS
 
     highway, train, runtime = HighwayConfig(), TrainConfig(), Runtime()
     build_workers = default_of(build_dataset, "workers")

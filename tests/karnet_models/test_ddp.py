@@ -7,6 +7,7 @@ The torchrun tests start real `python -m torch.distributed.run --standalone --np
 from __future__ import annotations
 
 import csv
+import json
 import multiprocessing
 import os
 import subprocess
@@ -58,6 +59,12 @@ def _weights(run: Path, name: str = "last.pt") -> dict[str, torch.Tensor]:
     return {k: v for k, v in checkpoint["model"].items() if v.is_floating_point()}
 
 
+def _recorded(run: Path) -> dict[str, object]:
+    record: dict[str, object] = json.loads((run / "config.json").read_text())
+    record.pop("provenance")
+    return record
+
+
 def _rows(run: Path) -> list[dict[str, str]]:
     with (run / "metrics.csv").open() as f:
         return list(csv.DictReader(f))
@@ -74,7 +81,7 @@ def test_two_processes_train_the_classifier_to_the_weights_of_one(
         small_dataset, tmp_path / "one", karnet=None, input=ClassifierInput.EKF, train=train, runtime=CPU
     )
     one, two = tmp_path / "one", tmp_path / "two"
-    assert (one / "config.json").read_text() == (two / "config.json").read_text()
+    assert _recorded(one) == _recorded(two)  # all but the provenance: its command line differs
     assert sorted(p.name for p in one.iterdir()) == sorted(p.name for p in two.iterdir())  # no .tmp left
     for name in ("last.pt", "best.pt"):
         a, b = _weights(one, name), _weights(two, name)

@@ -50,6 +50,7 @@ class EpisodeSpec:
     episode_id: str
     splits: tuple[tuple[str, int], ...]  # contiguous (split, frames) blocks in time order
     gap_after: int | None = None  # frame index after which t_ns jumps by 10 intervals
+    action_class: int | None = None  # every frame's class (None: seeded, 0..8)
 
     @property
     def frames(self) -> int:
@@ -77,13 +78,14 @@ def frame_image(episode: int, k: int, size: int, rng: np.random.Generator) -> np
 
 
 def _episode_rows(
-    index: int, spec: EpisodeSpec, size: int, seed: int, ego: bool, targets: bool = False
-) -> dict[str, list[object]]:
+    index: int, spec: EpisodeSpec, size: int, seed: int, ego: bool, targets: bool = False,
+    interval_ns: int = FRAME_INTERVAL_NS,
+) -> dict[str, list[object]]:  # fmt: skip
     rng = np.random.default_rng([seed, index])
     n = spec.frames
-    t = np.arange(n, dtype=np.int64) * FRAME_INTERVAL_NS + 1_000_000_000 * (index + 1)
+    t = np.arange(n, dtype=np.int64) * interval_ns + 1_000_000_000 * (index + 1)
     if spec.gap_after is not None:
-        t[spec.gap_after + 1 :] += 10 * FRAME_INTERVAL_NS
+        t[spec.gap_after + 1 :] += 10 * interval_ns
     t_s = (t - t[0]) / 1e9
     speed = 10.0 + 2.0 * index
     east, north = speed * t_s, 0.5 * t_s
@@ -103,7 +105,8 @@ def _episode_rows(
         "steering_rad": steering.tolist(),
         "accel_mps2": accel.tolist(),
         "speed_mps": [speed] * n,
-        "action_class": rng.integers(0, 9, n).tolist(),
+        # drawn either way, so the columns after it keep their values
+        "action_class": _classes(rng.integers(0, 9, n), spec.action_class),
         "ekf_corrected": corrected.tolist(),
         "ekf_predicted": predicted.tolist(),
         "truth_state": corrected.tolist(),
@@ -126,6 +129,10 @@ def _episode_rows(
     for name in STALENESS_FIELDS:
         rows[name] = [0] * n
     return rows
+
+
+def _classes(drawn: np.ndarray, fixed: int | None) -> list[int]:
+    return drawn.tolist() if fixed is None else [fixed] * len(drawn)
 
 
 def _ego_rows(speed: float, n: int, rng: np.random.Generator) -> dict[str, list[object]]:
@@ -178,15 +185,17 @@ def write_tiny_dataset(
     seed: int = 0,
     ego: bool = True,
     targets: bool = False,
+    fps: float = 20.0,
 ) -> Path:
     """Write the dataset under `root` (created) and return `root`; `ego=False`: one from before the
-    ego columns; `targets=True`: with the driving targets (else null)."""
+    ego columns; `targets=True`: with the driving targets (else null); `fps`: the camera rate."""
+    interval_ns = round(1e9 / fps)
     (root / "data").mkdir(parents=True, exist_ok=True)
     (root / "meta").mkdir(exist_ok=True)
     tables, shards = [], []
     for index, spec in enumerate(episodes):
         schema = _frame_schema(ego)
-        rows = _episode_rows(index, spec, image_size, seed, ego, targets)
+        rows = _episode_rows(index, spec, image_size, seed, ego, targets, interval_ns)
         for field in schema:  # columns the format gained that these tests do not use: null
             if field.name not in rows and field.nullable:
                 rows[field.name] = [None] * spec.frames
@@ -219,7 +228,7 @@ def write_tiny_dataset(
         "format_version": FORMAT_VERSION,
         "shards": shards,
         "image": {"height": image_size, "width": image_size, "channels": 1, "codec": "png"},
-        "fps": 20.0,
+        "fps": fps,
         "episodes": len(episodes),
         "frames": sum(e.frames for e in episodes),
         "splits": split_counts,
@@ -229,7 +238,10 @@ def write_tiny_dataset(
     _write_json(root / INFO_PATH, info)
     _write_json(root / STATS_PATH, _stats(tables))
     _write_json(root / PROVENANCE_PATH, {"recipe_id": f"tiny-recipe-{seed}", "config": {"seed": seed}})
-    rows = (_episode_row(i, spec, name) for i, (spec, name) in enumerate(zip(episodes, shards, strict=True)))
+    rows = (
+        _episode_row(i, spec, name, interval_ns)
+        for i, (spec, name) in enumerate(zip(episodes, shards, strict=True))
+    )
     write_meta(root, Episodes(tuple(rows)))
     listed = [*shards, INFO_PATH, STATS_PATH, PROVENANCE_PATH, EPISODES_PATH]
     files = [FileEntry(path=n, size=(root / n).stat().st_size, sha256=sha256_file(root / n)) for n in listed]
@@ -240,12 +252,12 @@ def write_tiny_dataset(
     return root
 
 
-def _episode_row(index: int, spec: EpisodeSpec, shard: str) -> EpisodeRow:
+def _episode_row(index: int, spec: EpisodeSpec, shard: str, interval_ns: int) -> EpisodeRow:
     """The episode table's row: its one shard (of every split it has frames in) and its frames."""
     t_start = 1_000_000_000 * (index + 1)
     return EpisodeRow(
         episode_id=spec.episode_id, episode_index=index, shards=(shard,), frames=spec.frames,
-        camera_frames=spec.frames, t_start_ns=t_start, t_end_ns=t_start + spec.frames * FRAME_INTERVAL_NS,
+        camera_frames=spec.frames, t_start_ns=t_start, t_end_ns=t_start + spec.frames * interval_ns,
         camera_stamp_source="simulation", split_frames={s: sum(n for x, n in spec.splits if x == s) for s in SPLITS},
         source_files=(), source_sha256=(), dropped="{}", notes="{}", ekf_position_rmse_m=None,
         ekf_speed_rmse_mps=None, ekf_fix_residual_rms_m=0.0, gnss_gaps=0, ekf_origin_lat_deg=0.0,
