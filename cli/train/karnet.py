@@ -93,6 +93,15 @@ def train_karnet(
             show_default="1 for a fresh run, 0 when frozen",
         ),
     ] = None,
+    latent_loss: Annotated[
+        bool | None,
+        typer.Option(
+            "--latent-loss/--pixel-loss",
+            help="With --freeze-autoencoder: the loss on latents (MSE to the encoder's latent of each true "
+            "frame, 2.5-3x cheaper a step on a CPU) instead of on decoded frames (--loss).",
+            show_default="pixel-loss",
+        ),
+    ] = None,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
     batch_size: BatchSize = None,
@@ -118,6 +127,7 @@ def train_karnet(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,
             loss=given(loss, Loss), window=window, checkpoint_every=checkpoint_every, horizon=horizon,
             freeze_autoencoder=freeze_autoencoder, reconstruction_weight=reconstruction_weight,
+            latent_loss=latent_loss,
         ),
         ae=ae, fusion=given(fusion, Fusion), state=given(state, StateForm), predict=given(predict, Predict),
         init=init,

@@ -61,26 +61,28 @@ PAPER = ExperimentConfig()
 # KARNet in the CPU profiles: the GRU alone on the frozen autoencoder (the pictures stay the pretrained
 # ones, and the AE's reconstruction is the ceiling of every prediction), the last 10 frames (0.5 s at
 # 20 fps) of each 12-frame window rolled out from its own predictions, where copying the last frame
-# falls off. Pixel MSE, as the CPU autoencoder trains (at 64 px MS-SSIM's coarsest scale is 4 px wide);
-# the report scores MS-SSIM. 8 windows of 12 frames a step: about the frames of the paper's 16 windows
-# of 4, so about its cost per step.
+# falls off. The loss on latents, not MS-SSIM on decoded frames: the decoder is fixed, so the true
+# frame's latent decodes to the ceiling's frame, and a step without the decoder's pass and backward is
+# what lets these profiles train at 10 frames in their time (see TrainConfig.latent_loss); the report
+# scores MS-SSIM.
 OPEN_LOOP = TrainConfig(
     epochs=None,
     max_steps=500,
     batch_size=8,
     lr=2e-3,
     loss=Loss.MSE,
-    eval_every=50,
+    eval_every=250,  # a validation pass encodes every window of the split: twice a run, not ten times
     window=12,
     horizon=10,
     freeze_autoencoder=True,
+    latent_loss=True,
 )
 
 QUICK = ExperimentConfig(
     seeds=1,
     autoencoder=CPU_AUTOENCODER,
     ae=TrainConfig(epochs=None, max_steps=2000, batch_size=32, lr=2e-3, loss=Loss.MSE, eval_every=250),
-    karnet=dataclasses.replace(OPEN_LOOP, max_steps=200),
+    karnet=dataclasses.replace(OPEN_LOOP, max_steps=200, eval_every=100),
     classifier=CLASSIFIER,
     quality_windows=300,
     world_model_windows=200,

@@ -80,6 +80,10 @@ class TrainConfig:
     horizon: int = 1
     freeze_autoencoder: bool = False  # KARNet: train the GRU alone on the pre-trained autoencoder
     reconstruction_weight: float = 0.0  # KARNet: weight of the frames' own reconstruction in the loss
+    # KARNet on a frozen autoencoder: the loss between the predicted latents and the encoder's latents of
+    # the true frames, not between decoded and true pixels (the decoder is fixed, so the true latent
+    # decodes to the ceiling's frame; no decoder pass or backward: 2.5-3x cheaper a step on a CPU)
+    latent_loss: bool = False
 
     def __post_init__(self) -> None:
         if self.epochs is None and self.max_steps is None:
@@ -101,6 +105,8 @@ class TrainConfig:
                 f"--horizon {self.horizon} leaves no context frame in a --window of {self.window}; "
                 f"pass --window {self.horizon + 4} (4 frames of context) or more"
             )
+        if self.latent_loss and not self.freeze_autoencoder:
+            raise ConfigError("--latent-loss scores latents of a fixed encoder: add --freeze-autoencoder")
         if not self.reconstruction_weight >= 0:
             raise ConfigError(f"--reconstruction-weight must be >= 0, got {self.reconstruction_weight}")
         if not self.lr > 0 or self.lr_final < 0:

@@ -79,6 +79,7 @@ class TrainOptions:
     horizon: int | None = None
     freeze_autoencoder: bool | None = None
     reconstruction_weight: float | None = None
+    latent_loss: bool | None = None
 
     def resolve(self, recorded: TrainConfig | None) -> TrainConfig:
         given: dict[str, Any] = {

@@ -94,19 +94,22 @@ def karnet_step(config: TrainConfig) -> StepFn:
     """The loss on every predicted frame 2..W of a window of W frames: the first W - horizon from the
     true frame before them, the last `horizon` open loop (`KARNet.rollout`); plus, while the autoencoder
     learns too, `reconstruction_weight` times its reconstruction of the W frames, so that the encoder and
-    decoder keep to pictures while the GRU pulls on them."""
+    decoder keep to pictures while the GRU pulls on them. With `latent_loss` (a frozen autoencoder) the
+    loss is MSE between the predicted latents and the encoder's latents of the true frames."""
 
     def step(model: nn.Module, batch: Batch) -> StepResult:
         frames, state_c, state_p = _inputs(batch, _device(model))  # (B, W, 1, H, W), (B, W, 4) x2
         if not isinstance(model, KARNet):
             raise TypeError("karnet_step needs a KARNet")
         rebuild = config.reconstruction_weight > 0 and not model.frozen_autoencoder
-        seen = frames if rebuild else frames[:, :-1]  # the last frame is only a target, unless rebuilt
+        seen = frames if rebuild or config.latent_loss else frames[:, :-1]  # the last: only a target
         with torch.set_grad_enabled(torch.is_grad_enabled() and not model.frozen_autoencoder):
             latents = model.encode(seen)  # (B, W or W-1, L)
         context = frames.shape[1] - config.horizon
         w = frames.shape[1] - 1
         predicted = model.rollout(latents[:, :w], state_c[:, :w], state_p[:, :w], context=context)
+        if config.latent_loss:
+            return StepResult(F.mse_loss(predicted, latents[:, 1:]), len(frames))
         decoded = model.autoencoder.decode(predicted.flatten(0, 1))  # frames 2..W
         loss = reconstruction_loss(config.loss, decoded, frames[:, 1:].flatten(0, 1))
         if rebuild:

@@ -102,6 +102,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train karnet", "state"): KARNetConfig().state,
         ("train karnet", "predict"): KARNetConfig().predict,
         ("train karnet", "horizon"): train.horizon,
+        ("train karnet", "latent_loss"): "latent-loss" if train.latent_loss else "pixel-loss",
         ("train karnet", "freeze_autoencoder"): "freeze-autoencoder"
         if train.freeze_autoencoder
         else "train-autoencoder",

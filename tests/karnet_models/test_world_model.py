@@ -126,3 +126,22 @@ def test_a_horizon_leaves_context_or_is_refused() -> None:
 
     with pytest.raises(ConfigError, match="--horizon 4 leaves no context frame"):
         TrainConfig(window=4, horizon=4)
+
+
+def test_the_latent_loss_is_mse_to_the_encoders_latents_of_the_true_frames() -> None:
+    from karnet_data.errors import ConfigError
+
+    net = _karnet()
+    net.frozen_autoencoder = True
+    net.autoencoder.requires_grad_(False)
+    net.eval()
+    config = TrainConfig(window=5, horizon=2, freeze_autoencoder=True, latent_loss=True)
+    frames = torch.randint(0, 255, (2, 5, 1, 32, 32), dtype=torch.uint8)
+    states = torch.randn(2, 5, 4)
+    loss = karnet_step(config)(net, {"frames": frames, "state_c": states, "state_p": states}).loss
+    latents = net.encode(frames.float() / 255.0)
+    # a fresh change model copies the latent: every step predicts its input, open loop the last true one
+    copied = torch.cat([latents[:, :3], latents[:, 2:3]], dim=1)  # predictions of frames 2..5
+    torch.testing.assert_close(loss, torch.nn.functional.mse_loss(copied, latents[:, 1:]))
+    with pytest.raises(ConfigError, match="--latent-loss scores latents of a fixed encoder"):
+        TrainConfig(latent_loss=True)
