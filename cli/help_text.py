@@ -79,36 +79,38 @@ def paragraphs(text: str | None) -> str | None:
     return "\n\n".join(p if p.lstrip().startswith("\b") else " ".join(p.split()) for p in parts)
 
 
-class HelpCommand(TyperCommand):
+class _ClassicHelp:
+    """What HelpCommand and HelpGroup share: the help text in paragraphs and classic option metavars."""
+
+    help: str | None
+    params: list[Any]
+
+    def _read_well(self) -> None:
+        self.help = paragraphs(self.help)
+        for param in self.params:
+            _classic(param)
+
+    def get_help_option(self, ctx: Context) -> TyperOption | None:
+        option = super().get_help_option(ctx)  # type: ignore[misc]
+        if option is not None:
+            _classic(option)
+        return option  # type: ignore[no-any-return]
+
+
+class HelpCommand(_ClassicHelp, TyperCommand):
     """A command whose help reads as Typer's docs do (see the module docstring)."""
 
     def __init__(self, name: str | None, **settings: Any) -> None:
         super().__init__(name, **settings)
-        self.help = paragraphs(self.help)
-        for param in self.params:
-            _classic(param)
-
-    def get_help_option(self, ctx: Context) -> TyperOption | None:
-        option = super().get_help_option(ctx)
-        if option is not None:
-            _classic(option)
-        return option
+        self._read_well()
 
 
-class HelpGroup(TyperGroup):
+class HelpGroup(_ClassicHelp, TyperGroup):
     """A command group whose help reads as Typer's docs do (see the module docstring)."""
 
     def __init__(self, **settings: Any) -> None:
         super().__init__(**settings)
-        self.help = paragraphs(self.help)
-        for param in self.params:
-            _classic(param)
-
-    def get_help_option(self, ctx: Context) -> TyperOption | None:
-        option = super().get_help_option(ctx)
-        if option is not None:
-            _classic(option)
-        return option
+        self._read_well()
 
 
 class App(typer.Typer):

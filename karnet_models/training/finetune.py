@@ -16,14 +16,18 @@ a run starts.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from torch import nn
 
 from karnet_data.config import to_dict
 from karnet_models.errors import RunError
 from karnet_models.training.config import InitRef, M, RunConfig, Stage
-from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
+from karnet_models.training.run_folder import (
+    config_differences,
+    load_checkpoint,
+    load_weights,
+    read_run_config,
+)
 
 # State-dict entries a fresh run sets before its first step and --init leaves as they are: a name, or a
 # prefix ending in "." for a whole submodule.
@@ -52,7 +56,7 @@ def check_init(config: RunConfig) -> None:
     if config.init is None:
         return
     parent = read_run_config(Path(config.init.run), expect=config.stage, flag="--init")
-    differences = _differences(to_dict(parent.model), to_dict(config.model))
+    differences = config_differences(to_dict(parent.model), to_dict(config.model), "this run:")
     if differences:
         raise RunError(
             f"--init {config.init.run}: its model differs from this run's in {differences[0]}; pass the "
@@ -77,13 +81,3 @@ def load_init(model: nn.Module, config: RunConfig) -> None:
 
 def _is_own(key: str, own: tuple[str, ...]) -> bool:
     return any(key == name or (name.endswith(".") and key.startswith(name)) for name in own)
-
-
-def _differences(theirs: Any, mine: Any, prefix: str = "") -> list[str]:
-    """`field = value (this run: value)` for every leaf where two config dicts differ, in key order."""
-    if isinstance(theirs, dict) and isinstance(mine, dict):
-        out: list[str] = []
-        for key in sorted(set(theirs) | set(mine)):
-            out += _differences(theirs.get(key), mine.get(key), f"{prefix}{key}.")
-        return out
-    return [] if theirs == mine else [f"{prefix[:-1]} = {theirs!r} (this run: {mine!r})"]

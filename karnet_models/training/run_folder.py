@@ -167,13 +167,14 @@ def load_weights(model: nn.Module, checkpoint: dict[str, Any], source: Path) -> 
         raise RunError(f"{source}: checkpoint does not fit this model ({first}); train it again") from None
 
 
-def _config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+def config_differences(old: Any, new: Any, label: str = "asked", prefix: str = "") -> list[str]:
+    """`field = old (label new)` for every leaf where two config dicts differ, in key order."""
     if isinstance(old, dict) and isinstance(new, dict):
         out: list[str] = []
         for key in sorted(set(old) | set(new)):
-            out += _config_differences(old.get(key), new.get(key), f"{prefix}{key}.")
+            out += config_differences(old.get(key), new.get(key), label, f"{prefix}{key}.")
         return out
-    return [] if old == new else [f"{prefix[:-1]} = {old!r} (asked {new!r})"]
+    return [] if old == new else [f"{prefix[:-1]} = {old!r} ({label} {new!r})"]
 
 
 def identity(config: RunConfig) -> dict[str, Any]:
@@ -251,7 +252,7 @@ def prepare_run_dir(
         if not (run_dir / CONFIG_FILE).is_file():
             raise RunError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); run without --resume")
         stored = read_run_config(run_dir, expect=config.stage, flag="--out")
-        differences = _config_differences(identity(stored), identity(config))
+        differences = config_differences(identity(stored), identity(config))
         if differences:
             raise RunError(
                 f"{run_dir}: cannot resume, the run was started with {'; '.join(differences)}; "
