@@ -206,9 +206,17 @@ def _pydantic_message(flag: str, cause: BaseException | None) -> str | None:
     return f"{flag}: {text[:1].lower() + text[1:]}, got {first.get('input')!r}"
 
 
+PLAIN_EVERY = 0.1  # off a terminal: a line per tenth of the work (and at its end)
+
+
 @contextmanager
 def progress_bar(description: str, total: int | None) -> Iterator[Callable[[int, str], None]]:
-    """A rich progress bar; yields `advance(n, message)`. Quiet when stderr is not a terminal."""
+    """A rich progress bar on a terminal; yields `advance(n, message)`. Off a terminal (a log file, CI)
+    plain lines instead, one per tenth of `total` and one at the end, never cut."""
+    if not console.is_terminal:
+        with _plain_progress(description, total) as advance:
+            yield advance
+        return
     columns = (
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -225,3 +233,31 @@ def progress_bar(description: str, total: int | None) -> Iterator[Callable[[int,
             progress.update(task, advance=n, message=message)
 
         yield advance
+
+
+@contextmanager
+def _plain_progress(description: str, total: int | None) -> Iterator[Callable[[int, str], None]]:
+    done, shown = 0, 0
+    step = max(1, round((total or 0) * PLAIN_EVERY))
+
+    def advance(n: int, message: str = "") -> None:
+        nonlocal done, shown
+        check_stopped()
+        done += n
+        if done - shown >= step or (total is not None and done >= total > shown):
+            shown = done
+            of = f"/{total}" if total else ""
+            print(f"{description}: {done}{of} {message}".rstrip(), file=sys.stderr, flush=True)
+
+    yield advance
+
+
+@contextmanager
+def status(message: str) -> Iterator[None]:
+    """A spinner with `message` while work without a count runs (a plain line off a terminal)."""
+    if not console.is_terminal:
+        print(message, file=sys.stderr, flush=True)
+        yield
+        return
+    with console.status(message):
+        yield

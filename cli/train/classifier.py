@@ -120,6 +120,6 @@ def train_classifier(
         class_weights=given(class_weights, ClassWeights), label_ahead_s=label_ahead_s, init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
-    with progress(f"train classifier ({job.input})", out) as report:
+    with progress(f"train classifier ({job.input}, cross-entropy)", out) as report:
         result = job.run(data, out, runtime=runtime(device, workers), resume=resume, on_progress=report)
     summary(result)

@@ -133,6 +133,11 @@ def train_karnet(
         init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
-    with progress(f"train karnet ({job.fusion}, {job.state} state)", out) as report:
+    loss_name = (
+        "MSE on latents"
+        if job.train.latent_loss
+        else str(job.train.loss).replace("msssim", "MS-SSIM").upper()
+    )
+    with progress(f"train karnet ({job.fusion}, {job.state} state, {loss_name})", out) as report:
         result = job.run(data, out, runtime=runtime(device, workers), resume=resume, on_progress=report)
     summary(result)

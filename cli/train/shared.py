@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Annotated, TypeVar
 
 import typer
 
-from ..common import progress_bar, stop_note
+from ..common import progress_bar, status, stop_note
 from ..options import DeviceName
 
 if TYPE_CHECKING:
@@ -66,20 +66,28 @@ def runtime(device: DeviceName, workers: int = 0) -> Runtime:
 
 @contextmanager
 def progress(description: str, out: Path | None = None) -> Iterator[Callable[[Progress], None]]:
-    """A progress callback that opens the bar at the first step (when the total is known); a stop
-    meanwhile says what the run folder `out` kept and how to go on (`resume_note`)."""
+    """A progress callback that opens the bar at the first step (when the total is known), with a status
+    line before it (the dataset opened, windows indexed, features computed) and after it (checkpoints and
+    pictures written), so a run is never silent; a stop meanwhile says what the run folder `out` kept and
+    how to go on (`resume_note`)."""
     with ExitStack() as stack:
         if out is not None:
             stack.enter_context(stop_note(resume_note(out)))
+        waiting, bar = stack.enter_context(ExitStack()), stack.enter_context(ExitStack())
+        waiting.enter_context(status(f"{description}: opening the dataset and indexing its windows"))
         advance: Callable[[int, str], None] | None = None
         done = 0
 
         def report(event: Progress) -> None:
             nonlocal advance, done
             if advance is None:
-                advance = stack.enter_context(progress_bar(description, event.total))
+                waiting.close()
+                advance = bar.enter_context(progress_bar(description, event.total))
             advance(event.step - done, f"epoch {event.epoch}  loss {event.loss:.4f}")
             done = event.step
+            if done >= event.total:  # the bar is full: the loop goes on to its last validation and pictures
+                bar.close()
+                waiting.enter_context(status(f"{description}: validating, writing best.pt and pictures"))
 
         yield report
 

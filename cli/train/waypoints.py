@@ -59,6 +59,6 @@ def train_waypoints(
         karnet=karnet, init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
-    with progress("train waypoints", out) as report:
+    with progress("train waypoints (L1)", out) as report:
         result = job.run(data, out, runtime=runtime(device), resume=resume, on_progress=report)
     summary(result)
