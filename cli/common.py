@@ -252,12 +252,31 @@ def _plain_progress(description: str, total: int | None) -> Iterator[Callable[[i
     yield advance
 
 
+# Off a terminal a phase's status line is printed only once it has lasted this long: a command that fails
+# at once still says one line, the error.
+STATUS_AFTER_S = 2.0
+
+
 @contextmanager
 def status(message: str) -> Iterator[None]:
-    """A spinner with `message` while work without a count runs (a plain line off a terminal)."""
-    if not console.is_terminal:
+    """A spinner with `message` while work without a count runs; off a terminal a plain line, once the
+    work has lasted STATUS_AFTER_S."""
+    if console.is_terminal:
+        with console.status(message):
+            yield
+        return
+
+    def say() -> None:
         print(message, file=sys.stderr, flush=True)
+
+    if STATUS_AFTER_S <= 0:
+        say()
         yield
         return
-    with console.status(message):
+    timer = threading.Timer(STATUS_AFTER_S, say)
+    timer.daemon = True
+    timer.start()
+    try:
         yield
+    finally:
+        timer.cancel()

@@ -20,7 +20,10 @@ def _one_thread() -> None:
     torch.set_num_threads(1)  # see tests/karnet_models/conftest.py
 
 
-def test_off_a_terminal_a_run_prints_its_phases_and_plain_progress_lines(tmp_path: Path) -> None:
+def test_off_a_terminal_a_run_prints_its_phases_and_plain_progress_lines(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("karnet_cli.common.STATUS_AFTER_S", 0.0)  # every phase line, however short
     data = write_tiny_dataset(tmp_path / "dataset", EPISODES, image_size=32)
     args = ["train", "ae", "--data", str(data), "--out", str(tmp_path / "ae"), "--image-size", "32"]
     common = [
@@ -48,3 +51,10 @@ def test_off_a_terminal_a_run_prints_its_phases_and_plain_progress_lines(tmp_pat
     finishing = lines.index(f"{name}: validating, writing best.pt and pictures")
     assert all("/20" not in line for line in lines[finishing:])  # after the last step, before the summary
     assert "20 steps" in lines[-1]
+
+
+def test_a_phase_that_ends_at_once_prints_no_status_line(tmp_path: Path) -> None:
+    missing = tmp_path / "no-dataset"
+    result = runner.invoke(app, ["train", "ae", "--data", str(missing), "--out", str(tmp_path / "ae")])
+    assert result.exit_code == 1
+    assert result.output.count("\n") == 1 and result.output.startswith("error: ")  # the error alone
