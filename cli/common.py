@@ -271,6 +271,7 @@ def status(message: str) -> Iterator[None]:
 
     if STATUS_AFTER_S <= 0:
         say()
+    if not 0 < STATUS_AFTER_S < float("inf"):  # at once, or never (the tests' setting)
         yield
         return
     timer = threading.Timer(STATUS_AFTER_S, say)

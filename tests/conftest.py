@@ -30,3 +30,11 @@ def tiny_highway(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("tiny") / "hw"
     build_dataset(HighwaySource(HighwayConfig(**TINY_HIGHWAY)), IngestConfig(), out)
     return out
+
+
+@pytest.fixture(autouse=True)
+def _no_timed_status_lines(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Off a terminal a CLI phase's status line appears once the phase has lasted 2 s (karnet_cli.common);
+    tests hold it back, so what they read never depends on the machine's speed (test_progress_cli.py sets
+    it to print at once)."""
+    monkeypatch.setattr("karnet_cli.common.STATUS_AFTER_S", float("inf"))

@@ -53,7 +53,10 @@ def test_off_a_terminal_a_run_prints_its_phases_and_plain_progress_lines(
     assert "20 steps" in lines[-1]
 
 
-def test_a_phase_that_ends_at_once_prints_no_status_line(tmp_path: Path) -> None:
+def test_a_phase_that_ends_at_once_prints_no_status_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("karnet_cli.common.STATUS_AFTER_S", 2.0)  # the default (tests/conftest.py holds it)
     missing = tmp_path / "no-dataset"
     result = runner.invoke(app, ["train", "ae", "--data", str(missing), "--out", str(tmp_path / "ae")])
     assert result.exit_code == 1
