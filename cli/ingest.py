@@ -152,7 +152,7 @@ def highway(
         typer.Option(
             min=10.0,
             max=150.0,
-            help="--view front: the horizontal (and, the frame square, vertical) field of view in degrees ",
+            help="--view front: the horizontal (and, the frame square, vertical) field of view in degrees.",
             show_default="60.0",
         ),
     ] = None,

@@ -23,7 +23,7 @@ from karnet_models import world_model
 from karnet_models.baselines import learning_free_baselines
 from karnet_models.classifier import ActionClassifier, ClassifierConfig
 from karnet_models.errors import WindowError
-from karnet_models.features import SplitFeatures, split_features, window_labels
+from karnet_models.features import SplitFeatures, split_features
 from karnet_models.karnet import KARNet, KARNetConfig
 from karnet_models.metrics import (
     IntArray,
@@ -89,7 +89,7 @@ def evaluate_classifier(
     train_windows = WindowDataset(
         dataset, "train", window=window, normaliser=normaliser, images=False, index=index, label_ahead_s=ahead
     )
-    majority = majority_class_metrics(window_labels(train_windows), true, classifier.num_classes)
+    majority = majority_class_metrics(train_windows.labels(), true, classifier.num_classes)
     warnings = []
     mismatch = dataset.version_id != config.data.version_id
     if mismatch:

@@ -127,11 +127,6 @@ class SplitFeatures:
     labels: Tensor  # (N,) int64: the action class of each window's last frame
 
 
-def window_labels(windows: WindowDataset) -> npt.NDArray[np.int64]:
-    """The label of every window (`WindowDataset.labels`), without reading a picture."""
-    return windows.labels()
-
-
 def _window_states(windows: WindowDataset) -> tuple[Tensor, Tensor]:
     """(W, T, S) normalised s^c and s^p of every window."""
     rows = windows.starts[:, None] + np.arange(windows.window)  # (W, T)
@@ -161,7 +156,7 @@ def compute(
     batch_size: int = 256,
 ) -> SplitFeatures:
     """Features of every window of `windows`; `frames` (window 1, same split, images) feeds the network."""
-    labels = torch.from_numpy(window_labels(windows))
+    labels = torch.from_numpy(windows.labels())
     state_c, state_p = _window_states(windows)
     kind = frozen.input
     if len(windows) == 0:

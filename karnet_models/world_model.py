@@ -181,16 +181,22 @@ def horizon_scores(
     return WindowScores(tuple(horizons), interval, np.vstack(series["model"]), baselines)
 
 
+def open_loop(model: KARNet, frames: Tensor, state_c: Tensor, state_p: Tensor, context: int) -> Tensor:
+    """(B, T-1, L) latents of frames 2..T of (B, T, ...) windows: the first `context` frames encoded,
+    every later step from the model's own prediction (only the context frames are read)."""
+    b, total = frames.shape[:2]
+    latents = model.encode(frames[:, :context])  # (B, C, L)
+    steps = total - 1
+    padded = torch.cat([latents, latents.new_zeros(b, steps - context, latents.shape[-1])], dim=1)
+    return model.rollout(padded, state_c[:, :steps], state_p[:, :steps], context=context)
+
+
 def _batch_scores(
     model: KARNet, ae: Autoencoder, frames: Tensor, state_c: Tensor, state_p: Tensor, horizons: tuple[int, ...],
     context: int,
 ) -> dict[str, FloatArray]:  # fmt: skip
     """(B, len(horizons)) MS-SSIM of the model and the learnt-free baselines but the warp."""
-    b, total = frames.shape[:2]
-    latents = model.encode(frames[:, :context])  # (B, C, L)
-    steps = total - 1
-    padded = torch.cat([latents, latents.new_zeros(b, steps - context, latents.shape[-1])], dim=1)
-    predicted = model.rollout(padded, state_c[:, :steps], state_p[:, :steps], context=context)  # frames 2..
+    predicted = open_loop(model, frames, state_c, state_p, context)  # frames 2..
     last = frames[:, context - 1]  # (B, 1, S, S)
     own_last = ae.decode(ae.encode(last))
     out: dict[str, list[Tensor]] = {"model": [], "copy_last": [], "latent_copy": [], "ae_ceiling": []}
@@ -273,11 +279,8 @@ def horizon_strip(
     for i in _spread(len(windows), examples):
         batch = collate_windows([windows[int(i)]])
         frames = batch["frames"].to(device).float().div_(255.0)
-        steps = frames.shape[1] - 1
-        latents = model.encode(frames[:, :context])
-        padded = torch.cat([latents, latents.new_zeros(1, steps - context, latents.shape[-1])], dim=1)
         state_c, state_p = batch["state_c"].to(device), batch["state_p"].to(device)
-        predicted = model.rollout(padded, state_c[:, :steps], state_p[:, :steps], context=context)
+        predicted = open_loop(model, frames, state_c, state_p, context)
         picks = [context - 2 + h for h in horizons]
         decoded = model.autoencoder.decode(predicted[0, picks])  # (H, 1, S, S)
         rows += [

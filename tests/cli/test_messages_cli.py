@@ -65,7 +65,7 @@ def test_resuming_a_finished_run_says_it_was_finished_with_its_last_loss(
     code, out, err = invoke(*EKF, "--data", tiny_highway, "--out", run, "--max-steps", "2")
     assert code == 0, err
     final = re.search(r"final loss (\d+\.\d{4})", out)
-    assert final is not None
+    assert final is not None and float(final.group(1)) > 0, out  # a finite loss was reported
     code, out, err = invoke(*EKF, "--data", tiny_highway, "--out", run, "--max-steps", "2", "--resume")
     assert code == 0, err
     assert out.strip().startswith(f"{run}: already finished (2 steps, ") and "nan" not in out

@@ -72,8 +72,9 @@ def test_ingest_view_front_records_the_camera_flags_and_the_card_prints_them(tmp
     command = ingest_command(
         {k: v for k, v in source.items() if k != "name"}, to_dict(highway_ingest_config())
     )
-    assert command is not None
-    assert "--view front --camera-height-m 1.5 --camera-pitch-deg 5.0 --camera-hfov-deg 70.0" in command
+    assert "--view front --camera-height-m 1.5 --camera-pitch-deg 5.0 --camera-hfov-deg 70.0" in (
+        command or ""
+    )
     assert open_dataset(out).info.frames == 6
 
 
