@@ -14,20 +14,16 @@ import os
 import re
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import pytest
-import typer
-from typer._click.core import Command
-from typer.core import TyperGroup
 from typer.testing import CliRunner
 
 from karnet_cli import options
 from karnet_cli import train as train_cli
 from karnet_cli.app import app
-
-ROOT = typer.main.get_command(app)
+from tests.cli.command_tree import ROOT, commands
 
 
 def default_of(func: Callable[..., Any], name: str) -> Any:
@@ -169,15 +165,6 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         and option not in ("workers", "input", "class_weights", "label_ahead_s", "eval_every")
     }  # the waypoint stage: the classifier's training options, without its loader workers and inputs
     return expected
-
-
-def commands(group: Command = ROOT, path: str = "") -> Iterator[tuple[str, Command]]:
-    for name, command in getattr(group, "commands", {}).items():
-        full = f"{path} {name}".strip()
-        if isinstance(command, TyperGroup):
-            yield from commands(command, full)
-        else:
-            yield full, command
 
 
 def shown_defaults() -> dict[tuple[str, str], Any]:

@@ -5,40 +5,26 @@ paragraphs that the terminal wraps, and arguments that say what the command real
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
 
 import pytest
-import typer
 from typer._click.core import Command, Parameter
-from typer.core import TyperGroup
 from typer.testing import CliRunner
 
 from karnet_cli.app import app
+from tests.cli.command_tree import commands
 
-ROOT = typer.main.get_command(app)
 WIDE = {"COLUMNS": "1000"}  # one line per option row, so a row can be read whole
 runner = CliRunner()
 
 
-def commands(group: Command = ROOT, path: str = "") -> Iterator[tuple[str, Command]]:
-    """Every group and command, the root (path "") first."""
-    yield path, group
-    for name, command in getattr(group, "commands", {}).items():
-        full = f"{path} {name}".strip()
-        if isinstance(command, TyperGroup):
-            yield from commands(command, full)
-        else:
-            yield full, command
-
-
-PATHS = [path for path, _ in commands()]
-LEAVES = [path for path, command in commands() if not isinstance(command, TyperGroup)]
+PATHS = [path for path, _ in commands(groups=True)]
+LEAVES = [path for path, _ in commands()]
 # The commands that write into or beside a dataset, or read it as local files: a folder, never a URL.
 LOCAL_ONLY = ["dataset card", "dataset show", "dataset rebuild", "dataset upgrade", "export mcap"]
 
 
 def command_at(path: str) -> Command:
-    return dict(commands())[path]
+    return dict(commands(groups=True))[path]
 
 
 def help_of(path: str) -> str:

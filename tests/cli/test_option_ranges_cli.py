@@ -4,28 +4,16 @@ walk below feeds bad values to every numeric option of every command, so a new o
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import typer
 from typer._click.core import Command, Parameter
-from typer.core import TyperGroup
 from typer.testing import CliRunner
 
 from karnet_cli.app import app
+from tests.cli.command_tree import commands
 
 runner = CliRunner()
-ROOT = typer.main.get_command(app)
-
-
-def commands(group: Command = ROOT, path: str = "") -> Iterator[tuple[str, Command]]:
-    for name, command in getattr(group, "commands", {}).items():
-        full = f"{path} {name}".strip()
-        if isinstance(command, TyperGroup):
-            yield from commands(command, full)
-        else:
-            yield full, command
 
 
 def numeric_options() -> list[tuple[str, str]]:
