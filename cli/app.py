@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from . import dataset, drive, evaluate, export, ingest, reproduce, train, world
+from . import dagger, dataset, drive, evaluate, export, ingest, reproduce, train, world
 from . import inspect as inspect_cmd
 from .common import OneLineUsageGroup
 from .help_text import App
@@ -55,6 +55,7 @@ app.add_typer(ingest.app, name="ingest")
 app.add_typer(dataset.app, name="dataset")
 app.add_typer(export.app, name="export")
 app.add_typer(train.app, name="train")
+app.command("dagger")(dagger.dagger)
 app.command("eval-classifier")(evaluate.eval_classifier)
 app.command("eval-drive")(drive.eval_drive)
 app.command("eval-world-model")(world.eval_world_model)

@@ -27,6 +27,12 @@ def _highway(described: dict[str, Any], located: Mapping[str, Path]) -> Source:
     return source_from_description(described, located)
 
 
+def _dagger(described: dict[str, Any], located: Mapping[str, Path]) -> Source:
+    from karnet_data.sources.highway.dagger import source_from_description
+
+    return source_from_description(described, located)
+
+
 def _rosbag(described: dict[str, Any], located: Mapping[str, Path]) -> Source:
     from karnet_data.sources.rosbag.source import source_from_description
 
@@ -40,7 +46,7 @@ def _udacity(described: dict[str, Any], located: Mapping[str, Path]) -> Source:
 
 
 SOURCES: Mapping[str, SourceFactory] = MappingProxyType(
-    {"highway": _highway, "rosbag": _rosbag, "udacity": _udacity}
+    {"dagger": _dagger, "highway": _highway, "rosbag": _rosbag, "udacity": _udacity}
 )
 
 

@@ -21,6 +21,7 @@ EXPECTED = {
     "export": {"mcap": None},
     "train": {"ae": None, "karnet": None, "classifier": None, "waypoints": None},
     "eval-classifier": None,
+    "dagger": None,
     "eval-drive": None,
     "eval-world-model": None,
     "inspect": None,

@@ -54,6 +54,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.evaluate import evaluate_classifier, evaluate_world_model
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import EVAL_EPISODES, EVAL_SEED
+    from karnet_models.experiment.dagger import DaggerConfig
     from karnet_models.experiment.profiles import THREADS
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig
@@ -63,6 +64,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.world_model import HORIZONS
 
     highway, train, runtime = HighwayConfig(), TrainConfig(), Runtime()
+    dagger = DaggerConfig()
     build_workers = default_of(build_dataset, "workers")
     attitude = EkfConfig().attitude.replace("_", "-")
     expected: dict[tuple[str, str], Any] = {
@@ -132,6 +134,20 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("eval-drive", "route_m"): DriveConfig().route_m,
         ("eval-drive", "time_limit_s"): DriveConfig().time_limit_s,
         ("eval-drive", "data"): "the one --model recorded",  # read from the model's run folder
+        ("dagger", "data"): "the one --karnet recorded",
+        ("dagger", "rounds"): dagger.rounds,
+        ("dagger", "episodes"): dagger.episodes,
+        ("dagger", "expert_share"): dagger.expert_share,
+        ("dagger", "decay"): dagger.decay,
+        ("dagger", "seed"): dagger.seed,
+        ("dagger", "eval_episodes"): dagger.eval_episodes,
+        ("dagger", "eval_seed"): dagger.eval_seed,
+        ("dagger", "max_steps"): dagger.waypoints.max_steps,
+        ("dagger", "batch_size"): dagger.waypoints.batch_size,
+        ("dagger", "workers"): dagger.workers,
+        ("dagger", "device"): runtime.device,
+        ("dagger", "route_m"): DriveConfig().route_m,
+        ("dagger", "time_limit_s"): DriveConfig().time_limit_s,
     }
     for command in ("ingest highway", "ingest udacity", "ingest rosbag"):
         # frame_pool.threads_per_worker, what build_dataset's threads=None means

@@ -24,7 +24,7 @@ def test_importing_the_table_imports_no_source_module() -> None:
 
 
 def test_every_source_is_in_the_table() -> None:
-    assert source_names() == sorted(SOURCES) == ["highway", "rosbag", "udacity"]
+    assert source_names() == sorted(SOURCES) == ["dagger", "highway", "rosbag", "udacity"]
 
 
 def test_a_recorded_highway_source_rebuilds_to_its_description() -> None:
@@ -35,5 +35,5 @@ def test_a_recorded_highway_source_rebuilds_to_its_description() -> None:
 
 
 def test_an_unknown_source_names_the_known_ones() -> None:
-    with pytest.raises(ConfigError, match=r"unknown source 'carla'; known sources: highway, rosbag, udacity"):
+    with pytest.raises(ConfigError, match=r"unknown source 'carla'; known sources: dagger, highway, rosbag, udacity"):
         get_source("carla", {})

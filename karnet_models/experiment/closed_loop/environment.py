@@ -34,8 +34,11 @@ from typing import Any
 
 import numpy as np
 
+from karnet_data.config import to_dict
 from karnet_data.records import FloatArray, ImageArray
+from karnet_data.sources.highway.drive_log import DriveLog
 from karnet_data.sources.highway.expert import Decision, decide, execute, expert_plan
+from karnet_data.sources.highway.lanes import lane_change_side
 from karnet_data.sources.highway.rollout import (
     START_NS,
     HighwayConfig,
@@ -104,6 +107,29 @@ def run_episode(
             env.close()
 
 
+def logged_episode(
+    policy: Policy, config: DriveConfig, seed: int, *, expert_share: float, lineage: dict[str, Any]
+) -> tuple[EpisodeResult, DriveLog]:
+    """One seeded episode, driven by the policy mixed with the expert (DAgger's mix: at each decision the
+    expert's own control with probability `expert_share`, drawn from the episode's seed), and its drive
+    log: every step from the reset, the frames from the hand-over, each labelled by the shadow expert."""
+    if policy.autopilot:
+        raise ValueError(
+            "a drive log records a policy's driving; the expert's own episodes are the base recipe"
+        )
+    policy.reset()
+    with restored_vehicle_classes():
+        env = make_env(config.highway)
+        try:
+            episode = _Episode(env.unwrapped, policy, config, seed, expert_share=expert_share)
+            result = episode.run()
+        finally:
+            env.close()
+    return result, episode.drive_log(
+        lineage | {"highway": to_dict(config.highway), "expert_share": expert_share}
+    )
+
+
 @dataclass(frozen=True)
 class _Frame:
     """One camera frame of the observation window and what was known at its time."""
@@ -115,10 +141,13 @@ class _Frame:
 
 class _Episode:
     def __init__(
-        self, env: Any, policy: Policy, config: DriveConfig, seed: int, record: Recorder | None = None
-    ) -> None:
+        self, env: Any, policy: Policy, config: DriveConfig, seed: int, record: Recorder | None = None,
+        expert_share: float = 0.0,
+    ) -> None:  # fmt: skip
         hw = config.highway
         self.env, self.policy, self.config, self.seed, self.record = env, policy, config, seed, record
+        self.expert_share = expert_share
+        self.mix_rng = np.random.default_rng([seed, 4])  # DAgger's mix: who drives each decision
         start_episode(env, hw, seed)
         self.ego = autopilot(env, np.random.default_rng([seed, 0]), hw)
         self.ego.target_speed = config.expert_speed_mps
@@ -136,6 +165,13 @@ class _Episode:
         self.frames: deque[_Frame] = deque(maxlen=config.window)
         self.decision: Decision | None = None
         self.plan = np.full(5, np.nan)
+        # the drive log's labels (logged_episode): per step the expert's held decision (sim axes) and
+        # lane-change side; per frame from the hand-over its step, image and the expert's plan
+        self.labels: list[tuple[float, float]] = []
+        self.lanes: list[int] = []
+        self.logged: list[tuple[int, ImageArray, FloatArray]] = []
+        self.expert_decision: Decision | None = None
+        self.lane = 0
 
     def run(self) -> EpisodeResult:
         warmup = round(self.config.highway.warmup_s / self.dt_s)
@@ -155,14 +191,19 @@ class _Episode:
                 self._observe(k)
                 if k >= warmup:
                     self._ask_expert()
+                    self.logged.append((k, self.frames[-1].image, self.plan.copy()))
                     control = self._decide(k)
             self.env.road.act()
             if k < warmup or not driven:
                 if self.decision is None or decision_step(k, self.config.highway):
                     self.decision = decide(ego)
                 execute(ego, self.decision)  # the expert, at the camera rate as in the data
+                label, self.lane = self.decision, lane_change_side(self.env.road, ego)
             else:
                 ego.action = {"steering": -control.steering_rad, "acceleration": control.accel_mps2}
+                label = self.expert_decision or Decision(0.0, 0.0)
+            self.labels.append((label.steering, label.acceleration))
+            self.lanes.append(self.lane)
             steering = float(ego.action["steering"])
             self.log.append(
                 [*state, steering, float(ego.action["acceleration"]), math.atan(0.5 * math.tan(steering))]
@@ -202,7 +243,9 @@ class _Episode:
             finally:
                 road.vehicles[at] = ego
             expert.timer += self.every * self.dt_s  # its lane-change clock runs while it is not stepped
-        self.plan = expert_plan(road, expert, decide(expert))
+        self.expert_decision = decide(expert)
+        self.plan = expert_plan(road, expert, self.expert_decision)
+        self.lane = lane_change_side(road, expert)
 
     def _decide(self, k: int) -> Controls:
         """The policy's control from the window ending at frame k (just observed)."""
@@ -221,11 +264,31 @@ class _Episode:
             dt_s=self.every * self.dt_s,
             expert_plan=self.plan.copy(),
         )
-        control = self.policy.act(obs)
+        control: Controls = self.policy.act(obs)
+        if self.expert_share > 0 and self.mix_rng.random() < self.expert_share and self.expert_decision:
+            control = Control(-self.expert_decision.steering, self.expert_decision.acceleration)
         if self.record is not None:
             step = Step(t_ns, obs.frames[-1], obs.corrected[-1], control, obs.speed_mps, obs.command)
             self.record(step)
         return control
+
+    def drive_log(self, lineage: dict[str, Any]) -> DriveLog:
+        """The episode as a drive log; an episode that crashed or left the road loses that last step and
+        its frame, as `rollout.simulate` drops them."""
+        failed = bool(self.ego.crashed or not self.ego.on_road)
+        steps = len(self.log) - 1 if failed else len(self.log)
+        kept = [f for f in self.logged if f[0] < steps]
+        return DriveLog(
+            seed=self.seed,
+            state=np.array(self.log[:steps], np.float64).reshape(-1, 7),
+            decisions=np.array(self.labels[:steps], np.float64).reshape(-1, 2),
+            lane_change=np.array(self.lanes[:steps], np.int64),
+            frame_steps=np.array([f[0] for f in kept], np.int64),
+            frames=[f[1] for f in kept],
+            plans=np.array([f[2] for f in kept], np.float64).reshape(-1, 5),
+            crashed=failed,
+            lineage=lineage,
+        )
 
     def _sense(self, k: int, state: list[float]) -> None:
         """The samples stamped at step k, as ingest draws them: the IMU of step [k-1, k] (complete now that

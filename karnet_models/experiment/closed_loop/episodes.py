@@ -21,6 +21,7 @@ import numpy as np
 from karnet_data.config import from_dict
 from karnet_data.errors import ConfigError
 from karnet_data.format.dataset import Dataset, open_dataset
+from karnet_data.sources.highway.dagger import dagger_seeds
 from karnet_data.sources.highway.rollout import HighwayConfig, recipe_seeds
 from karnet_data.stages.targets import Command
 from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult, Step, run_episode
@@ -42,8 +43,10 @@ def episode_seeds(seed: int, episodes: int) -> list[int]:
 
 
 def train_seeds(ds: Dataset) -> list[int]:
-    """The episode seeds a highway dataset's recipe simulated ([] for a source without seeds)."""
+    """The episode seeds a highway or DAgger dataset's recipe simulated ([] for a source without seeds)."""
     source = ds.recipe.source or {}
+    if source.get("name") == "dagger":
+        return dagger_seeds(source)
     if source.get("name") != "highway":
         return []
     fields = {k: v for k, v in source.items() if k != "name"}
@@ -51,10 +54,12 @@ def train_seeds(ds: Dataset) -> list[int]:
 
 
 def dataset_camera(config: DriveConfig, ds: Dataset) -> DriveConfig:
-    """The closed loop with the camera a highway dataset recorded (its view, forward camera and frame
-    size), so a policy sees frames like those it learned from; other sources leave `config` as it is."""
+    """The closed loop with the camera a highway (or DAgger) dataset recorded (its view, forward camera
+    and frame size), so a policy sees frames like those it learned from; other sources leave `config`."""
     source = ds.recipe.source or {}
-    if source.get("name") != "highway":
+    if source.get("name") == "dagger":
+        source = source["base"]
+    elif source.get("name") != "highway":
         return config
     fields = {k: v for k, v in source.items() if k != "name"}
     recorded = from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source")

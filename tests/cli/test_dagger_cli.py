@@ -1,0 +1,57 @@
+"""`karnet dagger` end to end on tiny data: behaviour cloning, one DAgger round, its dataset and scores."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from karnet_cli.app import app
+from karnet_data.format.dataset import open_dataset
+
+TINY = ["--rounds", "1", "--episodes", "1", "--eval-episodes", "1", "--route-m", "20", "--time-limit-s", "3",
+        "--max-steps", "2", "--batch-size", "4", "--device", "cpu"]  # fmt: skip
+
+
+def test_dagger_trains_a_round_on_its_own_drives_and_scores_each_round(tmp_path: Path) -> None:
+    import torch
+
+    from tests.karnet_models.test_dagger import tiny_base
+    from tests.karnet_models.test_waypoints import tiny_waypoint_run
+
+    torch.set_num_threads(1)
+    base = tiny_base(tmp_path)
+    tiny_waypoint_run(base, tmp_path)
+    out = tmp_path / "dagger"
+    result = CliRunner().invoke(
+        app, ["dagger", "--karnet", str(tmp_path / "karnet"), "--out", str(out), *TINY, "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report == json.loads((out / "dagger.json").read_text()) | {"wall_time_s": report["wall_time_s"]}
+    zero, one = report["rounds"]
+    assert (zero["round"], zero["expert_share"], zero["dataset"]) == (0, 1.0, str(base))
+    assert (one["expert_share"], one["logs"]) == (0.5, ["round-01-drive-000.parquet"])
+    assert one["frames"] == zero["frames"] + one["log_frames"]  # the base episodes and the drive
+    assert open_dataset(out / "dataset-r01").version_id == one["version_id"]
+    assert len(report["eval_seeds"]) == 1
+    for r in (zero, one):
+        low, high = r["route_completion_ci"]
+        assert low <= r["route_completion"] <= high and len(r["records"]) == 1
+    assert (out / "waypoints-r00" / "best.pt").is_file() and (out / "waypoints-r01" / "best.pt").is_file()
+
+
+def test_dagger_needs_a_simulator_dataset(tmp_path: Path) -> None:
+    from tests.karnet_models.test_waypoints import tiny_waypoint_run
+    from tests.karnet_models.tiny_dataset import EpisodeSpec, write_tiny_dataset
+
+    data = write_tiny_dataset(
+        tmp_path / "data", (EpisodeSpec("ep-000", (("train", 40),)),), image_size=32, targets=True
+    )
+    tiny_waypoint_run(data, tmp_path, steps=1)
+    result = CliRunner().invoke(
+        app, ["dagger", "--karnet", str(tmp_path / "karnet"), "--out", str(tmp_path / "o"), *TINY]
+    )
+    assert result.exit_code == 1
+    assert "DAgger needs a dataset of `karnet ingest highway`" in result.output
