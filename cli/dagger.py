@@ -74,6 +74,15 @@ def dagger(
         int, typer.Option("--workers", "-j", min=1, max=256, help="Processes for each round's dataset build.")
     ] = 1,
     device: Annotated[str, typer.Option(metavar="<auto|cpu|cuda>", help="Where to train.")] = "auto",
+    mcap: Annotated[
+        Path | None,
+        typer.Option(
+            "--mcap", help="Write the best and the worst evaluation episode of each round to DIR/round-NN/."
+        ),
+    ] = None,
+    threads: Annotated[
+        int, typer.Option(min=1, max=256, help="CPU threads for torch (one is fastest on a 2-core CPU).")
+    ] = 1,
     as_json: AsJson = False,
 ) -> None:
     """Behaviour cloning, then DAgger rounds: drive the current policy (mixed with the expert), label
@@ -86,9 +95,14 @@ def dagger(
     scratch and scores it on held-out episodes (route completion, infractions per km, 95 % intervals).
     Writes OUT/dagger.json; the same arguments give the same numbers on the CPU.
     """
+    import torch
+
     from karnet_data.errors import ConfigError
-    from karnet_models.experiment.closed_loop.environment import DriveConfig
-    from karnet_models.experiment.dagger import RESULTS_FILE, DaggerConfig, run_dagger
+    from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
+    from karnet_models.experiment.closed_loop.episodes import record_extremes
+    from karnet_models.experiment.closed_loop.policies import Policy
+    from karnet_models.experiment.dagger import RESULTS_FILE, run_dagger
+    from karnet_models.experiment.profiles import DaggerConfig
     from karnet_models.training.config import TrainConfig
     from karnet_models.training.run_folder import read_run_config
 
@@ -110,10 +124,16 @@ def dagger(
     def notify(message: str) -> None:
         console.print(f"[bold cyan]dagger[/] {message}")
 
+    def extremes(r: int, policy: Policy, episodes: list[EpisodeResult], closed_loop: DriveConfig) -> None:
+        if mcap is not None:
+            record_extremes(policy, closed_loop, episodes, mcap / f"round-{r:02d}")
+
+    torch.set_num_threads(threads)
     with stage_bars() as progress:
         results = run_dagger(
-            config, base, karnet, out, drive=drive, device=device, notify=notify, progress=progress
-        )
+            config, base, karnet, out, drive=drive, device=device, notify=notify, progress=progress,
+            on_round=extremes,
+        )  # fmt: skip
     results["wall_time_s"] = round(time.perf_counter() - start, 1)
     (out / RESULTS_FILE).write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
     if as_json:

@@ -81,6 +81,12 @@ def reproduce(
         help="The closed-loop table instead: KARNet none / late / early (ego and paper states) driving through"
         " the waypoint network and the PID in highway-env, beside the expert and straight baselines.",
     ),
+    mcap: bool = typer.Option(
+        False,
+        "--mcap",
+        help="With --drive: the best and the worst episode of each policy (seed 0) to"
+        " OUT/mcap/POLICY/best.mcap and worst.mcap for Foxglove.",
+    ),
     threads: int = typer.Option(
         1,
         "--threads",
@@ -115,6 +121,8 @@ def reproduce(
         raise typer.BadParameter("give --quick or --standard, not both")
     if device not in ("auto", "cpu", "cuda"):
         raise typer.BadParameter("--device must be auto, cpu or cuda")
+    if mcap and not drive:
+        raise typer.BadParameter("--mcap records closed-loop episodes: give it with --drive")
     profile = "quick" if quick else "standard" if standard else "paper"
     data_config = drive_recipe(profile) if drive else highway_recipe(profile)
     torch.set_num_threads(threads)
@@ -128,7 +136,8 @@ def reproduce(
     runtime = Runtime(device=device)
     with stage_bars() as progress:
         if drive:
-            results = _drive_table(profile, seeds, data, out, runtime, notify, progress)
+            episodes_mcap = out / "mcap" if mcap else None
+            results = _drive_table(profile, seeds, data, out, runtime, notify, progress, episodes_mcap)
             results["data"] = to_dict(data_config)
         else:
             results = _fusion_table(profile, seeds, data, out, runtime, notify, progress)
@@ -164,6 +173,7 @@ def _drive_table(
     runtime: Runtime,
     notify: Notify,
     progress: StageBars,
+    mcap: Path | None,
 ) -> dict[str, Any]:
     """`--drive`: the closed-loop table of the profile (experiment.drive_table)."""
     from karnet_models.experiment.drive_table import run_drive_experiment
@@ -175,7 +185,7 @@ def _drive_table(
         config = dataclasses.replace(config, seeds=seeds)
     drive = closed_loop_recipe()
     return run_drive_experiment(
-        config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress
+        config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress, mcap=mcap
     )
 
 

@@ -119,3 +119,45 @@ def confusion(matrix: npt.NDArray[np.int64], labels: Sequence[str], path: Path, 
     ax.set_title(title)
     fig.colorbar(image, ax=ax, label="share of the true class")
     _save(fig, path)
+
+
+def dagger_curve(curves: Mapping[str, Sequence[float]], path: Path) -> None:
+    """Route completion after each DAgger round (round 0: behaviour cloning), one line per model."""
+    fig = Figure(figsize=(6, 3.5), layout="constrained")
+    ax = fig.add_subplot()
+    for label, values in curves.items():
+        ax.plot(range(len(values)), values, "o-", label=label)
+    ax.set(xlabel="DAgger round (0: behaviour cloning)", ylabel="route completion", ylim=(0, 1.05))
+    ax.set_xticks(range(max((len(v) for v in curves.values()), default=1)))
+    ax.grid(alpha=0.3)
+    ax.legend()
+    _save(fig, path)
+
+
+def track_paths(
+    borders: Sequence[npt.NDArray[np.floating]],
+    panels: Mapping[str, Sequence[tuple[npt.NDArray[np.floating], bool]]],
+    path: Path,
+) -> None:
+    """Small multiples, one per policy: the lane borders in grey, each episode's path (highway-env's x,
+    y, y down), a red cross where an episode ended by a collision or leaving the road."""
+    cols = min(len(panels), 4) or 1
+    rows = -(-len(panels) // cols) or 1
+    fig = Figure(figsize=(3.2 * cols, 3.2 * rows), layout="constrained")
+    for i, (name, episodes) in enumerate(panels.items()):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        for line in borders:
+            ax.plot(line[:, 0], line[:, 1], color="0.8", lw=0.6)
+        for points, failed in episodes:
+            if len(points) == 0:
+                continue
+            ax.plot(points[:, 0], points[:, 1], lw=1.2, alpha=0.8)
+            ax.plot(*points[0], "o", color="green", ms=3)
+            if failed:
+                ax.plot(*points[-1], "x", color="red", ms=6, mew=2)
+        ax.set_title(name, fontsize=9)
+        ax.set_aspect("equal")
+        ax.invert_yaxis()  # highway-env's y points down: the picture matches its render
+        ax.set_xticks([])
+        ax.set_yticks([])
+    _save(fig, path)

@@ -37,9 +37,9 @@ from karnet_data.records import sha256_file
 from karnet_data.sources.highway.dagger import DaggerSource
 from karnet_data.sources.highway.drive_log import write_drive_log
 from karnet_data.sources.highway.rollout import WINDOW_FRAMES, HighwayConfig
-from karnet_data.stages.recipe import recorded_config
+from karnet_data.stages.recipe import IngestConfig, recorded_config
 from karnet_models.driving.policy import WaypointPolicy
-from karnet_models.experiment.closed_loop.environment import DriveConfig, logged_episode
+from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult, logged_episode
 from karnet_models.experiment.closed_loop.episodes import (
     check_disjoint,
     drive_episodes,
@@ -47,8 +47,9 @@ from karnet_models.experiment.closed_loop.episodes import (
     summarise_episodes,
     train_seeds,
 )
+from karnet_models.experiment.closed_loop.policies import Policy
+from karnet_models.experiment.profiles import DaggerConfig
 from karnet_models.experiment.stats import drive_intervals
-from karnet_models.training.config import TrainConfig
 from karnet_models.training.loop import ProgressFn
 from karnet_models.training.waypoints import load_waypoint_net, train_waypoints
 
@@ -56,30 +57,6 @@ log = logging.getLogger(__name__)
 
 DAGGER_STREAM = 0x64616767  # "dagg": the rounds' drives, disjoint from datasets' and evaluation's seeds
 RESULTS_FILE = "dagger.json"
-
-
-@dataclass(frozen=True, kw_only=True)
-class DaggerConfig:
-    rounds: int = 3  # DAgger rounds after behaviour cloning (round 0)
-    episodes: int = 6  # drives recorded per round
-    expert_share: float = 0.5  # beta of round 1: the chance that the expert drives a decision
-    decay: float = 0.5  # beta_r = expert_share * decay ** (r - 1)
-    seed: int = 0  # of the rounds' drives
-    eval_episodes: int = 10
-    eval_seed: int = 0
-    waypoints: TrainConfig = TrainConfig(epochs=None, max_steps=600, batch_size=64, lr=1e-3, eval_every=100)
-    workers: int = 1  # processes for each round's dataset build
-
-    def __post_init__(self) -> None:
-        if self.rounds < 0 or self.episodes < 1 or self.eval_episodes < 1:
-            raise ConfigError("rounds must be >= 0, episodes and eval_episodes >= 1")
-        if not (0.0 <= self.expert_share <= 1.0 and 0.0 <= self.decay <= 1.0):
-            raise ConfigError(
-                f"expert_share and decay must be in 0..1, got {self.expert_share}, {self.decay}"
-            )
-
-    def share(self, round_: int) -> float:
-        return self.expert_share * self.decay ** (round_ - 1)
 
 
 def round_seeds(seed: int, round_: int, episodes: int) -> list[int]:
@@ -90,6 +67,7 @@ def round_seeds(seed: int, round_: int, episodes: int) -> list[int]:
 
 Notify = Callable[[str], None]
 Progress = Callable[[str], ProgressFn | None]
+RoundResults = Callable[[int, Policy, list[EpisodeResult], DriveConfig], None]
 
 
 def run_dagger(
@@ -100,66 +78,113 @@ def run_dagger(
     *,
     drive: DriveConfig,
     device: str = "auto",
+    cloned: Path | None = None,
     notify: Notify | None = None,
     progress: Progress | None = None,
+    on_round: RoundResults | None = None,
 ) -> dict[str, Any]:
-    """Behaviour cloning, then `config.rounds` DAgger rounds, into OUT/dataset-rNN, OUT/waypoints-rNN and
-    OUT/logs (beside the datasets, where `karnet dataset rebuild` looks for their source files); each
-    round's policy scored on the same held-out episodes."""
-    say, bars = notify or log.info, progress or (lambda _: None)
+    """Behaviour cloning (or the waypoint run `cloned`, trained on `data` with `karnet`), then
+    `config.rounds` DAgger rounds, into OUT/dataset-rNN, OUT/waypoints-rNN and OUT/logs (beside the
+    datasets, where `karnet dataset rebuild` looks for their source files); each round's policy scored
+    on the same held-out episodes; `on_round(r, policy, results, drive)` sees each round's evaluation."""
     base_ds = open_dataset(data)
     base, ingest = _base_recipe(base_ds)
     drive = dataclasses.replace(drive, highway=base)  # the data's camera, rates, sensors and traffic
     evaluation = episode_seeds(config.eval_seed, config.eval_episodes)
     drives = [round_seeds(config.seed, r, config.episodes) for r in range(1, config.rounds + 1)]
     check_disjoint(evaluation, train_seeds(base_ds) + [s for seeds in drives for s in seeds])
-    logs_dir = out / "logs"
-    shutil.rmtree(logs_dir, ignore_errors=True)  # a rerun records afresh: same arguments, same logs
+    shutil.rmtree(out / "logs", ignore_errors=True)  # a rerun records afresh: same arguments, same logs
+    rounds = _Rounds(config, karnet, out, drive, evaluation, device, notify or log.info, progress, on_round)
+    run = cloned or rounds.train(0, data)
+    results = [rounds.score(0, data, run, [], []) | {"log_frames": 0}]
     logs: list[Path] = []
-    rounds = []
-    dataset = data
-    for r in range(config.rounds + 1):
-        if r > 0:
-            say(
-                f"round {r}: {config.episodes} drives of round {r - 1}'s policy, expert share {config.share(r):.3f}"
-            )
-            previous = out / f"waypoints-r{r - 1:02d}"
-            recorded = _record(previous, drive, drives[r - 1], r, config.share(r), logs_dir, say)
-            logs += recorded["logs"]
-            dataset = out / f"dataset-r{r:02d}"
-            say(f"round {r}: the aggregate dataset ({len(logs)} drive logs + the base episodes)")
-            source = DaggerSource.of(base, logs)
-            build_dataset(source, ingest, dataset, workers=config.workers, overwrite=True, inputs=logs)
-        else:
-            recorded = {"logs": [], "route_completion": None, "frames": 0}
-        run = out / f"waypoints-r{r:02d}"
-        shutil.rmtree(run, ignore_errors=True)  # every round trains afresh, with the same budget
-        say(f"round {r}: the waypoint network{' (behaviour cloning)' if r == 0 else ''}")
-        fit = train_waypoints(dataset, run, karnet=karnet, train=config.waypoints, device=device,
-                              on_progress=bars(f"round {r} waypoints"))  # fmt: skip
-        say(f"round {r}: {config.eval_episodes} evaluation episodes")
-        results = drive_episodes(_policy(run, r), drive, evaluation)
-        records = [dataclasses.asdict(x) for x in results]
-        ds = open_dataset(dataset)
-        rounds.append({
-            "round": r, "expert_share": config.share(r) if r else 1.0, "seeds": drives[r - 1] if r else [],
-            "logs": [p.name for p in recorded["logs"]], "log_frames": recorded["frames"],
-            "mixed_route_completion": recorded["route_completion"],
-            "dataset": str(dataset), "version_id": ds.version_id, "frames": ds.summary()["frames"],
-            "waypoint_val_loss": float(fit.best_loss),
-            **summarise_episodes(results), **drive_intervals([records]), "records": records,
-        })  # fmt: skip
-        say(
-            f"round {r}: route completion {rounds[-1]['route_completion']:.3f} on {ds.summary()['frames']} frames"
-        )
+    for r in range(1, config.rounds + 1):
+        recorded, frames = rounds.record(r, run, drives[r - 1])
+        logs += recorded
+        dataset = rounds.aggregate(r, DaggerSource.of(base, logs), ingest)
+        run = rounds.train(r, dataset)
+        results.append(rounds.score(r, dataset, run, drives[r - 1], recorded) | {"log_frames": frames})
     return {
         "experiment": "dagger", "dagger": to_dict(config), "drive": to_dict(drive), "karnet": str(karnet),
         "base_dataset": {"path": str(data), "version_id": base_ds.version_id}, "eval_seeds": evaluation,
-        "rounds": rounds,
+        "rounds": results,
     }  # fmt: skip
 
 
-def _base_recipe(ds: Any) -> tuple[HighwayConfig, Any]:
+@dataclass(frozen=True)
+class _Rounds:
+    """What each round does: record drives, build the aggregate, train, score."""
+
+    config: DaggerConfig
+    karnet: Path
+    out: Path
+    drive: DriveConfig
+    evaluation: list[int]
+    device: str
+    say: Notify
+    bars: Progress | None
+    on_round: RoundResults | None
+
+    def record(self, r: int, run: Path, seeds: list[int]) -> tuple[list[Path], int]:
+        """Drive the policy of `run` (round r - 1's) from each seed and log it: the logs and their frames.
+        A drive too short for one training window is left out (said). The lineage names the policy by its
+        run and the sha256 of its weights."""
+        share = self.config.share(r)
+        self.say(f"round {r}: {len(seeds)} drives of round {r - 1}'s policy, expert share {share:.3f}")
+        into = self.out / "logs"
+        into.mkdir(parents=True, exist_ok=True)
+        policy = _policy(run, r - 1)
+        lineage = {"round": r, "policy": str(run), "policy_sha256": sha256_file(run / "best.pt")}
+        paths, frames = [], 0
+        for k, seed in enumerate(seeds):
+            _, drive_log = logged_episode(
+                policy, self.drive, seed, expert_share=share, lineage=lineage | {"seed": seed}
+            )
+            if len(drive_log.frames) < WINDOW_FRAMES:
+                self.say(f"round {r}: drive {k} ended after {len(drive_log.frames)} frames: not logged")
+                continue
+            paths.append(self.out / "logs" / f"round-{r:02d}-drive-{k:03d}.parquet")
+            write_drive_log(drive_log, paths[-1])
+            frames += len(drive_log.frames)
+        return paths, frames
+
+    def aggregate(self, r: int, source: DaggerSource, ingest: IngestConfig) -> Path:
+        dataset = self.out / f"dataset-r{r:02d}"
+        self.say(f"round {r}: the aggregate dataset ({len(source.logs)} drive logs + the base episodes)")
+        logs = [e.path for e in source.logs]
+        build_dataset(source, ingest, dataset, workers=self.config.workers, overwrite=True, inputs=logs)
+        return dataset
+
+    def train(self, r: int, dataset: Path) -> Path:
+        run = self.out / f"waypoints-r{r:02d}"
+        shutil.rmtree(run, ignore_errors=True)  # every round trains afresh, with the same budget
+        self.say(f"round {r}: the waypoint network{' (behaviour cloning)' if r == 0 else ''}")
+        bar = self.bars(f"round {r} waypoints") if self.bars else None
+        train_waypoints(
+            dataset, run, karnet=self.karnet, train=self.config.waypoints, device=self.device, on_progress=bar
+        )
+        return run
+
+    def score(self, r: int, dataset: Path, run: Path, seeds: list[int], logs: list[Path]) -> dict[str, Any]:
+        """Round r's row: its data, and its policy on the evaluation episodes."""
+        self.say(f"round {r}: {len(self.evaluation)} evaluation episodes")
+        policy = _policy(run, r)
+        results = drive_episodes(policy, self.drive, self.evaluation)
+        if self.on_round is not None:
+            self.on_round(r, policy, results, self.drive)
+        records = [x.record() for x in results]
+        ds = open_dataset(dataset)
+        row = {
+            "round": r, "expert_share": self.config.share(r) if r else 1.0, "seeds": seeds,
+            "logs": [p.name for p in logs], "dataset": str(dataset), "version_id": ds.version_id,
+            "frames": ds.summary()["frames"], "run": str(run),
+            **summarise_episodes(results), **drive_intervals([records]), "records": records,
+        }  # fmt: skip
+        self.say(f"round {r}: route completion {row['route_completion']:.3f} ({row['frames']} frames)")
+        return row
+
+
+def _base_recipe(ds: Any) -> tuple[HighwayConfig, IngestConfig]:
     """The highway recipe and ingest config of the base dataset: DAgger needs the simulator's expert."""
     source = ds.recipe.source or {}
     if source.get("name") != "highway":
@@ -175,27 +200,3 @@ def _base_recipe(ds: Any) -> tuple[HighwayConfig, Any]:
 def _policy(run: Path, round_: int) -> WaypointPolicy:
     net, config = load_waypoint_net(run)
     return WaypointPolicy(net, config.data.normaliser, name=f"round {round_}")
-
-
-def _record(
-    run: Path, drive: DriveConfig, seeds: list[int], round_: int, share: float, into: Path, say: Notify
-) -> dict[str, Any]:
-    """Drive the policy of `run` from each seed and log it; a drive too short for one training window
-    is left out (said). The lineage names the policy by its run and the sha256 of its weights."""
-    into.mkdir(parents=True, exist_ok=True)
-    policy = _policy(run, round_ - 1)
-    lineage = {"round": round_, "policy": str(run), "policy_sha256": sha256_file(run / "best.pt")}
-    paths, completion, frames = [], [], 0
-    for k, seed in enumerate(seeds):
-        result, drive_log = logged_episode(
-            policy, drive, seed, expert_share=share, lineage=lineage | {"seed": seed}
-        )
-        completion.append(result.route_completion)
-        if len(drive_log.frames) < WINDOW_FRAMES:
-            say(f"round {round_}: drive {k} ended after {len(drive_log.frames)} frames: not logged")
-            continue
-        path = into / f"round-{round_:02d}-drive-{k:03d}.parquet"
-        write_drive_log(drive_log, path)
-        paths.append(path)
-        frames += len(drive_log.frames)
-    return {"logs": paths, "route_completion": float(np.mean(completion)), "frames": frames}

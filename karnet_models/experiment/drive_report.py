@@ -12,10 +12,11 @@ from pathlib import Path
 from typing import Any
 
 from karnet_data.config import canonical_json
-from karnet_models.experiment.report import data_lines, rerun_lines
+from karnet_models.experiment.drive_table import PATHS_PICTURE
+from karnet_models.experiment.report import FIGURES, data_lines, rerun_lines
+from karnet_models.plots import dagger_curve
 from karnet_models.training.waypoints import WAYPOINTS_PICTURE
 
-FIGURES = "figures"
 MODES = {"none": "no EKF state", "late": "late fusion", "early": "early fusion"}
 BASELINES = {
     "expert": "expert: highway-env's IDM/MOBIL autopilot (the dataset's driver)",
@@ -50,7 +51,11 @@ def _rows(results: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
             values = results["drive_by_state"][state][mode]
             if mode == "none" and state != results["default_state"]:
                 continue  # reads no state: the same run as in the default form
-            rows.append((f"KARNet, {MODES[mode]}" + ("" if mode == "none" else f" ({state})"), values))
+            label = f"KARNet, {MODES[mode]}" + ("" if mode == "none" else f" ({state})")
+            rows.append((label, values))
+            dagger = results.get("dagger_by_state", {}).get(state, {}).get(mode)
+            if dagger is not None:
+                rows.append((f"{label}, after {results['dagger_rounds']} DAgger rounds", dagger))
     return rows
 
 
@@ -84,6 +89,46 @@ def drive_table(results: dict[str, Any]) -> list[str]:
         ]
         lines.append(f"| {label} | {' | '.join(cells)} |")
     return lines
+
+
+def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
+    """Route completion after each DAgger round (round 0: behaviour cloning) per cell, and its curve."""
+    cells = [(f"{mode} ({state})", values) for state, modes in results.get("dagger_by_state", {}).items()
+             for mode, values in modes.items()]  # fmt: skip
+    if not cells:
+        return []
+    rounds = range(results["dagger_rounds"] + 1)
+    lines = [
+        "## DAgger: route completion after each round",
+        "",
+        "Round 0 is behaviour cloning; each round adds drives of the last round's policy (mixed with the",
+        "expert), labelled by the expert from the states they reached, and retrains from scratch with the",
+        "same budget. Mean over seeds; the frames are the aggregate dataset's.",
+        "",
+        "| KARNet | " + " | ".join(f"round {r}" for r in rounds) + " |",
+        "|---|" + "---:|" * len(rounds),
+    ]
+    for label, values in cells:
+        cols = [f"{_number(values, f'route_completion_round_{r}', 3, False)} "
+                f"({_number(values, f'frames_round_{r}', 0, False)} frames)" for r in rounds]  # fmt: skip
+        lines.append(f"| {label} | " + " | ".join(cols) + " |")
+    curves = {label: [values[f"route_completion_round_{r}_mean"] for r in rounds] for label, values in cells}
+    dagger_curve(curves, figures / "dagger.png")
+    return [*lines, "", f"![route completion by DAgger round]({FIGURES}/dagger.png)", ""]
+
+
+def _paths_lines(out: Path) -> list[str]:
+    if not (out / FIGURES / PATHS_PICTURE).is_file():
+        return []
+    return [
+        "## Where each policy drove (seed 0)",
+        "",
+        "Each evaluation episode's path on the track from the hand-over (a dot), a red cross where it",
+        "crashed or left the road; the same episodes in every panel.",
+        "",
+        f"![paths]({FIGURES}/{PATHS_PICTURE})",
+        "",
+    ]
 
 
 def _pictures(out: Path, figures: Path) -> list[str]:
@@ -128,6 +173,8 @@ def write_drive_report(results: dict[str, Any], out: Path) -> Path:
         "plus L1 on the speed ahead, m/s).",
         "",
         *([f"Wall time: {wall} s on `{results['device']}`.", ""] if wall is not None else []),
+        *dagger_lines(results, figures),
+        *_paths_lines(out),
         "## The data",
         "",
         *data_lines(data, ekf),

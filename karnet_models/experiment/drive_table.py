@@ -12,10 +12,12 @@ training: driven once, their row has no spread over seeds.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import shutil
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,11 +32,15 @@ from karnet_models.experiment.closed_loop.episodes import (
     check_disjoint,
     drive_episodes,
     episode_seeds,
+    record_extremes,
     summarise_episodes,
     train_seeds,
 )
 from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES, Policy
+from karnet_models.experiment.closed_loop.track import draw_episode_paths
+from karnet_models.experiment.dagger import run_dagger
 from karnet_models.experiment.profiles import DriveExperimentConfig
+from karnet_models.experiment.report import FIGURES
 from karnet_models.experiment.reproduce import FUSIONS, Notify, Progress, with_seed
 from karnet_models.experiment.stats import drive_intervals
 from karnet_models.karnet import Fusion
@@ -51,6 +57,7 @@ DRIVE_METRICS = (
     "route_completion", "infractions_per_km", "collisions_per_km", "offroad_per_km", "distance_m",
     "mean_speed_mps",
 )  # fmt: skip
+PATHS_PICTURE = "paths.png"
 RECORD_KEYS = ("seed", "route_completion", "distance_m", "collision", "offroad")  # per episode
 
 
@@ -66,9 +73,20 @@ class _Episodes:
     config: DriveConfig
     seeds: list[int]
     notify: Notify
+    mcap: Path | None = None  # where the best and worst episode of each kept policy are written
+    kept: dict[str, list[EpisodeResult]] = field(default_factory=dict)  # seed 0's, for the track picture
 
-    def scores(self, policy: Policy) -> dict[str, Any]:
-        return _scores(drive_episodes(policy, self.config, self.seeds, notify=self.notify))
+    def scores(self, policy: Policy, keep: str | None = None) -> dict[str, Any]:
+        """The scores of `policy` on the episodes; `keep` names it in the track picture (and the MCAP)."""
+        results = drive_episodes(policy, self.config, self.seeds, notify=self.notify)
+        if keep is not None:
+            self.keep(keep, policy, results)
+        return _scores(results)
+
+    def keep(self, name: str, policy: Policy, results: list[EpisodeResult]) -> None:
+        self.kept[name] = results
+        if self.mcap is not None and not policy.autopilot:
+            record_extremes(policy, self.config, results, self.mcap / name.replace(" ", "-"))
 
 
 def _scores(results: list[EpisodeResult]) -> dict[str, Any]:
@@ -138,7 +156,35 @@ class _DriveSeed:
         )  # fmt: skip
         net, run_config = load_waypoint_net(waypoints)
         policy = WaypointPolicy(net, run_config.data.normaliser, name=f"KARNet {name} seed {self.seed}")
-        return episodes.scores(policy) | {"waypoint_val_loss": float(fit.best_loss)}
+        keep = f"KARNet {name}" if self.seed == 0 else None
+        scores = episodes.scores(policy, keep) | {"waypoint_val_loss": float(fit.best_loss)}
+        if name in self.config.dagger_cells:
+            scores["dagger"] = self.dagger(name, karnet, waypoints, episodes)
+        return scores
+
+    def dagger(self, name: str, karnet: Path, cloned: Path, episodes: _Episodes) -> dict[str, Any]:
+        """DAgger from the behaviour-cloned `cloned`, scored on the table's episodes: its last round's
+        scores, and route completion after each round (round 0 = behaviour cloning)."""
+        config = dataclasses.replace(
+            self.config.dagger, seed=self.seed, eval_episodes=self.config.episodes,
+            eval_seed=self.config.episode_seed, waypoints=with_seed(self.config.waypoints, self.seed),
+        )  # fmt: skip
+
+        def last_round(r: int, policy: Policy, results: list[EpisodeResult], _: DriveConfig) -> None:
+            if self.seed == 0 and r == config.rounds:
+                episodes.keep(f"KARNet {name} DAgger", policy, results)
+
+        found = run_dagger(
+            config, self.data, karnet, self.runs / f"dagger-{name}", drive=episodes.config, cloned=cloned,
+            device=self.runtime.device, notify=episodes.notify, progress=self.progress, on_round=last_round,
+        )  # fmt: skip
+        last = found["rounds"][-1]
+        out: dict[str, Any] = {key: last[key] for key in DRIVE_METRICS}
+        out["episode_records"] = [{k: r[k] for k in RECORD_KEYS} for r in last["records"]]
+        for row in found["rounds"]:
+            out[f"route_completion_round_{row['round']}"] = row["route_completion"]
+            out[f"frames_round_{row['round']}"] = row["frames"]
+        return out
 
     def run(self, notify: Notify, episodes: _Episodes) -> dict[str, dict[str, Any]]:
         """{state: {fusion: cell}} of this seed."""
@@ -159,6 +205,20 @@ class _DriveSeed:
         return out
 
 
+def _by_state(
+    config: DriveExperimentConfig, per_seed: list[dict[str, Any]], pick: Callable[[dict[str, Any]], Any]
+) -> dict[str, dict[str, Any]]:
+    """{state: {mode: the picked cell aggregated over seeds, with intervals}}; a cell `pick` finds in no
+    seed (DAgger where it did not run) is left out."""
+    out: dict[str, dict[str, Any]] = {}
+    for state in map(str, config.states):
+        for mode in map(str, FUSIONS):
+            cells = [pick(s[state][mode]) for s in per_seed]
+            if all(c is not None for c in cells):
+                out.setdefault(state, {})[mode] = with_intervals(aggregate_cells(cells), cells)
+    return out
+
+
 def run_drive_experiment(
     config: DriveExperimentConfig,
     data: Path,
@@ -168,15 +228,17 @@ def run_drive_experiment(
     drive: DriveConfig,
     notify: Notify | None = None,
     progress: Progress | None = None,
+    mcap: Path | None = None,
 ) -> dict[str, Any]:
     """Train and drive every cell of every seed on `data` into OUT/runs, in the closed loop `drive`, and
-    drive each built-in policy once; results.json's data."""
+    drive each built-in policy once; results.json's data. OUT/figures/paths.png draws seed 0's episodes
+    of every policy on the track; `mcap` gets the best and worst episode of each (MCAP/<policy>/)."""
     say = notify or log.info
     bars = progress or (lambda _: None)
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
     evaluation, trained = episode_seeds(config.episode_seed, config.episodes), train_seeds(ds)
     check_disjoint(evaluation, trained)
-    episodes = _Episodes(drive, evaluation, say)
+    episodes = _Episodes(drive, evaluation, say, mcap=mcap)
     per_seed = []
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"
@@ -185,17 +247,13 @@ def run_drive_experiment(
     rows = {}
     for name, make_policy in BUILTIN_POLICIES.items():
         say(f"baseline {name}: {config.episodes} episodes")
-        scores = episodes.scores(make_policy())
+        scores = episodes.scores(make_policy(), keep=name)
         rows[name] = with_intervals(scores, [scores])
-    by_state = {
-        state: {
-            mode: with_intervals(
-                aggregate_cells([s[state][mode] for s in per_seed]), [s[state][mode] for s in per_seed]
-            )
-            for mode in map(str, FUSIONS)
-        }
-        for state in map(str, config.states)
-    }
+    figures = out / FIGURES
+    figures.mkdir(parents=True, exist_ok=True)
+    draw_episode_paths(drive.highway, episodes.kept, figures / PATHS_PICTURE)
+    by_state = _by_state(config, per_seed, lambda cell: cell)
+    dagger = _by_state(config, per_seed, lambda cell: cell.get("dagger"))
     return {
         "experiment": "drive",
         "seeds": config.seeds,
@@ -206,6 +264,8 @@ def run_drive_experiment(
         "versions": {"torch": torch.__version__, **ds.provenance["versions"]},
         "default_state": str(config.states[0]),
         "drive_by_state": by_state,
+        "dagger_by_state": dagger,
+        "dagger_rounds": config.dagger.rounds,
         "baselines": rows,
         "per_seed": per_seed,
         "drive": to_dict(drive),

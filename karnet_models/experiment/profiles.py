@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from karnet_data.errors import ConfigError
 from karnet_models.autoencoder import AutoencoderConfig, Latent
 from karnet_models.losses import Loss
 from karnet_models.metrics import ClassWeights
@@ -105,6 +106,32 @@ PROFILES = {"quick": QUICK, "standard": STANDARD, "paper": PAPER}
 
 
 @dataclass(frozen=True, kw_only=True)
+class DaggerConfig:
+    """`karnet dagger` and the DAgger rows of `reproduce --drive` (experiment.dagger)."""
+
+    rounds: int = 3  # DAgger rounds after behaviour cloning (round 0)
+    episodes: int = 6  # drives recorded per round
+    expert_share: float = 0.5  # beta of round 1: the chance that the expert drives a decision
+    decay: float = 0.5  # beta_r = expert_share * decay ** (r - 1)
+    seed: int = 0  # of the rounds' drives
+    eval_episodes: int = 10
+    eval_seed: int = 0
+    waypoints: TrainConfig = TrainConfig(epochs=None, max_steps=600, batch_size=64, lr=1e-3, eval_every=100)
+    workers: int = 1  # processes for each round's dataset build
+
+    def __post_init__(self) -> None:
+        if self.rounds < 0 or self.episodes < 1 or self.eval_episodes < 1:
+            raise ConfigError("rounds must be >= 0, episodes and eval_episodes >= 1")
+        if not (0.0 <= self.expert_share <= 1.0 and 0.0 <= self.decay <= 1.0):
+            raise ConfigError(
+                f"expert_share and decay must be in 0..1, got {self.expert_share}, {self.decay}"
+            )
+
+    def share(self, round_: int) -> float:
+        return self.expert_share * self.decay ** (round_ - 1)
+
+
+@dataclass(frozen=True, kw_only=True)
 class DriveExperimentConfig:
     """`karnet reproduce --drive`: per seed the autoencoder, KARNet per fusion mode and state form, the
     waypoint network on each, then `episodes` closed-loop episodes of each (the same ones for every model)."""
@@ -117,6 +144,10 @@ class DriveExperimentConfig:
     states: tuple[StateForm, ...] = (StateForm.EGO, StateForm.PAPER)
     episodes: int = 10
     episode_seed: int = 0  # the episodes' traffic and sensor noise: `karnet eval-drive --seed`
+    # DAgger after behaviour cloning (experiment.dagger) for the cells named here (drive_table.cell_name:
+    # none, late-ego, ...); its evaluation is the table's episodes, its training the `waypoints` budget
+    dagger: DaggerConfig = DaggerConfig()
+    dagger_cells: tuple[str, ...] = ("none", "late-ego", "early-ego", "late-paper", "early-paper")
 
 
 DRIVE_PAPER = DriveExperimentConfig()
@@ -127,6 +158,8 @@ DRIVE_QUICK = DriveExperimentConfig(  # <= 25 min on a 2-core CPU: half QUICK's 
     karnet=QUICK.karnet,
     waypoints=TrainConfig(epochs=None, max_steps=600, batch_size=64, lr=1e-3, eval_every=100),
     episodes=5,
+    dagger=DaggerConfig(rounds=2, episodes=6),
+    dagger_cells=("none",),  # the images-only model: what --quick shows DAgger on
 )
 DRIVE_STANDARD = DriveExperimentConfig(
     seeds=3,
@@ -135,5 +168,6 @@ DRIVE_STANDARD = DriveExperimentConfig(
     karnet=STANDARD.karnet,
     waypoints=TrainConfig(epochs=None, max_steps=3000, batch_size=64, lr=1e-3, eval_every=250),
     episodes=20,  # per policy: enough for a 95 % interval on route completion
+    dagger=DaggerConfig(rounds=3, episodes=8),
 )
 DRIVE_PROFILES = {"quick": DRIVE_QUICK, "standard": DRIVE_STANDARD, "paper": DRIVE_PAPER}

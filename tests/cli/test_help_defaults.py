@@ -54,8 +54,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.evaluate import evaluate_classifier, evaluate_world_model
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import EVAL_EPISODES, EVAL_SEED
-    from karnet_models.experiment.dagger import DaggerConfig
-    from karnet_models.experiment.profiles import THREADS
+    from karnet_models.experiment.profiles import THREADS, DaggerConfig
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig
     from karnet_models.training.config import TrainConfig
@@ -146,6 +145,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("dagger", "batch_size"): dagger.waypoints.batch_size,
         ("dagger", "workers"): dagger.workers,
         ("dagger", "device"): runtime.device,
+        ("dagger", "threads"): THREADS,
         ("dagger", "route_m"): DriveConfig().route_m,
         ("dagger", "time_limit_s"): DriveConfig().time_limit_s,
     }

@@ -21,6 +21,7 @@ from karnet_models.experiment.profiles import (
     DRIVE_STANDARD,
     QUICK,
     STANDARD,
+    DaggerConfig,
     DriveExperimentConfig,
     ExperimentConfig,
 )
@@ -36,6 +37,8 @@ MICRO = DriveExperimentConfig(
     karnet=ONE,
     waypoints=TrainConfig(epochs=None, max_steps=2, batch_size=4),
     episodes=1,
+    dagger=DaggerConfig(rounds=1, episodes=1),
+    dagger_cells=("none",),
 )
 SHORT = DriveConfig(route_m=15.0, time_limit_s=2.0)
 
@@ -82,6 +85,22 @@ def test_every_cell_is_trained_and_driven_for_each_seed(drive_run: tuple[Path, s
             assert {"route_completion_ci", "infractions_per_km_mean", "infractions_per_km_ci"} <= set(cell)
     # none reads no state: one run serves both forms
     assert results["drive_by_state"]["paper"]["none"] == results["drive_by_state"]["ego"]["none"]
+    # DAgger ran for the images-only model alone: its last round, and route completion after each round
+    dagger = results["dagger_by_state"]
+    assert {s: set(m) for s, m in dagger.items()} == {"ego": {"none"}, "paper": {"none"}}
+    after = dagger["ego"]["none"]
+    assert len(after["route_completion_per_seed"]) == 2 and "route_completion_ci" in after
+    assert {
+        "infractions_per_km_mean",
+        "route_completion_round_0_mean",
+        "route_completion_round_1_mean",
+    } <= set(after)
+    assert (
+        after["route_completion_round_0_per_seed"]
+        == results["drive_by_state"]["ego"]["none"]["route_completion_per_seed"]
+    )
+    assert after["frames_round_1_mean"] > after["frames_round_0_mean"]  # the drives were added
+    assert (out / "runs" / "seed-1" / "dagger-none" / "dataset-r01" / "meta" / "manifest.json").is_file()
     for name in ("ae", "karnet-none", "karnet-late-ego", "waypoints-early-paper"):
         assert (out / "runs" / "seed-1" / name / "best.pt").is_file(), name
     assert results["baselines"]["expert"]["route_completion"] >= 0.8  # 15 m in 2 s: it nearly makes it
@@ -95,15 +114,19 @@ def test_the_report_holds_the_table_with_the_baselines_and_every_mode(drive_run:
     table = json.loads((out / "results.json").read_text())["drive_table"]
     assert table in report and "| policy | route completion |" in output
     rows = [line for line in table.splitlines()[2:]]
-    assert len(rows) == 9  # expert, oracle, copycat, straight, none, late / early x ego / paper
+    assert len(rows) == 10  # expert, oracle, copycat, straight, none (+ DAgger), late / early x ego / paper
     assert [r.split(":")[0] for r in rows[:4]] == ["| expert", "| oracle", "| copycat", "| straight"]
-    assert rows[4].startswith("| KARNet, no EKF state") and rows[5].startswith("| KARNet, late fusion (ego)")
+    assert rows[4].startswith("| KARNet, no EKF state |")
+    assert rows[5].startswith("| KARNet, no EKF state, after 1 DAgger rounds |")
+    assert rows[6].startswith("| KARNet, late fusion (ego)")
     reread = json.loads((out / "results.json").read_text())  # sorted keys: the rows keep their order
     assert drive_table(reread) == table.splitlines()
     assert " ± " not in "".join(drive_table(reread | {"seeds": 1}))  # one seed has no spread
     assert "KARNet, early fusion (paper)" in table and " ± " in rows[4]
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
-    assert len(links) == 5 and all((out / link).is_file() for link in links)  # waypoints.png per cell
+    assert len(links) == 7 and all((out / link).is_file() for link in links)  # waypoints.png per cell
+    assert "figures/dagger.png" in links and "## DAgger: route completion after each round" in report
+    assert "figures/paths.png" in links  # every policy's episodes on the track
 
 
 def test_a_rerun_reuses_the_dataset_and_drives_the_same_numbers(drive_run: tuple[Path, str]) -> None:

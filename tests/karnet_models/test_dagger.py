@@ -107,3 +107,17 @@ def test_a_log_recorded_with_another_camera_is_refused(tmp_path: Path) -> None:
         ConfigError, match=r"wide.parquet: recorded with other image_px than the base dataset"
     ):
         DaggerSource.of(BASE, [tmp_path / "wide.parquet"])
+
+
+def test_the_best_and_the_worst_episode_are_recorded_again(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    from karnet_models.experiment.closed_loop.episodes import drive_episodes, record_extremes
+
+    results = drive_episodes(StraightPolicy(), SHORT, [3, 4])
+    record_extremes(StraightPolicy(), SHORT, results, tmp_path / "straight")
+    assert sorted(p.name for p in (tmp_path / "straight").iterdir()) == ["best.mcap", "worst.mcap"]
+    with (tmp_path / "straight" / "best.mcap").open("rb") as f:
+        frames = sum(1 for _ in make_reader(f).iter_messages(topics=["/camera/front"]))
+    best = max(results, key=lambda r: (r.route_completion, r.seed))
+    assert frames == len(best.path)  # one frame per decision of that episode

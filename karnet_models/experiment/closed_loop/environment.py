@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -92,6 +92,13 @@ class EpisodeResult:
     collision: bool
     offroad: bool
     duration_s: float
+    # (n, 2) the car's position (highway-env's x, y: m, y down) at each decision from the hand-over, for
+    # the track picture (track_picture.py); not in `record()`
+    path: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), compare=False, repr=False)
+
+    def record(self) -> dict[str, Any]:
+        """The episode's scores as JSON values (results.json's records)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "path"}
 
 
 def run_episode(
@@ -214,6 +221,7 @@ class _Episode:
             if ego.crashed or not ego.on_road or distance >= self.config.route_m:
                 break
         driven_s = max(k + 1 - warmup, 0) * self.dt_s
+        path = np.array(self.log, np.float64).reshape(-1, 7)[warmup :: self.every, :2]
         return EpisodeResult(
             seed=self.seed,
             route_completion=min(distance / self.config.route_m, 1.0),
@@ -222,6 +230,7 @@ class _Episode:
             collision=bool(self.ego.crashed),
             offroad=bool(not self.ego.on_road),
             duration_s=driven_s,
+            path=path,
         )
 
     def _observe(self, k: int) -> None:

@@ -11,6 +11,7 @@ paper's CARLA table does.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +29,8 @@ from karnet_models.experiment.closed_loop.environment import DriveConfig, Episod
 from karnet_models.experiment.closed_loop.episode_mcap import DriveMcap
 from karnet_models.experiment.closed_loop.policies import Policy
 from karnet_models.experiment.stats import drive_intervals
+
+log = logging.getLogger(__name__)
 
 EVAL_EPISODES = 10  # `karnet eval-drive` defaults
 EVAL_SEED = 0
@@ -101,6 +104,17 @@ def drive_episodes(
     return results
 
 
+def record_extremes(policy: Policy, config: DriveConfig, results: list[EpisodeResult], into: Path) -> None:
+    """Drive the worst and the best of `results` again into INTO/worst.mcap and INTO/best.mcap: the
+    same seed drives the same episode (a warning says if it did not)."""
+    order = sorted(results, key=lambda r: (r.route_completion, r.seed))
+    into.mkdir(parents=True, exist_ok=True)
+    for name, result in (("worst", order[0]), ("best", order[-1])):
+        again = _episode(policy, config, result.seed, into / f"{name}.mcap")
+        if again.route_completion != result.route_completion:
+            log.warning("%s: episode %d drove differently when recorded", policy.name, result.seed)
+
+
 def _episode(policy: Policy, config: DriveConfig, seed: int, mcap: Path | None) -> EpisodeResult:
     if mcap is None:
         return run_episode(policy, config, seed)
@@ -134,7 +148,7 @@ def evaluate_policy(
         trained, config = train_seeds(ds), dataset_camera(config, ds)
     check_disjoint(evaluation, trained)
     results = drive_episodes(policy, config, evaluation, mcap=mcap)
-    records = [dataclasses.asdict(r) for r in results]
+    records = [r.record() for r in results]
     return {
         "policy": policy.name,
         "env": config.highway.env_id,
