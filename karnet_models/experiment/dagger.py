@@ -49,7 +49,7 @@ from karnet_models.experiment.closed_loop.episodes import (
 )
 from karnet_models.experiment.closed_loop.policies import Policy
 from karnet_models.experiment.profiles import DaggerConfig
-from karnet_models.experiment.stats import drive_intervals
+from karnet_models.experiment.stats import drive_intervals, paired_completion_difference
 from karnet_models.training.loop import ProgressFn
 from karnet_models.training.waypoints import load_waypoint_net, train_waypoints
 
@@ -103,7 +103,10 @@ def run_dagger(
         logs += recorded
         dataset = rounds.aggregate(r, DaggerSource.of(base, logs), ingest)
         run = rounds.train(r, dataset)
-        results.append(rounds.score(r, dataset, run, drives[r - 1], recorded) | {"log_frames": frames})
+        row = rounds.score(r, dataset, run, drives[r - 1], recorded) | {"log_frames": frames}
+        results.append(
+            row | {"minus_cloning": paired_completion_difference([row["records"]], [results[0]["records"]])}
+        )
     return {
         "experiment": "dagger", "dagger": to_dict(config), "drive": to_dict(drive), "karnet": str(karnet),
         "base_dataset": {"path": str(data), "version_id": base_ds.version_id}, "eval_seeds": evaluation,

@@ -14,6 +14,7 @@ from typing import Any
 from karnet_data.config import canonical_json
 from karnet_models.experiment.drive_table import PATHS_PICTURE
 from karnet_models.experiment.report import FIGURES, data_lines, rerun_lines
+from karnet_models.experiment.stats import dagger_sentence
 from karnet_models.plots import dagger_curve
 from karnet_models.training.waypoints import WAYPOINTS_PICTURE
 
@@ -112,6 +113,8 @@ def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
         cols = [f"{_number(values, f'route_completion_round_{r}', 3, False)} "
                 f"({_number(values, f'frames_round_{r}', 0, False)} frames)" for r in rounds]  # fmt: skip
         lines.append(f"| {label} | " + " | ".join(cols) + " |")
+    lines += ["", "Paired on the same episodes (seeds, then episodes resampled; 95 % intervals):", ""]
+    lines += [f"- {dagger_sentence(label, values['minus_cloning'])}" for label, values in cells]
     curves = {label: [values[f"route_completion_round_{r}_mean"] for r in rounds] for label, values in cells}
     dagger_curve(curves, figures / "dagger.png")
     return [*lines, "", f"![route completion by DAgger round]({FIGURES}/dagger.png)", ""]

@@ -42,7 +42,7 @@ from karnet_models.experiment.dagger import run_dagger
 from karnet_models.experiment.profiles import DriveExperimentConfig
 from karnet_models.experiment.report import FIGURES
 from karnet_models.experiment.reproduce import FUSIONS, Notify, Progress, with_seed
-from karnet_models.experiment.stats import drive_intervals
+from karnet_models.experiment.stats import drive_intervals, paired_completion_difference
 from karnet_models.karnet import Fusion
 from karnet_models.training.loop import ProgressFn
 from karnet_models.training.stages import Runtime, train_autoencoder, train_karnet
@@ -254,6 +254,11 @@ def run_drive_experiment(
     draw_episode_paths(drive.highway, episodes.kept, figures / PATHS_PICTURE)
     by_state = _by_state(config, per_seed, lambda cell: cell)
     dagger = _by_state(config, per_seed, lambda cell: cell.get("dagger"))
+    for state, modes in dagger.items():
+        for mode, cell in modes.items():
+            after = [s[state][mode]["dagger"]["episode_records"] for s in per_seed]
+            before = [s[state][mode]["episode_records"] for s in per_seed]
+            cell["minus_cloning"] = paired_completion_difference(after, before)
     return {
         "experiment": "drive",
         "seeds": config.seeds,

@@ -201,3 +201,39 @@ def paired_score_differences(
             "windows": windows,
         }
     return out
+
+
+def paired_completion_difference(
+    after: Sequence[Sequence[Mapping[str, Any]]],
+    before: Sequence[Sequence[Mapping[str, Any]]],
+    *,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Route completion `after` − `before` on the same episodes (each seed's records in one episode
+    order): the mean and its 95 % bootstrap interval, seeds resampled, then episodes, an episode's two
+    rows kept together (`difference`, `low`, `high`, as `verdict` and `_say` read them)."""
+    diffs = [
+        np.array([a["route_completion"] - b["route_completion"] for a, b in zip(sa, sb, strict=True)])
+        for sa, sb in zip(after, before, strict=True)
+    ]
+    rng = np.random.default_rng(seed)
+    means = [
+        np.concatenate(
+            [
+                diffs[i][rng.integers(0, len(diffs[i]), len(diffs[i]))]
+                for i in rng.integers(0, len(diffs), len(diffs))
+            ]
+        ).mean()
+        for _ in range(resamples)
+    ]
+    return {
+        "difference": float(np.concatenate(diffs).mean()),
+        "low": float(np.percentile(means, 2.5)),
+        "high": float(np.percentile(means, 97.5)),
+    }
+
+
+def dagger_sentence(label: str, interval: Mapping[str, float]) -> str:
+    """'DAgger − behaviour cloning = +0.15 [+0.02, +0.29]' for `label`, ' (a tie)' where 0 is inside."""
+    return f"{label}: " + _say("DAgger", "behaviour cloning", interval)

@@ -35,6 +35,7 @@ def test_dagger_trains_a_round_on_its_own_drives_and_scores_each_round(tmp_path:
     assert (one["expert_share"], one["logs"]) == (0.5, ["round-01-drive-000.parquet"])
     assert one["frames"] == zero["frames"] + one["log_frames"]  # the base episodes and the drive
     assert open_dataset(out / "dataset-r01").version_id == one["version_id"]
+    assert one["minus_cloning"]["difference"] == one["route_completion"] - zero["route_completion"]
     assert len(report["eval_seeds"]) == 1
     for r in (zero, one):
         low, high = r["route_completion_ci"]

@@ -100,6 +100,8 @@ def test_every_cell_is_trained_and_driven_for_each_seed(drive_run: tuple[Path, s
         == results["drive_by_state"]["ego"]["none"]["route_completion_per_seed"]
     )
     assert after["frames_round_1_mean"] > after["frames_round_0_mean"]  # the drives were added
+    paired = after["minus_cloning"]
+    assert paired["low"] <= paired["difference"] <= paired["high"]
     assert (out / "runs" / "seed-1" / "dagger-none" / "dataset-r01" / "meta" / "manifest.json").is_file()
     for name in ("ae", "karnet-none", "karnet-late-ego", "waypoints-early-paper"):
         assert (out / "runs" / "seed-1" / name / "best.pt").is_file(), name
@@ -127,6 +129,7 @@ def test_the_report_holds_the_table_with_the_baselines_and_every_mode(drive_run:
     assert len(links) == 7 and all((out / link).is_file() for link in links)  # waypoints.png per cell
     assert "figures/dagger.png" in links and "## DAgger: route completion after each round" in report
     assert "figures/paths.png" in links  # every policy's episodes on the track
+    assert "- none (ego): DAgger − behaviour cloning = " in report
 
 
 def test_a_rerun_reuses_the_dataset_and_drives_the_same_numbers(drive_run: tuple[Path, str]) -> None:

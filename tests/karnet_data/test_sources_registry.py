@@ -35,5 +35,7 @@ def test_a_recorded_highway_source_rebuilds_to_its_description() -> None:
 
 
 def test_an_unknown_source_names_the_known_ones() -> None:
-    with pytest.raises(ConfigError, match=r"unknown source 'carla'; known sources: dagger, highway, rosbag, udacity"):
+    with pytest.raises(
+        ConfigError, match=r"unknown source 'carla'; known sources: dagger, highway, rosbag, udacity"
+    ):
         get_source("carla", {})

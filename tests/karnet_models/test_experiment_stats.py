@@ -105,3 +105,18 @@ def test_a_fused_mode_is_below_its_parts_only_where_the_whole_interval_is() -> N
     assert parts["sentence"].endswith("did not hold: early below ekf_only.")
     differences["early-ekf_only"] = _interval(-0.01, -0.05, 0.02)
     assert parts_sentence("ego", differences)["fused_at_least_parts_held"]
+
+
+def test_the_paired_completion_difference_is_exact_for_a_constant_shift() -> None:
+    from karnet_models.experiment.stats import dagger_sentence, paired_completion_difference
+
+    before = [
+        [{"route_completion": v} for v in (0.1, 0.5, 0.3)],
+        [{"route_completion": v} for v in (0.2, 0.4)],
+    ]
+    after = [[{"route_completion": r["route_completion"] + 0.25} for r in seed] for seed in before]
+    shift = paired_completion_difference(after, before)
+    assert shift == pytest.approx({"difference": 0.25, "low": 0.25, "high": 0.25})
+    assert dagger_sentence("none", shift) == "none: DAgger − behaviour cloning = +0.25 [+0.25, +0.25]"
+    same = paired_completion_difference(before, before)
+    assert dagger_sentence("none", same).endswith("(a tie)")
