@@ -98,6 +98,7 @@ def dagger(
     import torch
 
     from karnet_data.errors import ConfigError
+    from karnet_data.files import write_text_atomically
     from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
     from karnet_models.experiment.closed_loop.episodes import record_extremes
     from karnet_models.experiment.closed_loop.policies import Policy
@@ -118,7 +119,6 @@ def dagger(
         eval_episodes=eval_episodes, eval_seed=eval_seed, waypoints=train, workers=workers,
     )  # fmt: skip
     drive = dataclasses.replace(DriveConfig(), route_m=route_m, time_limit_s=time_limit_s)
-    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
 
     def notify(message: str) -> None:
@@ -135,7 +135,7 @@ def dagger(
             on_round=extremes,
         )  # fmt: skip
     results["wall_time_s"] = round(time.perf_counter() - start, 1)
-    (out / RESULTS_FILE).write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    write_text_atomically(out / RESULTS_FILE, json.dumps(results, indent=1, sort_keys=True) + "\n")
     if as_json:
         typer.echo(json.dumps(results, sort_keys=True))
     else:

@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 
 DAGGER_STREAM = 0x64616767  # "dagg": the rounds' drives, disjoint from datasets' and evaluation's seeds
 RESULTS_FILE = "dagger.json"
+MARKER = ".karnet-dagger"
 
 
 def round_seeds(seed: int, round_: int, episodes: int) -> list[int]:
@@ -89,6 +90,7 @@ def run_dagger(
     on the same held-out episodes; `on_round(r, policy, results, drive)` sees each round's evaluation."""
     base_ds = open_dataset(data)
     base, ingest = _base_recipe(base_ds)
+    claim(out)
     drive = dataclasses.replace(drive, highway=base)  # the data's camera, rates, sensors and traffic
     evaluation = episode_seeds(config.eval_seed, config.eval_episodes)
     drives = [round_seeds(config.seed, r, config.episodes) for r in range(1, config.rounds + 1)]
@@ -185,6 +187,16 @@ class _Rounds:
         }  # fmt: skip
         self.say(f"round {r}: route completion {row['route_completion']:.3f} ({row['frames']} frames)")
         return row
+
+
+def claim(out: Path) -> None:
+    """Make `out` a DAgger folder: new, empty, or one an earlier run marked (whose logs, datasets and runs
+    a rerun replaces); anything else is refused, so no one's files are removed."""
+    marker = out / MARKER
+    if out.exists() and not marker.is_file() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(f"{out}: exists and is not a `karnet dagger` folder; choose a new --out")
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text("written by karnet dagger: its reruns replace this folder's logs, datasets and runs\n")
 
 
 def _base_recipe(ds: Any) -> tuple[HighwayConfig, IngestConfig]:

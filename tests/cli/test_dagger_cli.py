@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from karnet_cli.app import app
+from karnet_data.errors import ConfigError
 from karnet_data.format.dataset import open_dataset
 
 TINY = ["--rounds", "1", "--episodes", "1", "--eval-episodes", "1", "--route-m", "20", "--time-limit-s", "3",
@@ -56,3 +58,15 @@ def test_dagger_needs_a_simulator_dataset(tmp_path: Path) -> None:
     )
     assert result.exit_code == 1
     assert "DAgger needs a dataset of `karnet ingest highway`" in result.output
+
+
+def test_dagger_refuses_a_folder_it_did_not_write(tmp_path: Path) -> None:
+    from karnet_models.experiment.dagger import claim
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "logs").mkdir()  # someone's own logs: never removed
+    with pytest.raises(ConfigError, match=r"mine: exists and is not a `karnet dagger` folder"):
+        claim(tmp_path / "mine")
+    claim(tmp_path / "new")
+    claim(tmp_path / "new")  # a rerun into its own folder
+    assert (tmp_path / "mine" / "logs").is_dir()

@@ -17,7 +17,10 @@ autopilot's lane changes and a curve is FOLLOW.
 The expert stays on board after the hand-over as a shadow (the IDM vehicle, moved to the car's state at
 each decision and asked, never driven): `Observation.expert_plan` is its plan from the state the policy
 reached (`sources.highway.expert.expert_plan`), what the oracle follows and DAgger labels with; no
-trained model reads it.
+trained model reads it. `logged_episode` drives an episode for DAgger: at each decision the expert's own
+control with a given probability (the mix), and returns the drive log (`sources.highway.drive_log`):
+every step's state and executed control, each frame from the hand-over, and the shadow's decisions,
+lane-change side and plans as its labels.
 
 Metrics (from the hand-over): distance_m (path length), route_completion = min(distance / route_m,
 1) until a collision, leaving the road or the time limit, mean_speed_mps, collision, offroad.
