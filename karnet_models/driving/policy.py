@@ -101,16 +101,21 @@ class WaypointPolicy:
         self.last_speed_mps = 0.0
 
     @torch.no_grad()
-    def plan(self, obs: Observation) -> tuple[npt.NDArray[np.float64], float]:
-        """(n, 2) waypoints in the car's frame (m) and the target speed (m/s)."""
+    def features(self, obs: Observation) -> torch.Tensor:
+        """(1, in_features) the frozen KARNet's features of the window: what the branches read."""
         device = self.net.feature_mean.device
         frames = resize_frames(np.stack(list(obs.frames)), self.side)  # (T, S, S)
         images = torch.from_numpy(frames).to(device).float().div_(255.0)[None, :, None]  # (1, T, 1, S, S)
         normalised = self.normaliser.apply(np.hstack(states_of(obs, self.normaliser.state)))  # (T, 8)
         states = torch.from_numpy(np.nan_to_num(normalised, nan=0.0)).to(device)[None]  # (1, T, 8)
         half = states.shape[-1] // 2
-        features = self.net.extract(images, states[..., :half], states[..., half:])  # (1, 2L)
-        waypoints, speed = self.net(features, torch.tensor([obs.command], device=device))
+        return self.net.extract(images, states[..., :half], states[..., half:])  # (1, 2L)
+
+    @torch.no_grad()
+    def plan(self, obs: Observation) -> tuple[npt.NDArray[np.float64], float]:
+        """(n, 2) waypoints in the car's frame (m) and the target speed (m/s)."""
+        features = self.features(obs)
+        waypoints, speed = self.net(features, torch.tensor([obs.command], device=features.device))
         return waypoints[0].cpu().numpy().astype(np.float64), float(speed[0])
 
     def act(self, obs: Observation) -> Control:

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -184,6 +184,20 @@ class _Episode:
         self.lane = 0
 
     def run(self) -> EpisodeResult:
+        """The episode under `self.policy`: each observation `steps` yields answered by its control."""
+        steps = self.steps()
+        try:
+            observation = next(steps)
+            while True:
+                observation = steps.send(self.policy.act(observation))
+        except StopIteration as done:
+            result: EpisodeResult = done.value
+            return result
+
+    def steps(self) -> Generator[Observation, Controls, EpisodeResult]:
+        """The episode one decision at a time: yields each observation from the hand-over on, is sent the
+        control to hold until the next one (a policy's, or an RL agent's), and returns the result.
+        An autopilot policy's episode yields nothing."""
         warmup = round(self.config.highway.warmup_s / self.dt_s)
         limit = warmup + round(self.config.time_limit_s / self.dt_s)
         distance = 0.0
@@ -202,7 +216,9 @@ class _Episode:
                 if k >= warmup:
                     self._ask_expert()
                     self.logged.append((k, self.frames[-1].image, self.plan.copy()))
-                    control = self._decide(k)
+                    observation = self._observation(k)
+                    control = self._mixed((yield observation))
+                    self._record(observation, control)
             self.env.road.act()
             if k < warmup or not driven:
                 if self.decision is None or decision_step(k, self.config.highway):
@@ -259,12 +275,11 @@ class _Episode:
         self.plan = expert_plan(road, expert, self.expert_decision)
         self.lane = lane_change_side(road, expert)
 
-    def _decide(self, k: int) -> Controls:
-        """The policy's control from the window ending at frame k (just observed)."""
-        t_ns = START_NS + k * self.dt_ns
+    def _observation(self, k: int) -> Observation:
+        """What the policy sees at frame k (just observed): the window ending there."""
         frames = list(self.frames)
         states = [f.state for f in frames]
-        obs = Observation(
+        return Observation(
             frames=[f.image for f in frames],
             t_ns=np.array([f.t_ns for f in frames], np.int64),
             corrected=np.array([s.corrected for s in states]),
@@ -276,13 +291,20 @@ class _Episode:
             dt_s=self.every * self.dt_s,
             expert_plan=self.plan.copy(),
         )
-        control: Controls = self.policy.act(obs)
+
+    def _mixed(self, control: Controls) -> Controls:
+        """DAgger's mix: the expert's own control instead, with probability `expert_share`."""
         if self.expert_share > 0 and self.mix_rng.random() < self.expert_share and self.expert_decision:
-            control = Control(-self.expert_decision.steering, self.expert_decision.acceleration)
-        if self.record is not None:
-            step = Step(t_ns, obs.frames[-1], obs.corrected[-1], control, obs.speed_mps, obs.command)
-            self.record(step)
+            return Control(-self.expert_decision.steering, self.expert_decision.acceleration)
         return control
+
+    def _record(self, obs: Observation, control: Controls) -> None:
+        if self.record is not None:
+            self.record(
+                Step(
+                    int(obs.t_ns[-1]), obs.frames[-1], obs.corrected[-1], control, obs.speed_mps, obs.command
+                )
+            )
 
     def drive_log(self, lineage: dict[str, Any]) -> DriveLog:
         """The episode as a drive log; an episode that crashed or left the road loses that last step and

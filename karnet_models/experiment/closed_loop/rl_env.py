@@ -1,0 +1,189 @@
+"""The closed loop as a Gymnasium environment: the paper's reinforcement-learning setting.
+
+The episode is `environment._Episode` itself (the same start, warm-up, camera, sensors, online EKF and
+causal observation as `eval-drive` and the data), driven one decision at a time through its `steps`.
+Where it lives: the experiment layer's closed loop (ARCHITECTURE.md), because it drives the simulator;
+the models' library never imports it.
+
+- observation: the frozen KARNet's features of the window, the vector the waypoint branches read
+  (`WaypointPolicy.features`: [l̂_{t+1}, l_t], with the fused state where the KARNet has one);
+- action: what the waypoint network outputs, scaled to [-1, 1] (`ACTION_LOW`..`ACTION_HIGH`): two
+  waypoints in the car's frame (m) and the target speed (m/s), through the same PID as every policy;
+- reward: the paper's, r = 200 r_collision + v_lon + 10 (S / S_des) r_fast + 40 r_out - 5 alpha^2
+  + 0.2 r_lat - 0.1, with r_collision, r_fast (faster than S_des = 30 km/h), r_out in {0, -1}, v_lon the
+  speed along the direction to the expert's next lane-centre waypoint, alpha the steering angle (rad)
+  and r_lat = -|alpha| v^2 (the paper writes alpha v^2; as a penalty on lateral load it is negative).
+  Each term is in `info["reward_terms"]`;
+- termination: a collision or leaving the road (the paper's out of lane) ends the episode; the route's
+  end or the time limit truncate it.
+
+Each reset draws the episode's seed from the environment's generator (`reset(seed=...)`), through a
+stream of its own (`RL_STREAM`), so no training episode is an evaluation episode of `eval-drive`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable, Generator
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+from gymnasium import spaces
+
+from karnet_data.records import FloatArray
+from karnet_data.sources.highway.rollout import make_env, restored_vehicle_classes
+from karnet_models.driving.pid import PidConfig, PidController
+from karnet_models.driving.policy import WaypointPolicy
+from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult, _Episode
+from karnet_models.experiment.closed_loop.policies import WAYPOINT_INDEX, Control, Controls, Observation
+
+RL_STREAM = 0x726C  # "rl": the seeds of RL episodes, disjoint from evaluation and dataset seeds
+# the action's physical range: wp1 x, y; wp2 x, y (m, the car's frame, x forward, y left); speed (m/s)
+ACTION_LOW = np.array([0.0, -6.0, 0.0, -12.0, 0.0])
+ACTION_HIGH = np.array([15.0, 6.0, 30.0, 12.0, 15.0])
+
+Vector = npt.NDArray[np.float32]
+Features = Callable[[Observation], npt.ArrayLike]
+
+
+def policy_features(policy: WaypointPolicy) -> Features:
+    """The observation of a waypoint policy's frozen KARNet: the features its branches read."""
+    return lambda obs: policy.features(obs).cpu().numpy()
+
+
+@dataclass(frozen=True, kw_only=True)
+class RewardConfig:
+    desired_speed_mps: float = 30.0 / 3.6  # S_des
+    collision: float = 200.0
+    fast: float = 10.0
+    out: float = 40.0
+    steering: float = 5.0
+    lateral: float = 0.2
+    step: float = 0.1
+
+
+def reward_terms(
+    *, speed: float, v_lon: float, steering: float, collision: bool, out: bool, config: RewardConfig
+) -> dict[str, float]:
+    """The paper's reward, term by term (their sum is the step's reward)."""
+    return {
+        "collision": -config.collision if collision else 0.0,
+        "v_lon": v_lon,
+        "fast": -config.fast * speed / config.desired_speed_mps if speed > config.desired_speed_mps else 0.0,
+        "out": -config.out if out else 0.0,
+        "steering": -config.steering * steering**2,
+        "lateral": -config.lateral * abs(steering) * speed**2,
+        "step": -config.step,
+    }
+
+
+def scaled_action(action: FloatArray) -> tuple[FloatArray, float]:
+    """[-1, 1]^5 to (2, 2) waypoints (m) and a target speed (m/s)."""
+    physical = ACTION_LOW + (np.clip(action, -1.0, 1.0) + 1.0) / 2.0 * (ACTION_HIGH - ACTION_LOW)
+    return physical[:4].reshape(2, 2), float(physical[4])
+
+
+def unscaled_action(waypoints: FloatArray, speed: float) -> FloatArray:
+    """The inverse of `scaled_action`: a waypoint network's output as an action (clipped to the range)."""
+    physical = np.append(np.asarray(waypoints, np.float64).reshape(-1)[:4], speed)
+    return np.asarray(np.clip(2.0 * (physical - ACTION_LOW) / (ACTION_HIGH - ACTION_LOW) - 1.0, -1.0, 1.0))
+
+
+class _Agent:
+    """The policy slot of an episode the environment drives: its controls come from `step`."""
+
+    name, autopilot = "rl", False
+
+    def reset(self) -> None:
+        return None
+
+    def act(self, obs: Observation) -> Control:
+        raise RuntimeError("an RL episode is driven through DriveEnv.step")
+
+
+class DriveEnv(gym.Env[Vector, Vector]):
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's class attribute)
+
+    def __init__(
+        self,
+        features: Features,
+        width: int,
+        config: DriveConfig,
+        *,
+        reward: RewardConfig | None = None,
+        pid: PidConfig | None = None,
+    ) -> None:
+        self.features, self.config = features, config
+        self.reward_config, self.pid_config = reward or RewardConfig(), pid or PidConfig()
+        self.observation_space = spaces.Box(-np.inf, np.inf, (width,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (len(ACTION_LOW),), np.float32)
+        self._stack = contextlib.ExitStack()
+        self._episode: _Episode | None = None
+        self._steps: Generator[Observation, Controls, EpisodeResult] | None = None
+        self._obs: Observation | None = None
+        self._pid: PidController | None = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Vector, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._end()
+        draw = int(self.np_random.integers(2**32))
+        episode_seed = int(np.random.SeedSequence([RL_STREAM, draw]).generate_state(1)[0])
+        self._stack.enter_context(restored_vehicle_classes())
+        env = make_env(self.config.highway)
+        self._stack.callback(env.close)
+        self._episode = _Episode(env.unwrapped, _Agent(), self.config, episode_seed)
+        self._steps = self._episode.steps()
+        self._obs = next(self._steps)  # the hand-over: a warm-up under the expert always reaches it
+        self._pid = PidController(self._obs.dt_s, self.pid_config)
+        return self._vector(self._obs), {"episode_seed": episode_seed}
+
+    def step(self, action: Vector) -> tuple[Vector, float, bool, bool, dict[str, Any]]:
+        if self._steps is None or self._obs is None or self._pid is None or self._episode is None:
+            raise RuntimeError("call reset() before step()")
+        waypoints, speed = scaled_action(np.asarray(action, np.float64))
+        target = waypoints[min(WAYPOINT_INDEX, len(waypoints) - 1)]
+        steering, accel = self._pid.step((float(target[0]), float(target[1])), speed, self._obs.speed_mps)
+        heading = self._obs.expert_plan[:2]  # the route's direction: the expert's next waypoint
+        done: EpisodeResult | None = None
+        try:
+            self._obs = self._steps.send(Control(steering, accel))
+        except StopIteration as stop:
+            done = stop.value
+        ego = self._episode.ego
+        norm = float(np.hypot(*heading))
+        v_lon = float(ego.speed) * float(heading[0]) / norm if norm > 1e-6 and math.isfinite(norm) else 0.0
+        collision, out = bool(ego.crashed), bool(not ego.on_road)
+        terms = reward_terms(
+            speed=float(ego.speed), v_lon=v_lon, steering=steering, collision=collision, out=out,
+            config=self.reward_config,
+        )  # fmt: skip
+        terminated = collision or out
+        info: dict[str, Any] = {"reward_terms": terms}
+        if done is not None:
+            info["episode_result"] = done.record()
+        return (
+            self._vector(self._obs),
+            float(sum(terms.values())),
+            terminated,
+            done is not None and not terminated,
+            info,
+        )
+
+    def close(self) -> None:
+        self._end()
+
+    def _end(self) -> None:
+        if self._steps is not None:
+            self._steps.close()
+        self._steps = self._obs = self._pid = self._episode = None
+        self._stack.close()
+        self._stack = contextlib.ExitStack()
+
+    def _vector(self, obs: Observation) -> Vector:
+        return np.asarray(self.features(obs), np.float32).reshape(-1)

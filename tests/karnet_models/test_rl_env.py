@@ -1,0 +1,79 @@
+"""The closed loop as a Gymnasium environment (closed_loop/rl_env.py): Gymnasium's own checks, the
+paper's reward term by term, termination, and the same episode for the same seed."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from karnet_models.experiment.closed_loop.environment import DriveConfig
+from karnet_models.experiment.closed_loop.rl_env import (
+    DriveEnv,
+    RewardConfig,
+    policy_features,
+    reward_terms,
+    scaled_action,
+    unscaled_action,
+)
+from karnet_models.windows import StateForm
+
+SHORT = dataclasses.replace(DriveConfig(), route_m=20.0, time_limit_s=1.0)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory: pytest.TempPathFactory) -> DriveEnv:
+    from karnet_models.driving.policy import WaypointPolicy
+    from karnet_models.training.waypoints import load_waypoint_net
+    from tests.cli.test_eval_drive_cli import _tiny_run
+
+    run = _tiny_run(tmp_path_factory.mktemp("rl"), StateForm.EGO)
+    net, config = load_waypoint_net(run)
+    policy = WaypointPolicy(net, config.data.normaliser)
+    return DriveEnv(policy_features(policy), net.config.in_features, SHORT)
+
+
+def test_gymnasium_finds_nothing_wrong_with_the_environment(env: DriveEnv) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(env, skip_render_check=True)
+
+
+def test_an_episode_runs_to_its_time_limit_with_every_reward_term(env: DriveEnv) -> None:
+    first, _ = env.reset(seed=3)
+    assert first.shape == env.observation_space.shape and first.dtype == np.float32
+    rewards, steps, truncated, terminated = [], 0, False, False
+    while not (truncated or terminated):
+        _, reward, terminated, truncated, step_info = env.step(
+            unscaled_action(np.array([[5.0, 0.0], [10.0, 0.0]]), 6.0)
+        )
+        terms = step_info["reward_terms"]
+        assert set(terms) == {"collision", "v_lon", "fast", "out", "steering", "lateral", "step"}
+        assert reward == pytest.approx(sum(terms.values()))
+        rewards.append(reward)
+        steps += 1
+    assert steps <= 21  # 1 s at 20 decisions per second
+    assert "episode_result" in step_info
+    again, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(again, first)  # the same seed, the same episode
+
+
+def test_the_paper_reward_penalises_a_crash_leaving_the_road_and_speeding() -> None:
+    config = RewardConfig()
+    calm = reward_terms(speed=5.0, v_lon=5.0, steering=0.0, collision=False, out=False, config=config)
+    assert sum(calm.values()) == pytest.approx(5.0 - 0.1)
+    crash = reward_terms(speed=5.0, v_lon=5.0, steering=0.0, collision=True, out=True, config=config)
+    assert crash["collision"] == -200.0 and crash["out"] == -40.0
+    fast = reward_terms(
+        speed=2 * config.desired_speed_mps, v_lon=0.0, steering=0.1, collision=False, out=False, config=config
+    )
+    assert fast["fast"] == pytest.approx(-20.0) and fast["steering"] == pytest.approx(-0.05)
+    assert fast["lateral"] == pytest.approx(-0.2 * 0.1 * (2 * config.desired_speed_mps) ** 2)
+
+
+def test_actions_scale_to_waypoints_and_back() -> None:
+    waypoints, speed = scaled_action(np.array([-1.0, 0.0, 1.0, 0.0, 0.0]))
+    np.testing.assert_allclose(waypoints, [[0.0, 0.0], [30.0, 0.0]])
+    assert speed == pytest.approx(7.5)
+    np.testing.assert_allclose(unscaled_action(waypoints, speed), [-1.0, 0.0, 1.0, 0.0, 0.0])
