@@ -36,9 +36,9 @@ def test_the_core_dependencies_hold_no_dev_only_package() -> None:
 
 def test_each_kind_of_user_has_its_extra_and_dev_holds_what_the_others_add() -> None:
     extras = _project()["optional-dependencies"]
-    assert {"ray", "s3", "tensorboard", "dev"} <= set(extras)
+    assert {"ray", "s3", "tensorboard", "rl", "dev"} <= set(extras)
     dev = {_name(r) for r in extras["dev"]}
-    for extra in ("ray", "s3", "tensorboard"):
+    for extra in ("ray", "s3", "tensorboard", "rl"):
         assert {_name(r) for r in extras[extra]} <= dev, extra
     assert {"pytest", "hypothesis", "moto", "datasets", "duckdb"} <= dev
 

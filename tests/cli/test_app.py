@@ -19,7 +19,7 @@ EXPECTED = {
         "upgrade": None,
     },
     "export": {"mcap": None},
-    "train": {"ae": None, "karnet": None, "classifier": None, "waypoints": None},
+    "train": {"ae": None, "karnet": None, "classifier": None, "waypoints": None, "rl": None},
     "eval-classifier": None,
     "dagger": None,
     "eval-drive": None,

@@ -55,6 +55,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import EVAL_EPISODES, EVAL_SEED
     from karnet_models.experiment.profiles import THREADS, DaggerConfig
+    from karnet_models.experiment.rl import RlConfig
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig
     from karnet_models.training.config import TrainConfig
@@ -63,7 +64,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.world_model import HORIZONS
 
     highway, train, runtime = HighwayConfig(), TrainConfig(), Runtime()
-    dagger = DaggerConfig()
+    dagger, rl = DaggerConfig(), RlConfig()
     build_workers = default_of(build_dataset, "workers")
     attitude = EkfConfig().attitude.replace("_", "-")
     expected: dict[tuple[str, str], Any] = {
@@ -146,6 +147,20 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("dagger", "workers"): dagger.workers,
         ("dagger", "device"): runtime.device,
         ("dagger", "threads"): THREADS,
+        ("train rl", "algo"): rl.algo,
+        ("train rl", "steps"): rl.steps,
+        ("train rl", "seed"): rl.seed,
+        ("train rl", "imitation_steps"): rl.imitation_steps,
+        ("train rl", "critic_warmup"): rl.critic_warmup,
+        ("train rl", "batch_size"): rl.batch_size,
+        ("train rl", "lr"): rl.learning_rate,
+        ("train rl", "checkpoint_every"): rl.checkpoint_every,
+        ("train rl", "eval_episodes"): rl.eval_episodes,
+        ("train rl", "eval_seed"): rl.eval_seed,
+        ("train rl", "route_m"): DriveConfig().route_m,
+        ("train rl", "time_limit_s"): DriveConfig().time_limit_s,
+        ("train rl", "device"): runtime.device,
+        ("train rl", "threads"): THREADS,
         ("dagger", "route_m"): DriveConfig().route_m,
         ("dagger", "time_limit_s"): DriveConfig().time_limit_s,
     }

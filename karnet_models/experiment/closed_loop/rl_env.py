@@ -46,6 +46,8 @@ RL_STREAM = 0x726C  # "rl": the seeds of RL episodes, disjoint from evaluation a
 ACTION_LOW = np.array([0.0, -6.0, 0.0, -12.0, 0.0])
 ACTION_HIGH = np.array([15.0, 6.0, 30.0, 12.0, 15.0])
 
+TERMS = ("collision", "v_lon", "fast", "out", "steering", "lateral", "step")  # reward_terms' keys
+SUM_KEYS = tuple(f"sum_{name}" for name in TERMS)  # an episode's totals, in its last step's info
 Vector = npt.NDArray[np.float32]
 Features = Callable[[Observation], npt.ArrayLike]
 
@@ -126,6 +128,7 @@ class DriveEnv(gym.Env[Vector, Vector]):
         self._steps: Generator[Observation, Controls, EpisodeResult] | None = None
         self._obs: Observation | None = None
         self._pid: PidController | None = None
+        self._sums = dict.fromkeys(TERMS, 0.0)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -134,6 +137,9 @@ class DriveEnv(gym.Env[Vector, Vector]):
         self._end()
         draw = int(self.np_random.integers(2**32))
         episode_seed = int(np.random.SeedSequence([RL_STREAM, draw]).generate_state(1)[0])
+        if options and "episode_seed" in options:  # an evaluation episode, named by its seed
+            episode_seed = int(options["episode_seed"])
+        self._sums = dict.fromkeys(TERMS, 0.0)
         self._stack.enter_context(restored_vehicle_classes())
         env = make_env(self.config.highway)
         self._stack.callback(env.close)
@@ -165,8 +171,10 @@ class DriveEnv(gym.Env[Vector, Vector]):
         )  # fmt: skip
         terminated = collision or out
         info: dict[str, Any] = {"reward_terms": terms}
-        if done is not None:
+        self._sums = {name: self._sums[name] + value for name, value in terms.items()}
+        if done is not None:  # the episode's totals, per term (Monitor's info_keywords: SUM_KEYS)
             info["episode_result"] = done.record()
+            info |= {f"sum_{name}": value for name, value in self._sums.items()}
         return (
             self._vector(self._obs),
             float(sum(terms.values())),
@@ -174,6 +182,13 @@ class DriveEnv(gym.Env[Vector, Vector]):
             done is not None and not terminated,
             info,
         )
+
+    @property
+    def observation(self) -> Observation:
+        """What the car sees now: the last observation (`reset` or `step` made it)."""
+        if self._obs is None:
+            raise RuntimeError("call reset() first")
+        return self._obs
 
     def close(self) -> None:
         self._end()

@@ -1,0 +1,236 @@
+"""`karnet train rl`: DDPG or TD3 (Stable-Baselines3) on the frozen KARNet, as the paper's last experiment.
+
+The environment is the closed loop (`closed_loop.rl_env.DriveEnv`): the frozen KARNet's features in,
+waypoints out through the PID, the paper's reward. The actor starts where imitation left it: the
+imitation-trained waypoint network (`--init`) drives `imitation_steps` steps of the environment, its
+actions (scaled to [-1, 1]) become regression targets for SB3's actor (distillation on the states it
+reaches) and its transitions the replay buffer's first ones; then the critic learns alone for
+`critic_warmup` steps (the actor's parameters take no gradient) before both learn. SB3 chooses random actions
+before `learning_starts`; that is 0 here, so exploration is the actor plus Gaussian noise from the start.
+
+OUT holds model.zip (the agent), last.zip + replay.pkl (what `--resume` continues from), monitor.csv
+(each training episode's reward, length and reward terms), tb/ (TensorBoard, when installed) and
+rl.json: the config, the evaluation of the imitation policy ("before") and of the agent ("after") on
+held-out episodes (eval-drive's seeds, checked disjoint from the dataset's), with intervals.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from karnet_data.config import to_dict
+from karnet_data.errors import ConfigError
+from karnet_data.files import write_text_atomically
+from karnet_data.format.dataset import open_dataset
+from karnet_models.driving.policy import WaypointPolicy
+from karnet_models.experiment.closed_loop.environment import DriveConfig
+from karnet_models.experiment.closed_loop.episodes import (
+    check_disjoint,
+    dataset_camera,
+    episode_seeds,
+    train_seeds,
+)
+from karnet_models.experiment.closed_loop.rl_env import (
+    SUM_KEYS,
+    TERMS,
+    DriveEnv,
+    policy_features,
+    unscaled_action,
+)
+from karnet_models.experiment.stats import drive_intervals
+from karnet_models.training.waypoints import load_waypoint_net
+
+log = logging.getLogger(__name__)
+
+RESULTS_FILE = "rl.json"
+Algo = Literal["ddpg", "td3"]
+Progress = Callable[[int, int], None]  # (step, total)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RlConfig:
+    algo: Algo = "td3"
+    steps: int = 20_000  # environment steps of RL (after the imitation steps)
+    seed: int = 0
+    imitation_steps: int = 400  # steps the waypoint network drives to teach the actor
+    imitation_epochs: int = 200  # full passes of the actor's regression over them
+    critic_warmup: int = 1_000  # RL steps before the actor moves
+    batch_size: int = 64
+    buffer_size: int = 100_000
+    learning_rate: float = 1e-4
+    noise_sigma: float = 0.1  # Gaussian exploration noise on the [-1, 1] action
+    hidden: tuple[int, ...] = (256, 256)
+    checkpoint_every: int = 1_000
+    eval_episodes: int = 10
+    eval_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.algo not in ("ddpg", "td3"):
+            raise ConfigError(f"--algo must be ddpg or td3, got {self.algo!r}")
+        if min(self.steps, self.imitation_steps, self.eval_episodes, self.batch_size) < 1:
+            raise ConfigError("steps, imitation_steps, eval_episodes and batch_size must be >= 1")
+
+
+def train_rl(
+    config: RlConfig,
+    init: Path,
+    out: Path,
+    *,
+    drive: DriveConfig,
+    device: str = "auto",
+    resume: bool = False,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Imitation, critic warm-up, RL; then both policies on the held-out episodes. rl.json's data."""
+    from stable_baselines3.common.monitor import Monitor
+
+    net, run_config = load_waypoint_net(init)
+    imitation = WaypointPolicy(net, run_config.data.normaliser, name="imitation")
+    ds = open_dataset(run_config.data.path)
+    drive = dataset_camera(drive, ds)
+    evaluation = episode_seeds(config.eval_seed, config.eval_episodes)
+    check_disjoint(evaluation, train_seeds(ds))
+    out.mkdir(parents=True, exist_ok=True)
+    env = DriveEnv(policy_features(imitation), net.config.in_features, drive)
+    monitored = Monitor(env, str(out / "monitor.csv"), info_keywords=SUM_KEYS, override_existing=not resume)
+    torch_device = (
+        "cuda" if device == "auto" and torch.cuda.is_available() else "cpu" if device == "auto" else device
+    )
+    if resume and (out / "last.zip").is_file():
+        model = _algo(config.algo).load(out / "last.zip", env=monitored, device=torch_device)
+        model.load_replay_buffer(out / "replay.pkl")
+    else:
+        model = _agent(config, monitored, out, torch_device)
+        _imitate(model, env, imitation, config)
+    model.learn(
+        total_timesteps=config.steps, callback=_callbacks(config, out, progress),
+        reset_num_timesteps=not resume, tb_log_name="rl",
+    )  # fmt: skip
+    model.save(out / "model.zip")
+    before = evaluate(env, lambda _: unscaled_action(*imitation.plan(env.observation)), evaluation)
+    after = evaluate(env, lambda obs: model.predict(obs, deterministic=True)[0], evaluation)
+    env.close()
+    results = {
+        "config": to_dict(config), "init": str(init), "drive": to_dict(drive), "eval_seeds": evaluation,
+        "dataset": {"path": run_config.data.path, "version_id": ds.version_id},
+        "before": before, "after": after, "route_completion_before_mean": before["route_completion_mean"],
+        "versions": {"torch": torch.__version__, "stable_baselines3": _sb3_version()},
+    }  # fmt: skip
+    write_text_atomically(out / RESULTS_FILE, json.dumps(results, indent=1, sort_keys=True) + "\n")
+    return results
+
+
+def evaluate(env: DriveEnv, act: Callable[[Any], Any], seeds: list[int]) -> dict[str, Any]:
+    """One episode per seed under `act` (observation -> [-1, 1] action): reward and its terms, route
+    completion and infractions per km, with 95 % intervals over the episodes."""
+    rows = []
+    for seed in seeds:
+        obs, _ = env.reset(options={"episode_seed": seed})
+        done, total = False, 0.0
+        info: dict[str, Any] = {}
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(np.asarray(act(obs), np.float32))
+            total += reward
+            done = terminated or truncated
+        rows.append({"reward": total, **{t: info[f"sum_{t}"] for t in TERMS}, **info["episode_result"]})
+    km = sum(r["distance_m"] for r in rows) / 1000.0
+    rewards = np.array([r["reward"] for r in rows])
+    rng = np.random.default_rng(0)
+    means = [rewards[rng.integers(0, len(rewards), len(rewards))].mean() for _ in range(2000)]
+    return {
+        "episodes": rows,
+        "reward_mean": float(rewards.mean()),
+        "reward_ci": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))],
+        **{f"{t}_mean": float(np.mean([r[t] for r in rows])) for t in TERMS},
+        "route_completion_mean": float(np.mean([r["route_completion"] for r in rows])),
+        "infractions_per_km_mean": sum(r["collision"] or r["offroad"] for r in rows) / km if km else math.inf,
+        **drive_intervals([rows]),
+    }
+
+
+def _algo(name: Algo) -> Any:
+    from stable_baselines3 import DDPG, TD3
+
+    return TD3 if name == "td3" else DDPG
+
+
+def _agent(config: RlConfig, env: Any, out: Path, device: str) -> Any:
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    width = env.action_space.shape[0]
+    noise = NormalActionNoise(np.zeros(width), config.noise_sigma * np.ones(width))
+    return _algo(config.algo)(
+        "MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
+        learning_starts=0, batch_size=config.batch_size, action_noise=noise, seed=config.seed,
+        policy_kwargs={"net_arch": list(config.hidden)}, tensorboard_log=_tensorboard(out), device=device,
+    )  # fmt: skip
+
+
+def _imitate(model: Any, env: DriveEnv, teacher: WaypointPolicy, config: RlConfig) -> None:
+    """The teacher drives; its transitions fill the replay buffer and its actions teach the actor."""
+    observations, actions = [], []
+    obs, _ = env.reset(seed=config.seed)
+    for _ in range(config.imitation_steps):
+        action = unscaled_action(*teacher.plan(env.observation)).astype(np.float32)
+        nxt, reward, terminated, truncated, info = env.step(action)
+        model.replay_buffer.add(
+            obs[None], nxt[None], action[None], np.array([reward]), np.array([terminated]), [info]
+        )
+        observations.append(obs)
+        actions.append(action)
+        obs = env.reset()[0] if terminated or truncated else nxt
+    device = model.device
+    x = torch.as_tensor(np.stack(observations), device=device)
+    y = torch.as_tensor(np.clip(np.stack(actions), -0.999, 0.999), device=device)  # inside tanh's range
+    actor = model.actor
+    for _ in range(config.imitation_epochs):
+        loss = torch.nn.functional.mse_loss(actor(x), y)
+        actor.optimizer.zero_grad()
+        loss.backward()  # type: ignore[no-untyped-call]
+        actor.optimizer.step()
+    model.actor_target.load_state_dict(actor.state_dict())
+    log.info("actor imitation loss %.4f on %d steps", loss.item(), len(x))
+
+
+def _callbacks(config: RlConfig, out: Path, progress: Progress | None) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Steps(BaseCallback):
+        """Holds the actor still for the critic's warm-up, checkpoints, reports progress."""
+
+        def _on_step(self) -> bool:
+            model: Any = self.model  # TD3 or DDPG: an actor and a replay buffer
+            done = self.num_timesteps
+            # no gradient reaches a frozen actor (SB3 resets learning rates itself before each update)
+            model.actor.requires_grad_(done >= config.critic_warmup)
+            if done % config.checkpoint_every == 0:
+                model.save(out / "last.zip")
+                model.save_replay_buffer(out / "replay.pkl")
+            if progress is not None:
+                progress(done, config.steps)
+            return True
+
+    return Steps()
+
+
+def _tensorboard(out: Path) -> str | None:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return None
+    return str(out / "tb")
+
+
+def _sb3_version() -> str:
+    import stable_baselines3
+
+    return str(stable_baselines3.__version__)
