@@ -81,6 +81,12 @@ def reproduce(
         help="The closed-loop table instead: KARNet none / late / early (ego and paper states) driving through"
         " the waypoint network and the PID in highway-env, beside the expert and straight baselines.",
     ),
+    rl: bool = typer.Option(
+        False,
+        "--rl",
+        help="The closed-loop table with reinforcement learning instead of DAgger: per cell TD3 from its"
+        " waypoint network on the paper's reward, scored before and after (rl_by_state in results.json).",
+    ),
     mcap: bool = typer.Option(
         False,
         "--mcap",
@@ -121,6 +127,7 @@ def reproduce(
         raise typer.BadParameter("give --quick or --standard, not both")
     if device not in ("auto", "cpu", "cuda"):
         raise typer.BadParameter("--device must be auto, cpu or cuda")
+    drive = drive or rl  # RL is driven in the closed-loop table's episodes
     if mcap and not drive:
         raise typer.BadParameter("--mcap records closed-loop episodes: give it with --drive")
     profile = "quick" if quick else "standard" if standard else "paper"
@@ -137,7 +144,7 @@ def reproduce(
     with stage_bars() as progress:
         if drive:
             episodes_mcap = out / "mcap" if mcap else None
-            results = _drive_table(profile, seeds, data, out, runtime, notify, progress, episodes_mcap)
+            results = _drive_table(profile, seeds, data, out, runtime, notify, progress, episodes_mcap, rl)
             results["data"] = to_dict(data_config)
         else:
             results = _fusion_table(profile, seeds, data, out, runtime, notify, progress)
@@ -174,13 +181,17 @@ def _drive_table(
     notify: Notify,
     progress: StageBars,
     mcap: Path | None,
+    rl: bool,
 ) -> dict[str, Any]:
-    """`--drive`: the closed-loop table of the profile (experiment.drive_table)."""
+    """`--drive`: the closed-loop table of the profile (experiment.drive_table); `--rl`: with RL from
+    every cell instead of DAgger."""
     from karnet_models.experiment.drive_table import run_drive_experiment
-    from karnet_models.experiment.profiles import DRIVE_PROFILES
+    from karnet_models.experiment.profiles import DRIVE_PROFILES, RL_PROFILES
     from karnet_models.experiment.recipes import closed_loop_recipe
 
     config = DRIVE_PROFILES[profile]
+    if rl:
+        config = dataclasses.replace(config, rl=RL_PROFILES[profile], dagger_cells=())
     if seeds is not None:
         config = dataclasses.replace(config, seeds=seeds)
     drive = closed_loop_recipe()

@@ -161,3 +161,15 @@ def track_paths(
         ax.set_xticks([])
         ax.set_yticks([])
     _save(fig, path)
+
+
+def reward_curves(curves: Mapping[str, tuple[Sequence[int], Sequence[float]]], path: Path) -> None:
+    """Each training episode's reward against the environment steps so far, one line per model."""
+    fig = Figure(figsize=(6, 3.5), layout="constrained")
+    ax = fig.add_subplot()
+    for label, (steps, rewards) in curves.items():
+        ax.plot(steps, rewards, ".-", alpha=0.8, label=label)
+    ax.set(xlabel="environment steps", ylabel="episode reward")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    _save(fig, path)

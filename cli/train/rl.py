@@ -84,7 +84,8 @@ def train_rl(
 
     from karnet_data.errors import ConfigError
     from karnet_models.experiment.closed_loop.environment import DriveConfig
-    from karnet_models.experiment.rl import RlConfig, train_rl
+    from karnet_models.experiment.profiles import RlConfig
+    from karnet_models.experiment.rl import train_rl
     from karnet_models.training.run_folder import read_run_config
 
     _require_sb3()

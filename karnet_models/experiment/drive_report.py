@@ -7,15 +7,18 @@ wheel held straight (what a model must beat to show it steers at all).
 
 from __future__ import annotations
 
+import csv
 import shutil
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from karnet_data.config import canonical_json
 from karnet_models.experiment.drive_table import PATHS_PICTURE
 from karnet_models.experiment.report import FIGURES, data_lines, rerun_lines
-from karnet_models.experiment.stats import dagger_sentence
-from karnet_models.plots import dagger_curve
+from karnet_models.experiment.stats import dagger_sentence, difference_sentence, paired_completion_difference
+from karnet_models.plots import dagger_curve, reward_curves
 from karnet_models.training.waypoints import WAYPOINTS_PICTURE
 
 MODES = {"none": "no EKF state", "late": "late fusion", "early": "early fusion"}
@@ -120,6 +123,67 @@ def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
     return [*lines, "", f"![route completion by DAgger round]({FIGURES}/dagger.png)", ""]
 
 
+def rl_lines(results: dict[str, Any], out: Path, figures: Path) -> list[str]:
+    """The RL rows: reward and route completion before (the imitation waypoint network) and after RL,
+    early against late fusion paired on the same episodes, and each cell's reward curve (seed 0)."""
+    by_state = results.get("rl_by_state", {})
+    default = results.get("default_state")
+    cells = [(state, mode, values) for state, modes in by_state.items() for mode, values in modes.items()
+             if mode != "none" or state == default]  # fmt: skip
+    if not cells:
+        return []
+    lines = [
+        "## Reinforcement learning on the frozen KARNet",
+        "",
+        "The waypoint network's behaviour-cloned start (before) and the RL agent (after: its actor first",
+        "distilled from that network, the critic warmed up, then TD3 or DDPG on the paper's reward), on the",
+        "table's episodes; mean over seeds, 95 % intervals over seeds and episodes.",
+        "",
+        "| KARNet | reward before | reward after | 95 % | route completion before | after | 95 % | infractions/km |",
+        "|---|---:|---:|---|---:|---:|---|---:|",
+    ]
+    for state, mode, v in cells:
+        label = MODES[mode] + ("" if mode == "none" else f" ({state})")
+        lines.append(
+            f"| {label} | {_number(v, 'reward_before', 1, False)} | {_number(v, 'reward', 1, False)} | "
+            f"{_interval(v, 'reward', 1)} | {_number(v, 'route_completion_before', 3, False)} | "
+            f"{_number(v, 'route_completion', 3, False)} | {_interval(v, 'route_completion', 3)} | "
+            f"{_number(v, 'infractions_per_km', 2, False)} |"
+        )
+    lines += ["", *_rl_order(results), ""]
+    curves = {}
+    for state, mode, _ in cells:
+        name = "none" if mode == "none" else f"{mode}-{state}"
+        monitor = out / "runs" / "seed-0" / f"rl-{name}" / "monitor.csv"
+        if monitor.is_file():
+            curves[name] = _episode_rewards(monitor)
+    if curves:
+        reward_curves(curves, figures / "rl.png")
+        lines += [f"![RL reward curves]({FIGURES}/rl.png)", ""]
+    return lines
+
+
+def _rl_order(results: dict[str, Any]) -> list[str]:
+    """Early − late reward after RL, paired on the same episodes, per state form (the paper: 6324 vs 715.2)."""
+    out = []
+    for state, modes in results.get("rl_by_state", {}).items():
+        if {"early", "late"} <= set(modes):
+            rewards = {m: [[{"reward": r} for r in seed[state][m]["rl"]["episode_rewards"]] for seed in results["per_seed"]]
+                       for m in ("early", "late")}  # fmt: skip
+            diff = paired_completion_difference(rewards["early"], rewards["late"], key="reward")
+            out.append(f"- {state}: {difference_sentence('early', 'late', diff)} in reward after RL "
+                       "(the paper: 6324 early against 715.2 late)")  # fmt: skip
+    return out
+
+
+def _episode_rewards(monitor: Path) -> tuple[list[int], list[float]]:
+    """(cumulative steps, reward) of each training episode in an SB3 monitor.csv."""
+    with monitor.open() as f:
+        rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
+    lengths = np.cumsum([int(r["l"]) for r in rows])
+    return [int(n) for n in lengths], [float(r["r"]) for r in rows]
+
+
 def _paths_lines(out: Path) -> list[str]:
     if not (out / FIGURES / PATHS_PICTURE).is_file():
         return []
@@ -177,6 +241,7 @@ def write_drive_report(results: dict[str, Any], out: Path) -> Path:
         "",
         *([f"Wall time: {wall} s on `{results['device']}`.", ""] if wall is not None else []),
         *dagger_lines(results, figures),
+        *rl_lines(results, out, figures),
         *_paths_lines(out),
         "## The data",
         "",

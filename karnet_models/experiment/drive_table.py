@@ -37,12 +37,14 @@ from karnet_models.experiment.closed_loop.episodes import (
     train_seeds,
 )
 from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES, Policy
+from karnet_models.experiment.closed_loop.rl_env import TERMS
 from karnet_models.experiment.closed_loop.track import draw_episode_paths
 from karnet_models.experiment.dagger import run_dagger
-from karnet_models.experiment.profiles import DriveExperimentConfig
+from karnet_models.experiment.profiles import DriveExperimentConfig, RlConfig
 from karnet_models.experiment.report import FIGURES
 from karnet_models.experiment.reproduce import FUSIONS, Notify, Progress, with_seed
-from karnet_models.experiment.stats import drive_intervals, paired_completion_difference
+from karnet_models.experiment.rl import train_rl
+from karnet_models.experiment.stats import drive_intervals, mean_interval, paired_completion_difference
 from karnet_models.karnet import Fusion
 from karnet_models.training.loop import ProgressFn
 from karnet_models.training.stages import Runtime, train_autoencoder, train_karnet
@@ -160,7 +162,33 @@ class _DriveSeed:
         scores = episodes.scores(policy, keep) | {"waypoint_val_loss": float(fit.best_loss)}
         if name in self.config.dagger_cells:
             scores["dagger"] = self.dagger(name, karnet, waypoints, episodes)
+        if self.config.rl is not None and name in self.config.rl_cells:
+            scores["rl"] = self.rl(name, waypoints, episodes, self.config.rl)
         return scores
+
+    def rl(self, name: str, cloned: Path, episodes: _Episodes, rl: RlConfig) -> dict[str, Any]:
+        """RL from the behaviour-cloned `cloned`, scored (before and after) on the table's episodes."""
+        config = dataclasses.replace(
+            rl,
+            seed=self.seed,
+            eval_episodes=self.config.episodes,
+            eval_seed=self.config.episode_seed,
+        )
+        episodes.notify(f"seed {self.seed}: RL ({config.algo}, {config.steps} steps) from waypoints-{name}")
+        found = train_rl(
+            config, cloned, self.runs / f"rl-{name}", drive=episodes.config, device=self.runtime.device
+        )
+        before, after = found["before"], found["after"]
+        out: dict[str, Any] = {
+            "reward": after["reward_mean"], "reward_before": before["reward_mean"],
+            "route_completion": after["route_completion_mean"],
+            "route_completion_before": before["route_completion_mean"],
+            "infractions_per_km": after["infractions_per_km_mean"],
+            **{f"{t}_reward": after[f"{t}_mean"] for t in TERMS},
+        }  # fmt: skip
+        out["episode_records"] = [{k: r[k] for k in RECORD_KEYS} for r in after["episodes"]]
+        out["episode_rewards"] = [r["reward"] for r in after["episodes"]]
+        return out
 
     def dagger(self, name: str, karnet: Path, cloned: Path, episodes: _Episodes) -> dict[str, Any]:
         """DAgger from the behaviour-cloned `cloned`, scored on the table's episodes: its last round's
@@ -254,6 +282,10 @@ def run_drive_experiment(
     draw_episode_paths(drive.highway, episodes.kept, figures / PATHS_PICTURE)
     by_state = _by_state(config, per_seed, lambda cell: cell)
     dagger = _by_state(config, per_seed, lambda cell: cell.get("dagger"))
+    rl = _by_state(config, per_seed, lambda cell: cell.get("rl"))
+    for state, modes in rl.items():
+        for mode, cell in modes.items():
+            cell["reward_ci"] = mean_interval([s[state][mode]["rl"]["episode_rewards"] for s in per_seed])
     for state, modes in dagger.items():
         for mode, cell in modes.items():
             after = [s[state][mode]["dagger"]["episode_records"] for s in per_seed]
@@ -270,6 +302,7 @@ def run_drive_experiment(
         "default_state": str(config.states[0]),
         "drive_by_state": by_state,
         "dagger_by_state": dagger,
+        "rl_by_state": rl,
         "dagger_rounds": config.dagger.rounds,
         "baselines": rows,
         "per_seed": per_seed,

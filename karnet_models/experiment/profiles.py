@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal
 
 from karnet_data.errors import ConfigError
 from karnet_models.autoencoder import AutoencoderConfig, Latent
@@ -131,6 +132,35 @@ class DaggerConfig:
         return self.expert_share * self.decay ** (round_ - 1)
 
 
+Algo = Literal["ddpg", "td3"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RlConfig:
+    """`karnet train rl` and the RL rows of `reproduce --rl` (experiment.rl)."""
+
+    algo: Algo = "td3"
+    steps: int = 20_000  # environment steps of RL (after the imitation steps)
+    seed: int = 0
+    imitation_steps: int = 400  # steps the waypoint network drives to teach the actor
+    imitation_epochs: int = 200  # full passes of the actor's regression over them
+    critic_warmup: int = 1_000  # RL steps before the actor moves
+    batch_size: int = 64
+    buffer_size: int = 100_000
+    learning_rate: float = 1e-4
+    noise_sigma: float = 0.1  # Gaussian exploration noise on the [-1, 1] action
+    hidden: tuple[int, ...] = (256, 256)
+    checkpoint_every: int = 1_000
+    eval_episodes: int = 10
+    eval_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.algo not in ("ddpg", "td3"):
+            raise ConfigError(f"--algo must be ddpg or td3, got {self.algo!r}")
+        if min(self.steps, self.imitation_steps, self.eval_episodes, self.batch_size) < 1:
+            raise ConfigError("steps, imitation_steps, eval_episodes and batch_size must be >= 1")
+
+
 @dataclass(frozen=True, kw_only=True)
 class DriveExperimentConfig:
     """`karnet reproduce --drive`: per seed the autoencoder, KARNet per fusion mode and state form, the
@@ -148,6 +178,9 @@ class DriveExperimentConfig:
     # none, late-ego, ...); its evaluation is the table's episodes, its training the `waypoints` budget
     dagger: DaggerConfig = DaggerConfig()
     dagger_cells: tuple[str, ...] = ("none", "late-ego", "early-ego", "late-paper", "early-paper")
+    # `reproduce --rl`: RL (experiment.rl) from each named cell's behaviour-cloned waypoint network
+    rl: RlConfig | None = None
+    rl_cells: tuple[str, ...] = ("none", "late-ego", "early-ego", "late-paper", "early-paper")
 
 
 DRIVE_PAPER = DriveExperimentConfig()
@@ -170,4 +203,8 @@ DRIVE_STANDARD = DriveExperimentConfig(
     episodes=20,  # per policy: enough for a 95 % interval on route completion
     dagger=DaggerConfig(rounds=3, episodes=8),
 )
+# `reproduce --rl`: RL from every cell's waypoint network (none, late, early x both states)
+RL_QUICK = RlConfig(steps=1_000, imitation_steps=200, critic_warmup=300, checkpoint_every=500)
+RL_STANDARD = RlConfig(steps=5_000, imitation_steps=400, critic_warmup=1_000)
+RL_PROFILES = {"quick": RL_QUICK, "standard": RL_STANDARD, "paper": RlConfig()}
 DRIVE_PROFILES = {"quick": DRIVE_QUICK, "standard": DRIVE_STANDARD, "paper": DRIVE_PAPER}

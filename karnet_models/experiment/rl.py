@@ -20,15 +20,13 @@ import json
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
 from karnet_data.config import to_dict
-from karnet_data.errors import ConfigError
 from karnet_data.files import write_text_atomically
 from karnet_data.format.dataset import open_dataset
 from karnet_models.driving.policy import WaypointPolicy
@@ -46,38 +44,14 @@ from karnet_models.experiment.closed_loop.rl_env import (
     policy_features,
     unscaled_action,
 )
+from karnet_models.experiment.profiles import Algo, RlConfig
 from karnet_models.experiment.stats import drive_intervals
 from karnet_models.training.waypoints import load_waypoint_net
 
 log = logging.getLogger(__name__)
 
 RESULTS_FILE = "rl.json"
-Algo = Literal["ddpg", "td3"]
 Progress = Callable[[int, int], None]  # (step, total)
-
-
-@dataclass(frozen=True, kw_only=True)
-class RlConfig:
-    algo: Algo = "td3"
-    steps: int = 20_000  # environment steps of RL (after the imitation steps)
-    seed: int = 0
-    imitation_steps: int = 400  # steps the waypoint network drives to teach the actor
-    imitation_epochs: int = 200  # full passes of the actor's regression over them
-    critic_warmup: int = 1_000  # RL steps before the actor moves
-    batch_size: int = 64
-    buffer_size: int = 100_000
-    learning_rate: float = 1e-4
-    noise_sigma: float = 0.1  # Gaussian exploration noise on the [-1, 1] action
-    hidden: tuple[int, ...] = (256, 256)
-    checkpoint_every: int = 1_000
-    eval_episodes: int = 10
-    eval_seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.algo not in ("ddpg", "td3"):
-            raise ConfigError(f"--algo must be ddpg or td3, got {self.algo!r}")
-        if min(self.steps, self.imitation_steps, self.eval_episodes, self.batch_size) < 1:
-            raise ConfigError("steps, imitation_steps, eval_episodes and batch_size must be >= 1")
 
 
 def train_rl(

@@ -207,14 +207,15 @@ def paired_completion_difference(
     after: Sequence[Sequence[Mapping[str, Any]]],
     before: Sequence[Sequence[Mapping[str, Any]]],
     *,
+    key: str = "route_completion",
     resamples: int = 2000,
     seed: int = 0,
 ) -> dict[str, float]:
-    """Route completion `after` − `before` on the same episodes (each seed's records in one episode
-    order): the mean and its 95 % bootstrap interval, seeds resampled, then episodes, an episode's two
-    rows kept together (`difference`, `low`, `high`, as `verdict` and `_say` read them)."""
+    """`key` (route completion) `after` − `before` on the same episodes (each seed's records in one
+    episode order): the mean and its 95 % bootstrap interval, seeds resampled, then episodes, an
+    episode's two rows kept together (`difference`, `low`, `high`, as `verdict` and `_say` read them)."""
     diffs = [
-        np.array([a["route_completion"] - b["route_completion"] for a, b in zip(sa, sb, strict=True)])
+        np.array([a[key] - b[key] for a, b in zip(sa, sb, strict=True)])
         for sa, sb in zip(after, before, strict=True)
     ]
     rng = np.random.default_rng(seed)
@@ -234,6 +235,30 @@ def paired_completion_difference(
     }
 
 
+def difference_sentence(a: str, b: str, interval: Mapping[str, float]) -> str:
+    """'a − b = +1.00 [+0.20, +1.80]', ' (a tie)' where 0 is inside."""
+    return _say(a, b, interval)
+
+
 def dagger_sentence(label: str, interval: Mapping[str, float]) -> str:
     """'DAgger − behaviour cloning = +0.15 [+0.02, +0.29]' for `label`, ' (a tie)' where 0 is inside."""
     return f"{label}: " + _say("DAgger", "behaviour cloning", interval)
+
+
+def mean_interval(
+    per_seed: Sequence[Sequence[float]], *, resamples: int = 2000, seed: int = 0
+) -> list[float]:
+    """95 % bootstrap interval of the mean of per-episode values (an RL episode's reward): seeds
+    resampled, then the episodes within each, with a fixed generator."""
+    rng = np.random.default_rng(seed)
+    tables = [np.asarray(values, np.float64) for values in per_seed]
+    means = [
+        np.concatenate(
+            [
+                tables[i][rng.integers(0, len(tables[i]), len(tables[i]))]
+                for i in rng.integers(0, len(tables), len(tables))
+            ]
+        ).mean()
+        for _ in range(resamples)
+    ]
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]

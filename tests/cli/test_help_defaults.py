@@ -54,9 +54,8 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.evaluate import evaluate_classifier, evaluate_world_model
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import EVAL_EPISODES, EVAL_SEED
-    from karnet_models.experiment.profiles import THREADS, DaggerConfig
+    from karnet_models.experiment.profiles import THREADS, DaggerConfig, RlConfig
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
-    from karnet_models.experiment.rl import RlConfig
     from karnet_models.karnet import KARNetConfig
     from karnet_models.training.config import TrainConfig
     from karnet_models.training.registry import KARNET_RECONSTRUCTION_WEIGHT

@@ -24,6 +24,7 @@ from karnet_models.experiment.profiles import (
     DaggerConfig,
     DriveExperimentConfig,
     ExperimentConfig,
+    RlConfig,
 )
 from karnet_models.losses import Loss
 from karnet_models.training.config import TrainConfig
@@ -43,12 +44,16 @@ MICRO = DriveExperimentConfig(
 SHORT = DriveConfig(route_m=15.0, time_limit_s=2.0)
 
 
-def _reproduce(out: Path, config: DriveExperimentConfig = MICRO) -> tuple[int, str]:
+MICRO_RL = RlConfig(steps=40, imitation_steps=20, imitation_epochs=5, critic_warmup=20, batch_size=8)
+
+
+def _reproduce(out: Path, config: DriveExperimentConfig = MICRO, flag: str = "--drive") -> tuple[int, str]:
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(profiles.DRIVE_PROFILES, "quick", config)
+        patch.setitem(profiles.RL_PROFILES, "quick", MICRO_RL)
         patch.setattr(recipes, "highway_recipe", lambda profile: MICRO_DATA)  # drive_recipe perturbs it
         patch.setattr(recipes, "closed_loop_recipe", lambda: SHORT)
-        args = ["reproduce", "--drive", "--out", str(out), "--quick", "--device", "cpu"]
+        args = ["reproduce", flag, "--out", str(out), "--quick", "--device", "cpu"]
         result = CliRunner().invoke(app, args)
     return result.exit_code, result.output
 
@@ -150,3 +155,21 @@ def test_the_drive_profiles_keep_the_seed_counts_the_help_shows() -> None:
         ExperimentConfig().seeds,
     )  # `--seeds` shows one default text for both experiments
     assert DRIVE_QUICK.autoencoder == QUICK.autoencoder and DRIVE_QUICK.states[0] == "ego"
+
+
+def test_reproduce_rl_trains_each_cell_by_rl_and_scores_it_before_and_after(tmp_path: Path) -> None:
+    config = dataclasses.replace(MICRO, seeds=1, rl_cells=("late-ego", "early-ego"))
+    code, output = _reproduce(tmp_path / "rl", config, flag="--rl")
+    assert code == 0, output
+    results = json.loads((tmp_path / "rl" / "results.json").read_text())
+    assert results["dagger_by_state"] == {}  # --rl drives RL, not DAgger
+    for mode in ("late", "early"):
+        cell = results["rl_by_state"]["ego"][mode]
+        low, high = cell["reward_ci"]
+        assert low <= cell["reward_mean"] <= high and "route_completion_ci" in cell
+        assert 0.0 <= cell["route_completion_before_mean"] <= 1.0
+        assert (tmp_path / "rl" / "runs" / "seed-0" / f"rl-{mode}-ego" / "model.zip").is_file()
+    report = (tmp_path / "rl" / "report.md").read_text()
+    assert "## Reinforcement learning on the frozen KARNet" in report
+    assert "- ego: early − late = " in report and "(the paper: 6324 early against 715.2 late)" in report
+    assert (tmp_path / "rl" / "figures" / "rl.png").is_file()
