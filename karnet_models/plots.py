@@ -143,7 +143,7 @@ def track_paths(
     y, y down), a red cross where an episode ended by a collision or leaving the road."""
     cols = min(len(panels), 4) or 1
     rows = -(-len(panels) // cols) or 1
-    fig = Figure(figsize=(3.2 * cols, 3.2 * rows), layout="constrained")
+    fig = Figure(figsize=(3.6 * cols, 2.0 * rows), layout="constrained")  # a loop track is about 2:1
     for i, (name, episodes) in enumerate(panels.items()):
         ax = fig.add_subplot(rows, cols, i + 1)
         for line in borders:

@@ -139,7 +139,11 @@ class _Rounds:
         into = self.out / "logs"
         into.mkdir(parents=True, exist_ok=True)
         policy = _policy(run, r - 1)
-        lineage = {"round": r, "policy": str(run), "policy_sha256": sha256_file(run / "best.pt")}
+        lineage = {
+            "round": r,
+            "policy": run.name,
+            "policy_sha256": sha256_file(run / "best.pt"),
+        }  # no path: ids must not depend on where runs lie
         paths, frames = [], 0
         for k, seed in enumerate(seeds):
             _, drive_log = logged_episode(

@@ -97,8 +97,9 @@ def drive_table(results: dict[str, Any]) -> list[str]:
 
 def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
     """Route completion after each DAgger round (round 0: behaviour cloning) per cell, and its curve."""
+    default = results.get("default_state")
     cells = [(f"{mode} ({state})", values) for state, modes in results.get("dagger_by_state", {}).items()
-             for mode, values in modes.items()]  # fmt: skip
+             for mode, values in modes.items() if mode != "none" or state == default]  # fmt: skip
     if not cells:
         return []
     rounds = range(results["dagger_rounds"] + 1)
