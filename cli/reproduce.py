@@ -63,7 +63,8 @@ def reproduce(
     quick: bool = typer.Option(
         False,
         "--quick",
-        help="At most 15 minutes on a 2-core CPU (with --drive about 20): 64 px frames, short training, 1 seed.",
+        help="About 21 minutes on a 2-core CPU (target 15; --drive about 28, with DAgger): 64 px frames, short"
+        " training, 1 seed.",
     ),
     standard: bool = typer.Option(
         False,
