@@ -15,7 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from .common import console, fails_cleanly
-from .options import MAX_SEED, AsJson, finite
+from .options import MAX_SEED, AsJson, EvalSeed, RouteM, TimeLimitS, TorchThreads, finite
 
 
 @fails_cleanly
@@ -56,20 +56,13 @@ def dagger(
     ] = 0.5,
     seed: Annotated[int, typer.Option(min=0, max=MAX_SEED, help="Seed of the rounds' drives.")] = 0,
     eval_episodes: Annotated[int, typer.Option(min=1, max=1000, help="Held-out episodes per round.")] = 10,
-    eval_seed: Annotated[
-        int, typer.Option(min=0, max=MAX_SEED, help="Seed of the evaluation episodes (as eval-drive's).")
-    ] = 0,
+    eval_seed: EvalSeed = 0,
     max_steps: Annotated[
         int, typer.Option(min=1, max=10**7, help="Waypoint training steps per round (each from scratch).")
     ] = 600,
     batch_size: Annotated[int, typer.Option(min=1, max=65536, help="Waypoint training batch size.")] = 64,
-    route_m: Annotated[
-        float, typer.Option(callback=finite(above=0.0), help="Route length of an episode, m.")
-    ] = 150.0,
-    time_limit_s: Annotated[
-        float,
-        typer.Option(callback=finite(above=0.0), help="Time limit of an episode after the hand-over, s."),
-    ] = 40.0,
+    route_m: RouteM = 150.0,
+    time_limit_s: TimeLimitS = 40.0,
     workers: Annotated[
         int, typer.Option("--workers", "-j", min=1, max=256, help="Processes for each round's dataset build.")
     ] = 1,
@@ -80,9 +73,7 @@ def dagger(
             "--mcap", help="Write the best and the worst evaluation episode of each round to DIR/round-NN/."
         ),
     ] = None,
-    threads: Annotated[
-        int, typer.Option(min=1, max=256, help="CPU threads for torch (one is fastest on a 2-core CPU).")
-    ] = 1,
+    threads: TorchThreads = 1,
     as_json: AsJson = False,
 ) -> None:
     """Behaviour cloning, then DAgger rounds: drive the current policy (mixed with the expert), label

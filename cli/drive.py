@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from .common import fails_cleanly
-from .options import MAX_SEED, AsJson, finite
+from .options import MAX_SEED, AsJson, RouteM, TimeLimitS
 
 if TYPE_CHECKING:
     from karnet_models.experiment.closed_loop.policies import Policy
@@ -36,13 +36,8 @@ def eval_drive(
     env: Annotated[
         str, typer.Option("--env", metavar="ID", help="highway-env environment id.")
     ] = "racetrack-v0",
-    route_m: Annotated[
-        float, typer.Option(callback=finite(above=0.0), help="Route length of an episode, m.")
-    ] = 150.0,
-    time_limit_s: Annotated[
-        float,
-        typer.Option(callback=finite(above=0.0), help="Time limit of an episode after the hand-over, s."),
-    ] = 40.0,
+    route_m: RouteM = 150.0,
+    time_limit_s: TimeLimitS = 40.0,
     mcap: Annotated[
         Path | None,
         typer.Option(

@@ -244,6 +244,19 @@ RayTimeout = Annotated[
 ]
 AsJson = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
 
+# --- the closed loop (eval-drive, dagger, train rl) --------------------------------------------------
+
+RouteM = Annotated[float, typer.Option(callback=finite(above=0.0), help="Route length of an episode, m.")]
+TimeLimitS = Annotated[
+    float, typer.Option(callback=finite(above=0.0), help="Time limit of an episode after the hand-over, s.")
+]
+EvalSeed = Annotated[
+    int, typer.Option(min=0, max=MAX_SEED, help="Seed of the evaluation episodes (as eval-drive's).")
+]
+TorchThreads = Annotated[
+    int, typer.Option(min=1, max=256, help="CPU threads for torch (one is fastest on a 2-core CPU).")
+]
+
 # --- ROS bags ----------------------------------------------------------------------------------------
 
 BagPaths = Annotated[

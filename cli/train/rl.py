@@ -11,7 +11,7 @@ from typing import Annotated, Any
 import typer
 
 from ..common import console, fails_cleanly, progress_bar, status
-from ..options import MAX_SEED, AsJson, DeviceName, finite
+from ..options import MAX_SEED, AsJson, DeviceName, EvalSeed, RouteM, TimeLimitS, TorchThreads, finite
 
 
 class AlgoName(enum.StrEnum):
@@ -51,23 +51,14 @@ def train_rl(
     eval_episodes: Annotated[
         int, typer.Option(min=1, max=1000, help="Held-out episodes for the imitation policy and the agent.")
     ] = 10,
-    eval_seed: Annotated[
-        int, typer.Option(min=0, max=MAX_SEED, help="Seed of the evaluation episodes (as eval-drive's).")
-    ] = 0,
-    route_m: Annotated[
-        float, typer.Option(callback=finite(above=0.0), help="Route length of an episode, m.")
-    ] = 150.0,
-    time_limit_s: Annotated[
-        float,
-        typer.Option(callback=finite(above=0.0), help="Time limit of an episode after the hand-over, s."),
-    ] = 40.0,
+    eval_seed: EvalSeed = 0,
+    route_m: RouteM = 150.0,
+    time_limit_s: TimeLimitS = 40.0,
     device: Annotated[DeviceName, typer.Option(help="Where the agent learns.")] = DeviceName.AUTO,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from OUT/last.zip and its replay buffer.")
     ] = False,
-    threads: Annotated[
-        int, typer.Option(min=1, max=256, help="CPU threads for torch (one is fastest on a 2-core CPU).")
-    ] = 1,
+    threads: TorchThreads = 1,
     as_json: AsJson = False,
 ) -> None:
     """Reinforcement learning on the frozen KARNet, as the paper's last experiment: the action network

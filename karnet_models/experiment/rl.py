@@ -41,6 +41,7 @@ from karnet_models.experiment.closed_loop.rl_env import (
     SUM_KEYS,
     TERMS,
     DriveEnv,
+    HandoverNotReached,
     policy_features,
     unscaled_action,
 )
@@ -108,7 +109,11 @@ def evaluate(env: DriveEnv, act: Callable[[Any], Any], seeds: list[int]) -> dict
     completion and infractions per km, with 95 % intervals over the episodes."""
     rows = []
     for seed in seeds:
-        obs, _ = env.reset(options={"episode_seed": seed})
+        try:
+            obs, _ = env.reset(options={"episode_seed": seed})
+        except HandoverNotReached as ended:  # as eval-drive scores it: nothing driven, nothing earned
+            rows.append({"reward": 0.0, **dict.fromkeys(TERMS, 0.0), **ended.result.record()})
+            continue
         done, total = False, 0.0
         info: dict[str, Any] = {}
         while not done:

@@ -218,16 +218,7 @@ def paired_completion_difference(
         np.array([a[key] - b[key] for a, b in zip(sa, sb, strict=True)])
         for sa, sb in zip(after, before, strict=True)
     ]
-    rng = np.random.default_rng(seed)
-    means = [
-        np.concatenate(
-            [
-                diffs[i][rng.integers(0, len(diffs[i]), len(diffs[i]))]
-                for i in rng.integers(0, len(diffs), len(diffs))
-            ]
-        ).mean()
-        for _ in range(resamples)
-    ]
+    means = _resampled_means(diffs, resamples, seed)
     return {
         "difference": float(np.concatenate(diffs).mean()),
         "low": float(np.percentile(means, 2.5)),
@@ -250,15 +241,16 @@ def mean_interval(
 ) -> list[float]:
     """95 % bootstrap interval of the mean of per-episode values (an RL episode's reward): seeds
     resampled, then the episodes within each, with a fixed generator."""
-    rng = np.random.default_rng(seed)
-    tables = [np.asarray(values, np.float64) for values in per_seed]
-    means = [
-        np.concatenate(
-            [
-                tables[i][rng.integers(0, len(tables[i]), len(tables[i]))]
-                for i in rng.integers(0, len(tables), len(tables))
-            ]
-        ).mean()
-        for _ in range(resamples)
-    ]
+    means = _resampled_means([np.asarray(v, np.float64) for v in per_seed], resamples, seed)
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+
+
+def _resampled_means(tables: Sequence[FloatArray], resamples: int, seed: int) -> FloatArray:
+    """The mean of each of `resamples` bootstrap samples: seeds (tables) drawn with replacement, then the
+    episodes (rows) within each drawn seed, from a fixed generator."""
+    rng = np.random.default_rng(seed)
+    return np.array([
+        np.concatenate([tables[i][rng.integers(0, len(tables[i]), len(tables[i]))]
+                        for i in rng.integers(0, len(tables), len(tables))]).mean()
+        for _ in range(resamples)
+    ])  # fmt: skip

@@ -14,7 +14,8 @@ PACKAGE = Path(__file__).resolve().parents[2] / "karnet_data"
 RECORDS = "format/metadata.py"
 META_NAMES = {"INFO_PATH", "STATS_PATH", "PROVENANCE_PATH", "MANIFEST_PATH", "EPISODES_PATH"}
 WRITES = {"write_text", "write_bytes", "write_table", "ParquetWriter", "open", "dump"}
-PARQUET_WRITERS = (RECORDS, "format/shards.py")  # episodes.parquet; the ShardWriter's shards
+# episodes.parquet; the ShardWriter's shards; a DAgger drive log (a source file, like a bag: no dataset's)
+PARQUET_WRITERS = (RECORDS, "format/shards.py", "sources/highway/drive_log.py")
 
 
 def modules() -> Iterator[tuple[str, ast.Module]]:

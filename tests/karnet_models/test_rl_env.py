@@ -77,3 +77,15 @@ def test_actions_scale_to_waypoints_and_back() -> None:
     np.testing.assert_allclose(waypoints, [[0.0, 0.0], [30.0, 0.0]])
     assert speed == pytest.approx(7.5)
     np.testing.assert_allclose(unscaled_action(waypoints, speed), [-1.0, 0.0, 1.0, 0.0, 0.0])
+
+
+def test_an_evaluation_episode_that_ends_in_its_warm_up_is_named(env: DriveEnv) -> None:
+    from karnet_models.experiment.closed_loop.rl_env import HandoverNotReached
+
+    # 2551446428: an evaluation seed whose expert leaves the road before the hand-over (found by
+    # `karnet train rl`'s evaluation); a training reset draws another episode instead
+    with pytest.raises(HandoverNotReached, match="ended before the hand-over") as ended:
+        env.reset(options={"episode_seed": 2551446428})
+    assert ended.value.result.route_completion == 0.0
+    first, info = env.reset(seed=5)
+    assert first.shape == env.observation_space.shape and info["episode_seed"] != 2551446428

@@ -18,7 +18,9 @@ the models' library never imports it.
   end or the time limit truncate it.
 
 Each reset draws the episode's seed from the environment's generator (`reset(seed=...)`), through a
-stream of its own (`RL_STREAM`), so no training episode is an evaluation episode of `eval-drive`.
+stream of its own (`RL_STREAM`), so no training episode is an evaluation episode of `eval-drive`; an
+episode the expert ends in its warm-up is replaced by the next draw. `reset(options={"episode_seed": s})`
+starts evaluation episode s, or raises HandoverNotReached where its warm-up ended it.
 """
 
 from __future__ import annotations
@@ -95,6 +97,18 @@ def unscaled_action(waypoints: FloatArray, speed: float) -> FloatArray:
     return np.asarray(np.clip(2.0 * (physical - ACTION_LOW) / (ACTION_HIGH - ACTION_LOW) - 1.0, -1.0, 1.0))
 
 
+START_ATTEMPTS = 8  # training episodes drawn in a row before a reset gives up
+
+
+class HandoverNotReached(Exception):
+    """The episode ended (the expert crashed or left the road) in the warm-up, before the hand-over: no
+    decision was the agent's. eval-drive scores such an episode 0 for every policy; so does `evaluate`."""
+
+    def __init__(self, result: EpisodeResult) -> None:
+        super().__init__(f"episode {result.seed} ended before the hand-over")
+        self.result = result
+
+
 class _Agent:
     """The policy slot of an episode the environment drives: its controls come from `step`."""
 
@@ -134,20 +148,35 @@ class DriveEnv(gym.Env[Vector, Vector]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Vector, dict[str, Any]]:
         super().reset(seed=seed)
+        forced = options.get("episode_seed") if options else None  # an evaluation episode, by its seed
+        for _ in range(START_ATTEMPTS):
+            draw = int(self.np_random.integers(2**32))
+            episode_seed = int(np.random.SeedSequence([RL_STREAM, draw]).generate_state(1)[0])
+            try:
+                observation = self._start(episode_seed if forced is None else int(forced))
+            except HandoverNotReached:
+                if forced is not None:
+                    raise
+                continue  # the expert left the road in the warm-up: another training episode
+            return observation, {"episode_seed": episode_seed if forced is None else int(forced)}
+        raise RuntimeError(f"{START_ATTEMPTS} episodes in a row ended before the hand-over")
+
+    def _start(self, episode_seed: int) -> Vector:
+        """A new episode up to its hand-over; HandoverNotReached where the warm-up ended it."""
         self._end()
-        draw = int(self.np_random.integers(2**32))
-        episode_seed = int(np.random.SeedSequence([RL_STREAM, draw]).generate_state(1)[0])
-        if options and "episode_seed" in options:  # an evaluation episode, named by its seed
-            episode_seed = int(options["episode_seed"])
         self._sums = dict.fromkeys(TERMS, 0.0)
         self._stack.enter_context(restored_vehicle_classes())
         env = make_env(self.config.highway)
         self._stack.callback(env.close)
         self._episode = _Episode(env.unwrapped, _Agent(), self.config, episode_seed)
         self._steps = self._episode.steps()
-        self._obs = next(self._steps)  # the hand-over: a warm-up under the expert always reaches it
+        try:
+            self._obs = next(self._steps)
+        except StopIteration as stop:
+            self._end()
+            raise HandoverNotReached(stop.value) from None
         self._pid = PidController(self._obs.dt_s, self.pid_config)
-        return self._vector(self._obs), {"episode_seed": episode_seed}
+        return self._vector(self._obs)
 
     def step(self, action: Vector) -> tuple[Vector, float, bool, bool, dict[str, Any]]:
         if self._steps is None or self._obs is None or self._pid is None or self._episode is None:
