@@ -143,7 +143,7 @@ class RlConfig:
     steps: int = 20_000  # environment steps of RL (after the imitation steps)
     seed: int = 0
     imitation_steps: int = 400  # steps the waypoint network drives to teach the actor
-    imitation_epochs: int = 200  # full passes of the actor's regression over them
+    imitation_epochs: int = 30  # passes of the actor's regression (batches of batch_size) over them
     critic_warmup: int = 1_000  # RL steps before the actor moves
     batch_size: int = 64
     buffer_size: int = 100_000

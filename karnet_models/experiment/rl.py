@@ -1,10 +1,10 @@
 """`karnet train rl`: DDPG or TD3 (Stable-Baselines3) on the frozen KARNet, as the paper's last experiment.
 
 The environment is the closed loop (`closed_loop.rl_env.DriveEnv`): the frozen KARNet's features in,
-waypoints out through the PID, the paper's reward. The actor starts where imitation left it: the
-imitation-trained waypoint network (`--init`) drives `imitation_steps` steps of the environment, its
-actions (scaled to [-1, 1]) become regression targets for SB3's actor (distillation on the states it
-reaches) and its transitions the replay buffer's first ones; then the critic learns alone for
+waypoints out through the PID, the paper's reward. The actor starts where imitation left it: SB3's
+actor regresses onto the imitation-trained waypoint network (`--init`): its actions (scaled to [-1, 1],
+for the route's command) on every train window of its dataset and on the `imitation_steps` states it
+drives to in the environment, whose transitions are the replay buffer's first ones; then the critic learns alone for
 `critic_warmup` steps (the actor's parameters take no gradient) before both learn. SB3 chooses random actions
 before `learning_starts`; that is 0 here, so exploration is the actor plus Gaussian noise from the start.
 
@@ -29,7 +29,9 @@ import torch
 from karnet_data.config import to_dict
 from karnet_data.files import write_text_atomically
 from karnet_data.format.dataset import open_dataset
+from karnet_data.stages.targets import Command
 from karnet_models.driving.policy import WaypointPolicy
+from karnet_models.driving.waypoints import WaypointNet
 from karnet_models.experiment.closed_loop.environment import DriveConfig
 from karnet_models.experiment.closed_loop.episodes import (
     check_disjoint,
@@ -42,12 +44,15 @@ from karnet_models.experiment.closed_loop.rl_env import (
     TERMS,
     DriveEnv,
     HandoverNotReached,
+    Vector,
     policy_features,
     unscaled_action,
 )
 from karnet_models.experiment.profiles import Algo, RlConfig
 from karnet_models.experiment.stats import drive_intervals
-from karnet_models.training.waypoints import load_waypoint_net
+from karnet_models.training.config import RunConfig
+from karnet_models.training.waypoints import load_waypoint_net, split_set
+from karnet_models.windows import FrameIndex
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +90,7 @@ def train_rl(
         model.load_replay_buffer(out / "replay.pkl")
     else:
         model = _agent(config, monitored, out, torch_device)
-        _imitate(model, env, imitation, config)
+        _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
     model.learn(
         total_timesteps=config.steps, callback=_callbacks(config, out, progress),
         reset_num_timesteps=not resume, tb_log_name="rl",
@@ -154,9 +159,17 @@ def _agent(config: RlConfig, env: Any, out: Path, device: str) -> Any:
     )  # fmt: skip
 
 
-def _imitate(model: Any, env: DriveEnv, teacher: WaypointPolicy, config: RlConfig) -> None:
-    """The teacher drives; its transitions fill the replay buffer and its actions teach the actor."""
-    observations, actions = [], []
+def _imitate(
+    model: Any,
+    env: DriveEnv,
+    teacher: WaypointPolicy,
+    config: RlConfig,
+    pairs: tuple[list[Vector], list[Vector]],
+) -> None:
+    """Teach the actor the teacher's actions: on the train split of the teacher's dataset (its windows'
+    features, the teacher's output for the route's command, FOLLOW) and on the states the teacher drives
+    to in the environment, whose transitions also fill the replay buffer."""
+    observations, actions = pairs
     obs, _ = env.reset(seed=config.seed)
     for _ in range(config.imitation_steps):
         action = unscaled_action(*teacher.plan(env.observation)).astype(np.float32)
@@ -170,14 +183,35 @@ def _imitate(model: Any, env: DriveEnv, teacher: WaypointPolicy, config: RlConfi
     device = model.device
     x = torch.as_tensor(np.stack(observations), device=device)
     y = torch.as_tensor(np.clip(np.stack(actions), -0.999, 0.999), device=device)  # inside tanh's range
-    actor = model.actor
+    actor, rng = model.actor, np.random.default_rng(config.seed)
     for _ in range(config.imitation_epochs):
-        loss = torch.nn.functional.mse_loss(actor(x), y)
-        actor.optimizer.zero_grad()
-        loss.backward()  # type: ignore[no-untyped-call]
-        actor.optimizer.step()
+        for batch in np.array_split(rng.permutation(len(x)), max(len(x) // config.batch_size, 1)):
+            loss = torch.nn.functional.mse_loss(actor(x[batch]), y[batch])
+            actor.optimizer.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            actor.optimizer.step()
     model.actor_target.load_state_dict(actor.state_dict())
-    log.info("actor imitation loss %.4f on %d steps", loss.item(), len(x))
+    log.info("actor imitation loss %.4f on %d samples", loss.item(), len(x))
+
+
+@torch.no_grad()
+def _dataset_pairs(net: WaypointNet, run: RunConfig, out: Path) -> tuple[list[Vector], list[Vector]]:
+    """(z-scored features, the teacher's action for FOLLOW) of every train window of its dataset."""
+    dataset, normaliser = open_dataset(run.data.path), run.data.normaliser
+    index = FrameIndex(dataset, normaliser.state, targets=True)
+    train = split_set(
+        net, dataset, "train", window=run.train.window, normaliser=normaliser, index=index, cache_dir=out
+    )
+    features = train.features.to(net.feature_mean.device)
+    z = ((features - net.feature_mean) / net.feature_std).cpu().numpy().astype(np.float32)
+    waypoints, speed = net(
+        features, torch.full((len(features),), int(Command.FOLLOW), device=features.device)
+    )
+    actions = [
+        unscaled_action(w, float(v)).astype(np.float32)
+        for w, v in zip(waypoints.cpu().numpy(), speed.cpu(), strict=True)
+    ]
+    return list(z), actions
 
 
 def _callbacks(config: RlConfig, out: Path, progress: Progress | None) -> Any:

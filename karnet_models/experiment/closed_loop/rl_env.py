@@ -5,8 +5,8 @@ causal observation as `eval-drive` and the data), driven one decision at a time 
 Where it lives: the experiment layer's closed loop (ARCHITECTURE.md), because it drives the simulator;
 the models' library never imports it.
 
-- observation: the frozen KARNet's features of the window, the vector the waypoint branches read
-  (`WaypointPolicy.features`: [l̂_{t+1}, l_t], with the fused state where the KARNet has one);
+- observation: the frozen KARNet's features of the window, z-scored, the vector the waypoint branches
+  read (`WaypointPolicy.features`: [l̂_{t+1}, l_t], with the fused state where the KARNet has one);
 - action: what the waypoint network outputs, scaled to [-1, 1] (`ACTION_LOW`..`ACTION_HIGH`): two
   waypoints in the car's frame (m) and the target speed (m/s), through the same PID as every policy;
 - reward: the paper's, r = 200 r_collision + v_lon + 10 (S / S_des) r_fast + 40 r_out - 5 alpha^2
@@ -55,8 +55,10 @@ Features = Callable[[Observation], npt.ArrayLike]
 
 
 def policy_features(policy: WaypointPolicy) -> Features:
-    """The observation of a waypoint policy's frozen KARNet: the features its branches read."""
-    return lambda obs: policy.features(obs).cpu().numpy()
+    """The observation of a waypoint policy's frozen KARNet: the features its branches read, z-scored
+    by the waypoint network's own train-split scaling (an MLP learns badly from raw latents)."""
+    net = policy.net
+    return lambda obs: ((policy.features(obs) - net.feature_mean) / net.feature_std).cpu().numpy()
 
 
 @dataclass(frozen=True, kw_only=True)
