@@ -114,9 +114,13 @@ def train_rl(
             typer.echo(
                 f"{name:>6}: reward {r['reward_mean']:.1f} [{r['reward_ci'][0]:.1f}, {r['reward_ci'][1]:.1f}], "
                 f"route completion {r['route_completion_mean']:.3f} [{low:.3f}, {high:.3f}], "
-                f"infractions/km {r['infractions_per_km_mean']:.2f}"
+                f"infractions/km {_per_km(r['infractions_per_km_mean'])}"
             )
     console.print(f"[dim]{out / 'rl.json'}[/]")
+
+
+def _per_km(value: float | None) -> str:
+    return "n/a (no distance driven)" if value is None else f"{value:.2f}"
 
 
 def _brief(results: dict[str, Any]) -> dict[str, Any]:

@@ -157,8 +157,13 @@ class RlConfig:
     def __post_init__(self) -> None:
         if self.algo not in ("ddpg", "td3"):
             raise ConfigError(f"--algo must be ddpg or td3, got {self.algo!r}")
-        if min(self.steps, self.imitation_steps, self.eval_episodes, self.batch_size) < 1:
-            raise ConfigError("steps, imitation_steps, eval_episodes and batch_size must be >= 1")
+        if (
+            min(self.steps, self.imitation_steps, self.imitation_epochs, self.eval_episodes, self.batch_size)
+            < 1
+        ):
+            raise ConfigError(
+                "steps, imitation_steps, imitation_epochs, eval_episodes and batch_size must be >= 1"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -91,8 +90,8 @@ def train_rl(
     else:
         model = _agent(config, monitored, out, torch_device)
         _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
-    model.learn(
-        total_timesteps=config.steps, callback=_callbacks(config, out, progress),
+    model.learn(  # a resumed run learns what is left of `steps` (SB3 adds the steps already done)
+        total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps, callback=_callbacks(config, out, progress),
         reset_num_timesteps=not resume, tb_log_name="rl",
     )  # fmt: skip
     model.save(out / "model.zip")
@@ -136,7 +135,8 @@ def evaluate(env: DriveEnv, act: Callable[[Any], Any], seeds: list[int]) -> dict
         "reward_ci": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))],
         **{f"{t}_mean": float(np.mean([r[t] for r in rows])) for t in TERMS},
         "route_completion_mean": float(np.mean([r["route_completion"] for r in rows])),
-        "infractions_per_km_mean": sum(r["collision"] or r["offroad"] for r in rows) / km if km else math.inf,
+        # per km of no distance is undefined: None (JSON has no inf), as the drive table writes it
+        "infractions_per_km_mean": sum(r["collision"] or r["offroad"] for r in rows) / km if km else None,
         **drive_intervals([rows]),
     }
 

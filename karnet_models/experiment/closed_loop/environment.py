@@ -131,7 +131,7 @@ def logged_episode(
     with restored_vehicle_classes():
         env = make_env(config.highway)
         try:
-            episode = _Episode(env.unwrapped, policy, config, seed, expert_share=expert_share)
+            episode = _Episode(env.unwrapped, policy, config, seed, expert_share=expert_share, keep_log=True)
             result = episode.run()
         finally:
             env.close()
@@ -152,11 +152,11 @@ class _Frame:
 class _Episode:
     def __init__(
         self, env: Any, policy: Policy, config: DriveConfig, seed: int, record: Recorder | None = None,
-        expert_share: float = 0.0,
+        expert_share: float = 0.0, keep_log: bool = False,
     ) -> None:  # fmt: skip
         hw = config.highway
         self.env, self.policy, self.config, self.seed, self.record = env, policy, config, seed, record
-        self.expert_share = expert_share
+        self.expert_share, self.keep_log = expert_share, keep_log  # keep_log: the frames, for drive_log
         self.mix_rng = np.random.default_rng([seed, 4])  # DAgger's mix: who drives each decision
         start_episode(env, hw, seed)
         self.ego = autopilot(env, np.random.default_rng([seed, 0]), hw)
@@ -215,7 +215,8 @@ class _Episode:
                 self._observe(k)
                 if k >= warmup:
                     self._ask_expert()
-                    self.logged.append((k, self.frames[-1].image, self.plan.copy()))
+                    if self.keep_log:
+                        self.logged.append((k, self.frames[-1].image, self.plan.copy()))
                     observation = self._observation(k)
                     control = self._mixed((yield observation))
                     self._record(observation, control)
