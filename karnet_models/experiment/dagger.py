@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from karnet_data.build.pipeline import build_dataset
-from karnet_data.config import from_dict, to_dict
+from karnet_data.config import to_dict
 from karnet_data.errors import ConfigError
 from karnet_data.format.dataset import open_dataset
 from karnet_data.records import sha256_file
@@ -44,6 +44,7 @@ from karnet_models.experiment.closed_loop.episodes import (
     check_disjoint,
     drive_episodes,
     episode_seeds,
+    highway_recipe_of,
     summarise_episodes,
     train_seeds,
 )
@@ -205,14 +206,13 @@ def claim(out: Path) -> None:
 
 def _base_recipe(ds: Any) -> tuple[HighwayConfig, IngestConfig]:
     """The highway recipe and ingest config of the base dataset: DAgger needs the simulator's expert."""
-    source = ds.recipe.source or {}
-    if source.get("name") != "highway":
+    name = (ds.recipe.source or {}).get("name")
+    base = highway_recipe_of(ds) if name == "highway" else None
+    if base is None:
         raise ConfigError(
             f"{ds.where}: DAgger needs a dataset of `karnet ingest highway` (its source is "
-            f"{source.get('name')!r}): the simulator's expert labels the drives"
+            f"{name!r}): the simulator's expert labels the drives"
         )
-    fields = {k: v for k, v in source.items() if k != "name"}
-    base = from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source")
     return base, recorded_config(ds.recipe.config, f"{ds.where}: config")
 
 

@@ -48,8 +48,9 @@ from karnet_models.experiment.closed_loop.rl_env import (
     unscaled_action,
 )
 from karnet_models.experiment.profiles import Algo, RlConfig
-from karnet_models.experiment.stats import drive_intervals
+from karnet_models.experiment.stats import drive_intervals, mean_interval
 from karnet_models.training.config import RunConfig
+from karnet_models.training.loop import resolve_device
 from karnet_models.training.waypoints import load_waypoint_net, split_set
 from karnet_models.windows import FrameIndex
 
@@ -81,9 +82,7 @@ def train_rl(
     out.mkdir(parents=True, exist_ok=True)
     env = DriveEnv(policy_features(imitation), net.config.in_features, drive)
     monitored = Monitor(env, str(out / "monitor.csv"), info_keywords=SUM_KEYS, override_existing=not resume)
-    torch_device = (
-        "cuda" if device == "auto" and torch.cuda.is_available() else "cpu" if device == "auto" else device
-    )
+    torch_device = resolve_device(device)  # the training stages' rule for --device
     if resume and (out / "last.zip").is_file():
         model = _algo(config.algo).load(out / "last.zip", env=monitored, device=torch_device)
         model.load_replay_buffer(out / "replay.pkl")
@@ -127,12 +126,10 @@ def evaluate(env: DriveEnv, act: Callable[[Any], Any], seeds: list[int]) -> dict
         rows.append({"reward": total, **{t: info[f"sum_{t}"] for t in TERMS}, **info["episode_result"]})
     km = sum(r["distance_m"] for r in rows) / 1000.0
     rewards = np.array([r["reward"] for r in rows])
-    rng = np.random.default_rng(0)
-    means = [rewards[rng.integers(0, len(rewards), len(rewards))].mean() for _ in range(2000)]
     return {
         "episodes": rows,
         "reward_mean": float(rewards.mean()),
-        "reward_ci": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))],
+        "reward_ci": mean_interval([rewards.tolist()]),
         **{f"{t}_mean": float(np.mean([r[t] for r in rows])) for t in TERMS},
         "route_completion_mean": float(np.mean([r["route_completion"] for r in rows])),
         # per km of no distance is undefined: None (JSON has no inf), as the drive table writes it
@@ -147,7 +144,7 @@ def _algo(name: Algo) -> Any:
     return TD3 if name == "td3" else DDPG
 
 
-def _agent(config: RlConfig, env: Any, out: Path, device: str) -> Any:
+def _agent(config: RlConfig, env: Any, out: Path, device: torch.device) -> Any:
     from stable_baselines3.common.noise import NormalActionNoise
 
     width = env.action_space.shape[0]

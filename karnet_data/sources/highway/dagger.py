@@ -20,12 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from karnet_data.config import from_dict, to_dict
 from karnet_data.errors import ConfigError, SourceError
 from karnet_data.records import SourceFile, sha256_file
-from karnet_data.sources.highway.drive_log import META_KEY, read_drive_log
+from karnet_data.sources.highway.drive_log import read_drive_log, read_log_meta
 from karnet_data.sources.highway.rollout import (
     HighwayConfig,
     HighwayDrive,
@@ -62,12 +61,7 @@ class LoggedEpisode:
 
     @classmethod
     def of(cls, path: Path) -> LoggedEpisode:
-        try:
-            meta = _log_meta(path)
-        except (OSError, KeyError, ValueError) as err:
-            raise SourceError(
-                f"{path}: not a karnet drive log ({err}); pass the files `karnet dagger` wrote"
-            ) from None
+        meta = read_log_meta(path)
         lineage = dict(meta.get("lineage", {}))
         file = SourceFile(path.name, sha256_file(path), path.stat().st_size)
         return cls(file, int(meta["seed"]), int(lineage.get("round", 1)), lineage, path)
@@ -157,11 +151,6 @@ def dagger_seeds(described: dict[str, Any]) -> list[int]:
     """Every episode seed a DAgger dataset holds: the base recipe's, then each log's."""
     base = from_dict(HighwayConfig, described["base"], "provenance.source.base")
     return [*recipe_seeds(base), *(int(f["seed"]) for f in described["files"])]
-
-
-def _log_meta(path: Path) -> dict[str, Any]:
-    meta: dict[str, Any] = json.loads((pq.read_schema(path).metadata or {})[META_KEY])
-    return meta
 
 
 def _check_shared(base: HighwayConfig, episode: LoggedEpisode) -> None:

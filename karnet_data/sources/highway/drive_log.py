@@ -68,16 +68,8 @@ def write_drive_log(log: DriveLog, path: Path) -> None:
 
 def read_drive_log(path: Path) -> DriveLog:
     """The log at `path`; a SourceError names the file when it is not one."""
-    try:
-        table = pq.read_table(path)
-        meta = json.loads((table.schema.metadata or {})[META_KEY])
-    except (OSError, KeyError, ValueError, pa.ArrowException) as err:
-        raise SourceError(
-            f"{path}: not a karnet drive log ({err}); pass the files `karnet dagger` wrote"
-        ) from None
-    if meta.get("format") != LOG_FORMAT:
-        raise SourceError(f"{path}: drive log format {meta.get('format')}, this karnet reads {LOG_FORMAT}")
-    rows = table.to_pydict()
+    meta = read_log_meta(path)
+    rows = pq.read_table(path).to_pydict()
     steps = np.flatnonzero([b is not None for b in rows["image_png"]]).astype(np.int64)
     return DriveLog(
         seed=int(meta["seed"]),
@@ -92,6 +84,20 @@ def read_drive_log(path: Path) -> DriveLog:
         crashed=bool(meta["crashed"]),
         lineage=dict(meta.get("lineage", {})),
     )
+
+
+def read_log_meta(path: Path) -> dict[str, Any]:
+    """A drive log's seed, crashed flag and lineage, from its footer alone; a SourceError names the file
+    when it is not a drive log of this format."""
+    try:
+        meta: dict[str, Any] = json.loads((pq.read_schema(path).metadata or {})[META_KEY])
+    except (OSError, KeyError, ValueError, pa.ArrowException) as err:
+        raise SourceError(
+            f"{path}: not a karnet drive log ({err}); pass the files `karnet dagger` wrote"
+        ) from None
+    if meta.get("format") != LOG_FORMAT:
+        raise SourceError(f"{path}: drive log format {meta.get('format')}, this karnet reads {LOG_FORMAT}")
+    return meta
 
 
 def _png(image: ImageArray) -> bytes:

@@ -45,27 +45,32 @@ def episode_seeds(seed: int, episodes: int) -> list[int]:
     return [int(child.generate_state(1)[0]) for child in children]
 
 
+def highway_recipe_of(ds: Dataset) -> HighwayConfig | None:
+    """The simulator recipe of a highway dataset, or of a DAgger dataset's base; None for other sources."""
+    source = ds.recipe.source or {}
+    if source.get("name") == "dagger":
+        source = source["base"]
+    elif source.get("name") != "highway":
+        return None
+    fields = {k: v for k, v in source.items() if k != "name"}
+    return from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source")
+
+
 def train_seeds(ds: Dataset) -> list[int]:
     """The episode seeds a highway or DAgger dataset's recipe simulated ([] for a source without seeds)."""
     source = ds.recipe.source or {}
     if source.get("name") == "dagger":
         return dagger_seeds(source)
-    if source.get("name") != "highway":
-        return []
-    fields = {k: v for k, v in source.items() if k != "name"}
-    return recipe_seeds(from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source"))
+    recipe = highway_recipe_of(ds)
+    return [] if recipe is None else recipe_seeds(recipe)
 
 
 def dataset_camera(config: DriveConfig, ds: Dataset) -> DriveConfig:
     """The closed loop with the camera a highway (or DAgger) dataset recorded (its view, forward camera
     and frame size), so a policy sees frames like those it learned from; other sources leave `config`."""
-    source = ds.recipe.source or {}
-    if source.get("name") == "dagger":
-        source = source["base"]
-    elif source.get("name") != "highway":
+    recorded = highway_recipe_of(ds)
+    if recorded is None:
         return config
-    fields = {k: v for k, v in source.items() if k != "name"}
-    recorded = from_dict(HighwayConfig, fields, f"{ds.where}: provenance.source")
     highway = dataclasses.replace(
         config.highway,
         view=recorded.view,
