@@ -54,7 +54,7 @@ def frame_period_s(t_ns: Int64Array) -> float:
     """A drive's camera period P: the median interval between its frames (0.0 for a single frame)."""
     if len(t_ns) < 2:
         return 0.0
-    return float(np.median(np.diff(np.asarray(t_ns, np.int64)))) / NS_PER_S
+    return float(np.median(np.diff(np.asarray(t_ns, np.int64)).astype(np.float64))) / NS_PER_S
 
 
 def _heading(v_east: float, v_north: float) -> float | None:

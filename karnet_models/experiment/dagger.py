@@ -99,14 +99,14 @@ def run_dagger(
     shutil.rmtree(out / "logs", ignore_errors=True)  # a rerun records afresh: same arguments, same logs
     rounds = _Rounds(config, karnet, out, drive, evaluation, device, notify or log.info, progress, on_round)
     run = cloned or rounds.train(0, data)
-    results = [rounds.score(0, data, run, [], []) | {"log_frames": 0}]
+    results: list[dict[str, Any]] = [rounds.score(0, data, run, [], []) | {"log_frames": 0}]
     logs: list[Path] = []
     for r in range(1, config.rounds + 1):
         recorded, frames = rounds.record(r, run, drives[r - 1])
         logs += recorded
         dataset = rounds.aggregate(r, DaggerSource.of(base, logs), ingest)
         run = rounds.train(r, dataset)
-        row = rounds.score(r, dataset, run, drives[r - 1], recorded) | {"log_frames": frames}
+        row: dict[str, Any] = rounds.score(r, dataset, run, drives[r - 1], recorded) | {"log_frames": frames}
         results.append(
             row | {"minus_cloning": paired_completion_difference([row["records"]], [results[0]["records"]])}
         )

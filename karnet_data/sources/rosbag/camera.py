@@ -74,7 +74,8 @@ def decode_raw(message: Any, where: str) -> ImageArray | None:
         if rows is None:
             return None
         wide = rows.view(">u2" if message.is_bigendian else "<u2")
-        return (wide >> 8).astype(np.uint8)
+        high: npt.NDArray[np.uint8] = (wide >> 8).astype(np.uint8)
+        return high
     if encoding not in _GRAY_CONVERSIONS:
         raise SourceError(
             f"{where}: image encoding {encoding!r} is not supported (supported: "
