@@ -276,7 +276,8 @@ def upgrade(
     out: Annotated[Path, typer.Option("--out", "-o", help="The new folder for the converted dataset.")],
     overwrite: Overwrite = False,
 ) -> None:
-    """Convert a dataset of format 1 to the current format (images as struct<bytes, path>, split folders).
+    """Convert a dataset of format 1 or 2.0 to the current format (2.1: `command` a ClassLabel, columns with
+    shape, names and units in info.json; from 1 also images as struct<bytes, path> and split folders).
 
     DIR is only read; the new dataset gets its own manifest and version id, and verifies.
     """

@@ -9,6 +9,6 @@ from karnet_data.errors import KarnetError
 
 # The one version source: pyproject.toml reads it (`dynamic = ["version"]`), recipes record it.
 __version__ = "0.1.0"
-FORMAT_VERSION = "2.0"
+FORMAT_VERSION = "2.1"  # 2.1: `command` a ClassLabel (int64), info.json columns with shape, names, units
 
 __all__ = ["FORMAT_VERSION", "KarnetError", "__version__"]

@@ -1,6 +1,8 @@
-"""`karnet dataset upgrade DIR --out NEW`: a format-1 dataset converted to the current format (2).
+"""`karnet dataset upgrade DIR --out NEW`: a dataset of an older format converted to the current one.
 
-Format 2 stores the image as `struct<bytes, path>` with the Hugging Face features in each shard's schema
+Format 2.1 (from 2.0) stores `command` as int64 with its names (a ClassLabel, like `action_class`) and
+lists shape, names and unit of every column in info.json: each shard is read (its sha256 checked against
+the old manifest), cast and written again at the same path, the rows unchanged. Format 2 (from 1) stores the image as `struct<bytes, path>` with the Hugging Face features in each shard's schema
 metadata, names the split `validation` (was `val`) and groups shards by split (`data/{split}/`). The
 rows are otherwise the same, so the conversion reads each format-1 shard (its sha256 checked against the
 old manifest), divides it by split into shards written as a build writes them (`frame_rows.write_table`),
@@ -55,7 +57,6 @@ from karnet_data.lineage.commit import write_card_and_manifest
 from karnet_data.lineage.manifest import recipe_id
 from karnet_data.stages.frame_rows import write_table
 
-UPGRADABLE_MAJOR = 1
 T = TypeVar("T")
 
 
@@ -68,14 +69,15 @@ class UpgradeResult:
 
 
 def upgrade_dataset(old: Path, out: Path, *, overwrite: bool = False) -> UpgradeResult:
-    """Convert the format-1 dataset `old` into `out` (format 2); `old` is left untouched."""
+    """Convert the format-1 or 2.0 dataset `old` into `out` (the current format); `old` is left untouched."""
     data = _read_json(old, INFO_PATH)
-    major = format_major(data.get("format_version"))
-    if major != UPGRADABLE_MAJOR:
+    version = data.get("format_version")
+    from_one = format_major(version) == 1
+    if not from_one and version != "2.0":
         raise DatasetError(
-            f"{old}: format version {data.get('format_version')!r}; `karnet dataset upgrade` converts "
-            f"format {UPGRADABLE_MAJOR} datasets to {FORMAT_VERSION}"
-            + (", and this one needs no upgrade" if major == format_major(FORMAT_VERSION) else "")
+            f"{old}: format version {version!r}; `karnet dataset upgrade` converts format 1 and 2.0 "
+            f"datasets to {FORMAT_VERSION}"
+            + (", and this one needs no upgrade" if version == FORMAT_VERSION else "")
         )
     info = DatasetInfo.parse(data, old / INFO_PATH)
     manifest = Manifest.parse(_read_json(old, MANIFEST_PATH), old / MANIFEST_PATH)
@@ -84,7 +86,8 @@ def upgrade_dataset(old: Path, out: Path, *, overwrite: bool = False) -> Upgrade
         provenance = Provenance.parse(_read_json(old, PROVENANCE_PATH), old / PROVENANCE_PATH)
         config = ShardConfig(**_recorded_shard_config(provenance))
         rows = enumerate(_episode_rows(old))
-        episodes = Episodes(tuple(_upgrade_episode(old, manifest, row, i, tmp, config) for i, row in rows))
+        upgrade = _upgrade_episode if from_one else _recast_episode
+        episodes = Episodes(tuple(upgrade(old, manifest, row, i, tmp, config) for i, row in rows))
         stats = Stats.parse(_read_json(old, STATS_PATH), old / STATS_PATH)
         written = _write_meta(old, tmp, info, stats, provenance, episodes)
         claim.commit(tmp)
@@ -145,6 +148,17 @@ def _upgrade_episode(
     return EpisodeRow.parse({**kept, **frames, "shards": targets}, old / EPISODES_PATH, index)
 
 
+def _recast_episode(
+    old: Path, manifest: Manifest, row: dict[str, Any], index: int, tmp: Path, config: ShardConfig
+) -> EpisodeRow:
+    """A format-2.0 episode's shards in the current schema, at the same paths; its row as it was."""
+    for relpath in row["shards"]:
+        table = integrity.read_shard(old, manifest, str(relpath), set()).table
+        schema = frame_schema(table.column_names)
+        write_table(table.select(schema.names).cast(schema), tmp / relpath, config, schema)
+    return EpisodeRow.parse(row, old / EPISODES_PATH, index)
+
+
 def _renamed(counts: Mapping[str, T]) -> dict[str, T]:
     return {_new_split(k): v for k, v in counts.items()}
 
@@ -158,7 +172,8 @@ def _recorded(value: T | None, key: str, old: Path) -> T:
 def _write_meta(
     old: Path, tmp: Path, info: DatasetInfo, stats: Stats, provenance: Provenance, episodes: Episodes
 ) -> Manifest:
-    """The format-2 meta files: the recipe id afresh (it hashes the format), the splits renamed."""
+    """The current format's meta files: the recipe id afresh (it hashes the format), the splits renamed
+    (format 1's `val`), the column table of this format."""
     recipe = recipe_id(
         _recorded(provenance.config, "config", old),
         _recorded(provenance.source, "source", old),

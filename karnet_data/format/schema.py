@@ -49,6 +49,8 @@ NUM_CLASSES = 9
 CLASS_NAMES = tuple(
     f"{steer}+{accel}" for steer in ("right", "straight", "left") for accel in ("brake", "keep", "accelerate")
 )
+# The waypoint network's commands (stages.targets.Command, in its order).
+COMMAND_NAMES = ("follow", "left", "right", "straight")
 STATE_COLUMNS = ("ekf_corrected", "ekf_predicted")  # [east m, north m, v_east m/s, v_north m/s]
 STATE_FIELDS = ("east_m", "north_m", "v_east_mps", "v_north_mps")
 # The same EKF state in the vehicle's own frame: independent of where the car is and which way it heads.
@@ -92,18 +94,59 @@ FRAME_FIELDS = pa.schema(
         # Driving targets (stages.targets); null where the horizon runs past the episode's end.
         pa.field("waypoints", pa.list_(pa.float64(), 4), nullable=True),
         pa.field("speed_ahead_mps", pa.float64(), nullable=True),
-        pa.field("command", pa.int8(), nullable=True),
+        pa.field("command", pa.int64(), nullable=True),  # int64: a ClassLabel's storage (format 2.1)
         pa.field("split", pa.string(), nullable=False),
     ]
 )
 
 
+_VECTORS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {  # a list column's components and units
+    **dict.fromkeys((*STATE_COLUMNS, "truth_state"), (STATE_FIELDS, ("m", "m", "m/s", "m/s"))),
+    **dict.fromkeys(EGO_COLUMNS, (EGO_FIELDS, ("m/s", "m/s^2", "m/s^2", "rad/s"))),
+    "waypoints": (("x1_m", "y1_m", "x2_m", "y2_m"), ("m", "m", "m", "m")),  # stages.targets
+}
+_CLASSES = {"action_class": CLASS_NAMES, "command": COMMAND_NAMES, "split": SPLITS}
+_UNIT_SUFFIXES = {
+    "_ns": "ns",
+    "_rad": "rad",
+    "_radps": "rad/s",
+    "_mps2": "m/s^2",
+    "_mps": "m/s",
+    "_deg": "deg",
+    "_m": "m",
+}
+
+
+def _unit(name: str) -> str | None:
+    """A scalar column's unit, from the suffix every karnet column name carries (None: no unit)."""
+    return next((unit for suffix, unit in _UNIT_SUFFIXES.items() if name.endswith(suffix)), None)
+
+
+def column_details(field: pa.Field) -> dict[str, object]:
+    """A frame column as info.json lists it: name, Arrow type, nullable, and shape, names and unit (a list
+    column's `names` are its components and `unit` one per component; a class column's are its classes)."""
+    row: dict[str, object] = {"name": field.name, "type": str(field.type), "nullable": field.nullable}
+    if field.name in _VECTORS:
+        components, units = _VECTORS[field.name]
+        return row | {"shape": [len(components)], "names": list(components), "unit": list(units)}
+    if field.name == "image":
+        return row | {
+            "shape": None,
+            "names": None,
+            "unit": None,
+        }  # an encoded frame: info.image gives its size
+    names = list(_CLASSES[field.name]) if field.name in _CLASSES else None
+    return row | {"shape": [], "names": names, "unit": _unit(field.name)}
+
+
 def schema_table() -> list[dict[str, object]]:
-    """The frame columns as info.json lists them: name, Arrow type and whether null is allowed."""
-    return [{"name": f.name, "type": str(f.type), "nullable": f.nullable} for f in FRAME_FIELDS]
+    """The frame columns as info.json lists them (`column_details`)."""
+    return [column_details(f) for f in FRAME_FIELDS]
 
 
-FRAME_FEATURES = hf_features(FRAME_FIELDS, images=("image",), class_labels={"action_class": CLASS_NAMES})
+FRAME_FEATURES = hf_features(
+    FRAME_FIELDS, images=("image",), class_labels={"action_class": CLASS_NAMES, "command": COMMAND_NAMES}
+)
 # What a shard's file declares: every field nullable, as `datasets` writes them (it takes the features of
 # the metadata only for fields equal to its own, nullability included), and the features in the metadata.
 FRAME_SCHEMA = pa.schema(

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -12,9 +15,11 @@ from karnet_data import FORMAT_VERSION
 from karnet_data.build.upgrade import upgrade_dataset
 from karnet_data.errors import DatasetError
 from karnet_data.format.dataset import open_dataset
-from karnet_data.format.schema import CLASS_NAMES, FRAME_SCHEMA
-from karnet_data.lineage.manifest import verify
+from karnet_data.format.metadata import write_meta
+from karnet_data.format.schema import CLASS_NAMES, COMMAND_NAMES, FRAME_SCHEMA, INFO_PATH, MANIFEST_PATH
+from karnet_data.lineage.manifest import build_manifest, verify
 from karnet_data.stages.actions import class_table
+from karnet_data.stages.targets import Command
 from tests.karnet_data.format1 import write_format1
 
 # The README's DuckDB example (/work/notes/readme_duckdb.md), with DIR filled in.
@@ -38,6 +43,26 @@ def test_shards_carry_the_hugging_face_features_of_every_column(tiny_highway: Pa
     }  # fmt: skip
 
 
+def test_command_names_are_the_commands_of_the_waypoint_network() -> None:
+    assert list(COMMAND_NAMES) == [c.name.lower() for c in Command]
+
+
+def test_info_lists_shape_names_and_unit_of_every_column(tiny_highway: Path) -> None:
+    columns = {c["name"]: c for c in json.loads((tiny_highway / INFO_PATH).read_text())["schema"]}
+    assert list(columns) == FRAME_SCHEMA.names
+    assert columns["ego_corrected"] | {"nullable": None} == {
+        "name": "ego_corrected", "type": "fixed_size_list<item: double>[4]", "nullable": None, "shape": [4],
+        "names": ["speed_mps", "accel_long_mps2", "accel_lat_mps2", "yaw_rate_radps"],
+        "unit": ["m/s", "m/s^2", "m/s^2", "rad/s"],
+    }  # fmt: skip
+    assert (columns["steering_rad"]["shape"], columns["steering_rad"]["unit"]) == ([], "rad")
+    assert (columns["imu_wz_radps"]["unit"], columns["t_ns"]["unit"], columns["gnss_lat_deg"]["unit"]) == (
+        "rad/s", "ns", "deg"
+    )  # fmt: skip
+    assert columns["command"]["names"] == list(COMMAND_NAMES) and columns["command"]["type"] == "int64"
+    assert columns["action_class"]["names"] == list(CLASS_NAMES)
+
+
 def test_load_dataset_gives_three_splits_of_decoded_images_offline(
     tiny_highway: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -52,6 +77,7 @@ def test_load_dataset_gives_three_splits_of_decoded_images_offline(
     train = loaded["train"]
     assert isinstance(train.features["image"], datasets.Image)
     assert train.features["action_class"].names == list(CLASS_NAMES)
+    assert train.features["command"].names == list(COMMAND_NAMES)  # format 2.1
     image = train[0]["image"]
     assert (image.mode, image.size) == ("L", (256, 256))
     assert set(loaded["validation"]["split"]) == {"validation"}
@@ -84,7 +110,9 @@ def test_a_newer_format_asks_to_upgrade_karnet(tiny_highway: Path, tmp_path: Pat
     (newer / "meta").mkdir(parents=True)
     info = json.loads((tiny_highway / "meta/info.json").read_text())
     (newer / "meta/info.json").write_text(json.dumps({**info, "format_version": "3.0"}))
-    with pytest.raises(DatasetError, match=r"format version 3.0, newer than the 2.0 .*upgrade karnet"):
+    with pytest.raises(
+        DatasetError, match=rf"format version 3.0, newer than the {FORMAT_VERSION} .*upgrade karnet"
+    ):
         open_dataset(newer)
 
 
@@ -102,5 +130,46 @@ def test_upgrading_a_format_1_dataset_gives_the_dataset_a_build_writes(
 
 
 def test_upgrade_refuses_a_dataset_of_the_current_format(tiny_highway: Path, tmp_path: Path) -> None:
-    with pytest.raises(DatasetError, match=r"format version '2.0'.*needs no upgrade"):
+    with pytest.raises(DatasetError, match=rf"format version '{FORMAT_VERSION}'.*needs no upgrade"):
         upgrade_dataset(tiny_highway, tmp_path / "new")
+
+
+def _as_format_2_0(new: Path, old: Path) -> Path:
+    """`new` as karnet wrote format 2.0: `command` int8 with no names, the column table of name, type and
+    nullable only, its own manifest."""
+    shutil.copytree(new, old)
+    info = json.loads((old / INFO_PATH).read_text())
+    command = FRAME_SCHEMA.get_field_index("command")
+    features = json.loads(FRAME_SCHEMA.metadata[b"huggingface"])
+    features["info"]["features"]["command"] = {"dtype": "int8", "_type": "Value"}
+    schema = FRAME_SCHEMA.set(command, pa.field("command", pa.int8())).with_metadata(
+        {"karnet.format_version": "2.0", "huggingface": json.dumps(features)}
+    )
+    for relpath in info["shards"]:
+        pq.write_table(pq.read_table(old / relpath).cast(schema), old / relpath)
+    info["format_version"] = "2.0"
+    info["schema"] = [
+        {
+            "name": c["name"],
+            "type": "int8" if c["name"] == "command" else c["type"],
+            "nullable": c["nullable"],
+        }
+        for c in info["schema"]
+    ]
+    (old / INFO_PATH).write_text(json.dumps(info))
+    (old / MANIFEST_PATH).unlink()
+    write_meta(old, dataclasses.replace(build_manifest(old), format_version="2.0"))
+    return old
+
+
+def test_upgrading_a_format_2_0_dataset_gives_the_dataset_a_build_writes(
+    tiny_highway: Path, tmp_path: Path
+) -> None:
+    old = _as_format_2_0(tiny_highway, tmp_path / "old")
+    assert open_dataset(old).info.format_version == "2.0"  # 2.0 still opens: the same major
+    assert pq.read_schema(open_dataset(old).shard_paths()[0]).field("command").type == pa.int8()
+    result = upgrade_dataset(old, tmp_path / "new")
+    ds = open_dataset(tmp_path / "new")
+    assert verify(ds.root, ds.manifest) == [] and ds.info.format_version == FORMAT_VERSION
+    assert pq.read_schema(ds.shard_paths()[0]).field("command").type == pa.int64()
+    assert result.version_id == open_dataset(tiny_highway).version_id  # byte for byte a fresh build's
