@@ -322,6 +322,16 @@ Window = Annotated[int | None, typer.Option(min=1, help="Frames per window, T.",
 KarnetWindow = Annotated[  # KARNet predicts the next frame: a window holds at least two
     int | None, typer.Option("--window", min=2, help="Frames per window, T.", show_default="4")
 ]
+WindowS = Annotated[
+    float | None,
+    typer.Option(
+        "--window-s",
+        min=0.0,
+        help="The window in seconds instead of --window: rounded to whole frames at the dataset's camera rate"
+        " (0.6 = 12 frames at 20 Hz, 6 at 10 Hz).",
+        show_default=False,
+    ),
+]
 CheckpointEvery = Annotated[
     int | None, typer.Option(min=1, help="Steps between last.pt saves.", show_default="500")
 ]

@@ -63,8 +63,8 @@ def reproduce(
     quick: bool = typer.Option(
         False,
         "--quick",
-        help="About 21 minutes on a 2-core CPU (target 15; --drive about 28, with DAgger): 64 px frames, short"
-        " training, 1 seed.",
+        help="About 21 minutes on a 2-core CPU (target 15; --drive about 28, with DAgger; --data about 10):"
+        " 64 px frames, short training, 1 seed (2 with --data).",
     ),
     standard: bool = typer.Option(
         False,
@@ -72,7 +72,10 @@ def reproduce(
         help="At most 90 minutes on a 2-core CPU: the --quick sizes trained longer, 3 seeds.",
     ),
     seeds: int | None = typer.Option(
-        None, min=1, help="Seeds.", show_default="1 with --quick, 3 with --standard, else 5"
+        None,
+        min=1,
+        help="Seeds.",
+        show_default="1 with --quick, 3 with --standard, else 5; with --data 2, 3 and 5",
     ),
     device: str = typer.Option("auto", metavar="<auto|cpu|cuda>", help="Where to run the models."),
     workers: int = typer.Option(1, "--workers", "-j", min=1, help="Processes for the dataset build."),
@@ -94,6 +97,21 @@ def reproduce(
         help="With --drive: the best and the worst episode of each policy (seed 0) to"
         " OUT/mcap/POLICY/best.mcap and worst.mcap for Foxglove.",
     ),
+    real: Path | None = typer.Option(
+        None,
+        "--data",
+        metavar="DIR",
+        help="The sim-to-real table instead, on this ingested dataset (your Udacity drives, say): KARNet"
+        " without and with the IMU & GNSS state, trained on it alone and fine-tuned from the simulator.",
+    ),
+    pretrain: Path | None = typer.Option(
+        None,
+        "--pretrain-data",
+        metavar="DIR",
+        help="With --data: the simulated dataset to pretrain on (`karnet ingest highway --view front`).",
+        show_default="the highway recipe of the profile seen by the forward camera, built in"
+        " OUT/pretrain-data",
+    ),
     threads: int = typer.Option(
         1,
         "--threads",
@@ -110,6 +128,10 @@ def reproduce(
     split (balanced accuracy first) with paired bootstrap intervals between the modes, and writes
     OUT/report.md and OUT/results.json. Without --quick or --standard it runs the paper's settings
     (256 px, 10 epochs per stage, 5 seeds): sized for a GPU.
+
+    With --data DIR: the paper's sim-to-real table on that dataset (transfer.<scratch|pretrained>.
+    <images|images_state> in results.json), with the same easy answers; windows are seconds, so drives at
+    any camera rate work.
 
     With --drive: per seed the autoencoder, KARNet per fusion mode and state form, the waypoint network
     on each frozen KARNet and closed-loop episodes of each (the same episodes for every policy), with
@@ -131,15 +153,22 @@ def reproduce(
     drive = drive or rl  # RL is driven in the closed-loop table's episodes
     if mcap and not drive:
         raise typer.BadParameter("--mcap records closed-loop episodes: give it with --drive")
+    if pretrain is not None and real is None:
+        raise typer.BadParameter("--pretrain-data is the sim side of --data: give --data too")
+    if real is not None and drive:
+        raise typer.BadParameter(
+            "--data (the sim-to-real table) and --drive/--rl are separate tables: give one"
+        )
     profile = "quick" if quick else "standard" if standard else "paper"
-    data_config = drive_recipe(profile) if drive else highway_recipe(profile)
     torch.set_num_threads(threads)
+    if real is not None:
+        _transfer(profile, seeds, real, pretrain, out, Runtime(device=device), workers)
+        return
+    data_config = drive_recipe(profile) if drive else highway_recipe(profile)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
 
-    def notify(message: str) -> None:
-        console.print(f"[bold cyan]reproduce[/] {message}")
-
+    notify = _notify
     data = dataset_for(data_config, out, notify, workers)
     runtime = Runtime(device=device)
     with stage_bars() as progress:
@@ -199,6 +228,51 @@ def _drive_table(
     return run_drive_experiment(
         config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress, mcap=mcap
     )
+
+
+def _notify(message: str) -> None:
+    console.print(f"[bold cyan]reproduce[/] {message}")
+
+
+def _transfer(
+    profile: str,
+    seeds: int | None,
+    real: Path,
+    pretrain: Path | None,
+    out: Path,
+    runtime: Runtime,
+    workers: int,
+) -> None:
+    """`--data`: the sim-to-real table (experiment.transfer) and its report."""
+    from karnet_data.config import to_dict
+    from karnet_data.format.dataset import open_dataset
+    from karnet_models.experiment.profiles import TRANSFER_PROFILES
+    from karnet_models.experiment.recipes import dataset_for, transfer_recipe
+    from karnet_models.experiment.transfer import run_transfer
+    from karnet_models.experiment.transfer_report import sentences, write_transfer_report
+
+    config = TRANSFER_PROFILES[profile]
+    if seeds is not None:
+        config = dataclasses.replace(config, seeds=seeds)
+    start = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    fps = open_dataset(real).info.fps  # a DatasetError names the folder before anything is built
+    recipe = transfer_recipe(profile, fps) if pretrain is None else None
+    if recipe is not None:
+        pretrain = dataset_for(recipe, out, _notify, workers, name="pretrain-data")
+    assert pretrain is not None
+    with stage_bars() as progress:
+        results = run_transfer(
+            config, real, pretrain, out, runtime=runtime, notify=_notify, progress=progress
+        )
+    if recipe is not None:
+        results["pretrain_recipe"] = to_dict(recipe)
+    results |= {"profile": profile, "wall_time_s": round(time.perf_counter() - start, 1)}
+    report = write_transfer_report(results, out)
+    for sentence in sentences(results):
+        typer.echo(sentence)
+    typer.echo(f"report: {report}")
+    typer.echo(f"results: {out / 'results.json'} ({results['wall_time_s']} s)")
 
 
 def _report(results: dict[str, Any], out: Path, drive: bool) -> None:

@@ -23,8 +23,9 @@ from ..options import (
     RunOut,
     Seed,
     Window,
+    WindowS,
 )
-from .shared import ClassWeightsName, InitOpt, StateName, given, progress, runtime, summary
+from .shared import ClassWeightsName, InitOpt, StateName, given, in_frames, progress, runtime, summary
 
 
 @fails_cleanly
@@ -94,6 +95,7 @@ def train_classifier(
     lr: Lr = None,
     seed: Seed = None,
     window: Window = None,
+    window_s: WindowS = None,
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
@@ -111,6 +113,7 @@ def train_classifier(
     from karnet_models.training import registry
     from karnet_models.windows import StateForm
 
+    window = in_frames(data, window, window_s, "--window")
     options = registry.ClassifierOptions(
         train=registry.TrainOptions(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,

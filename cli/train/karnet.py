@@ -25,8 +25,9 @@ from ..options import (
     Resume,
     RunOut,
     Seed,
+    WindowS,
 )
-from .shared import InitOpt, StateName, given, progress, runtime, summary
+from .shared import InitOpt, StateName, given, in_frames, progress, runtime, summary
 
 StateOpt = Annotated[
     StateName | None,
@@ -50,7 +51,14 @@ class PredictName(enum.StrEnum):
 def train_karnet(
     data: Data,
     out: RunOut,
-    ae: Annotated[Path | None, typer.Option("--ae", help="The --out of `karnet train ae`.")] = None,
+    ae: Annotated[
+        Path | None,
+        typer.Option(
+            "--ae",
+            help="The --out of `karnet train ae`. With --init: the autoencoder to use (one fine-tuned on"
+            " this data, say), the GRU coming from the --init run.",
+        ),
+    ] = None,
     fusion: Annotated[
         FusionName | None, typer.Option(help="Where the EKF state enters.", show_default="early")
     ] = None,
@@ -73,6 +81,15 @@ def train_karnet(
             help="The last N frames of each --window are predicted open loop, the model's own predictions "
             "fed back (1 = each frame from the true one before it, the paper).",
             show_default="1",
+        ),
+    ] = None,
+    horizon_s: Annotated[
+        float | None,
+        typer.Option(
+            "--horizon-s",
+            min=0.0,
+            help="--horizon in seconds, rounded to whole frames (at least 1) at the dataset's camera rate.",
+            show_default=False,
         ),
     ] = None,
     freeze_autoencoder: Annotated[
@@ -109,6 +126,7 @@ def train_karnet(
     seed: Seed = None,
     loss: LossOpt = None,
     window: KarnetWindow = None,
+    window_s: WindowS = None,
     checkpoint_every: CheckpointEvery = None,
     device: Device = DeviceName.AUTO,
     workers: LoaderWorkers = 0,
@@ -122,6 +140,8 @@ def train_karnet(
     from karnet_models.training import registry
     from karnet_models.windows import StateForm
 
+    window = in_frames(data, window, window_s, "--window", least=2)
+    horizon = in_frames(data, horizon, horizon_s, "--horizon")
     options = registry.KARNetOptions(
         train=registry.TrainOptions(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,

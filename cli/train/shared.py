@@ -58,6 +58,23 @@ def given(value: enum.Enum | None, kind: type[E]) -> E | None:
     return None if value is None else kind(value.value)
 
 
+def in_frames(
+    data: str | Path, frames: int | None, seconds: float | None, flag: str, least: int = 1
+) -> int | None:
+    """A span given in frames (`--window`), or in seconds (`--window-s`) made whole frames at the camera
+    rate of the dataset `data`; a usage error when both are given."""
+    if seconds is None:
+        return frames
+    if frames is not None:
+        raise typer.BadParameter(f"give {flag} or {flag}-s, not both")
+    from karnet_data.format.dataset import open_dataset
+
+    fps = open_dataset(data).info.fps
+    if not fps > 0:
+        raise typer.BadParameter(f"{data}: meta/info.json gives no camera rate; give {flag} in frames")
+    return max(least, round(seconds * fps))
+
+
 def runtime(device: DeviceName, workers: int = 0) -> Runtime:
     from karnet_models.training.stages import Runtime
 

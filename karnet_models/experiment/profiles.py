@@ -12,6 +12,7 @@ accuracy, with class-balanced cross-entropy. The fusion comparison runs with bot
 comes first and is the one `fusion.<mode>` reports, because it is the form that carries the signal
 (the paper's world-frame [p, v] does not generalise across drives that start at different places).
 
+`TRANSFER_PROFILES` size `karnet reproduce --data` (the sim-to-real table) from the same models.
 `DRIVE_PROFILES` size `karnet reproduce --drive` (the closed-loop table): the same autoencoder and KARNet
 training as the profile of the same name, then the waypoint network (head only, on frozen features) and
 `episodes` closed-loop episodes per model.
@@ -25,6 +26,7 @@ from typing import Literal
 
 from karnet_data.errors import ConfigError
 from karnet_models.autoencoder import AutoencoderConfig, Latent
+from karnet_models.karnet import Fusion
 from karnet_models.losses import Loss
 from karnet_models.metrics import ClassWeights
 from karnet_models.training.config import TrainConfig
@@ -213,3 +215,62 @@ RL_QUICK = RlConfig(steps=1_000, imitation_steps=200, critic_warmup=300, checkpo
 RL_STANDARD = RlConfig(steps=5_000, imitation_steps=400, critic_warmup=1_000)
 RL_PROFILES = {"quick": RL_QUICK, "standard": RL_STANDARD, "paper": RlConfig()}
 DRIVE_PROFILES = {"quick": DRIVE_QUICK, "standard": DRIVE_STANDARD, "paper": DRIVE_PAPER}
+
+
+@dataclass(frozen=True, kw_only=True)
+class TransferConfig:
+    """`karnet reproduce --data` (experiment.transfer): the sim models once, then per seed the runs on the
+    real data; spans of time in seconds, made frames at each dataset's camera rate."""
+
+    seeds: int = 3
+    autoencoder: AutoencoderConfig = CPU_AUTOENCODER
+    pretrain_ae: TrainConfig = STANDARD.ae  # on the sim data
+    pretrain_karnet: TrainConfig = STANDARD.karnet
+    ae: TrainConfig = STANDARD.ae  # on the real data, from scratch and fine-tuned alike
+    karnet: TrainConfig = STANDARD.karnet
+    classifier: TrainConfig = CLASSIFIER
+    fusion: Fusion = Fusion.EARLY  # how `images_state` fuses the EKF state (the paper's form)
+    state: StateForm = StateForm.EGO
+    class_weights: ClassWeights = ClassWeights.BALANCED
+    window_s: float = 0.6  # KARNet's window: 12 frames at 20 Hz, 6 at 10 Hz
+    horizon_s: float = 0.5  # the last frames of it predicted open loop
+    classifier_window_s: float = 0.2  # frames the classifier's features come from
+    bootstrap: int = 2000
+    bootstrap_block_s: float = 1.0  # consecutive test windows resampled together
+    eval_batch_size: int = 32
+
+    def __post_init__(self) -> None:
+        if self.fusion is Fusion.NONE:
+            raise ConfigError("TransferConfig.fusion is how images_state fuses the state: late or early")
+        if self.seeds < 1 or not (self.window_s > self.horizon_s > 0 and self.classifier_window_s > 0):
+            raise ConfigError("seeds >= 1 and window_s > horizon_s > 0, classifier_window_s > 0")
+
+
+# `reproduce --data`: QUICK's models, within 15 min on a 2-core CPU with two seeds (so that every cell has a
+# spread). The autoencoder dominates (about 8 steps/s): half QUICK's steps on the sim, 400 on the real data
+# for either init (the same budget, so what pretraining buys is what it saves), the classifier heads
+# half QUICK's steps.
+TRANSFER_QUICK = TransferConfig(
+    seeds=2,
+    pretrain_ae=dataclasses.replace(QUICK.ae, max_steps=1000),
+    pretrain_karnet=QUICK.karnet,
+    ae=dataclasses.replace(QUICK.ae, max_steps=400, eval_every=100),
+    karnet=QUICK.karnet,
+    classifier=dataclasses.replace(CLASSIFIER, max_steps=1500),
+)
+TRANSFER_STANDARD = TransferConfig(
+    seeds=3,
+    pretrain_ae=STANDARD.ae,
+    pretrain_karnet=STANDARD.karnet,
+    ae=dataclasses.replace(STANDARD.ae, max_steps=2000),
+    karnet=STANDARD.karnet,
+)
+TRANSFER_PAPER = TransferConfig(
+    seeds=5,
+    autoencoder=PAPER.autoencoder,
+    pretrain_ae=PAPER.ae,
+    pretrain_karnet=PAPER.karnet,
+    ae=PAPER.ae,
+    karnet=PAPER.karnet,
+)
+TRANSFER_PROFILES = {"quick": TRANSFER_QUICK, "standard": TRANSFER_STANDARD, "paper": TRANSFER_PAPER}

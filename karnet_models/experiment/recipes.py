@@ -40,6 +40,15 @@ def drive_recipe(profile: str) -> HighwayConfig:
     return dataclasses.replace(highway_recipe(profile), steering_impulse_rad=DRIVE_STEERING_IMPULSE_RAD)
 
 
+def transfer_recipe(profile: str, fps: float) -> HighwayConfig:
+    """The sim data `reproduce --data` pretrains on when no --pretrain-data is given: `highway_recipe` seen
+    by the forward camera (the view that looks like a dashcam's), at the real data's camera rate where the
+    simulator can render it (a divisor of its 100 Hz), else at 20 Hz."""
+    rate = round(fps)
+    camera_hz = rate if rate > 0 and abs(fps - rate) < 0.05 and 100 % rate == 0 else 20
+    return dataclasses.replace(highway_recipe(profile), view="front", camera_hz=camera_hz)
+
+
 def closed_loop_recipe() -> DriveConfig:
     """The closed loop of `--drive`, the same for every profile: `DriveConfig`'s defaults, those of
     `karnet eval-drive`."""

@@ -6,7 +6,8 @@ Before the first step its best.pt (else last.pt) replaces the weights the new ru
 What a stage sets itself before training, from its own data or its parent flags, stays its own
 (`OWN_STATE`): the autoencoder's mean-frame offset (its train split's mean frame), and a head's frozen
 network (from --karnet / --ae: the cached features were computed with it) and feature scaling (from
-those features). A resumed run continues from its own last.pt; RUN is read only when a run starts.
+those features). A KARNet given --ae beside --init takes its GRU from RUN and its autoencoder from --ae
+(an autoencoder fine-tuned on the new data, say: the sim-to-real path of `reproduce --data`). A resumed run continues from its own last.pt; RUN is read only when a run starts.
 
 The run records it in config.json as `init` (RUN's folder and its dataset version id) and in
 `parents["init"]`. `loop.fit` calls `check_init` before it writes the run folder and `load_init` when
@@ -33,7 +34,7 @@ from karnet_models.training.run_folder import (
 # prefix ending in "." for a whole submodule.
 OWN_STATE: dict[Stage, tuple[str, ...]] = {
     Stage.AE: ("mean_logit",),
-    Stage.KARNET: (),  # its autoencoder, mean frame included, comes with the KARNet of RUN
+    Stage.KARNET: (),  # its autoencoder, mean frame included, comes with RUN's (or from --ae when given)
     Stage.CLASSIFIER: ("features.", "feature_mean", "feature_std"),
     Stage.WAYPOINTS: ("features.", "feature_mean", "feature_std"),
 }
@@ -71,6 +72,8 @@ def load_init(model: nn.Module, config: RunConfig) -> None:
     run = Path(config.init.run)
     theirs = load_checkpoint(run)["model"]
     own = OWN_STATE[config.stage]
+    if config.stage is Stage.KARNET and "ae" in config.parents:  # --ae beside --init: its autoencoder
+        own = (*own, "autoencoder.")
     mine = model.state_dict()
     merged = {key: (mine[key] if _is_own(key, own) else theirs.get(key)) for key in mine}
     missing = [key for key, value in merged.items() if value is None]

@@ -23,7 +23,6 @@ from torch import nn
 from karnet_models.autoencoder import Autoencoder, AutoencoderConfig, Latent, widths_for
 from karnet_models.classifier import ActionClassifier, ClassifierConfig, ClassifierInput
 from karnet_models.driving.waypoints import WaypointNet
-from karnet_models.errors import RunError
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig, Predict
 from karnet_models.losses import Loss
 from karnet_models.metrics import ClassWeights
@@ -190,10 +189,6 @@ class KARNetOptions:
     init: Path | None = None
 
     def resolve(self, recorded: RunConfig | None) -> KARNetJob:
-        if self.init is not None and self.ae is not None:
-            raise RunError(
-                f"--init {self.init} starts the whole KARNet, its autoencoder included: leave --ae out"
-            )
         init, based = _start(self.init, recorded, self.stage)
         base = based.model_of(KARNetConfig) if based is not None else KARNetConfig()
         train = _train(self.train, recorded)

@@ -54,7 +54,14 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     from karnet_models.evaluate import evaluate_classifier, evaluate_world_model
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import EVAL_EPISODES, EVAL_SEED
-    from karnet_models.experiment.profiles import THREADS, DaggerConfig, RlConfig
+    from karnet_models.experiment.profiles import (
+        THREADS,
+        TRANSFER_PAPER,
+        TRANSFER_QUICK,
+        TRANSFER_STANDARD,
+        DaggerConfig,
+        RlConfig,
+    )
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig
     from karnet_models.training.config import TrainConfig
@@ -90,7 +97,11 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("eval-classifier", "device"): runtime.device,
         ("eval-classifier", "workers"): runtime.workers,
         ("reproduce", "seeds"): (
-            f"{QUICK.seeds} with --quick, {STANDARD.seeds} with --standard, else {ExperimentConfig().seeds}"
+            f"{QUICK.seeds} with --quick, {STANDARD.seeds} with --standard, else {ExperimentConfig().seeds}; "
+            f"with --data {TRANSFER_QUICK.seeds}, {TRANSFER_STANDARD.seeds} and {TRANSFER_PAPER.seeds}"
+        ),
+        ("reproduce", "pretrain"): described(
+            "the highway recipe of the profile seen by the forward camera, built in OUT/pretrain-data", None
         ),
         ("reproduce", "device"): runtime.device,
         ("reproduce", "workers"): build_workers,

@@ -346,25 +346,7 @@ def _vehicle_records(spec: BagSpec, m: _Messages, rng: np.random.Generator, out:
         return m.serialize(m.new("dbw_mkz_msgs/msg/SteeringReport", **{k: fields[k] for k in names}))
 
     def brake_info(header_ns: int, t: float) -> bytes:
-        return m.serialize(
-            m.new(
-                "dbw_mkz_msgs/msg/BrakeInfoReport",
-                header=m.header(header_ns),
-                brake_torque_request=0.0,
-                brake_torque_actual=0.0,
-                wheel_torque_actual=100.0,
-                accel_over_ground=float(tr.accel_mps2(t)),
-                hsa=m.new("dbw_mkz_msgs/msg/HillStartAssist", status=0, mode=0),
-                abs_active=False,
-                abs_enabled=True,
-                stab_active=False,
-                stab_enabled=True,
-                trac_active=False,
-                trac_enabled=True,
-                parking_brake=m.new("dbw_mkz_msgs/msg/ParkingBrake", status=0),
-                stationary=False,
-            )
-        )
+        return brake_info_message(m, header_ns, float(tr.accel_mps2(t)))
 
     yield from _periodic(spec, rng, "steering", "/vehicle/steering_report", steering)
     if spec.brake_info:
@@ -377,6 +359,29 @@ def _vehicle_records(spec: BagSpec, m: _Messages, rng: np.random.Generator, out:
         yield from _imu_records(spec, m, rng, topic, out)
     for topic in spec.gnss_topics:
         yield from _gnss_records(spec, m, rng, topic, out)
+
+
+def brake_info_message(m: _Messages, header_ns: int, accel_mps2: float) -> bytes:
+    """A dbw_mkz_msgs/BrakeInfoReport whose accel_over_ground is `accel_mps2`."""
+    return m.serialize(
+        m.new(
+            "dbw_mkz_msgs/msg/BrakeInfoReport",
+            header=m.header(header_ns),
+            brake_torque_request=0.0,
+            brake_torque_actual=0.0,
+            wheel_torque_actual=100.0,
+            accel_over_ground=accel_mps2,
+            hsa=m.new("dbw_mkz_msgs/msg/HillStartAssist", status=0, mode=0),
+            abs_active=False,
+            abs_enabled=True,
+            stab_active=False,
+            stab_enabled=True,
+            trac_active=False,
+            trac_enabled=True,
+            parking_brake=m.new("dbw_mkz_msgs/msg/ParkingBrake", status=0),
+            stationary=False,
+        )
+    )
 
 
 def _twist(m: _Messages, header_ns: int, t: float) -> bytes:

@@ -134,13 +134,27 @@ def test_a_model_that_differs_from_the_init_run_is_refused_naming_the_field(
     assert not (tmp_path / "k" / "config.json").exists()  # refused before the run folder was written
 
 
-def test_init_must_be_a_run_of_the_same_stage_and_replaces_ae_for_karnet(runs: dict[str, Path]) -> None:
+def test_init_must_be_a_run_of_the_same_stage(runs: dict[str, Path]) -> None:
     with pytest.raises(
         RunError, match=r"holds a `karnet` run, but --init needs the --out of `karnet train ae`"
     ):
         registry.AutoencoderOptions(train=STEPS, init=runs["k"]).resolve(None)
-    with pytest.raises(RunError, match="starts the whole KARNet, its autoencoder included: leave --ae out"):
-        registry.KARNetOptions(train=STEPS, ae=runs["ae"], init=runs["k"]).resolve(None)
+
+
+def test_a_karnet_given_ae_beside_init_takes_its_gru_from_init_and_its_autoencoder_from_ae(
+    runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    tuned_ae = tmp_path / "ae-real"
+    _run(registry.AutoencoderOptions(train=STEPS, init=runs["ae"]), runs["real"], tuned_ae)
+    options = registry.KARNetOptions(train=STEPS, ae=tuned_ae, init=runs["k"])
+    seen = _first_weights(monkeypatch, options, runs["real"], tmp_path / "k-real")
+    gru, autoencoder = load_checkpoint(runs["k"])["model"], load_checkpoint(tuned_ae)["model"]
+    for key, value in seen.items():
+        if key.startswith("autoencoder."):
+            assert torch.equal(value, autoencoder[key.removeprefix("autoencoder.")]), key
+        else:
+            assert torch.equal(value, gru[key]), key
+    assert any(not torch.equal(autoencoder[k], load_checkpoint(runs["ae"])["model"][k]) for k in autoencoder)
 
 
 def test_a_resumed_fine_tuned_run_continues_from_its_own_last_checkpoint(

@@ -52,7 +52,8 @@ FRONT_FLAGS = {"camera-height-m": "height_m", "camera-pitch-deg": "pitch_deg", "
 
 
 def _front_by_flags(front: FrontCameraConfig | None) -> FrontCameraConfig | None:
-    """The camera the flags can give: the recorded one's flagged settings, the defaults for the rest."""
+    """The camera the flags can give: the recorded one's flagged settings, the defaults for the rest (the
+    frame size too: no flag sets it, so a recipe of another size has no command)."""
     if front is None:
         return None
-    return FrontCameraConfig(image_px=front.image_px, **{n: getattr(front, n) for n in FRONT_FLAGS.values()})
+    return FrontCameraConfig(**{n: getattr(front, n) for n in FRONT_FLAGS.values()})
