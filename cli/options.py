@@ -326,7 +326,8 @@ WindowS = Annotated[
     float | None,
     typer.Option(
         "--window-s",
-        min=0.0,
+        min=0.01,
+        max=60.0,
         help="The window in seconds instead of --window: rounded to whole frames at the dataset's camera rate"
         " (0.6 = 12 frames at 20 Hz, 6 at 10 Hz).",
         show_default=False,

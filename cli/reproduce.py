@@ -255,8 +255,11 @@ def _transfer(
     if seeds is not None:
         config = dataclasses.replace(config, seeds=seeds)
     start = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
     fps = open_dataset(real).info.fps  # a DatasetError names the folder before anything is built
+    for data in (real, pretrain):
+        if data is not None and out.resolve().is_relative_to(data.resolve()):
+            raise typer.BadParameter(f"--out {out} lies inside the dataset {data}: give a folder outside it")
+    out.mkdir(parents=True, exist_ok=True)
     recipe = transfer_recipe(profile, fps) if pretrain is None else None
     if recipe is not None:
         pretrain = dataset_for(recipe, out, _notify, workers, name="pretrain-data")

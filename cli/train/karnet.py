@@ -87,7 +87,8 @@ def train_karnet(
         float | None,
         typer.Option(
             "--horizon-s",
-            min=0.0,
+            min=0.01,
+            max=60.0,
             help="--horizon in seconds, rounded to whole frames (at least 1) at the dataset's camera rate.",
             show_default=False,
         ),

@@ -59,7 +59,10 @@ class RebuildResult:
                 f"{self.recorded_recipe_id[:12]}"
             )
         if self.format_differs:
-            return f"the dataset was written in another format version than this karnet's {FORMAT_VERSION}"
+            return (
+                f"the dataset was written in another format version than this karnet's {FORMAT_VERSION}; "
+                "convert it with `karnet dataset upgrade DIR --out NEW`"
+            )
         if self.versions_differ:
             return "the installed library versions differ from the recorded ones"
         if self.recorded_recipe_id != self.rebuilt_recipe_id:

@@ -244,6 +244,11 @@ class TransferConfig:
             raise ConfigError("TransferConfig.fusion is how images_state fuses the state: late or early")
         if self.seeds < 1 or not (self.window_s > self.horizon_s > 0 and self.classifier_window_s > 0):
             raise ConfigError("seeds >= 1 and window_s > horizon_s > 0, classifier_window_s > 0")
+        if not self.pretrain_karnet.freeze_autoencoder:  # the real data's autoencoder starts from the sim's
+            raise ConfigError(
+                "TransferConfig.pretrain_karnet must freeze the autoencoder: the fine-tuned GRU runs on the"
+                " sim autoencoder fine-tuned on the real data, which must be the one it learned on"
+            )
 
 
 # `reproduce --data`: QUICK's models, within 15 min on a 2-core CPU with two seeds (so that every cell has a
@@ -269,7 +274,7 @@ TRANSFER_PAPER = TransferConfig(
     seeds=5,
     autoencoder=PAPER.autoencoder,
     pretrain_ae=PAPER.ae,
-    pretrain_karnet=PAPER.karnet,
+    pretrain_karnet=dataclasses.replace(PAPER.karnet, freeze_autoencoder=True),
     ae=PAPER.ae,
     karnet=PAPER.karnet,
 )

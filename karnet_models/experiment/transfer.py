@@ -32,6 +32,7 @@ from karnet_data.errors import ConfigError
 from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_models.classifier import ClassifierInput
 from karnet_models.evaluate import evaluate_classifier
+from karnet_models.experiment.closed_loop.episodes import train_seeds
 from karnet_models.experiment.profiles import TransferConfig
 from karnet_models.experiment.reproduce import METRICS, Notify, Progress, aggregate
 from karnet_models.experiment.stats import paired_differences
@@ -64,6 +65,18 @@ def karnet_windows(config: TransferConfig, base: TrainConfig, dataset: Dataset) 
     return dataclasses.replace(base, window=window, horizon=min(frames(config.horizon_s, fps), window - 1))
 
 
+def refuse_overlap(real: Dataset, sim: Dataset) -> None:
+    """A ConfigError where the sim data could hold the real data's test frames: the same dataset, the
+    same recipe, or simulated episodes of the same seeds."""
+    shared = set(train_seeds(real)) & set(train_seeds(sim))
+    if real.version_id == sim.version_id or real.recipe_id == sim.recipe_id or shared:
+        what = f"{len(shared)} episode seed(s) of the same simulator" if shared else "the same data"
+        raise ConfigError(
+            f"--pretrain-data {sim.where} and --data {real.where} hold {what}: pretraining would see the "
+            "test frames; pretrain on another recipe (another --seed)"
+        )
+
+
 def _fps(dataset: Dataset) -> float:
     if not dataset.info.fps > 0:
         raise ConfigError(
@@ -87,6 +100,7 @@ class _Runs:
         self.config, self.data, self.pretrain, self.runs = config, data, pretrain, out / "runs"
         self.runtime, self.progress = runtime, progress
         self.real, self.sim = open_dataset(data), open_dataset(pretrain)
+        refuse_overlap(self.real, self.sim)
 
     def _fusion(self, input_: str) -> Fusion:
         return Fusion.NONE if input_ == "images" else self.config.fusion
@@ -94,6 +108,7 @@ class _Runs:
     def pretrained(self, notify: Notify) -> dict[str, Path]:
         """The sim models: the autoencoder and a KARNet per input, trained on S (seed 0)."""
         runs = self.runs / "pretrain"
+        shutil.rmtree(runs, ignore_errors=True)  # a rerun trains afresh: same arguments, same numbers
         notify(f"pretraining on {self.pretrain}: autoencoder")
         train_autoencoder(
             self.pretrain, runs / "ae", train=self.config.pretrain_ae, model=self.config.autoencoder,
@@ -195,7 +210,7 @@ def run_transfer(
         "dataset": {**runs.real.summary(), "recipe": runs.real.provenance},
         "pretrain_dataset": {**runs.sim.summary(), "recipe": runs.sim.provenance},
         "windows": _windows(config, runs),
-        "versions": {"torch": torch.__version__, **runs.real.provenance["versions"]},
+        "versions": {"torch": torch.__version__, **(runs.real.provenance.get("versions") or {})},
         "test_windows": len(first["ekf_only"]["true"]),
         "transfer": table,
         "baselines": baselines,
@@ -218,6 +233,10 @@ def _comparison(per_seed: list[dict[str, Any]], config: TransferConfig, fps: flo
     """Paired differences of test balanced accuracy with 95 % intervals: pretraining against scratch per
     input, the state against images per init, and each cell against the learning-free answers."""
     true = np.asarray(per_seed[0]["ekf_only"]["true"], dtype=np.int64)
+    for seed, reports in enumerate(per_seed):  # pairs only where every model saw the same windows
+        for name, report in reports.items():
+            if not np.array_equal(np.asarray(report["true"], dtype=np.int64), true):
+                raise RuntimeError(f"seed {seed} {name}: scored on other test windows than the rest")
     predictions = {
         name: np.asarray([s[name]["predicted"] for s in per_seed], dtype=np.int64)
         for name in [f"{i}/{n}" for i in INITS for n in INPUTS] + ["ekf_only"]

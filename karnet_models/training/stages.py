@@ -35,7 +35,15 @@ from karnet_models.karnet import Fusion, KARNet, KARNetConfig, Predict
 from karnet_models.losses import reconstruction_loss
 from karnet_models.metrics import ClassWeights
 from karnet_models.quality import mean_train_frame
-from karnet_models.training.config import CONFIG_FILE, DataRef, InitRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.config import (
+    CONFIG_FILE,
+    LAST_CHECKPOINT,
+    DataRef,
+    InitRef,
+    RunConfig,
+    Stage,
+    TrainConfig,
+)
 from karnet_models.training.finetune import init_model
 from karnet_models.training.frozen import feature_network, start_weights
 from karnet_models.training.loop import (
@@ -269,8 +277,10 @@ def train_karnet(
     )  # fmt: skip
     deterministic(train.seed)
     net = KARNet(model)
-    if ae is not None and not resume:
-        load_weights(net.autoencoder, load_checkpoint(ae), ae)
+    parent_ae = ae or (Path(parents["ae"]) if "ae" in parents else None)
+    if parent_ae is not None and not (resume and (out / LAST_CHECKPOINT).is_file()):
+        # a run that starts afresh (a resume stopped before its first last.pt too) starts from --ae
+        load_weights(net.autoencoder, load_checkpoint(parent_ae), parent_ae)
     trained = list(net.parameters())
     if train.freeze_autoencoder:  # the GRU and its two layers learn; the pictures stay the ae run's
         net.frozen_autoencoder = True

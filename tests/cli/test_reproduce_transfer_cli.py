@@ -110,17 +110,30 @@ def test_the_pretrained_cells_start_from_the_sim_runs_and_the_scratch_cells_from
         assert read_run_config(runs / "seed-1" / f"karnet-scratch-{input_}").init is None
 
 
-def test_without_pretrain_data_the_front_view_recipe_is_built_at_the_real_rate(
+def test_without_pretrain_data_the_front_view_recipe_is_built_at_the_real_rate_and_a_rerun_repeats_it(
     real: Path, tmp_path: Path
 ) -> None:
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setitem(profiles.TRANSFER_PROFILES, "quick", dataclasses.replace(MICRO, seeds=1))
-        patch.setattr(recipes, "highway_recipe", lambda profile: SIM)
-        result = runner.invoke(app, ["reproduce", "--data", str(real), "--out", str(tmp_path), "--quick"])
-    assert result.exit_code == 0, result.output
-    results = json.loads((tmp_path / "results.json").read_text())
+    tables = []
+    for _ in range(2):  # the second run reuses OUT/pretrain-data and retrains every run afresh
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setitem(profiles.TRANSFER_PROFILES, "quick", dataclasses.replace(MICRO, seeds=1))
+            patch.setattr(recipes, "highway_recipe", lambda profile: SIM)
+            result = runner.invoke(app, ["reproduce", "--data", str(real), "--out", str(tmp_path), "--quick"])
+        assert result.exit_code == 0, result.output
+        tables.append(json.loads((tmp_path / "results.json").read_text()))
+    results = tables[0]
     assert results["pretrain_recipe"]["view"] == "front" and results["pretrain_recipe"]["camera_hz"] == 10
     assert results["windows"]["pretrain_data"]["karnet_window"] == 6
+    assert "reusing the dataset" in result.output
+    assert [t["transfer"] for t in tables] == [results["transfer"]] * 2  # same arguments, same numbers
+    assert tables[1]["comparison"] == results["comparison"]
+
+
+def test_pretraining_on_the_data_itself_or_writing_into_it_is_refused(real: Path, tmp_path: Path) -> None:
+    code, output = _reproduce(["--data", str(real), "--pretrain-data", str(real), "--out", str(tmp_path)])
+    assert code != 0 and "pretraining would see the test frames" in output
+    code, output = _reproduce(["--data", str(real), "--out", str(real / "out")])
+    assert code == 2 and "lies inside the dataset" in output and not (real / "out").exists()
 
 
 def test_the_sim_rate_follows_the_real_one_where_the_simulator_can_render_it() -> None:

@@ -157,6 +157,28 @@ def test_a_karnet_given_ae_beside_init_takes_its_gru_from_init_and_its_autoencod
     assert any(not torch.equal(autoencoder[k], load_checkpoint(runs["ae"])["model"][k]) for k in autoencoder)
 
 
+def test_a_karnet_resumed_before_its_first_checkpoint_still_starts_from_its_ae(
+    runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "stopped-early"
+    options = registry.KARNetOptions(train=STEPS, ae=runs["ae"], init=runs["k"])
+    _first_weights(monkeypatch, options, runs["real"], out)  # stopped before any step: no last.pt
+    assert (out / "config.json").is_file() and not (out / "last.pt").exists()
+    job = registry.resolve(registry.KARNetOptions(train=STEPS), out, resume=True)
+    seen: dict[str, Any] = {}
+
+    def capture(task: loop.Task, *_: Any, **__: Any) -> None:
+        seen.update({k: v.detach().clone() for k, v in task.model.state_dict().items()})
+        raise _FirstStep
+
+    monkeypatch.setattr(loop, "train_one_epoch", capture)
+    with pytest.raises(_FirstStep):
+        job.run(runs["real"], out, runtime=CPU, resume=True, on_progress=None)
+    autoencoder = load_checkpoint(runs["ae"])["model"]
+    for key, value in autoencoder.items():
+        assert torch.equal(seen[f"autoencoder.{key}"], value), key
+
+
 def test_a_resumed_fine_tuned_run_continues_from_its_own_last_checkpoint(
     runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
