@@ -10,7 +10,8 @@ Here, on any ingested dataset D:
   autoencoder fine-tuned from S's (`--init`), each KARNet's GRU fine-tuned from S's on that autoencoder;
   a classifier (trained on D) on each frozen KARNet, scored on D's test split;
 - beside them the easy answers of the simulated report: the majority class, the previous action, the
-  learning-free state rule, and a classifier on the EKF state alone.
+  learning-free state rule, and classifiers on the EKF state alone and on the latent of the autoencoder
+  trained on D alone.
 
 Windows, horizons and bootstrap blocks are seconds, made frames at each dataset's own camera rate, so a
 10 Hz dashcam drive gets the same spans of time as 20 Hz simulator data. The seed varies the runs on D
@@ -51,6 +52,7 @@ PAIRS = (
     ("pretrained/images_state", "pretrained/images"),
 )
 EASY = ("previous_action", "state_rule")
+LEARNT = ("ekf_only", "latent_only")  # the parts alone: the EKF state, the real data's autoencoder latent
 
 
 def frames(seconds: float, fps: float, least: int = 1) -> int:
@@ -151,7 +153,14 @@ class _Runs:
                 reports[f"{init}/{input_}"] = self._classify(
                     runs / f"classifier-{name}", seed, karnet=karnet, input=ClassifierInput.KARNET
                 )
-        notify(f"seed {seed}: baseline EKF state alone")
+        notify(f"seed {seed}: baselines the EKF state alone and the autoencoder latent alone")
+        reports["latent_only"] = self._classify(
+            runs / "classifier-latent_only",
+            seed,
+            karnet=None,
+            ae=runs / "ae-scratch",
+            input=ClassifierInput.LATENT,
+        )
         reports["ekf_only"] = self._classify(
             runs / "classifier-ekf_only",
             seed,
@@ -201,7 +210,7 @@ def run_transfer(
     baselines = {
         "majority_class": aggregate([s["ekf_only"]["majority_class"] for s in per_seed]),
         **{n: aggregate([s["ekf_only"]["baselines"][n] for s in per_seed]) for n in EASY},
-        "ekf_only": aggregate([_scores(s["ekf_only"]) for s in per_seed]),
+        **{n: aggregate([_scores(s[n]) for s in per_seed]) for n in LEARNT},
     }
     return {
         "seeds": config.seeds,
@@ -239,12 +248,12 @@ def _comparison(per_seed: list[dict[str, Any]], config: TransferConfig, fps: flo
                 raise RuntimeError(f"seed {seed} {name}: scored on other test windows than the rest")
     predictions = {
         name: np.asarray([s[name]["predicted"] for s in per_seed], dtype=np.int64)
-        for name in [f"{i}/{n}" for i in INITS for n in INPUTS] + ["ekf_only"]
+        for name in [f"{i}/{n}" for i in INITS for n in INPUTS] + list(LEARNT)
     }
     for easy in EASY:
         predictions[easy] = np.asarray([s["ekf_only"]["baselines"][easy]["predicted"] for s in per_seed])
     cells = [f"{i}/{n}" for i in INITS for n in INPUTS]
-    pairs = (*PAIRS, *((c, e) for c in cells for e in (*EASY, "ekf_only")))
+    pairs = (*PAIRS, *((c, e) for c in cells for e in (*EASY, *LEARNT)))
     return paired_differences(
         true, predictions, pairs, resamples=config.bootstrap, block=frames(config.bootstrap_block_s, fps)
     )

@@ -18,11 +18,15 @@ from karnet_data.config import canonical_json
 from karnet_data.format.schema import SPLITS
 from karnet_models.experiment.report import BASELINE_ROWS, FIGURES, _pct, rerun_lines
 from karnet_models.experiment.stats import difference_sentence, verdict
-from karnet_models.experiment.transfer import EASY, INITS, INPUTS, PAIRS
+from karnet_models.experiment.transfer import EASY, INITS, INPUTS, LEARNT, PAIRS
 
 INPUT_NAMES = {"images": "images only", "images_state": "images + IMU & GNSS (EKF state)"}
 INIT_NAMES = {"scratch": "trained on the real data alone", "pretrained": "pretrained in the sim, fine-tuned"}
-ROWS = {**BASELINE_ROWS, "ekf_only": "EKF state alone (classifier)"}
+ROWS = {
+    **BASELINE_ROWS,
+    "ekf_only": "EKF state alone (classifier)",
+    "latent_only": "latent of the autoencoder trained on the real data alone (classifier)",
+}
 
 
 def write_transfer_report(results: dict[str, Any], out: Path) -> Path:
@@ -83,9 +87,7 @@ def _against_easy(results: dict[str, Any]) -> list[str]:
     for init in INITS:
         for input_ in INPUTS:
             cell = f"{init}/{input_}"
-            said = [
-                f"{easy} {verdict(results['comparison'][f'{cell}-{easy}'])}" for easy in (*EASY, "ekf_only")
-            ]
+            said = [f"{easy} {verdict(results['comparison'][f'{cell}-{easy}'])}" for easy in (*EASY, *LEARNT)]
             lines.append(f"- {cell}: " + ", ".join(said).replace(" =", " tie"))
     return lines
 

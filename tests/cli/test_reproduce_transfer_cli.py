@@ -79,7 +79,13 @@ def test_results_hold_every_cell_with_mean_and_std_and_the_easy_answers(table: t
             for key in ("accuracy_mean", "accuracy_std", "balanced_accuracy_mean", "balanced_accuracy_std"):
                 assert 0.0 <= cell[key] <= 1.0, (init, input_, key)
             assert len(cell["balanced_accuracy_per_seed"]) == 2
-    assert set(results["baselines"]) == {"majority_class", "previous_action", "state_rule", "ekf_only"}
+    assert set(results["baselines"]) == {
+        "majority_class",
+        "previous_action",
+        "state_rule",
+        "ekf_only",
+        "latent_only",
+    }
     assert "pretrained/images-scratch/images" in results["comparison"]
     assert "report:" in output and (out / "figures" / "transfer.png").is_file()
     report = (out / "report.md").read_text()
