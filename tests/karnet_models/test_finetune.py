@@ -56,7 +56,9 @@ class _FirstStep(Exception):
     pass
 
 
-def _first_weights(monkeypatch: pytest.MonkeyPatch, options: Any, data: Path, out: Path) -> dict[str, Any]:
+def _first_weights(
+    monkeypatch: pytest.MonkeyPatch, options: Any, data: Path, out: Path, resume: bool = False
+) -> dict[str, Any]:
     """The model's state when the loop is about to take its first step (the run is stopped there)."""
     seen: dict[str, Any] = {}
 
@@ -66,7 +68,7 @@ def _first_weights(monkeypatch: pytest.MonkeyPatch, options: Any, data: Path, ou
 
     monkeypatch.setattr(loop, "train_one_epoch", capture)
     with pytest.raises(_FirstStep):
-        _run(options, data, out)
+        _run(options, data, out, resume=resume)
     return seen
 
 
@@ -164,16 +166,7 @@ def test_a_karnet_resumed_before_its_first_checkpoint_still_starts_from_its_ae(
     options = registry.KARNetOptions(train=STEPS, ae=runs["ae"], init=runs["k"])
     _first_weights(monkeypatch, options, runs["real"], out)  # stopped before any step: no last.pt
     assert (out / "config.json").is_file() and not (out / "last.pt").exists()
-    job = registry.resolve(registry.KARNetOptions(train=STEPS), out, resume=True)
-    seen: dict[str, Any] = {}
-
-    def capture(task: loop.Task, *_: Any, **__: Any) -> None:
-        seen.update({k: v.detach().clone() for k, v in task.model.state_dict().items()})
-        raise _FirstStep
-
-    monkeypatch.setattr(loop, "train_one_epoch", capture)
-    with pytest.raises(_FirstStep):
-        job.run(runs["real"], out, runtime=CPU, resume=True, on_progress=None)
+    seen = _first_weights(monkeypatch, registry.KARNetOptions(train=STEPS), runs["real"], out, resume=True)
     autoencoder = load_checkpoint(runs["ae"])["model"]
     for key, value in autoencoder.items():
         assert torch.equal(seen[f"autoencoder.{key}"], value), key
