@@ -215,6 +215,12 @@ def rows_ahead(
     return out
 
 
+def span_frames(seconds: float, fps: float, least: int = 1) -> int:
+    """A span of `seconds` (a window, a horizon) as whole frames at the camera rate `fps`, rounded, at least
+    `least`: unlike an offset (`frame_offsets`) a span need not land on a frame."""
+    return max(least, round(seconds * fps))
+
+
 def frame_offsets(offsets_s: Sequence[float], fps: float, where: str) -> tuple[int, ...]:
     """Seconds from a window's last frame as whole frames at the camera rate `fps`; a WindowError for an
     offset between two frames, naming the nearest ones that are not."""

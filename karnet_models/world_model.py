@@ -36,7 +36,14 @@ from karnet_models.autoencoder import Autoencoder
 from karnet_models.errors import WindowError
 from karnet_models.karnet import KARNet
 from karnet_models.losses import ms_ssim_each
-from karnet_models.windows import FrameIndex, Normaliser, StateForm, WindowDataset, collate_windows
+from karnet_models.windows import (
+    FrameIndex,
+    Normaliser,
+    StateForm,
+    WindowDataset,
+    collate_windows,
+    span_frames,
+)
 
 HORIZONS = (1, 2, 5, 10, 20)  # frames: 50 ms to 1 s at 20 Hz
 CONTEXT = 4  # frames read before the rollout: KARNet's T
@@ -247,7 +254,7 @@ def _frame_interval_s(dataset: Dataset) -> float:
 
 def to_frames(horizons_s: tuple[float, ...], fps: float) -> tuple[int, ...]:
     """Horizons in seconds as frames at `fps` (at least 1 each), in order, without repeats."""
-    frames = sorted({max(1, round(h * fps)) for h in horizons_s})
+    frames = sorted({span_frames(h, fps) for h in horizons_s})
     return tuple(frames)
 
 

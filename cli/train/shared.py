@@ -68,11 +68,12 @@ def in_frames(
     if frames is not None:
         raise typer.BadParameter(f"give {flag} or {flag}-s, not both")
     from karnet_data.format.dataset import open_dataset
+    from karnet_models.windows import span_frames
 
     fps = open_dataset(data).info.fps
     if not fps > 0:
         raise typer.BadParameter(f"{data}: meta/info.json gives no camera rate; give {flag} in frames")
-    return max(least, round(seconds * fps))
+    return span_frames(seconds, fps, least)
 
 
 def runtime(device: DeviceName, workers: int = 0) -> Runtime:

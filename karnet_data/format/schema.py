@@ -129,12 +129,8 @@ def column_details(field: pa.Field) -> dict[str, object]:
     if field.name in _VECTORS:
         components, units = _VECTORS[field.name]
         return row | {"shape": [len(components)], "names": list(components), "unit": list(units)}
-    if field.name == "image":
-        return row | {
-            "shape": None,
-            "names": None,
-            "unit": None,
-        }  # an encoded frame: info.image gives its size
+    if field.name == "image":  # an encoded frame: info.image gives its size
+        return row | {"shape": None, "names": None, "unit": None}
     names = list(_CLASSES[field.name]) if field.name in _CLASSES else None
     return row | {"shape": [], "names": names, "unit": _unit(field.name)}
 

@@ -40,6 +40,7 @@ from karnet_models.experiment.stats import paired_differences
 from karnet_models.karnet import Fusion
 from karnet_models.training.config import InitRef, TrainConfig
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
+from karnet_models.windows import span_frames
 
 INITS = ("scratch", "pretrained")
 INPUTS = ("images", "images_state")
@@ -55,16 +56,13 @@ EASY = ("previous_action", "state_rule")
 LEARNT = ("ekf_only", "latent_only")  # the parts alone: the EKF state, the real data's autoencoder latent
 
 
-def frames(seconds: float, fps: float, least: int = 1) -> int:
-    """`seconds` as whole frames at the camera rate `fps`, at least `least`."""
-    return max(least, round(seconds * fps))
-
-
 def karnet_windows(config: TransferConfig, base: TrainConfig, dataset: Dataset) -> TrainConfig:
     """`base` with the window and horizon of `config` in frames at the dataset's camera rate."""
     fps = _fps(dataset)
-    window = frames(config.window_s, fps, least=2)
-    return dataclasses.replace(base, window=window, horizon=min(frames(config.horizon_s, fps), window - 1))
+    window = span_frames(config.window_s, fps, least=2)
+    return dataclasses.replace(
+        base, window=window, horizon=min(span_frames(config.horizon_s, fps), window - 1)
+    )
 
 
 def refuse_overlap(real: Dataset, sim: Dataset) -> None:
@@ -174,7 +172,7 @@ class _Runs:
         return InitRef(run=str(run), version_id=self.sim.version_id)
 
     def _classify(self, run: Path, seed: int, **options: Any) -> dict[str, Any]:
-        window = frames(self.config.classifier_window_s, _fps(self.real))
+        window = span_frames(self.config.classifier_window_s, _fps(self.real))
         train = dataclasses.replace(self.config.classifier, seed=seed, window=window)
         train_classifier(
             self.data, run, train=train, class_weights=self.config.class_weights, runtime=self.runtime,
@@ -234,7 +232,7 @@ def _windows(config: TransferConfig, runs: _Runs) -> dict[str, Any]:
     for name, dataset in (("data", runs.real), ("pretrain_data", runs.sim)):
         train = karnet_windows(config, config.karnet, dataset)
         out[name] = {"fps": _fps(dataset), "karnet_window": train.window, "karnet_horizon": train.horizon}
-    out["data"]["classifier_window"] = frames(config.classifier_window_s, _fps(runs.real))
+    out["data"]["classifier_window"] = span_frames(config.classifier_window_s, _fps(runs.real))
     return out
 
 
@@ -255,5 +253,5 @@ def _comparison(per_seed: list[dict[str, Any]], config: TransferConfig, fps: flo
     cells = [f"{i}/{n}" for i in INITS for n in INPUTS]
     pairs = (*PAIRS, *((c, e) for c in cells for e in (*EASY, *LEARNT)))
     return paired_differences(
-        true, predictions, pairs, resamples=config.bootstrap, block=frames(config.bootstrap_block_s, fps)
+        true, predictions, pairs, resamples=config.bootstrap, block=span_frames(config.bootstrap_block_s, fps)
     )

@@ -16,10 +16,11 @@ from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, hi
 from karnet_models.autoencoder import AutoencoderConfig, Latent
 from karnet_models.experiment import profiles, recipes
 from karnet_models.experiment.profiles import TRANSFER_QUICK, TransferConfig
-from karnet_models.experiment.transfer import INITS, INPUTS, frames
+from karnet_models.experiment.transfer import INITS, INPUTS
 from karnet_models.losses import Loss
 from karnet_models.training.config import TrainConfig
 from karnet_models.training.run_folder import read_run_config
+from karnet_models.windows import span_frames
 from tests.karnet_data.sim_bag import udacity_like, write_sim_drives
 
 ONE = TrainConfig(epochs=None, max_steps=1, batch_size=2, loss=Loss.MSE)
@@ -147,7 +148,7 @@ def test_the_sim_rate_follows_the_real_one_where_the_simulator_can_render_it() -
         fps: recipes.transfer_recipe("quick", fps).camera_hz for fps in (10.0, 20.0, 25.0, 29.97, 30.0, 15.0)
     }
     assert rates == {10.0: 10, 20.0: 20, 25.0: 25, 29.97: 20, 30.0: 20, 15.0: 20}
-    assert (frames(0.6, 30.0), frames(0.5, 10.0), frames(0.05, 10.0)) == (18, 5, 1)
+    assert (span_frames(0.6, 30.0), span_frames(0.5, 10.0), span_frames(0.05, 10.0)) == (18, 5, 1)
 
 
 def test_misused_flags_are_refused_in_one_line(tmp_path: Path) -> None:
