@@ -311,6 +311,16 @@ Lr = Annotated[
         callback=finite(above=0.0), help="Adam learning rate, decayed by a cosine.", show_default="1e-3"
     ),
 ]
+WeightDecay = Annotated[
+    float | None,
+    typer.Option(
+        "--weight-decay",
+        callback=finite(at_least=0.0),
+        help="Adam's L2 penalty on the head's weights: it keeps a head on a few thousand windows from "
+        "memorising the latents.",
+        show_default="1e-2",
+    ),
+]
 Seed = Annotated[
     int | None,
     typer.Option(min=0, max=MAX_SEED, help="Seed of the weights and the batch order.", show_default="0"),

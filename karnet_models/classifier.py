@@ -1,7 +1,8 @@
 """The action classifier: an MLP from frozen features of a window to the nine action classes.
 
 Inputs (`ClassifierInput`, karnet_models.features): `karnet`, the paper's `[l̂_{t+1}, l_t]` from a frozen
-KARNet (the prediction after the window's last frame, and that frame's latent); `latent`, the autoencoder
+KARNet (the prediction after the window's last frame, and that frame's latent), and the window's states
+where the KARNet fuses them (read also by a state-alone branch, see `ActionClassifier`); `latent`, the autoencoder
 latent l_t alone; `ekf`, the normalised EKF states of the window alone (T x [s^c, s^p], in the run's
 state form). The last two are baselines.
 
@@ -20,7 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from karnet_data.format.schema import NUM_CLASSES
-from karnet_models.features import FeatureInput, FrozenFeatures, feature_width, robust_scaling
+from karnet_models.features import FeatureInput, FrozenFeatures, feature_width, robust_scaling, sees_state
 from karnet_models.karnet import KARNet, KARNetConfig
 from karnet_models.metrics import ClassWeights
 
@@ -42,8 +43,29 @@ def in_features(kind: ClassifierInput, karnet: KARNetConfig | None, window: int,
     return feature_width(kind, karnet, window, state_dim)
 
 
+def state_width(config: ClassifierConfig) -> int:
+    """How many of a `karnet` head's features are the fused window's states (0 where the KARNet fuses
+    none, and for the `ekf` and `latent` inputs): the trailing T x [s^c, s^p] of `features.with_state`."""
+    if config.input is not ClassifierInput.KARNET or config.karnet is None or not sees_state(config.karnet):
+        return 0
+    return config.in_features - 2 * config.karnet.autoencoder.latent_dim
+
+
+def _mlp(widths: tuple[int, ...]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for w_in, w_out in itertools.pairwise(widths[:-1]):
+        layers += [nn.Linear(w_in, w_out), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers, nn.Linear(widths[-2], widths[-1]))
+
+
 class ActionClassifier(nn.Module):
-    """`features` (frozen, always in eval mode) feeding the trainable MLP `head`."""
+    """`features` (frozen, always in eval mode) feeding the trainable MLP `head`.
+
+    On a KARNet that fuses the state, a second MLP `state_head` reads the window's states alone and the
+    logits are its output plus `head`'s over every feature, `head`'s last layer starting at zero: the
+    head starts as the state-alone model and the images add what the state cannot say, instead of the
+    latents' 256 numbers drowning the state's 32 (results/standard's features, weight decay 1e-2, 3
+    seeds: early fusion 0.72 -> 0.76 balanced, the state alone 0.76)."""
 
     def __init__(self, config: ClassifierConfig) -> None:
         super().__init__()
@@ -51,11 +73,14 @@ class ActionClassifier(nn.Module):
         self.features = KARNet(config.karnet) if config.karnet is not None else None
         if self.features is not None:
             self.features.requires_grad_(False)
-        widths = (config.in_features, *config.hidden)
-        layers: list[nn.Module] = []
-        for w_in, w_out in itertools.pairwise(widths):
-            layers += [nn.Linear(w_in, w_out), nn.ReLU(inplace=True)]
-        self.head = nn.Sequential(*layers, nn.Linear(widths[-1], config.num_classes))
+        self.head = _mlp((config.in_features, *config.hidden, config.num_classes))
+        self.states = state_width(config)
+        self.state_head = _mlp((self.states, *config.hidden, config.num_classes)) if self.states else None
+        if self.state_head is not None:
+            last = self.head[-1]
+            assert isinstance(last, nn.Linear)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
         self.feature_mean: Tensor
         self.feature_std: Tensor
         self.register_buffer("feature_mean", torch.zeros(config.in_features))
@@ -83,7 +108,10 @@ class ActionClassifier(nn.Module):
 
     def classify(self, features: Tensor) -> Tensor:
         """(B, F) features from `extract` -> (B, classes) logits."""
-        logits: Tensor = self.head((features - self.feature_mean) / self.feature_std)
+        scaled = (features - self.feature_mean) / self.feature_std
+        logits: Tensor = self.head(scaled)
+        if self.state_head is not None:
+            logits = logits + self.state_head(scaled[:, -self.states :])
         return logits
 
     def forward(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:

@@ -2,7 +2,9 @@
 from, computed from a frozen network once per split and cached in the run folder.
 
 `FeatureInput` says what they are: `karnet`, the paper's `[l̂_{t+1}, l_t]` of a frozen KARNet (the
-prediction after the window's last frame, and that frame's latent); `latent`, its autoencoder's l_t
+prediction after the window's last frame, and that frame's latent), followed where the KARNet fuses the
+state by the window's normalised states it fused (T x [s^c, s^p], the `ekf` features: a head then holds
+every input of its state-alone baseline, the rate of change included); `latent`, its autoencoder's l_t
 alone; `ekf`, the window's normalised EKF states (T x [s^c, s^p]). `FrozenFeatures` pairs the input with
 the frozen KARNet a head holds (None for `ekf`); it knows nothing of the head's class.
 
@@ -55,7 +57,7 @@ from karnet_models.windows import (
 log = logging.getLogger(__name__)
 
 FEATURES_PATTERN = "features-{split}.pt"
-FEATURES_FORMAT = 2  # 2: fused modes' features hold the state beside the latents
+FEATURES_FORMAT = 3  # 2: fused modes' features hold the last state beside the latents; 3: the window's
 
 
 class FeatureInput(enum.StrEnum):
@@ -68,14 +70,15 @@ def feature_width(
     kind: FeatureInput, karnet: KARNetConfig | None, window: int, state_dim: int = STATE_DIM
 ) -> int:
     """Features per window: T x [s^c, s^p] for `ekf`, one latent for `latent`, and for `karnet` two
-    latents, plus [s^c_t, s^p_t] where the KARNet fuses the state (`sees_state`)."""
+    latents, plus the window's T x [s^c, s^p] where the KARNet fuses the state (`sees_state`)."""
+    states = window * 2 * state_dim
     if kind is FeatureInput.EKF:
-        return window * 2 * state_dim
+        return states
     config = karnet or KARNetConfig()
     latent = config.autoencoder.latent_dim
     if kind is FeatureInput.LATENT:
         return latent
-    return 2 * latent + (2 * state_dim if sees_state(config) else 0)
+    return 2 * latent + (states if sees_state(config) else 0)
 
 
 def sees_state(karnet: KARNetConfig) -> bool:
@@ -117,7 +120,7 @@ class FrozenFeatures:
         predicted = self.network.predict_latents(latents, state_c, state_p)
         return with_state(
             torch.cat([predicted[:, -1], latents[:, -1]], dim=-1), state_c, state_p, self.network.config
-        )  # (B, 2L [+ 2S]): [l̂_{t+1}, l_t (, s^c_t, s^p_t)]
+        )  # (B, 2L [+ T 2S]): [l̂_{t+1}, l_t (, T x [s^c, s^p])]
 
 
 @dataclass(frozen=True)
@@ -187,11 +190,14 @@ def compute(
 
 
 def with_state(features: Tensor, state_c: Tensor, state_p: Tensor, karnet: KARNetConfig) -> Tensor:
-    """`features` with the last frame's normalised [s^c_t, s^p_t] beside them where the KARNet fuses the
-    state: the head then sees what the model fused, not only what survives in a 64-px frame ahead."""
+    """`features` with the window's normalised states beside them (T x [s^c, s^p], laid out as the `ekf`
+    features) where the KARNet fuses the state: the head then sees what the model fused, not only what
+    survives in a 64-px frame ahead. The whole window, not its last state: the action is a change of
+    speed and heading, which one state cannot show (on results/standard's features a head on the last
+    state scored 0.58 balanced, on the window 0.67, the states alone 0.72)."""
     if not sees_state(karnet):
         return features
-    return torch.cat([features, state_c[:, -1].float(), state_p[:, -1].float()], dim=-1)
+    return torch.cat([features, torch.cat([state_c, state_p], dim=-1).flatten(1).float()], dim=-1)
 
 
 def weights_digest(module: nn.Module | None) -> str:

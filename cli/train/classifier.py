@@ -22,6 +22,7 @@ from ..options import (
     Resume,
     RunOut,
     Seed,
+    WeightDecay,
     Window,
     WindowS,
 )
@@ -93,6 +94,7 @@ def train_classifier(
     max_steps: MaxSteps = None,
     batch_size: BatchSize = None,
     lr: Lr = None,
+    weight_decay: WeightDecay = None,
     seed: Seed = None,
     window: Window = None,
     window_s: WindowS = None,
@@ -102,9 +104,10 @@ def train_classifier(
     resume: Resume = False,
     init: InitOpt = None,
 ) -> None:
-    """Train the 9-class action classifier (MLP 256-128-128-64-9) on a frozen KARNet.
+    """Train the 9-class action classifier (MLP 128-128-64-9) on a frozen KARNet.
 
-    Its features are computed once per split from the frozen network and cached in --out
+    It reads [l̂_{t+1}, l_t] and, where the KARNet fuses the state, the window's states it fused (with a
+    second MLP on those states alone, whose logits the first adds to). Its features are computed once per split from the frozen network and cached in --out
     (features-SPLIT.pt), so each step trains only the head; best.pt keeps the best validation balanced
     accuracy.
     """
@@ -117,7 +120,7 @@ def train_classifier(
     options = registry.ClassifierOptions(
         train=registry.TrainOptions(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
-            checkpoint_every=checkpoint_every, eval_every=eval_every,
+            checkpoint_every=checkpoint_every, eval_every=eval_every, weight_decay=weight_decay,
         ),
         karnet=karnet, ae=ae, input=given(input, ClassifierInput), state=given(state, StateForm),
         class_weights=given(class_weights, ClassWeights), label_ahead_s=label_ahead_s, init=init,

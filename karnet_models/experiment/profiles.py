@@ -7,7 +7,7 @@
   a CPU; KARNet and the classifiers as in the paper otherwise.
 
 Every profile trains the classifier head as the paper does (MLP 128-128-64-9, Adam 1e-3, batches of 64)
-for 3,000 steps on frozen features, validating every 100 and keeping the best validation balanced
+for 3,000 steps on frozen features (with weight decay 1e-2: `HEAD_WEIGHT_DECAY`), validating every 100 and keeping the best validation balanced
 accuracy, with class-balanced cross-entropy. The fusion comparison runs with both state forms; `ego`
 comes first and is the one `fusion.<mode>` reports, because it is the form that carries the signal
 (the paper's world-frame [p, v] does not generalise across drives that start at different places).
@@ -29,14 +29,16 @@ from karnet_models.autoencoder import AutoencoderConfig, Latent
 from karnet_models.karnet import Fusion
 from karnet_models.losses import Loss
 from karnet_models.metrics import ClassWeights
-from karnet_models.training.config import TrainConfig
+from karnet_models.training.config import HEAD_WEIGHT_DECAY, TrainConfig
 from karnet_models.windows import StateForm
 from karnet_models.world_model import HORIZONS
 
 # torch threads of `karnet reproduce`: these models are small, and on a 2-core machine shared with anything
 # else two threads wait at every op for the one that was descheduled (an AE step: 2.5 s with 2, 0.15 s with 1).
 THREADS = 1
-CLASSIFIER = TrainConfig(epochs=None, max_steps=3000, batch_size=64, lr=1e-3, eval_every=100)
+CLASSIFIER = TrainConfig(
+    epochs=None, max_steps=3000, batch_size=64, lr=1e-3, eval_every=100, weight_decay=HEAD_WEIGHT_DECAY
+)
 CPU_AUTOENCODER = AutoencoderConfig(widths=(16, 32, 64, 64), latent=Latent.SPATIAL)
 
 

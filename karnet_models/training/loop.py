@@ -324,7 +324,7 @@ def fit(
         bucket=config.bucket_row_groups,
     )
     total = planned_steps(config, len(train_batches))
-    optimizer = torch.optim.Adam(task.parameters, lr=config.lr)
+    optimizer = torch.optim.Adam(task.parameters, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total, eta_min=config.lr_final)
     pos = Position()
     if checkpoint is not None:

@@ -26,7 +26,7 @@ from karnet_models.driving.waypoints import WaypointNet
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig, Predict
 from karnet_models.losses import Loss
 from karnet_models.metrics import ClassWeights
-from karnet_models.training.config import InitRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.config import HEAD_WEIGHT_DECAY, InitRef, RunConfig, Stage, TrainConfig
 from karnet_models.training.finetune import init_run
 from karnet_models.training.loop import FitResult, ProgressFn
 from karnet_models.training.run_folder import resumed_config
@@ -79,6 +79,7 @@ class TrainOptions:
     freeze_autoencoder: bool | None = None
     reconstruction_weight: float | None = None
     latent_loss: bool | None = None
+    weight_decay: float | None = None
 
     def resolve(self, recorded: TrainConfig | None) -> TrainConfig:
         given: dict[str, Any] = {
@@ -244,8 +245,11 @@ class ClassifierOptions:
     def resolve(self, recorded: RunConfig | None) -> ClassifierJob:
         init, based = _start(self.init, recorded, self.stage)
         base = based.model_of(ClassifierConfig) if based is not None else ClassifierConfig()
+        train = _train(self.train, recorded)
+        if recorded is None and self.train.weight_decay is None:
+            train = dataclasses.replace(train, weight_decay=HEAD_WEIGHT_DECAY)
         return ClassifierJob(
-            train=_train(self.train, recorded),
+            train=train,
             karnet=self.karnet,
             ae=self.ae,
             input=self.input if self.input is not None else base.input,

@@ -107,7 +107,7 @@ def test_late_fusion_feeds_the_predicted_state_after_the_gru() -> None:
 @pytest.mark.parametrize(
     ("kind", "features", "parameters"),
     [
-        ("karnet", 264, 59_273),  # early fusion: [l̂_{t+1}, l_t] and the fused state [s^c_t, s^p_t]
+        ("karnet", 288, 62_345),  # early fusion: [l̂_{t+1}, l_t] and the fused window's 4 x [s^c, s^p]
         ("karnet-none", 256, 58_249),  # no state fused: [l̂_{t+1}, l_t]
         ("latent", 128, 41_865),
         ("ekf", 32, 29_577),
@@ -127,6 +127,24 @@ def test_classifier_head_is_an_mlp_from_its_input_through_128_128_64_to_9(
     assert count_parameters(model.head) == parameters
     logits = model(torch.rand(5, 4, 1, 16, 16), torch.randn(5, 4, 4), torch.randn(5, 4, 4))
     assert logits.shape == (5, 9)
+    # a state-alone branch only where the KARNet fuses the state, as large as the `ekf` head
+    assert (model.state_head is not None) == (kind == "karnet")
+    if model.state_head is not None:
+        assert count_parameters(model.state_head) == 29_577
+
+
+def test_fused_classifier_starts_as_its_state_alone_branch() -> None:
+    """The head over every feature starts at zero: the first logits are the state branch's, whatever the
+    latents, and the state branch reads the trailing window of states (the `ekf` features)."""
+    karnet = KARNetConfig(autoencoder=AutoencoderConfig(widths=(2, 4)), fusion=Fusion.LATE)
+    width = in_features(ClassifierInput.KARNET, karnet, window=4)
+    model = ActionClassifier(ClassifierConfig(in_features=width, karnet=karnet))
+    assert model.state_head is not None
+    features = torch.randn(6, width)
+    other_latents = features.clone()
+    other_latents[:, :256] = torch.randn(6, 256)
+    torch.testing.assert_close(model.classify(features), model.state_head(features[:, 256:]))
+    torch.testing.assert_close(model.classify(other_latents), model.classify(features))
 
 
 def test_classifier_keeps_its_karnet_frozen_and_in_eval_mode() -> None:
