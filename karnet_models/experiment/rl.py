@@ -8,7 +8,9 @@ drives to in the environment, whose transitions are the replay buffer's first on
 `critic_warmup` steps (the actor's parameters take no gradient) before both learn. SB3 chooses random actions
 before `learning_starts`; that is 0 here, so exploration is the actor plus Gaussian noise from the start.
 
-OUT holds model.zip (the agent), last.zip + replay.pkl (what `--resume` continues from), monitor.csv
+OUT holds model.zip (the agent), last.zip + replay.pkl + env_rng.json (what `--resume` continues from:
+the agent, its replay buffer, and where the draw of training episodes stood; the episode under way at the
+checkpoint is not resumed, the next one is drawn), monitor.csv
 (each training episode's reward, length and reward terms), tb/ (TensorBoard, when installed) and
 rl.json: the config, the evaluation of the imitation policy ("before") and of the agent ("after") on
 held-out episodes (eval-drive's seeds, checked disjoint from the dataset's), with intervals.
@@ -57,6 +59,7 @@ from karnet_models.windows import FrameIndex
 log = logging.getLogger(__name__)
 
 RESULTS_FILE = "rl.json"
+ENV_RNG_FILE = "env_rng.json"  # the training episodes' generator at the last checkpoint
 Progress = Callable[[int, int], None]  # (step, total)
 
 
@@ -86,11 +89,13 @@ def train_rl(
     if resume and (out / "last.zip").is_file():
         model = _algo(config.algo).load(out / "last.zip", env=monitored, device=torch_device)
         model.load_replay_buffer(out / "replay.pkl")
+        if (out / ENV_RNG_FILE).is_file():  # SB3 resets its env unseeded after a load: this generator stays
+            env.restore_rng(json.loads((out / ENV_RNG_FILE).read_text()))
     else:
         model = _agent(config, monitored, out, torch_device)
         _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
     model.learn(  # a resumed run learns what is left of `steps` (SB3 adds the steps already done)
-        total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps, callback=_callbacks(config, out, progress),
+        total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps, callback=_callbacks(config, out, env, progress),
         reset_num_timesteps=not resume, tb_log_name="rl",
     )  # fmt: skip
     model.save(out / "model.zip")
@@ -211,7 +216,7 @@ def _dataset_pairs(net: WaypointNet, run: RunConfig, out: Path) -> tuple[list[Ve
     return list(z), actions
 
 
-def _callbacks(config: RlConfig, out: Path, progress: Progress | None) -> Any:
+def _callbacks(config: RlConfig, out: Path, env: DriveEnv, progress: Progress | None) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Steps(BaseCallback):
@@ -225,6 +230,7 @@ def _callbacks(config: RlConfig, out: Path, progress: Progress | None) -> Any:
             if done % config.checkpoint_every == 0:
                 model.save(out / "last.zip")
                 model.save_replay_buffer(out / "replay.pkl")
+                write_text_atomically(out / ENV_RNG_FILE, json.dumps(env.rng_state()) + "\n")
             if progress is not None:
                 progress(done, config.steps)
             return True

@@ -37,7 +37,7 @@ def test_train_rl_learns_200_steps_and_scores_the_agent_beside_its_imitation_sta
         assert low <= r["reward_mean"] <= high and 0.0 <= r["route_completion_mean"] <= 1.0
         assert {"collision_mean", "v_lon_mean", "out_mean", "lateral_mean"} <= set(r)
     assert brief["route_completion_before_mean"] == brief["before"]["route_completion_mean"]
-    for name in ("model.zip", "last.zip", "replay.pkl", "monitor.csv", "rl.json"):
+    for name in ("model.zip", "last.zip", "replay.pkl", "env_rng.json", "monitor.csv", "rl.json"):
         assert (out / name).is_file(), name
     with (out / "monitor.csv").open() as f:
         rows = list(csv.DictReader(line for line in f if not line.startswith("#")))

@@ -44,8 +44,10 @@ def test_an_episode_runs_to_its_time_limit_with_every_reward_term(env: DriveEnv)
     first, _ = env.reset(seed=3)
     assert first.shape == env.observation_space.shape and first.dtype == np.float32
     rewards, steps, truncated, terminated = [], 0, False, False
+    obs, before_t = first, env.observation.t_ns[-1]
     while not (truncated or terminated):
-        _, reward, terminated, truncated, step_info = env.step(
+        previous, before_t = obs, env.observation.t_ns[-1]
+        obs, reward, terminated, truncated, step_info = env.step(
             unscaled_action(np.array([[5.0, 0.0], [10.0, 0.0]]), 6.0)
         )
         terms = step_info["reward_terms"]
@@ -55,8 +57,20 @@ def test_an_episode_runs_to_its_time_limit_with_every_reward_term(env: DriveEnv)
         steps += 1
     assert steps <= 21  # 1 s at 20 decisions per second
     assert "episode_result" in step_info
+    # the last observation is the state the episode ended in, seen later than the one before it
+    assert env.observation.t_ns[-1] > before_t and not np.array_equal(obs, previous)
     again, _ = env.reset(seed=3)
     np.testing.assert_array_equal(again, first)  # the same seed, the same episode
+
+
+def test_a_restored_generator_draws_the_training_episodes_that_followed(env: DriveEnv) -> None:
+    """`train rl --resume` restores the draw of training episodes (env_rng.json), not a fresh one."""
+    env.reset(seed=11)
+    saved = env.rng_state()
+    following = [env.reset()[1]["episode_seed"] for _ in range(2)]
+    env.reset(seed=12)  # elsewhere in the stream
+    env.restore_rng(saved)
+    assert [env.reset()[1]["episode_seed"] for _ in range(2)] == following
 
 
 def test_the_paper_reward_penalises_a_crash_leaving_the_road_and_speeding() -> None:

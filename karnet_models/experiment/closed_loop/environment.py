@@ -182,6 +182,7 @@ class _Episode:
         self.logged: list[tuple[int, ImageArray, FloatArray]] = []
         self.expert_decision: Decision | None = None
         self.lane = 0
+        self.ended_at: int | None = None  # set when `steps` returns
 
     def run(self) -> EpisodeResult:
         """The episode under `self.policy`: each observation `steps` yields answered by its control."""
@@ -240,6 +241,7 @@ class _Episode:
                 distance += float(np.hypot(*(ego.position - state[:2])))
             if ego.crashed or not ego.on_road or distance >= self.config.route_m:
                 break
+        self.ended_at = k + 1  # the step whose state the last one led to: `final_observation`'s
         driven_s = max(k + 1 - warmup, 0) * self.dt_s
         path = np.array(self.log, np.float64).reshape(-1, 7)[warmup :: self.every, :2]
         return EpisodeResult(
@@ -252,6 +254,19 @@ class _Episode:
             duration_s=driven_s,
             path=path,
         )
+
+    def final_observation(self) -> Observation:
+        """What the car sees where the episode ended (a crash, off the road, the route's end, the time
+        limit), sensed and rendered as every other frame: an RL transition's next observation must be the
+        state its action led to, which the generator, having returned, never yields. The window's last
+        frame follows the one before it by less than a decision period where the end fell between two."""
+        if self.ended_at is None:
+            raise RuntimeError("the episode has not ended")
+        k, ego = self.ended_at, self.ego
+        self._sense(k, [*ego.position, ego.heading, ego.speed])
+        self._observe(k)
+        self._ask_expert()
+        return self._observation(k)
 
     def _observe(self, k: int) -> None:
         """Render frame k into the window with what is known at its time."""

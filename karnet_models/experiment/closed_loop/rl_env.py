@@ -15,7 +15,8 @@ the models' library never imports it.
   and r_lat = -|alpha| v^2 (the paper writes alpha v^2; as a penalty on lateral load it is negative).
   Each term is in `info["reward_terms"]`;
 - termination: a collision or leaving the road (the paper's out of lane) ends the episode; the route's
-  end or the time limit truncate it.
+  end or the time limit truncate it. The last step's observation is the state the episode ended in
+  (`_Episode.final_observation`), what a truncated transition bootstraps from.
 
 Each reset draws the episode's seed from the environment's generator (`reset(seed=...)`), through a
 stream of its own (`RL_STREAM`), so no training episode is an evaluation episode of `eval-drive`; an
@@ -192,6 +193,7 @@ class DriveEnv(gym.Env[Vector, Vector]):
             self._obs = self._steps.send(Control(steering, accel))
         except StopIteration as stop:
             done = stop.value
+            self._obs = self._episode.final_observation()  # not the one before: the state it led to
         ego = self._episode.ego
         norm = float(np.hypot(*heading))
         v_lon = float(ego.speed) * float(heading[0]) / norm if norm > 1e-6 and math.isfinite(norm) else 0.0
@@ -213,6 +215,16 @@ class DriveEnv(gym.Env[Vector, Vector]):
             done is not None and not terminated,
             info,
         )
+
+    def rng_state(self) -> dict[str, Any]:
+        """The state of the generator the training episodes' seeds are drawn from (JSON-ready)."""
+        return dict(self.np_random.bit_generator.state)
+
+    def restore_rng(self, state: dict[str, Any]) -> None:
+        """Draw the next training episodes where `rng_state` left off (a resumed run), not afresh."""
+        generator = np.random.Generator(np.random.PCG64())
+        generator.bit_generator.state = state
+        self.np_random = generator
 
     @property
     def observation(self) -> Observation:
