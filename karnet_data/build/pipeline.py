@@ -105,11 +105,12 @@ def build_dataset(
         ids = [d.drive_id for d in drives]
         if ids != sorted(ids) or len(set(ids)) != len(ids):
             raise SourceError(f"source {source.name!r} must yield unique drives sorted by id, got {ids}")
-        plan = plan_splits(ids, config.split)  # episode splits are assigned once the classes are known
+        train_only = [bool(getattr(d, "train_only", False)) for d in drives]  # DAgger's recorded drives
+        plan = plan_splits(ids, config.split, train_only)  # episode splits: once the classes are known
         workers = 1 if len(drives) == 1 else max(1, min(workers, len(drives)))
         threads = threads or (1 if ray is not None else threads_per_worker(workers))
         summaries = _run_episodes(drives, plan, config, tmp, (workers, threads), progress, ray)
-        summaries = assign_splits(summaries, plan, config, tmp)  # provisional episodes to their split
+        summaries = assign_splits(summaries, plan, config, tmp, train_only)  # provisional ones to their split
         kept = [s for s in summaries if s.frames > 0]
         if not kept:
             raise SourceError(
@@ -120,7 +121,8 @@ def build_dataset(
             log.warning("episode %s has no frames after alignment; left out", empty.drive_id)
         described = {"name": source.name, **source.describe()}
         provenance = _provenance(described, config)
-        info = _info(kept, config, source=str(described["name"]), recipe_id=provenance.recipe_id)
+        split = sum(s.frames > 0 and not t for s, t in zip(summaries, train_only, strict=True))
+        info = _info(kept, config, source=str(described["name"]), recipe_id=provenance.recipe_id, split=split)
         write_meta(tmp, _stats(kept), info, provenance, _episodes(kept))
         manifest = write_card_and_manifest(tmp)  # last: they hash the rest
         claim.commit(tmp)
@@ -265,8 +267,9 @@ def _column(moments: Moments) -> ColumnStats:
 
 
 def _info(
-    episodes: list[EpisodeSummary], config: IngestConfig, *, source: str, recipe_id: str
+    episodes: list[EpisodeSummary], config: IngestConfig, *, source: str, recipe_id: str, split: int
 ) -> DatasetInfo:
+    """info.json's record; `split`: the episodes that took part in the split (not the train-only ones)."""
     histogram = {
         s: tuple(sum(e.class_histogram[s][c] for e in episodes) for c in range(NUM_CLASSES)) for s in SPLITS
     }
@@ -288,7 +291,7 @@ def _info(
         fps=_fps(episodes),
         image=ImageInfo(height=size, width=size, channels=1, codec=image.codec, resize=image.resize),
         schema=schema_table(),
-        split_method=split_method(len(episodes), config.split),
+        split_method=split_method(split, config.split),
         splits=splits,
         class_table=class_table(),
         class_histogram=histogram,

@@ -10,7 +10,7 @@ that survive are then known, and the encoded images stream from the pool (at mos
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -305,18 +305,24 @@ def _ekf_summary(ekf: EkfResult, rows: Rows, written: np.ndarray) -> EkfSummary:
 
 
 def assign_splits(
-    summaries: list[EpisodeSummary], plan: list[str], config: IngestConfig, root: Path
+    summaries: list[EpisodeSummary],
+    plan: list[str],
+    config: IngestConfig,
+    root: Path,
+    train_only: Sequence[bool] = (),
 ) -> list[EpisodeSummary]:
     """The episode splits, once every episode's classes are known (`splits.assign_episodes`).
 
     Episodes planned PROVISIONAL were written as train; the shard of each that goes to validation or
     test is written at its split's path with the split column replaced (`frame_rows.move_to_split`:
     the bytes of a direct write, a shard's bytes depending only on its rows), and its summary follows.
-    Episodes without frames take no part; a time-block plan passes through unchanged.
+    Episodes without frames take no part, nor `train_only` ones (they stay train: `splits.plan_splits`);
+    a time-block plan passes through unchanged.
     """
+    only = list(train_only) or [False] * len(summaries)
     if any(p != PROVISIONAL for p in plan):
         return summaries
-    kept = [i for i, s in enumerate(summaries) if s.frames > 0]
+    kept = [i for i, s in enumerate(summaries) if s.frames > 0 and not only[i]]
     names = assign_episodes([summaries[i].class_histogram[PROVISIONAL] for i in kept], config.split)
     out = list(summaries)
     for i, name in zip(kept, names, strict=True):

@@ -57,10 +57,16 @@ def split_method(episodes: int, config: SplitConfig) -> str:
     return f"episodes_{config.method}"
 
 
-def plan_splits(drive_ids: list[str], config: SplitConfig) -> list[str]:
-    """Per drive (in the given sorted order): TIME_BLOCKS, or PROVISIONAL until `assign_episodes`."""
-    plan = TIME_BLOCKS if split_method(len(drive_ids), config) == TIME_BLOCKS else PROVISIONAL
-    return [plan] * len(drive_ids)
+def plan_splits(drive_ids: list[str], config: SplitConfig, train_only: Sequence[bool] = ()) -> list[str]:
+    """Per drive (in the given sorted order): TIME_BLOCKS, or PROVISIONAL until `assign_episodes`.
+
+    A drive marked `train_only` (a DAgger round's recorded drive) is written as train and takes no part:
+    the method is chosen, and the others split, as if it were absent, so the base episodes keep the
+    splits of the base dataset and no learner's drive reaches validation or test."""
+    only = list(train_only) or [False] * len(drive_ids)
+    split = sum(not t for t in only)
+    plan = TIME_BLOCKS if split_method(split, config) == TIME_BLOCKS else PROVISIONAL
+    return [PROVISIONAL if t else plan for t in only]
 
 
 def assign_episodes(histograms: Sequence[Sequence[int]], config: SplitConfig) -> list[str]:

@@ -6,7 +6,8 @@ cloning); each round r then drives the current policy in the closed loop, mixed 
 decision the expert's control with probability beta_r = expert_share * decay^(r-1)), records every
 drive with the shadow expert's labels from the states reached (`sources.highway.drive_log`), builds the
 aggregate dataset (base episodes + every log so far: `sources.highway.dagger`, a new dataset version
-whose card names each log's round, seed and policy), retrains the waypoint network on it from scratch
+whose card names each log's round, seed and policy; the logs are train only, the base episodes keep the
+base dataset's splits, so every round validates on the same frames), retrains the waypoint network on it from scratch
 with the same budget, and scores it on held-out evaluation episodes.
 
 The KARNet stays frozen (the one `--karnet` names): DAgger trains what drives. Seeds: the rounds' drives

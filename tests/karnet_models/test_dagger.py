@@ -21,6 +21,7 @@ from karnet_data.sources.highway.rollout import (
     highway_ingest_config,
     recipe_seeds,
 )
+from karnet_data.stages.splits import PROVISIONAL, TIME_BLOCKS, SplitConfig, plan_splits
 from karnet_models.experiment.closed_loop.environment import DriveConfig, logged_episode
 from karnet_models.experiment.closed_loop.episodes import train_seeds
 from karnet_models.experiment.closed_loop.policies import StraightPolicy
@@ -89,6 +90,30 @@ def test_the_aggregate_holds_the_base_episodes_and_the_logged_drive(dagger_data:
     logged = ds.recipe.source["files"][0]
     assert (logged["round"], logged["seed"], logged["name"]) == (1, 11, "round-01-drive-000.parquet")
     assert train_seeds(ds) == [*recipe_seeds(BASE), 11]  # evaluation seeds are checked against all
+
+
+def test_the_logged_drive_trains_and_the_base_episodes_keep_their_splits(
+    dagger_data: Path, tmp_path: Path
+) -> None:
+    """A learner's drive is training data only; the base episodes split as in the base dataset, so every
+    round validates and tests on the same frames (3 episodes: time blocks, as the base's)."""
+    rows = {row.episode_id: dict(row.split_frames) for row in open_dataset(dagger_data).episode_rows()}
+    logged = rows.pop("racetrack-s0-r01-e0000")
+    assert logged["train"] > 0 and logged["validation"] == logged["test"] == 0
+    base = {
+        row.episode_id: dict(row.split_frames) for row in open_dataset(tiny_base(tmp_path)).episode_rows()
+    }
+    assert rows == base
+    assert open_dataset(dagger_data).info.split_method == "time_blocks"
+
+
+def test_train_only_drives_take_no_part_in_the_episode_split() -> None:
+    config = SplitConfig(min_episodes_for_episode_split=3)
+    ids = [f"e{i}" for i in range(4)]
+    assert plan_splits(ids[:2], config) == [TIME_BLOCKS, TIME_BLOCKS]  # 2 episodes: too few
+    # the same 2 beside 2 train-only drives: still too few to split by episode; the drives are train
+    assert plan_splits(ids, config, [False, True, False, True]) == [TIME_BLOCKS, PROVISIONAL, TIME_BLOCKS,
+                                                                    PROVISIONAL]  # fmt: skip
 
 
 def test_the_aggregate_verifies_and_rebuilds_from_its_logs(dagger_data: Path) -> None:

@@ -73,7 +73,11 @@ class LoggedEpisode:
 
 
 class LoggedDrive(HighwayDrive):
-    """One drive log as a drive of the pipeline: its trajectory, frames, the expert's labels."""
+    """One drive log as a drive of the pipeline: its trajectory, frames, the expert's labels. It is
+    `train_only` (`stages.splits.plan_splits`): a learner's drive is training data, and the base episodes
+    keep the validation and test splits of the base dataset, so every round is scored on the same ones."""
+
+    train_only = True
 
     def __init__(self, config: HighwayConfig, index: int, episode: LoggedEpisode) -> None:
         super().__init__(config, index, episode.seed)
