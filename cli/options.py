@@ -318,7 +318,7 @@ WeightDecay = Annotated[
         callback=finite(at_least=0.0),
         help="Adam's L2 penalty on the head's weights: it keeps a head on a few thousand windows from "
         "memorising the latents.",
-        show_default="1e-2",
+        show_default="0.01",
     ),
 ]
 Seed = Annotated[

@@ -92,6 +92,12 @@ class ActionClassifier(nn.Module):
         self.feature_mean.copy_(mean)
         self.feature_std.copy_(std)
 
+    def head_parameters(self) -> list[nn.Parameter]:
+        """What training moves: the MLP over every feature and the state-alone branch (the frozen network
+        stays as it is)."""
+        branch = list(self.state_head.parameters()) if self.state_head is not None else []
+        return [*self.head.parameters(), *branch]
+
     def train(self, mode: bool = True) -> ActionClassifier:
         super().train(mode)
         if self.features is not None:

@@ -106,7 +106,7 @@ def train_classifier(
 ) -> None:
     """Train the 9-class action classifier (MLP 128-128-64-9) on a frozen KARNet.
 
-    It reads [l̂_{t+1}, l_t] and, where the KARNet fuses the state, the window's states it fused (with a
+    It reads \\[predicted next latent, latent] and, where the KARNet fuses the state, the window's states it fused (with a
     second MLP on those states alone, whose logits the first adds to). Its features are computed once per split from the frozen network and cached in --out
     (features-SPLIT.pt), so each step trains only the head; best.pt keeps the best validation balanced
     accuracy.

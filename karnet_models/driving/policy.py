@@ -5,7 +5,7 @@ side as at training) and each frame's state in the form the KARNet trained on (`
 [p, v]; `ego`: the vehicle-frame state), both made online by `karnet_data.stages.observe`, the code that
 made the dataset's columns, normalised with the
 statistics it trained on (a state before the filter started, NaN, enters as the mean, 0), give
-`[l̂_{t+1}, l_t]`; the command picks
+`[l̂_{t+1}, l_t]` (and the window's states after them where the KARNet fuses them); the command picks
 the branch; the PID steers towards waypoint `waypoint_index` (the authors took the second, 1.0 s ahead)
 at the predicted speed ahead. It matches `karnet_models.experiment.closed_loop.policies.Policy` by structure
 (karnet_models.driving never imports the simulator).
@@ -109,7 +109,15 @@ class WaypointPolicy:
         normalised = self.normaliser.apply(np.hstack(states_of(obs, self.normaliser.state)))  # (T, 8)
         states = torch.from_numpy(np.nan_to_num(normalised, nan=0.0)).to(device)[None]  # (1, T, 8)
         half = states.shape[-1] // 2
-        return self.net.extract(images, states[..., :half], states[..., half:])  # (1, 2L)
+        features = self.net.extract(images, states[..., :half], states[..., half:])  # (1, 2L [+ T 2S])
+        if features.shape[1] != self.net.config.in_features:  # a fused head reads T x the state
+            raise RunError(
+                f"{self.name}: its head reads {self.net.config.in_features} features, but its KARNet on "
+                f"the closed loop's {len(frames)} frames gives {features.shape[1]}; train the waypoints "
+                f"again with --window {len(frames)} (a run from before features format 3 read only the "
+                "last state)"
+            )
+        return features
 
     @torch.no_grad()
     def plan(self, obs: Observation) -> tuple[npt.NDArray[np.float64], float]:

@@ -31,7 +31,7 @@ NUM_COMMANDS = len(Command)
 
 @dataclass(frozen=True, kw_only=True)
 class WaypointConfig:
-    in_features: int = 256  # 2 x the KARNet latent: [l̂_{t+1}, l_t]
+    in_features: int = 256  # 2 x the KARNet latent [l̂_{t+1}, l_t], + T x 2S states where it fuses them
     hidden: int = 128  # the branch MLP's inner width
     gru_hidden: int = 64  # the authors' gru_hidden_size
     n_waypoints: int = len(WAYPOINT_HORIZONS_S)
@@ -117,7 +117,7 @@ class WaypointNet(nn.Module):
         return FrozenFeatures(FeatureInput.KARNET, self.features)
 
     def extract(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
-        """(B, T, 1, H, W) frames in [0, 1] and (B, T, S) normalised states -> (B, 2L) [l̂_{t+1}, l_t]."""
+        """(B, T, 1, H, W) frames in [0, 1] and (B, T, S) normalised states -> (B, F) [l̂_{t+1}, l_t (, the window's states)]."""
         return self.frozen.extract(frames, state_c, state_p)
 
     def forward(self, features: Tensor, command: Tensor) -> tuple[Tensor, Tensor]:

@@ -89,7 +89,7 @@ def train_rl(
     if resume and (out / "last.zip").is_file():
         model = _algo(config.algo).load(out / "last.zip", env=monitored, device=torch_device)
         model.load_replay_buffer(out / "replay.pkl")
-        if (out / ENV_RNG_FILE).is_file():  # SB3 resets its env unseeded after a load: this generator stays
+        if (out / ENV_RNG_FILE).is_file():  # at learn's first reset, after the seed SB3's load gives it
             env.restore_rng(json.loads((out / ENV_RNG_FILE).read_text()))
     else:
         model = _agent(config, monitored, out, torch_device)

@@ -91,7 +91,7 @@ class TrainConfig:
     # decodes to the ceiling's frame; no decoder pass or backward: 2.5-3x cheaper a step on a CPU)
     latent_loss: bool = False
     # Adam's L2 penalty; the classifier's default is HEAD_WEIGHT_DECAY (a head on a few thousand windows
-    # of 264+ features memorises the latents without it)
+    # of hundreds of features memorises the latents without it)
     weight_decay: float = 0.0
 
     def __post_init__(self) -> None:

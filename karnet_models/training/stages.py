@@ -357,7 +357,7 @@ def train_classifier(
     log.info("%s: class weights %s", out, [round(float(w), 3) for w in weights])
     train_set, val_set = (FeatureSet(f, where=f"{data} ({f.split})") for f in splits)
     task = Task(
-        config, net, list(net.head.parameters()), classifier_step(weights), train_set, val_set,
+        config, net, net.head_parameters(), classifier_step(weights), train_set, val_set,
         select=Select.BALANCED_ACCURACY,
     )  # fmt: skip
     return _fit(task, out, runtime, resume, on_progress)

@@ -1,7 +1,8 @@
 """The waypoint training stage: the four-branch waypoint network on a frozen KARNet.
 
 train_waypoints   windows of T frames whose last frame has driving targets (karnet_data.stages.targets);
-                  the frozen KARNet's `[l̂_{t+1}, l_t]` computed once per split and cached in the run folder
+                  the frozen KARNet's `[l̂_{t+1}, l_t]` (and the window's states where it fuses them)
+                  computed once per split and cached in the run folder
                   (OUT/features-<split>.pt, karnet_models.features); L1 on the waypoints plus L1 on the
                   speed ahead; best.pt at the lowest validation loss; OUT/waypoints.png draws predicted
                   against true waypoints of six validation windows.
@@ -151,7 +152,7 @@ def train_waypoints(
     else:
         raise RunError("--karnet is required: pass the --out of `karnet train karnet`")
     karnet_config, normaliser = source.karnet or KARNetConfig(), source.normaliser
-    width = feature_width(FeatureInput.KARNET, karnet_config, train.window)  # [l̂, l_t (, the fused state)]
+    width = feature_width(FeatureInput.KARNET, karnet_config, train.window)  # [l̂, l_t (, T x [s^c, s^p])]
     model = WaypointConfig(in_features=width, karnet=karnet_config)
     config = RunConfig(
         stage=Stage.WAYPOINTS, train=train, data=DataRef.of(dataset, normaliser), model=model,

@@ -64,7 +64,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
     )
     from karnet_models.experiment.reproduce import QUICK, STANDARD, ExperimentConfig
     from karnet_models.karnet import KARNetConfig
-    from karnet_models.training.config import TrainConfig
+    from karnet_models.training.config import HEAD_WEIGHT_DECAY, TrainConfig
     from karnet_models.training.registry import KARNET_RECONSTRUCTION_WEIGHT
     from karnet_models.training.stages import Runtime
     from karnet_models.world_model import HORIZONS
@@ -137,6 +137,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train classifier", "class_weights"): ClassifierConfig().class_weights,
         ("train classifier", "label_ahead_s"): ClassifierConfig().label_ahead_s,
         ("train classifier", "eval_every"): described("one at the end of every epoch", train.eval_every),
+        ("train classifier", "weight_decay"): HEAD_WEIGHT_DECAY,
         ("ingest highway", "start"): f"{highway.start} on racetrack-*, env elsewhere",
         ("eval-drive", "episodes"): EVAL_EPISODES,
         ("eval-drive", "seed"): EVAL_SEED,
@@ -203,7 +204,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train waypoints", option): value
         for (command, option), value in expected.items()
         if command == "train classifier"
-        and option not in ("workers", "input", "class_weights", "label_ahead_s", "eval_every")
+        and option not in ("workers", "input", "class_weights", "label_ahead_s", "eval_every", "weight_decay")
     }  # the waypoint stage: the classifier's training options, without its loader workers and inputs
     return expected
 

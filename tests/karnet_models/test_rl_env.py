@@ -70,7 +70,8 @@ def test_a_restored_generator_draws_the_training_episodes_that_followed(env: Dri
     following = [env.reset()[1]["episode_seed"] for _ in range(2)]
     env.reset(seed=12)  # elsewhere in the stream
     env.restore_rng(saved)
-    assert [env.reset()[1]["episode_seed"] for _ in range(2)] == following
+    # the first reset after it is seeded, as a loaded SB3 agent seeds it: the restored state still wins
+    assert [env.reset(seed=11)[1]["episode_seed"], env.reset()[1]["episode_seed"]] == following
 
 
 def test_the_paper_reward_penalises_a_crash_leaving_the_road_and_speeding() -> None:

@@ -178,10 +178,14 @@ def test_classifier_trains_on_a_frozen_karnet_and_on_baselines(small_dataset: Pa
         train_classifier(small_dataset, run, karnet=karnet, input=kind, train=small, runtime=CPU)
         config = read_run_config(run, expect=Stage.CLASSIFIER)
         assert config.model_of(ClassifierConfig).input is kind
-        weights = load_checkpoint(run)["model"]
+        checkpoint = load_checkpoint(run)
+        weights = checkpoint["model"]
         if kind is not ClassifierInput.EKF:
             for name, tensor in frozen.items():
                 assert torch.equal(weights[f"features.{name}"], tensor), name  # BatchNorm stats too
+        # the optimiser moves the head and, on this early-fusion KARNet, its state-alone branch (4 layers)
+        branches = 2 if kind is ClassifierInput.KARNET else 1
+        assert len(checkpoint["optimizer"]["param_groups"][0]["params"]) == branches * 8
         rows = [r for r in _metrics(run) if r["phase"] == "val"]
         assert rows and 0.0 <= float(rows[-1]["accuracy"]) <= 1.0
 

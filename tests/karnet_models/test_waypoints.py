@@ -25,6 +25,28 @@ def _net(seed: int = 0) -> WaypointNet:
     return WaypointNet(WaypointConfig(in_features=F))
 
 
+def test_a_head_of_another_width_than_its_window_gives_is_refused_in_one_line() -> None:
+    """A fused head reads the window's states: one trained on another window (or before features
+    format 3, on the last state alone) is refused by name when the closed loop drives it."""
+    from karnet_models.autoencoder import AutoencoderConfig
+    from karnet_models.driving.policy import WaypointPolicy
+    from karnet_models.errors import RunError
+    from karnet_models.experiment.closed_loop.policies import Observation
+    from karnet_models.karnet import Fusion, KARNetConfig
+
+    karnet = KARNetConfig(autoencoder=AutoencoderConfig(widths=(2, 4), image_size=16), fusion=Fusion.EARLY)
+    old = WaypointNet(WaypointConfig(in_features=2 * 128 + 8, karnet=karnet))  # [l̂, l_t, s_t]: format 2
+    normaliser = Normaliser(mean=(0.0,) * 8, std=(1.0,) * 8, state=StateForm.EGO)
+    rows = np.zeros((4, 4))
+    obs = Observation(
+        frames=[np.zeros((16, 16), np.uint8)] * 4, t_ns=np.arange(4, dtype=np.int64), corrected=rows,
+        predicted=rows, ego_corrected=rows, ego_predicted=rows, speed_mps=5.0, command=0, dt_s=0.05,
+        expert_plan=np.zeros(5),
+    )  # fmt: skip
+    with pytest.raises(RunError, match=r"reads 264 features, .* gives 288; train the waypoints again"):
+        WaypointPolicy(old, normaliser, name="old run").plan(obs)
+
+
 def test_the_network_predicts_two_waypoints_and_a_speed_per_window() -> None:
     waypoints, speed = _net()(torch.randn(5, F), torch.tensor([0, 1, 2, 3, 0]))
     assert waypoints.shape == (5, 2, 2) and speed.shape == (5,)

@@ -6,7 +6,7 @@ Where it lives: the experiment layer's closed loop (ARCHITECTURE.md), because it
 the models' library never imports it.
 
 - observation: the frozen KARNet's features of the window, z-scored, the vector the waypoint branches
-  read (`WaypointPolicy.features`: [l̂_{t+1}, l_t], with the fused state where the KARNet has one);
+  read (`WaypointPolicy.features`: [l̂_{t+1}, l_t], then the window's states where the KARNet fuses them);
 - action: what the waypoint network outputs, scaled to [-1, 1] (`ACTION_LOW`..`ACTION_HIGH`): two
   waypoints in the car's frame (m) and the target speed (m/s), through the same PID as every policy;
 - reward: the paper's, r = 200 r_collision + v_lon + 10 (S / S_des) r_fast + 40 r_out - 5 alpha^2
@@ -146,11 +146,16 @@ class DriveEnv(gym.Env[Vector, Vector]):
         self._obs: Observation | None = None
         self._pid: PidController | None = None
         self._sums = dict.fromkeys(TERMS, 0.0)
+        self._restore: dict[str, Any] | None = None  # a generator state for the next reset (`restore_rng`)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Vector, dict[str, Any]]:
         super().reset(seed=seed)
+        if self._restore is not None:
+            generator = np.random.Generator(np.random.PCG64())
+            generator.bit_generator.state = self._restore
+            self.np_random, self._restore = generator, None
         forced = options.get("episode_seed") if options else None  # an evaluation episode, by its seed
         for _ in range(START_ATTEMPTS):
             draw = int(self.np_random.integers(2**32))
@@ -221,10 +226,10 @@ class DriveEnv(gym.Env[Vector, Vector]):
         return dict(self.np_random.bit_generator.state)
 
     def restore_rng(self, state: dict[str, Any]) -> None:
-        """Draw the next training episodes where `rng_state` left off (a resumed run), not afresh."""
-        generator = np.random.Generator(np.random.PCG64())
-        generator.bit_generator.state = state
-        self.np_random = generator
+        """Draw the training episodes from the next reset on where `rng_state` left off (a resumed run).
+        Applied at that reset, after its seed: a loaded SB3 agent seeds its environment's first reset
+        with the run's seed, which would otherwise replay the first episodes."""
+        self._restore = state
 
     @property
     def observation(self) -> Observation:
