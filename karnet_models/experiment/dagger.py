@@ -82,6 +82,7 @@ def run_dagger(
     drive: DriveConfig,
     device: str = "auto",
     cloned: Path | None = None,
+    cloned_results: list[EpisodeResult] | None = None,
     notify: Notify | None = None,
     progress: Progress | None = None,
     on_round: RoundResults | None = None,
@@ -89,7 +90,9 @@ def run_dagger(
     """Behaviour cloning (or the waypoint run `cloned`, trained on `data` with `karnet`), then
     `config.rounds` DAgger rounds, into OUT/dataset-rNN, OUT/waypoints-rNN and OUT/logs (beside the
     datasets, where `karnet dataset rebuild` looks for their source files); each round's policy scored
-    on the same held-out episodes; `on_round(r, policy, results, drive)` sees each round's evaluation."""
+    on the same held-out episodes; `on_round(r, policy, results, drive)` sees each round's evaluation.
+    `cloned_results`: `cloned`'s own results on those episodes, already driven (the drive table's), so
+    round 0 is not driven twice."""
     base_ds = open_dataset(data)
     base, ingest = _base_recipe(base_ds)
     claim(out)
@@ -100,7 +103,8 @@ def run_dagger(
     shutil.rmtree(out / "logs", ignore_errors=True)  # a rerun records afresh: same arguments, same logs
     rounds = _Rounds(config, karnet, out, drive, evaluation, device, notify or log.info, progress, on_round)
     run = cloned or rounds.train(0, data)
-    results: list[dict[str, Any]] = [rounds.score(0, data, run, [], []) | {"log_frames": 0}]
+    driven = cloned_results if cloned is not None else None
+    results: list[dict[str, Any]] = [rounds.score(0, data, run, [], [], driven) | {"log_frames": 0}]
     logs: list[Path] = []
     for r in range(1, config.rounds + 1):
         recorded, frames = rounds.record(r, run, drives[r - 1])
@@ -176,11 +180,22 @@ class _Rounds:
         )
         return run
 
-    def score(self, r: int, dataset: Path, run: Path, seeds: list[int], logs: list[Path]) -> dict[str, Any]:
-        """Round r's row: its data, and its policy on the evaluation episodes."""
-        self.say(f"round {r}: {len(self.evaluation)} evaluation episodes")
+    def score(
+        self,
+        r: int,
+        dataset: Path,
+        run: Path,
+        seeds: list[int],
+        logs: list[Path],
+        driven: list[EpisodeResult] | None = None,
+    ) -> dict[str, Any]:
+        """Round r's row: its data, and its policy on the evaluation episodes (`driven`: those results,
+        where its policy has been driven on them already)."""
         policy = _policy(run, r)
-        results = drive_episodes(policy, self.drive, self.evaluation)
+        if driven is None or [x.seed for x in driven] != self.evaluation:
+            self.say(f"round {r}: {len(self.evaluation)} evaluation episodes")
+            driven = drive_episodes(policy, self.drive, self.evaluation)
+        results = driven
         if self.on_round is not None:
             self.on_round(r, policy, results, self.drive)
         records = [x.record() for x in results]

@@ -80,10 +80,14 @@ class _Episodes:
 
     def scores(self, policy: Policy, keep: str | None = None) -> dict[str, Any]:
         """The scores of `policy` on the episodes; `keep` names it in the track picture (and the MCAP)."""
+        return _scores(self.drive(policy, keep))
+
+    def drive(self, policy: Policy, keep: str | None = None) -> list[EpisodeResult]:
+        """`policy` on the episodes: each episode's result (`scores`' source)."""
         results = drive_episodes(policy, self.config, self.seeds, notify=self.notify)
         if keep is not None:
             self.keep(keep, policy, results)
-        return _scores(results)
+        return results
 
     def keep(self, name: str, policy: Policy, results: list[EpisodeResult]) -> None:
         self.kept[name] = results
@@ -159,9 +163,10 @@ class _DriveSeed:
         net, run_config = load_waypoint_net(waypoints)
         policy = WaypointPolicy(net, run_config.data.normaliser, name=f"KARNet {name} seed {self.seed}")
         keep = f"KARNet {name}" if self.seed == 0 else None
-        scores = episodes.scores(policy, keep) | {"waypoint_val_loss": float(fit.best_loss)}
+        driven = episodes.drive(policy, keep)
+        scores = _scores(driven) | {"waypoint_val_loss": float(fit.best_loss)}
         if name in self.config.dagger_cells:
-            scores["dagger"] = self.dagger(name, karnet, waypoints, episodes)
+            scores["dagger"] = self.dagger(name, karnet, waypoints, episodes, driven)
         if self.config.rl is not None and name in self.config.rl_cells:
             scores["rl"] = self.rl(name, waypoints, episodes, self.config.rl)
         return scores
@@ -190,9 +195,12 @@ class _DriveSeed:
         out["episode_rewards"] = [r["reward"] for r in after["episodes"]]
         return out
 
-    def dagger(self, name: str, karnet: Path, cloned: Path, episodes: _Episodes) -> dict[str, Any]:
-        """DAgger from the behaviour-cloned `cloned`, scored on the table's episodes: its last round's
-        scores, and route completion after each round (round 0 = behaviour cloning)."""
+    def dagger(
+        self, name: str, karnet: Path, cloned: Path, episodes: _Episodes, driven: list[EpisodeResult]
+    ) -> dict[str, Any]:
+        """DAgger from the behaviour-cloned `cloned` (`driven`: its results on the table's episodes, round
+        0's), scored on the table's episodes: its last round's scores, and route completion after each
+        round (round 0 = behaviour cloning)."""
         config = dataclasses.replace(
             self.config.dagger, seed=self.seed, eval_episodes=self.config.episodes,
             eval_seed=self.config.episode_seed, waypoints=with_seed(self.config.waypoints, self.seed),
@@ -204,7 +212,7 @@ class _DriveSeed:
 
         found = run_dagger(
             config, self.data, karnet, self.runs / f"dagger-{name}", drive=episodes.config, cloned=cloned,
-            device=self.runtime.device, notify=episodes.notify, progress=self.progress, on_round=last_round,
+            cloned_results=driven, device=self.runtime.device, notify=episodes.notify, progress=self.progress, on_round=last_round,
         )  # fmt: skip
         last = found["rounds"][-1]
         out: dict[str, Any] = {key: last[key] for key in DRIVE_METRICS}
