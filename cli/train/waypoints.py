@@ -22,7 +22,7 @@ from ..options import (
     Seed,
     Window,
 )
-from .shared import InitOpt, progress, runtime, summary
+from .shared import InitOpt, StateName, given, progress, runtime, summary
 
 
 @fails_cleanly
@@ -31,6 +31,15 @@ def train_waypoints(
     out: RunOut,
     karnet: Annotated[
         Path | None, typer.Option("--karnet", help="The --out of `karnet train karnet` (frozen).")
+    ] = None,
+    state: Annotated[
+        StateName | None,
+        typer.Option(
+            "--state",
+            help="Without --karnet: train on the window's EKF states alone, in this form (paper = world-frame "
+            "\\[p, v], ego = vehicle-frame): the baseline that says what the images add. With --karnet the "
+            "state form is the KARNet's.",
+        ),
     ] = None,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
@@ -43,20 +52,25 @@ def train_waypoints(
     resume: Resume = False,
     init: InitOpt = None,
 ) -> None:
-    """Train the waypoint network (four command branches, GRU of 64) on a frozen KARNet.
+    """Train the waypoint network (four command branches, GRU of 64) on a frozen KARNet (or, with
+    --state and no --karnet, on the EKF states alone).
 
     Its features \\[predicted next latent, latent] are computed once per split and cached in --out; the
     loss is L1 on the two waypoints (m, the car's frame) plus L1 on the speed ahead (m/s); waypoints.png
     draws predicted against true waypoints of validation windows.
     """
     from karnet_models.training import registry
+    from karnet_models.windows import StateForm
+
+    if karnet is not None and state is not None:
+        raise typer.BadParameter("--state is for the states-alone baseline: leave it out with --karnet")
 
     options = registry.WaypointOptions(
         train=registry.TrainOptions(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
             checkpoint_every=checkpoint_every,
         ),
-        karnet=karnet, init=init,
+        karnet=karnet, state=given(state, StateForm), init=init,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     with progress("train waypoints (L1)", out) as report:

@@ -24,6 +24,7 @@ import torch
 from karnet_models.driving.pid import PidConfig, PidController
 from karnet_models.driving.waypoints import WaypointNet
 from karnet_models.errors import RunError
+from karnet_models.features import FeatureInput
 from karnet_models.windows import Normaliser, StateForm, resize_frames
 
 
@@ -83,14 +84,16 @@ class WaypointPolicy:
         pid: PidConfig | None = None,
         waypoint_index: int = 1,
     ) -> None:
-        if net.config.karnet is None:
+        reads_frames = net.config.input is not FeatureInput.EKF
+        if net.config.karnet is None and reads_frames:
             raise RunError("a driving policy needs a waypoint network with its frozen KARNet")
         self.net = net.eval()
         self.normaliser = normaliser
         self.name = name
         self.pid_config = pid or PidConfig()
         self.waypoint_index = waypoint_index
-        self.side = net.config.karnet.autoencoder.image_size
+        # the side frames are read at; None for the states-alone baseline, which reads none
+        self.side = net.config.karnet.autoencoder.image_size if net.config.karnet is not None else None
         self.pid: PidController | None = None
         self.last_waypoints = np.zeros((net.config.n_waypoints, 2))  # (n, 2) m, the car's frame
         self.last_speed_mps = 0.0
@@ -104,8 +107,12 @@ class WaypointPolicy:
     def features(self, obs: Observation) -> torch.Tensor:
         """(1, in_features) the frozen KARNet's features of the window: what the branches read."""
         device = self.net.feature_mean.device
-        frames = resize_frames(np.stack(list(obs.frames)), self.side)  # (T, S, S)
-        images = torch.from_numpy(frames).to(device).float().div_(255.0)[None, :, None]  # (1, T, 1, S, S)
+        window = len(obs.frames)
+        if self.side is None:  # the states alone: no frame is resized or read
+            images = torch.zeros(1, window, 1, 1, 1, device=device)
+        else:
+            frames = resize_frames(np.stack(list(obs.frames)), self.side)  # (T, S, S)
+            images = torch.from_numpy(frames).to(device).float().div_(255.0)[None, :, None]  # (1, T, 1, S, S)
         normalised = self.normaliser.apply(np.hstack(states_of(obs, self.normaliser.state)))  # (T, 8)
         states = torch.from_numpy(np.nan_to_num(normalised, nan=0.0)).to(device)[None]  # (1, T, 8)
         half = states.shape[-1] // 2
@@ -113,8 +120,8 @@ class WaypointPolicy:
         if features.shape[1] != self.net.config.in_features:  # a fused head reads T x the state
             raise RunError(
                 f"{self.name}: its head reads {self.net.config.in_features} features, but its KARNet on "
-                f"the closed loop's {len(frames)} frames gives {features.shape[1]}; train the waypoints "
-                f"again with --window {len(frames)} (a run from before features format 3 read only the "
+                f"the closed loop's {window} frames gives {features.shape[1]}; train the waypoints "
+                f"again with --window {window} (a run from before features format 3 read only the "
                 "last state)"
             )
         return features

@@ -39,6 +39,13 @@ class WaypointConfig:
     speed_scale_mps: float = 10.0
     speed_weight: float = 1.0  # of the speed's L1 term
     karnet: KARNetConfig | None = None  # the frozen feature network (None: features given directly)
+    # what the branches read: `karnet`'s features, or `ekf`, the window's states alone (the baseline that
+    # tells what the images add; no frozen network)
+    input: FeatureInput = FeatureInput.KARNET
+
+    def __post_init__(self) -> None:
+        if self.input is FeatureInput.LATENT:
+            raise ValueError("the waypoint network reads `karnet` or `ekf` features")
 
 
 def _mlp(widths: tuple[int, ...]) -> nn.Sequential:
@@ -114,7 +121,7 @@ class WaypointNet(nn.Module):
 
     @property
     def frozen(self) -> FrozenFeatures:
-        return FrozenFeatures(FeatureInput.KARNET, self.features)
+        return FrozenFeatures(self.config.input, self.features)
 
     def extract(self, frames: Tensor, state_c: Tensor, state_p: Tensor) -> Tensor:
         """(B, T, 1, H, W) frames in [0, 1] and (B, T, S) normalised states -> (B, F) [l̂_{t+1}, l_t (, the window's states)]."""

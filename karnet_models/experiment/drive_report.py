@@ -60,6 +60,9 @@ def _rows(results: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
             dagger = results.get("dagger_by_state", {}).get(state, {}).get(mode)
             if dagger is not None:
                 rows.append((f"{label}, after {results['dagger_rounds']} DAgger rounds", dagger))
+        alone = results.get("state_only_by_state", {}).get(state)
+        if alone is not None:  # the part every fused cell of this form holds
+            rows.append((f"EKF state alone ({state}), no frames", alone))
     return rows
 
 

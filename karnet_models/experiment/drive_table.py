@@ -60,6 +60,7 @@ DRIVE_METRICS = (
     "mean_speed_mps",
 )  # fmt: skip
 PATHS_PICTURE = "paths.png"
+STATE_ONLY = "ekf_only"  # per seed and state form, beside the fusion modes: the states-alone network
 RECORD_KEYS = ("seed", "route_completion", "distance_m", "collision", "offroad")  # per episode
 
 
@@ -222,8 +223,23 @@ class _DriveSeed:
             out[f"frames_round_{row['round']}"] = row["frames"]
         return out
 
+    def state_only(self, state: StateForm, episodes: _Episodes) -> dict[str, Any]:
+        """The waypoint network on the window's EKF states alone (no frame read), driven on the same
+        episodes: the part every fused cell holds, so what the images add to it shows."""
+        name = f"{STATE_ONLY}_{state}"
+        run = self.runs / f"waypoints-{name}"
+        fit = train_waypoints(
+            self.data, run, karnet=None, state=state, train=with_seed(self.config.waypoints, self.seed),
+            device=self.runtime.device, on_progress=self._bar(f"waypoints {name}"),
+        )  # fmt: skip
+        net, run_config = load_waypoint_net(run)
+        label = f"EKF state alone ({state})"
+        policy = WaypointPolicy(net, run_config.data.normaliser, name=f"{label} seed {self.seed}")
+        driven = episodes.scores(policy, label if self.seed == 0 else None)
+        return driven | {"waypoint_val_loss": float(fit.best_loss)}
+
     def run(self, notify: Notify, episodes: _Episodes) -> dict[str, dict[str, Any]]:
-        """{state: {fusion: cell}} of this seed."""
+        """{state: {fusion: cell, STATE_ONLY: the states-alone cell}} of this seed."""
         notify(f"seed {self.seed}: autoencoder")
         ae = self.autoencoder()
         out: dict[str, dict[str, Any]] = {}
@@ -238,6 +254,8 @@ class _DriveSeed:
                 by_mode[str(fusion)] = self.cell(ae, fusion, state, episodes)
                 if fusion is Fusion.NONE:
                     shared = by_mode[str(fusion)]
+            notify(f"seed {self.seed}: the waypoint network on the EKF state alone ({state}), its episodes")
+            by_mode[STATE_ONLY] = self.state_only(state, episodes)
         return out
 
 
@@ -289,6 +307,11 @@ def run_drive_experiment(
     figures.mkdir(parents=True, exist_ok=True)
     draw_episode_paths(drive.highway, episodes.kept, figures / PATHS_PICTURE)
     by_state = _by_state(config, per_seed, lambda cell: cell)
+    state_only = {
+        state: with_intervals(aggregate_cells(cells), cells)
+        for state in map(str, config.states)
+        if (cells := [s[state][STATE_ONLY] for s in per_seed])
+    }
     dagger = _by_state(config, per_seed, lambda cell: cell.get("dagger"))
     rl = _by_state(config, per_seed, lambda cell: cell.get("rl"))
     for state, modes in rl.items():
@@ -311,6 +334,7 @@ def run_drive_experiment(
         "drive_by_state": by_state,
         "dagger_by_state": dagger,
         "rl_by_state": rl,
+        "state_only_by_state": state_only,
         "dagger_rounds": config.dagger.rounds,
         "baselines": rows,
         "per_seed": per_seed,

@@ -266,15 +266,16 @@ class ClassifierOptions:
 @dataclass(frozen=True, kw_only=True)
 class WaypointJob:
     train: TrainConfig
-    karnet: Path | None  # None: resumed, the recorded KARNet
+    karnet: Path | None  # None: resumed, the recorded KARNet, or the states alone of `state`
+    state: StateForm | None = None
     init: InitRef | None = None
 
     def run(
         self, data: Path, out: Path, *, runtime: Runtime, resume: bool, on_progress: ProgressFn | None
     ) -> FitResult:
         return train_waypoints(  # precomputed features in memory: no loader workers to start
-            data, out, karnet=self.karnet, train=self.train, device=runtime.device, resume=resume,
-            on_progress=on_progress, init=self.init,
+            data, out, karnet=self.karnet, train=self.train, state=self.state, device=runtime.device,
+            resume=resume, on_progress=on_progress, init=self.init,
         )  # fmt: skip
 
 
@@ -283,11 +284,14 @@ class WaypointOptions:
     stage: ClassVar[Stage] = Stage.WAYPOINTS
     train: TrainOptions = field(default_factory=TrainOptions)
     karnet: Path | None = None
+    state: StateForm | None = None  # without karnet: the EKF states alone, in this form
     init: Path | None = None
 
     def resolve(self, recorded: RunConfig | None) -> WaypointJob:
         init, _ = _start(self.init, recorded, self.stage)
-        return WaypointJob(train=_train(self.train, recorded), karnet=self.karnet, init=init)
+        return WaypointJob(
+            train=_train(self.train, recorded), karnet=self.karnet, state=self.state, init=init
+        )
 
 
 # ---- the table -----------------------------------------------------------------------------------------

@@ -27,7 +27,7 @@ from karnet_models.errors import RunError, WindowError
 from karnet_models.features import FeatureInput, feature_width, window_features
 from karnet_models.karnet import KARNetConfig
 from karnet_models.training.config import CONFIG_FILE, DataRef, InitRef, RunConfig, Stage, TrainConfig
-from karnet_models.training.frozen import karnet_network, recorded_network, start_weights
+from karnet_models.training.frozen import FeatureNetwork, karnet_network, recorded_network, start_weights
 from karnet_models.training.loop import (
     FitResult,
     ProgressFn,
@@ -46,7 +46,7 @@ from karnet_models.training.run_folder import (
     run_entry,
 )
 from karnet_models.training.tensorboard import add_picture
-from karnet_models.windows import Batch, FrameIndex, Normaliser, WindowDataset
+from karnet_models.windows import Batch, FrameIndex, Normaliser, StateForm, WindowDataset
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +111,7 @@ def split_set(
     windows = WindowDataset(
         dataset, split, window=window, normaliser=normaliser, images=False, index=index, targets=True
     )
-    if net.features is None:
+    if net.features is None and net.config.input is not FeatureInput.EKF:
         raise RunError("the waypoint network has no frozen KARNet")
     features = window_features(
         net.frozen, dataset, windows, normaliser=normaliser, cache_dir=cache_dir
@@ -136,24 +136,37 @@ def train_waypoints(
     *,
     karnet: Path | None,
     train: TrainConfig,
+    state: StateForm | None = None,
     device: str = "auto",
     resume: bool = False,
     on_progress: ProgressFn | None = None,
     init: InitRef | None = None,
 ) -> FitResult:
-    """Train the waypoint network's branches on the frozen KARNet of `karnet` (a karnet run)."""
+    """Train the waypoint network's branches on the frozen KARNet of `karnet` (a karnet run), or without
+    `karnet` on the window's EKF states of `state` alone (the baseline: what the images add)."""
     dataset = open_dataset(data)
     refuse_existing_run(out, resume)  # before extracting anything into it
     if karnet is not None:
         source = karnet_network(karnet, read_run_config(karnet, expect=Stage.KARNET, flag="--karnet"))
     elif resume and (out / CONFIG_FILE).is_file():
         stored = read_run_config(out, expect=Stage.WAYPOINTS, flag="--out")
-        source = recorded_network(stored, stored.model_of(WaypointConfig).karnet or KARNetConfig())
+        recorded = stored.model_of(WaypointConfig)
+        ekf = recorded.input is FeatureInput.EKF
+        source = recorded_network(stored, None if ekf else recorded.karnet or KARNetConfig())
+    elif state is not None:
+        source = FeatureNetwork(None, Normaliser.from_dataset(dataset, state), {})
     else:
-        raise RunError("--karnet is required: pass the --out of `karnet train karnet`")
-    karnet_config, normaliser = source.karnet or KARNetConfig(), source.normaliser
-    width = feature_width(FeatureInput.KARNET, karnet_config, train.window)  # [l̂, l_t (, T x [s^c, s^p])]
-    model = WaypointConfig(in_features=width, karnet=karnet_config)
+        raise RunError(
+            "--karnet is required: pass the --out of `karnet train karnet` (or --state alone for the EKF "
+            "state baseline)"
+        )
+    normaliser = source.normaliser
+    if source.karnet is None:  # the states alone
+        width = feature_width(FeatureInput.EKF, None, train.window)
+        model = WaypointConfig(in_features=width, input=FeatureInput.EKF)
+    else:  # [l̂, l_t (, T x [s^c, s^p])]
+        width = feature_width(FeatureInput.KARNET, source.karnet, train.window)
+        model = WaypointConfig(in_features=width, karnet=source.karnet)
     config = RunConfig(
         stage=Stage.WAYPOINTS, train=train, data=DataRef.of(dataset, normaliser), model=model,
         parents=source.parents, init=init,

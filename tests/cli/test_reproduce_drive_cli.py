@@ -88,6 +88,9 @@ def test_every_cell_is_trained_and_driven_for_each_seed(drive_run: tuple[Path, s
             assert cell["route_completion_mean"] == pytest.approx(sum(per_seed) / 2)
             assert {"offroad_per_km_mean", "distance_m_std", "waypoint_val_loss_mean"} <= set(cell)
             assert {"route_completion_ci", "infractions_per_km_mean", "infractions_per_km_ci"} <= set(cell)
+    for state in ("ego", "paper"):  # the part every fused cell holds, trained and driven the same way
+        alone = results["state_only_by_state"][state]
+        assert len(alone["route_completion_per_seed"]) == 2 and "waypoint_val_loss_mean" in alone
     # none reads no state: one run serves both forms
     assert results["drive_by_state"]["paper"]["none"] == results["drive_by_state"]["ego"]["none"]
     # DAgger ran for the images-only model alone: its last round, and route completion after each round
@@ -121,17 +124,20 @@ def test_the_report_holds_the_table_with_the_baselines_and_every_mode(drive_run:
     table = json.loads((out / "results.json").read_text())["drive_table"]
     assert table in report and "| policy | route completion |" in output
     rows = [line for line in table.splitlines()[2:]]
-    assert len(rows) == 10  # expert, oracle, copycat, straight, none (+ DAgger), late / early x ego / paper
+    # expert, oracle, copycat, straight, none (+ DAgger), late / early / the EKF state alone x ego / paper
+    assert len(rows) == 12
     assert [r.split(":")[0] for r in rows[:4]] == ["| expert", "| oracle", "| copycat", "| straight"]
     assert rows[4].startswith("| KARNet, no EKF state |")
     assert rows[5].startswith("| KARNet, no EKF state, after 1 DAgger rounds |")
     assert rows[6].startswith("| KARNet, late fusion (ego)")
+    assert rows[8].startswith("| EKF state alone (ego), no frames |")
+    assert rows[11].startswith("| EKF state alone (paper), no frames |")
     reread = json.loads((out / "results.json").read_text())  # sorted keys: the rows keep their order
     assert drive_table(reread) == table.splitlines()
     assert " ± " not in "".join(drive_table(reread | {"seeds": 1}))  # one seed has no spread
     assert "KARNet, early fusion (paper)" in table and " ± " in rows[4]
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
-    assert len(links) == 7 and all((out / link).is_file() for link in links)  # waypoints.png per cell
+    assert len(links) == 9 and all((out / link).is_file() for link in links)  # waypoints.png per cell
     assert "figures/dagger.png" in links and "## DAgger: route completion after each round" in report
     assert "figures/paths.png" in links  # every policy's episodes on the track
     assert "- none (ego): DAgger − behaviour cloning = " in report

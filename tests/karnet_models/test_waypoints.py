@@ -170,3 +170,36 @@ def test_train_waypoints_needs_a_karnet_run(targets_data: Path, tmp_path: Path) 
 
     with pytest.raises(RunError, match="--karnet is required"):
         train_waypoints(targets_data, tmp_path / "wp", karnet=None, train=TrainConfig(max_steps=1))
+
+
+def test_the_states_alone_baseline_trains_on_the_window_of_ekf_states_and_drives(
+    targets_data: Path, tmp_path: Path
+) -> None:
+    """`train waypoints --state ego` without --karnet: the window's states only (T x 2S features, no frozen
+    network), and the closed loop's policy drives it without reading a frame."""
+    from typer.testing import CliRunner
+
+    from karnet_cli.app import app
+    from karnet_models.driving.policy import WaypointPolicy
+    from karnet_models.experiment.closed_loop.policies import Observation
+    from karnet_models.features import FeatureInput
+    from karnet_models.training.waypoints import load_waypoint_net
+
+    out = tmp_path / "alone"
+    args = ["train", "waypoints", "--data", str(targets_data), "--state", "ego", "--max-steps", "3",
+            "--batch-size", "4", "--out", str(out)]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    net, config = load_waypoint_net(out)
+    assert net.config.input is FeatureInput.EKF and net.features is None and net.config.in_features == 32
+    assert config.data.normaliser.state is StateForm.EGO and config.parents == {}
+    rows = np.ones((4, 4))
+    obs = Observation(
+        frames=[np.zeros((7, 7), np.uint8)] * 4, t_ns=np.arange(4, dtype=np.int64), corrected=rows,
+        predicted=rows, ego_corrected=rows, ego_predicted=rows, speed_mps=5.0, command=0, dt_s=0.05,
+        expert_plan=np.zeros(5),
+    )  # fmt: skip
+    waypoints, speed = WaypointPolicy(net, config.data.normaliser).plan(obs)
+    assert waypoints.shape == (net.config.n_waypoints, 2) and np.isfinite(speed)
+    both = CliRunner().invoke(app, [*args[:-2], "--karnet", str(tmp_path), "--out", str(tmp_path / "b")])
+    assert both.exit_code != 0 and "leave it out with --karnet" in both.output
