@@ -24,7 +24,7 @@ from karnet_data.errors import ConfigError
 from karnet_models.classifier import ClassifierInput
 from karnet_models.losses import Loss
 from karnet_models.training import distributed
-from karnet_models.training.config import TrainConfig
+from karnet_models.training.config import HEAD_WEIGHT_DECAY, TrainConfig
 from karnet_models.training.distributed import Group, Shard, Strided, disagreement
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier
 from karnet_models.windows import WindowBatches
@@ -76,7 +76,10 @@ def test_two_processes_train_the_classifier_to_the_weights_of_one(
     # balanced class weights: each rank divides its weighted sum by its slice, so DDP's mean is the batch's
     _torchrun("-m", "karnet_cli", "train", "classifier", "--data", small_dataset, "--out", tmp_path / "two",
               *CLASSIFIER)  # fmt: skip
-    train = TrainConfig(epochs=None, max_steps=6, batch_size=8, lr=1e-2, seed=1, window=2, checkpoint_every=2)
+    train = TrainConfig(
+        epochs=None, max_steps=6, batch_size=8, lr=1e-2, seed=1, window=2, checkpoint_every=2,
+        weight_decay=HEAD_WEIGHT_DECAY,  # `train classifier`'s default
+    )  # fmt: skip
     train_classifier(
         small_dataset, tmp_path / "one", karnet=None, input=ClassifierInput.EKF, train=train, runtime=CPU
     )
