@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -25,26 +25,31 @@ def _net(seed: int = 0) -> WaypointNet:
     return WaypointNet(WaypointConfig(in_features=F))
 
 
+def _observation(*, side: int, state: float) -> Any:
+    """A closed-loop observation of 4 black frames, every state component `state`."""
+    from karnet_models.experiment.closed_loop.policies import Observation
+
+    rows = np.full((4, 4), state)
+    return Observation(
+        frames=[np.zeros((side, side), np.uint8)] * 4, t_ns=np.arange(4, dtype=np.int64), corrected=rows,
+        predicted=rows, ego_corrected=rows, ego_predicted=rows, speed_mps=5.0, command=0, dt_s=0.05,
+        expert_plan=np.zeros(5),
+    )  # fmt: skip
+
+
 def test_a_head_of_another_width_than_its_window_gives_is_refused_in_one_line() -> None:
     """A fused head reads the window's states: one trained on another window (or before features
     format 3, on the last state alone) is refused by name when the closed loop drives it."""
     from karnet_models.autoencoder import AutoencoderConfig
     from karnet_models.driving.policy import WaypointPolicy
     from karnet_models.errors import RunError
-    from karnet_models.experiment.closed_loop.policies import Observation
     from karnet_models.karnet import Fusion, KARNetConfig
 
     karnet = KARNetConfig(autoencoder=AutoencoderConfig(widths=(2, 4), image_size=16), fusion=Fusion.EARLY)
     old = WaypointNet(WaypointConfig(in_features=2 * 128 + 8, karnet=karnet))  # [l̂, l_t, s_t]: format 2
     normaliser = Normaliser(mean=(0.0,) * 8, std=(1.0,) * 8, state=StateForm.EGO)
-    rows = np.zeros((4, 4))
-    obs = Observation(
-        frames=[np.zeros((16, 16), np.uint8)] * 4, t_ns=np.arange(4, dtype=np.int64), corrected=rows,
-        predicted=rows, ego_corrected=rows, ego_predicted=rows, speed_mps=5.0, command=0, dt_s=0.05,
-        expert_plan=np.zeros(5),
-    )  # fmt: skip
     with pytest.raises(RunError, match=r"reads 264 features, .* gives 288; train the waypoints again"):
-        WaypointPolicy(old, normaliser, name="old run").plan(obs)
+        WaypointPolicy(old, normaliser, name="old run").plan(_observation(side=16, state=0.0))
 
 
 def test_the_network_predicts_two_waypoints_and_a_speed_per_window() -> None:
@@ -181,7 +186,6 @@ def test_the_states_alone_baseline_trains_on_the_window_of_ekf_states_and_drives
 
     from karnet_cli.app import app
     from karnet_models.driving.policy import WaypointPolicy
-    from karnet_models.experiment.closed_loop.policies import Observation
     from karnet_models.features import FeatureInput
     from karnet_models.training.waypoints import load_waypoint_net
 
@@ -193,13 +197,7 @@ def test_the_states_alone_baseline_trains_on_the_window_of_ekf_states_and_drives
     net, config = load_waypoint_net(out)
     assert net.config.input is FeatureInput.EKF and net.features is None and net.config.in_features == 32
     assert config.data.normaliser.state is StateForm.EGO and config.parents == {}
-    rows = np.ones((4, 4))
-    obs = Observation(
-        frames=[np.zeros((7, 7), np.uint8)] * 4, t_ns=np.arange(4, dtype=np.int64), corrected=rows,
-        predicted=rows, ego_corrected=rows, ego_predicted=rows, speed_mps=5.0, command=0, dt_s=0.05,
-        expert_plan=np.zeros(5),
-    )  # fmt: skip
-    waypoints, speed = WaypointPolicy(net, config.data.normaliser).plan(obs)
+    waypoints, speed = WaypointPolicy(net, config.data.normaliser).plan(_observation(side=7, state=1.0))
     assert waypoints.shape == (net.config.n_waypoints, 2) and np.isfinite(speed)
     both = CliRunner().invoke(app, [*args[:-2], "--karnet", str(tmp_path), "--out", str(tmp_path / "b")])
     assert both.exit_code != 0 and "leave it out with --karnet" in both.output
