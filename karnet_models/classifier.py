@@ -14,14 +14,20 @@ of windows.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from karnet_data.format.schema import NUM_CLASSES
-from karnet_models.features import FeatureInput, FrozenFeatures, feature_width, robust_scaling, sees_state
+from karnet_models.features import (
+    FeatureInput,
+    FrozenFeatures,
+    feature_width,
+    mlp,
+    robust_scaling,
+    sees_state,
+)
 from karnet_models.karnet import KARNet, KARNetConfig
 from karnet_models.metrics import ClassWeights
 
@@ -51,13 +57,6 @@ def state_width(config: ClassifierConfig) -> int:
     return config.in_features - 2 * config.karnet.autoencoder.latent_dim
 
 
-def _mlp(widths: tuple[int, ...]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for w_in, w_out in itertools.pairwise(widths[:-1]):
-        layers += [nn.Linear(w_in, w_out), nn.ReLU(inplace=True)]
-    return nn.Sequential(*layers, nn.Linear(widths[-2], widths[-1]))
-
-
 class ActionClassifier(nn.Module):
     """`features` (frozen, always in eval mode) feeding the trainable MLP `head`.
 
@@ -73,9 +72,9 @@ class ActionClassifier(nn.Module):
         self.features = KARNet(config.karnet) if config.karnet is not None else None
         if self.features is not None:
             self.features.requires_grad_(False)
-        self.head = _mlp((config.in_features, *config.hidden, config.num_classes))
+        self.head = mlp((config.in_features, *config.hidden, config.num_classes))
         self.states = state_width(config)
-        self.state_head = _mlp((self.states, *config.hidden, config.num_classes)) if self.states else None
+        self.state_head = mlp((self.states, *config.hidden, config.num_classes)) if self.states else None
         if self.state_head is not None:
             last = self.head[-1]
             assert isinstance(last, nn.Linear)

@@ -86,6 +86,16 @@ def sees_state(karnet: KARNetConfig) -> bool:
     return karnet.fusion is not Fusion.NONE
 
 
+def mlp(widths: tuple[int, ...]) -> nn.Sequential:
+    """A head's MLP: Linear layers of `widths` with a ReLU between each two (none after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(widths) - 1):
+        layers.append(nn.Linear(widths[i], widths[i + 1]))
+        if i < len(widths) - 2:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
 def robust_scaling(features: Tensor) -> tuple[Tensor, Tensor]:
     """Mean and std of (N, F) train features for a head's z-score, the std floored at a tenth of the
     median one: a feature nearly constant in train (a barely trained encoder has many) would otherwise

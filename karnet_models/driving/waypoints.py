@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from karnet_data.stages.targets import WAYPOINT_HORIZONS_S, Command
-from karnet_models.features import FeatureInput, FrozenFeatures, robust_scaling
+from karnet_models.features import FeatureInput, FrozenFeatures, mlp, robust_scaling
 from karnet_models.karnet import KARNet, KARNetConfig
 
 NUM_COMMANDS = len(Command)
@@ -48,25 +48,16 @@ class WaypointConfig:
             raise ValueError("the waypoint network reads `karnet` or `ekf` features")
 
 
-def _mlp(widths: tuple[int, ...]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(widths) - 1):
-        layers.append(nn.Linear(widths[i], widths[i + 1]))
-        if i < len(widths) - 2:
-            layers.append(nn.ReLU(inplace=True))
-    return nn.Sequential(*layers)
-
-
 class AutoRegressor(nn.Module):
     """One branch: features -> n_waypoints cumulative waypoints (B, n, 2) and a speed (B,)."""
 
     def __init__(self, config: WaypointConfig) -> None:
         super().__init__()
         self.config = config
-        self.initial = _mlp((config.in_features, config.hidden, config.gru_hidden))
+        self.initial = mlp((config.in_features, config.hidden, config.gru_hidden))
         self.gru = nn.GRUCell(2, config.gru_hidden)
         self.step = nn.Linear(config.gru_hidden, 2)
-        self.speed = _mlp((config.in_features, config.hidden, 1))
+        self.speed = mlp((config.in_features, config.hidden, 1))
         self.scale: Tensor
         self.register_buffer("scale", torch.tensor(config.step_scale_m, dtype=torch.float32))
 
