@@ -21,6 +21,7 @@ from .common import console, fails_cleanly
 if TYPE_CHECKING:
     from rich.progress import TaskID
 
+    from karnet_data.build.episode_cache import EpisodeCache
     from karnet_models.experiment.reproduce import Notify
     from karnet_models.experiment.reproduce import Progress as StageBars
     from karnet_models.training.loop import Progress as Event
@@ -143,7 +144,7 @@ def reproduce(
     import torch
 
     from karnet_data.config import to_dict
-    from karnet_models.experiment.recipes import dataset_for, drive_recipe, highway_recipe
+    from karnet_models.experiment.recipes import dataset_for, drive_recipe, episode_cache, highway_recipe
     from karnet_models.training.stages import Runtime
 
     if quick and standard:
@@ -169,12 +170,15 @@ def reproduce(
     start = time.perf_counter()
 
     notify = _notify
-    data = dataset_for(data_config, out, notify, workers)
+    cache = episode_cache(out) if drive else None  # DAgger's rounds rebuild the dataset's episodes
+    data = dataset_for(data_config, out, notify, workers, cache=cache)
     runtime = Runtime(device=device)
     with stage_bars() as progress:
         if drive:
             episodes_mcap = out / "mcap" if mcap else None
-            results = _drive_table(profile, seeds, data, out, runtime, notify, progress, episodes_mcap, rl)
+            results = _drive_table(
+                profile, seeds, data, out, runtime, notify, progress, episodes_mcap, rl, cache
+            )
             results["data"] = to_dict(data_config)
         else:
             results = _fusion_table(profile, seeds, data, out, runtime, notify, progress)
@@ -212,6 +216,7 @@ def _drive_table(
     progress: StageBars,
     mcap: Path | None,
     rl: bool,
+    cache: EpisodeCache | None,
 ) -> dict[str, Any]:
     """`--drive`: the closed-loop table of the profile (experiment.drive_table); `--rl`: with RL from
     every cell instead of DAgger."""
@@ -226,8 +231,9 @@ def _drive_table(
         config = dataclasses.replace(config, seeds=seeds)
     drive = closed_loop_recipe()
     return run_drive_experiment(
-        config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress, mcap=mcap
-    )
+        config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress, mcap=mcap,
+        cache=cache,
+    )  # fmt: skip
 
 
 def _notify(message: str) -> None:

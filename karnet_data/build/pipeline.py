@@ -24,9 +24,10 @@ from typing import TYPE_CHECKING, Any
 
 from karnet_data import FORMAT_VERSION
 from karnet_data.build.destination import building
+from karnet_data.build.episode_cache import EpisodeCache
 from karnet_data.build.lifeline import Lifeline, hold
 from karnet_data.config import canonical_json, to_dict
-from karnet_data.errors import SourceError, writing
+from karnet_data.errors import ConfigError, SourceError, writing
 from karnet_data.format.metadata import (
     ColumnStats,
     DatasetInfo,
@@ -86,6 +87,7 @@ def build_dataset(
     progress: Progress | None = None,
     inputs: Sequence[Path] = (),
     ray: RayCluster | None = None,
+    cache: EpisodeCache | None = None,
 ) -> BuildResult:
     """Build `source` into `out`; `inputs` are the files and folders read, which `out` must not touch.
 
@@ -95,9 +97,14 @@ def build_dataset(
 
     `ray`: run the drives as Ray tasks of `threads` CPUs each (default 1) instead (`ray_runner`).
 
+    `cache`: restore the episodes built before from it, and keep the others there (`episode_cache`);
+    the output is the same bytes. Not with `ray` (whose tasks write no shard here).
+
     `out` is checked and claimed, and its temporary folder made, before any drive is read; the commit
     replaces only what the claim found there (`destination`). A full or read-only disk is one line.
     """
+    if ray is not None and cache is not None:
+        raise ConfigError("an episode cache builds on this machine: leave out --ray or the cache")
     with building(out, overwrite=overwrite, inputs=inputs) as (tmp, claim), writing(out, within=tmp):
         drives = list(source.drives())
         if not drives:
@@ -109,7 +116,11 @@ def build_dataset(
         plan = plan_splits(ids, config.split, train_only)  # episode splits: once the classes are known
         workers = 1 if len(drives) == 1 else max(1, min(workers, len(drives)))
         threads = threads or (1 if ray is not None else threads_per_worker(workers))
-        summaries = _run_episodes(drives, plan, config, tmp, (workers, threads), progress, ray)
+        parallel = (workers, threads)
+        if cache is None:
+            summaries = _run_episodes(drives, plan, config, tmp, parallel, progress, ray)
+        else:
+            summaries = _run_cached(drives, plan, config, tmp, parallel, progress, cache)
         summaries = assign_splits(summaries, plan, config, tmp, train_only)  # provisional ones to their split
         kept = [s for s in summaries if s.frames > 0]
         if not kept:
@@ -129,6 +140,39 @@ def build_dataset(
     return BuildResult(out, manifest.version_id, provenance.recipe_id, kept)
 
 
+def _run_cached(
+    drives: list[IngestDrive],
+    plan: list[str],
+    config: IngestConfig,
+    tmp: Path,
+    parallel: tuple[int, int],
+    progress: Progress | None,
+    cache: EpisodeCache,
+) -> list[EpisodeSummary]:
+    """`_run_episodes` for the drives `cache` lacks; the others restored from it (before any split moves
+    a shard, so an entry holds what the drive itself writes)."""
+    report = progress or (lambda kind, n: None)
+    keys = [cache.key(drive, i, plan[i], config) for i, drive in enumerate(drives)]
+    summaries: dict[int, EpisodeSummary] = {}
+    for i, key in enumerate(keys):
+        if (restored := cache.restore(key, tmp)) is not None:
+            summaries[i] = restored
+            report("frames", restored.frames)
+            report("episode", 1)
+    todo = [i for i in range(len(drives)) if i not in summaries]
+    if summaries:
+        log.info("episode cache: %d of %d episodes restored", len(summaries), len(drives))
+    workers = max(1, min(parallel[0], len(todo)))
+    built = _run_episodes(
+        [drives[i] for i in todo], [plan[i] for i in todo], config, tmp, (workers, parallel[1]), progress,
+        indices=todo,
+    )  # fmt: skip
+    for i, summary in zip(todo, built, strict=True):
+        cache.store(keys[i], summary, tmp)
+        summaries[i] = summary
+    return [summaries[i] for i in range(len(drives))]
+
+
 def _run_episodes(
     drives: list[IngestDrive],
     plan: list[str],
@@ -137,21 +181,23 @@ def _run_episodes(
     parallel: tuple[int, int],  # (worker processes, frame threads per worker)
     progress: Progress | None,
     ray: RayCluster | None = None,
+    indices: list[int] | None = None,  # each drive's episode index (default: its place in `drives`)
 ) -> list[EpisodeSummary]:
     report = progress or (lambda kind, n: None)
     workers, threads = parallel
+    indices = list(range(len(drives))) if indices is None else indices
     if ray is not None:
         from karnet_data.build.ray_runner import run_on_ray  # lazy: most builds run without Ray
 
         return run_on_ray(drives, plan, config, tmp, threads, report, ray)
     if workers <= 1:
         summaries = []
-        for i, drive in enumerate(drives):
+        for index, drive, split in zip(indices, drives, plan, strict=True):
             tick = lambda n: report("frames", n)  # noqa: E731
-            summaries.append(process_drive(drive, i, plan[i], config, tmp, tick, threads=threads))
+            summaries.append(process_drive(drive, index, split, config, tmp, tick, threads=threads))
             report("episode", 1)
         return summaries
-    return _run_pool(drives, plan, config, tmp, parallel, report)
+    return _run_pool(drives, plan, config, tmp, parallel, report, indices)
 
 
 def _run_pool(
@@ -161,6 +207,7 @@ def _run_pool(
     tmp: Path,
     parallel: tuple[int, int],
     report: Progress,
+    indices: list[int],
 ) -> list[EpisodeSummary]:
     workers, threads = parallel
     # A forkserver, not fork: simulators and codecs keep process-wide state that must not be shared.
@@ -176,8 +223,8 @@ def _run_pool(
         try:
             ticks: Any = manager.Queue()
             futures: list[Future[EpisodeSummary]] = [
-                pool.submit(_worker, drive, i, plan[i], config, tmp, ticks, threads)
-                for i, drive in enumerate(drives)
+                pool.submit(_worker, drive, index, split, config, tmp, ticks, threads)
+                for index, drive, split in zip(indices, drives, plan, strict=True)
             ]
             pending = set(futures)
             while pending:

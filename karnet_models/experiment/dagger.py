@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from karnet_data.build.episode_cache import EpisodeCache
 from karnet_data.build.pipeline import build_dataset
 from karnet_data.config import to_dict
 from karnet_data.errors import ConfigError
@@ -86,13 +87,15 @@ def run_dagger(
     notify: Notify | None = None,
     progress: Progress | None = None,
     on_round: RoundResults | None = None,
+    cache: EpisodeCache | None = None,
 ) -> dict[str, Any]:
     """Behaviour cloning (or the waypoint run `cloned`, trained on `data` with `karnet`), then
     `config.rounds` DAgger rounds, into OUT/dataset-rNN, OUT/waypoints-rNN and OUT/logs (beside the
     datasets, where `karnet dataset rebuild` looks for their source files); each round's policy scored
     on the same held-out episodes; `on_round(r, policy, results, drive)` sees each round's evaluation.
     `cloned_results`: `cloned`'s own results on those episodes, already driven (the drive table's), so
-    round 0 is not driven twice."""
+    round 0 is not driven twice. `cache`: where the aggregates keep and find their built episodes (the
+    base episodes and the logs every round holds again; default a fresh OUT/episode-cache)."""
     base_ds = open_dataset(data)
     base, ingest = _base_recipe(base_ds)
     claim(out)
@@ -101,7 +104,12 @@ def run_dagger(
     drives = [round_seeds(config.seed, r, config.episodes) for r in range(1, config.rounds + 1)]
     check_disjoint(evaluation, train_seeds(base_ds) + [s for seeds in drives for s in seeds])
     shutil.rmtree(out / "logs", ignore_errors=True)  # a rerun records afresh: same arguments, same logs
-    rounds = _Rounds(config, karnet, out, drive, evaluation, device, notify or log.info, progress, on_round)
+    if cache is None:
+        cache = EpisodeCache(out / "episode-cache")
+        cache.clear()  # a rerun builds afresh, as it records afresh
+    rounds = _Rounds(
+        config, karnet, out, drive, evaluation, device, notify or log.info, progress, on_round, cache
+    )
     run = cloned or rounds.train(0, data)
     driven = cloned_results if cloned is not None else None
     results: list[dict[str, Any]] = [rounds.score(0, data, run, [], [], driven) | {"log_frames": 0}]
@@ -135,6 +143,7 @@ class _Rounds:
     say: Notify
     bars: Progress | None
     on_round: RoundResults | None
+    cache: EpisodeCache
 
     def record(self, r: int, run: Path, seeds: list[int]) -> tuple[list[Path], int]:
         """Drive the policy of `run` (round r - 1's) from each seed and log it: the logs and their frames.
@@ -167,7 +176,15 @@ class _Rounds:
         dataset = self.out / f"dataset-r{r:02d}"
         self.say(f"round {r}: the aggregate dataset ({len(source.logs)} drive logs + the base episodes)")
         logs = [e.path for e in source.logs]
-        build_dataset(source, ingest, dataset, workers=self.config.workers, overwrite=True, inputs=logs)
+        build_dataset(
+            source,
+            ingest,
+            dataset,
+            workers=self.config.workers,
+            overwrite=True,
+            inputs=logs,
+            cache=self.cache,
+        )
         return dataset
 
     def train(self, r: int, dataset: Path) -> Path:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from karnet_data.build.episode_cache import EpisodeCache
 from karnet_data.config import to_dict
 from karnet_data.format.dataset import open_dataset
 from karnet_models.driving.policy import WaypointPolicy
@@ -133,10 +134,10 @@ class _DriveSeed:
 
     def __init__(
         self, seed: int, config: DriveExperimentConfig, data: Path, runs: Path, runtime: Runtime,
-        progress: Progress,
+        progress: Progress, cache: EpisodeCache | None = None,
     ) -> None:  # fmt: skip
         self.seed, self.config, self.data, self.runs = seed, config, data, runs
-        self.runtime, self.progress = runtime, progress
+        self.runtime, self.progress, self.cache = runtime, progress, cache
 
     def _bar(self, what: str) -> ProgressFn | None:
         return self.progress(f"seed {self.seed} {what}")
@@ -213,7 +214,8 @@ class _DriveSeed:
 
         found = run_dagger(
             config, self.data, karnet, self.runs / f"dagger-{name}", drive=episodes.config, cloned=cloned,
-            cloned_results=driven, device=self.runtime.device, notify=episodes.notify, progress=self.progress, on_round=last_round,
+            cloned_results=driven, device=self.runtime.device, notify=episodes.notify, progress=self.progress,
+            on_round=last_round, cache=self.cache,
         )  # fmt: skip
         last = found["rounds"][-1]
         out: dict[str, Any] = {key: last[key] for key in DRIVE_METRICS}
@@ -283,10 +285,12 @@ def run_drive_experiment(
     notify: Notify | None = None,
     progress: Progress | None = None,
     mcap: Path | None = None,
+    cache: EpisodeCache | None = None,
 ) -> dict[str, Any]:
     """Train and drive every cell of every seed on `data` into OUT/runs, in the closed loop `drive`, and
     drive each built-in policy once; results.json's data. OUT/figures/paths.png draws seed 0's episodes
-    of every policy on the track; `mcap` gets the best and worst episode of each (MCAP/<policy>/)."""
+    of every policy on the track; `mcap` gets the best and worst episode of each (MCAP/<policy>/); `cache`
+    holds built episodes for DAgger's aggregates (`build.episode_cache`)."""
     say = notify or log.info
     bars = progress or (lambda _: None)
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
@@ -297,7 +301,7 @@ def run_drive_experiment(
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"
         shutil.rmtree(runs, ignore_errors=True)  # a rerun trains afresh: same arguments, same numbers
-        per_seed.append(_DriveSeed(seed, config, data, runs, runtime, bars).run(say, episodes))
+        per_seed.append(_DriveSeed(seed, config, data, runs, runtime, bars, cache).run(say, episodes))
     rows = {}
     for name, make_policy in BUILTIN_POLICIES.items():
         say(f"baseline {name}: {config.episodes} episodes")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from karnet_data.build.episode_cache import EpisodeCache
 from karnet_data.build.pipeline import build_dataset, planned_recipe_id
 from karnet_data.format.dataset import open_dataset
 from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
@@ -55,8 +56,22 @@ def closed_loop_recipe() -> DriveConfig:
     return DriveConfig()
 
 
-def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int, name: str = "dataset") -> Path:
-    """Reuse OUT/<name> when its recipe id is the planned one; otherwise (re)build it."""
+def episode_cache(out: Path) -> EpisodeCache:
+    """OUT/episode-cache: the episodes of `--drive`'s dataset, which every DAgger round's aggregate holds
+    again (restored from it instead of simulated again: `build.episode_cache`)."""
+    return EpisodeCache(out / "episode-cache")
+
+
+def dataset_for(
+    data: HighwayConfig,
+    out: Path,
+    notify: Notify,
+    workers: int,
+    name: str = "dataset",
+    cache: EpisodeCache | None = None,
+) -> Path:
+    """Reuse OUT/<name> when its recipe id is the planned one; otherwise (re)build it (keeping its
+    episodes in `cache`)."""
     path = out / name
     source, ingest = HighwaySource(data), highway_ingest_config()
     planned = planned_recipe_id(source, ingest)
@@ -67,5 +82,5 @@ def dataset_for(data: HighwayConfig, out: Path, notify: Notify, workers: int, na
         notify(f"{path} has another recipe: rebuilding it")
     else:
         notify(f"building the dataset in {path} (recipe {planned[:12]})")
-    build_dataset(source, ingest, path, workers=workers, overwrite=True)
+    build_dataset(source, ingest, path, workers=workers, overwrite=True, cache=cache)
     return path

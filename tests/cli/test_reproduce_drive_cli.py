@@ -143,6 +143,18 @@ def test_the_report_holds_the_table_with_the_baselines_and_every_mode(drive_run:
     assert "- none (ego): DAgger − behaviour cloning = " in report
 
 
+def test_dagger_rounds_restore_the_base_episodes_from_the_cache(drive_run: tuple[Path, str]) -> None:
+    """The dataset's episodes, kept at its build, are restored into every round's aggregate: its base
+    shards are the dataset's, byte for byte (and the drive logs' episodes join the cache)."""
+    out, _ = drive_run
+    base = out / "dataset" / "data"
+    shards = sorted(p.relative_to(base) for p in base.rglob("*.parquet"))
+    for seed in (0, 1):
+        aggregate = out / "runs" / f"seed-{seed}" / "dagger-none" / "dataset-r01" / "data"
+        assert all((aggregate / s).read_bytes() == (base / s).read_bytes() for s in shards)
+    assert len(list((out / "episode-cache").iterdir())) == MICRO_DATA.episodes + 2  # + one log per seed
+
+
 def test_a_rerun_reuses_the_dataset_and_drives_the_same_numbers(drive_run: tuple[Path, str]) -> None:
     out, _ = drive_run
     first = json.loads((out / "results.json").read_text())

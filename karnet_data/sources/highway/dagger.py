@@ -94,6 +94,9 @@ class LoggedDrive(HighwayDrive):
     def input_paths(self) -> tuple[Path, ...]:
         return (self.episode.path,)
 
+    def cache_key(self) -> dict[str, Any]:
+        return super().cache_key() | {"log_sha256": self.episode.file.sha256, "round": self.episode.round}
+
     def rollout(self) -> _Rollout:
         if self._rollout is None:
             log = read_drive_log(self.episode.path)

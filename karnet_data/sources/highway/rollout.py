@@ -157,6 +157,10 @@ class HighwayDrive:
     def source_files(self) -> list[SourceFile]:
         return []
 
+    def cache_key(self) -> dict[str, Any]:
+        """What the episode's frames and signals follow from (`build.episode_cache`)."""
+        return {"highway": to_dict(self.config), "seed": self.seed, "index": self.index}
+
     def rollout(self) -> _Rollout:
         if self._rollout is None:
             self._rollout = simulate(self.config, self.seed)
