@@ -64,8 +64,16 @@ def dagger(
     route_m: RouteM = 150.0,
     time_limit_s: TimeLimitS = 40.0,
     workers: Annotated[
-        int, typer.Option("--workers", "-j", min=1, max=256, help="Processes for each round's dataset build.")
-    ] = 1,
+        int | None,
+        typer.Option(
+            "--workers",
+            "-j",
+            min=1,
+            max=256,
+            help="Processes for each round's drives and dataset build.",
+            show_default="the cores available",
+        ),
+    ] = None,
     device: Annotated[str, typer.Option(metavar="<auto|cpu|cuda>", help="Where to train.")] = "auto",
     mcap: Annotated[
         Path | None,
@@ -93,6 +101,7 @@ def dagger(
     from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
     from karnet_models.experiment.closed_loop.episodes import record_extremes
     from karnet_models.experiment.closed_loop.policies import Policy
+    from karnet_models.experiment.closed_loop.side_by_side import available_cores
     from karnet_models.experiment.dagger import RESULTS_FILE, run_dagger
     from karnet_models.experiment.profiles import DaggerConfig
     from karnet_models.training.config import TrainConfig
@@ -107,7 +116,7 @@ def dagger(
     train = TrainConfig(epochs=None, max_steps=max_steps, batch_size=batch_size, lr=1e-3, eval_every=100)
     config = DaggerConfig(
         rounds=rounds, episodes=episodes, expert_share=expert_share, decay=decay, seed=seed,
-        eval_episodes=eval_episodes, eval_seed=eval_seed, waypoints=train, workers=workers,
+        eval_episodes=eval_episodes, eval_seed=eval_seed, waypoints=train, workers=workers or available_cores(),
     )  # fmt: skip
     drive = dataclasses.replace(DriveConfig(), route_m=route_m, time_limit_s=time_limit_s)
     start = time.perf_counter()

@@ -53,6 +53,17 @@ def eval_drive(
             show_default="the one --model recorded",
         ),
     ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers",
+            "-j",
+            min=1,
+            max=256,
+            help="Processes driving episodes side by side; the same numbers.",
+            show_default="the cores available",
+        ),
+    ] = None,
     as_json: AsJson = False,
 ) -> None:
     """Route completion and infractions per km with 95 % intervals, distance and speed: the same seed, the
@@ -62,6 +73,7 @@ def eval_drive(
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import evaluate_policy
     from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES
+    from karnet_models.experiment.closed_loop.side_by_side import available_cores
 
     if (policy is None) == (model is None):
         raise ConfigError(f"give exactly one of --policy {'|'.join(BUILTIN_POLICIES)} and --model RUN_FOLDER")
@@ -83,7 +95,15 @@ def eval_drive(
     highway = dataclasses.replace(default.highway, env_id=env)
     config = dataclasses.replace(default, highway=highway, route_m=route_m, time_limit_s=time_limit_s)
     start = time.perf_counter()
-    report = evaluate_policy(chosen, config, seed=seed, episodes=episodes, dataset=data, mcap=mcap)
+    report = evaluate_policy(
+        chosen,
+        config,
+        seed=seed,
+        episodes=episodes,
+        dataset=data,
+        mcap=mcap,
+        workers=workers or available_cores(),
+    )
     wall_s = time.perf_counter() - start
     if as_json:
         typer.echo(json.dumps(report, sort_keys=True))

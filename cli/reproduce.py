@@ -79,7 +79,14 @@ def reproduce(
         show_default="1 with --quick, 3 with --standard, else 5; with --data 2, 3 and 5",
     ),
     device: str = typer.Option("auto", metavar="<auto|cpu|cuda>", help="Where to run the models."),
-    workers: int = typer.Option(1, "--workers", "-j", min=1, help="Processes for the dataset build."),
+    workers: int | None = typer.Option(
+        None,
+        "--workers",
+        "-j",
+        min=1,
+        help="Processes for the dataset build and the closed-loop episodes; the same numbers for any count.",
+        show_default="the cores available",
+    ),
     drive: bool = typer.Option(
         False,
         "--drive",
@@ -144,6 +151,7 @@ def reproduce(
     import torch
 
     from karnet_data.config import to_dict
+    from karnet_models.experiment.closed_loop.side_by_side import available_cores
     from karnet_models.experiment.recipes import dataset_for, drive_recipe, episode_cache, highway_recipe
     from karnet_models.training.stages import Runtime
 
@@ -162,6 +170,7 @@ def reproduce(
         )
     profile = "quick" if quick else "standard" if standard else "paper"
     torch.set_num_threads(threads)
+    workers = workers or available_cores()
     if real is not None:
         _transfer(profile, seeds, real, pretrain, out, Runtime(device=device), workers)
         return
@@ -177,7 +186,7 @@ def reproduce(
         if drive:
             episodes_mcap = out / "mcap" if mcap else None
             results = _drive_table(
-                profile, seeds, data, out, runtime, notify, progress, episodes_mcap, rl, cache
+                profile, seeds, data, out, runtime, notify, progress, episodes_mcap, rl, (cache, workers)
             )
             results["data"] = to_dict(data_config)
         else:
@@ -216,7 +225,7 @@ def _drive_table(
     progress: StageBars,
     mcap: Path | None,
     rl: bool,
-    cache: EpisodeCache | None,
+    parallel: tuple[EpisodeCache | None, int],  # the episode cache, the processes driving episodes
 ) -> dict[str, Any]:
     """`--drive`: the closed-loop table of the profile (experiment.drive_table); `--rl`: with RL from
     every cell instead of DAgger."""
@@ -232,7 +241,7 @@ def _drive_table(
     drive = closed_loop_recipe()
     return run_drive_experiment(
         config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress, mcap=mcap,
-        cache=cache,
+        cache=parallel[0], workers=parallel[1],
     )  # fmt: skip
 
 

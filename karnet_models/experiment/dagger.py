@@ -37,7 +37,7 @@ from karnet_data.errors import ConfigError
 from karnet_data.format.dataset import open_dataset
 from karnet_data.records import sha256_file
 from karnet_data.sources.highway.dagger import DaggerSource
-from karnet_data.sources.highway.drive_log import write_drive_log
+from karnet_data.sources.highway.drive_log import DriveLog, write_drive_log
 from karnet_data.sources.highway.rollout import WINDOW_FRAMES, HighwayConfig
 from karnet_data.stages.recipe import IngestConfig, recorded_config
 from karnet_models.driving.policy import WaypointPolicy
@@ -51,6 +51,7 @@ from karnet_models.experiment.closed_loop.episodes import (
     train_seeds,
 )
 from karnet_models.experiment.closed_loop.policies import Policy
+from karnet_models.experiment.closed_loop.side_by_side import run_side_by_side
 from karnet_models.experiment.profiles import DaggerConfig
 from karnet_models.experiment.stats import drive_intervals, paired_completion_difference
 from karnet_models.training.loop import ProgressFn
@@ -160,10 +161,8 @@ class _Rounds:
             "policy_sha256": sha256_file(run / "best.pt"),
         }  # no path: ids must not depend on where runs lie
         paths, frames = [], 0
-        for k, seed in enumerate(seeds):
-            _, drive_log = logged_episode(
-                policy, self.drive, seed, expert_share=share, lineage=lineage | {"seed": seed}
-            )
+        jobs = [(self.drive, seed, share, lineage | {"seed": seed}) for seed in seeds]
+        for k, drive_log in enumerate(run_side_by_side(_drive_log, policy, jobs, self.config.workers)):
             if len(drive_log.frames) < WINDOW_FRAMES:
                 self.say(f"round {r}: drive {k} ended after {len(drive_log.frames)} frames: not logged")
                 continue
@@ -211,7 +210,7 @@ class _Rounds:
         policy = _policy(run, r)
         if driven is None or [x.seed for x in driven] != self.evaluation:
             self.say(f"round {r}: {len(self.evaluation)} evaluation episodes")
-            driven = drive_episodes(policy, self.drive, self.evaluation)
+            driven = drive_episodes(policy, self.drive, self.evaluation, workers=self.config.workers)
         results = driven
         if self.on_round is not None:
             self.on_round(r, policy, results, self.drive)
@@ -225,6 +224,13 @@ class _Rounds:
         }  # fmt: skip
         self.say(f"round {r}: route completion {row['route_completion']:.3f} ({row['frames']} frames)")
         return row
+
+
+def _drive_log(
+    policy: Policy, drive: DriveConfig, seed: int, share: float, lineage: dict[str, Any]
+) -> DriveLog:
+    """One recorded drive (a `side_by_side` job)."""
+    return logged_episode(policy, drive, seed, expert_share=share, lineage=lineage)[1]
 
 
 def claim(out: Path) -> None:

@@ -78,6 +78,7 @@ class _Episodes:
     seeds: list[int]
     notify: Notify
     mcap: Path | None = None  # where the best and worst episode of each kept policy are written
+    workers: int = 1  # processes driving the episodes side by side (`closed_loop.side_by_side`)
     kept: dict[str, list[EpisodeResult]] = field(default_factory=dict)  # seed 0's, for the track picture
 
     def scores(self, policy: Policy, keep: str | None = None) -> dict[str, Any]:
@@ -86,7 +87,7 @@ class _Episodes:
 
     def drive(self, policy: Policy, keep: str | None = None) -> list[EpisodeResult]:
         """`policy` on the episodes: each episode's result (`scores`' source)."""
-        results = drive_episodes(policy, self.config, self.seeds, notify=self.notify)
+        results = drive_episodes(policy, self.config, self.seeds, notify=self.notify, workers=self.workers)
         if keep is not None:
             self.keep(keep, policy, results)
         return results
@@ -206,6 +207,7 @@ class _DriveSeed:
         config = dataclasses.replace(
             self.config.dagger, seed=self.seed, eval_episodes=self.config.episodes,
             eval_seed=self.config.episode_seed, waypoints=with_seed(self.config.waypoints, self.seed),
+            workers=episodes.workers,
         )  # fmt: skip
 
         def last_round(r: int, policy: Policy, results: list[EpisodeResult], _: DriveConfig) -> None:
@@ -286,17 +288,19 @@ def run_drive_experiment(
     progress: Progress | None = None,
     mcap: Path | None = None,
     cache: EpisodeCache | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Train and drive every cell of every seed on `data` into OUT/runs, in the closed loop `drive`, and
     drive each built-in policy once; results.json's data. OUT/figures/paths.png draws seed 0's episodes
     of every policy on the track; `mcap` gets the best and worst episode of each (MCAP/<policy>/); `cache`
-    holds built episodes for DAgger's aggregates (`build.episode_cache`)."""
+    holds built episodes for DAgger's aggregates (`build.episode_cache`); `workers` processes drive the
+    episodes and build DAgger's aggregates (the same numbers for any count)."""
     say = notify or log.info
     bars = progress or (lambda _: None)
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
     evaluation, trained = episode_seeds(config.episode_seed, config.episodes), train_seeds(ds)
     check_disjoint(evaluation, trained)
-    episodes = _Episodes(drive, evaluation, say, mcap=mcap)
+    episodes = _Episodes(drive, evaluation, say, mcap=mcap, workers=workers)
     per_seed = []
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"

@@ -122,7 +122,7 @@ class DaggerConfig:
     eval_episodes: int = 10
     eval_seed: int = 0
     waypoints: TrainConfig = TrainConfig(epochs=None, max_steps=600, batch_size=64, lr=1e-3, eval_every=100)
-    workers: int = 1  # processes for each round's dataset build
+    workers: int = 1  # processes for each round's drives and dataset build (the same results for any count)
 
     def __post_init__(self) -> None:
         if self.rounds < 0 or self.episodes < 1 or self.eval_episodes < 1:

@@ -104,7 +104,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
             "the highway recipe of the profile seen by the forward camera, built in OUT/pretrain-data", None
         ),
         ("reproduce", "device"): runtime.device,
-        ("reproduce", "workers"): build_workers,
+        ("reproduce", "workers"): "the cores available",  # side_by_side.available_cores
         ("reproduce", "threads"): THREADS,
         ("train karnet", "fusion"): KARNetConfig().fusion,
         ("train karnet", "state"): KARNetConfig().state,
@@ -144,7 +144,8 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("eval-drive", "env"): DriveConfig().highway.env_id,
         ("eval-drive", "route_m"): DriveConfig().route_m,
         ("eval-drive", "time_limit_s"): DriveConfig().time_limit_s,
-        ("eval-drive", "data"): "the one --model recorded",  # read from the model's run folder
+        ("eval-drive", "data"): "the one --model recorded",
+        ("eval-drive", "workers"): "the cores available",  # read from the model's run folder
         ("dagger", "data"): "the one --karnet recorded",
         ("dagger", "rounds"): dagger.rounds,
         ("dagger", "episodes"): dagger.episodes,
@@ -155,7 +156,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("dagger", "eval_seed"): dagger.eval_seed,
         ("dagger", "max_steps"): dagger.waypoints.max_steps,
         ("dagger", "batch_size"): dagger.waypoints.batch_size,
-        ("dagger", "workers"): dagger.workers,
+        ("dagger", "workers"): "the cores available",
         ("dagger", "device"): runtime.device,
         ("dagger", "threads"): THREADS,
         ("train rl", "algo"): rl.algo,

@@ -28,6 +28,7 @@ from karnet_data.stages.targets import Command
 from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult, Step, run_episode
 from karnet_models.experiment.closed_loop.episode_mcap import DriveMcap
 from karnet_models.experiment.closed_loop.policies import Policy
+from karnet_models.experiment.closed_loop.side_by_side import run_side_by_side
 from karnet_models.experiment.stats import drive_intervals
 
 log = logging.getLogger(__name__)
@@ -97,11 +98,17 @@ def drive_episodes(
     *,
     mcap: Path | None = None,
     notify: Callable[[str], None] | None = None,
+    workers: int = 1,
 ) -> list[EpisodeResult]:
-    """One episode per seed, each also written to MCAP/episode-K.mcap where `mcap` is given."""
+    """One episode per seed, each also written to MCAP/episode-K.mcap where `mcap` is given; on up to
+    `workers` processes (`side_by_side`: the same results for any count)."""
+    paths = [None if mcap is None else mcap / f"episode-{k}.mcap" for k in range(len(seeds))]
+    driven = run_side_by_side(
+        _episode, policy, [(config, s, p) for s, p in zip(seeds, paths, strict=True)], workers
+    )
     results = []
-    for k, seed in enumerate(seeds):
-        results.append(_episode(policy, config, seed, None if mcap is None else mcap / f"episode-{k}.mcap"))
+    for k, result in enumerate(driven):
+        results.append(result)
         if notify is not None:
             notify(
                 f"{policy.name}: episode {k + 1}/{len(seeds)}, route completion {results[-1].route_completion:.3f}"
@@ -142,17 +149,18 @@ def evaluate_policy(
     episodes: int,
     dataset: Path | str | None = None,
     mcap: Path | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """`karnet eval-drive`'s report: the episodes of `seed`, checked against the training seeds of
     `dataset` (the one the policy learned from, when it learned; its camera too), their summary and 95 %
-    intervals."""
+    intervals; `workers` processes drive the episodes."""
     evaluation = episode_seeds(seed, episodes)
     trained: list[int] = []
     if dataset is not None:
         ds = open_dataset(dataset)
         trained, config = train_seeds(ds), dataset_camera(config, ds)
     check_disjoint(evaluation, trained)
-    results = drive_episodes(policy, config, evaluation, mcap=mcap)
+    results = drive_episodes(policy, config, evaluation, mcap=mcap, workers=workers)
     records = [r.record() for r in results]
     return {
         "policy": policy.name,

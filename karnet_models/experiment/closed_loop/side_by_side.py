@@ -1,0 +1,74 @@
+"""Closed-loop episodes side by side in worker processes, one per core.
+
+An episode follows from its seed and the policy alone (`environment`: every generator is seeded from
+it, and the policy is reset at its start), so the episodes of one process give the same results in
+other processes: the results come back in the jobs' order, the same for any number of workers. The
+workers compute with the caller's torch thread count, so a model's arithmetic does not change either.
+The policy is sent once per worker (its initializer), the jobs are small.
+
+The training of `karnet reproduce` runs on one thread (`profiles.THREADS`); driving the episodes on
+every core is what keeps the others busy.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any, TypeVar
+
+import torch
+
+from karnet_models.experiment.closed_loop.policies import Policy
+
+Result = TypeVar("Result")
+
+_policy: Policy | None = None  # a worker's
+
+
+def available_cores() -> int:
+    """The cores this process may run on: the default number of episode workers."""
+    return max(1, len(os.sched_getaffinity(0)))
+
+
+def run_side_by_side(
+    job: Callable[..., Result], policy: Policy, args: Sequence[tuple[Any, ...]], workers: int
+) -> Iterator[Result]:
+    """`job(policy, *a)` for each `a` of `args`, in order, on up to `workers` processes (in this one for
+    one worker or one job). `job` must be a module-level function (it is pickled by name)."""
+    if workers <= 1 or len(args) <= 1:
+        for a in args:
+            yield job(policy, *a)
+        return
+    # A forkserver, not fork: highway-env and torch keep process-wide state (pygame, thread pools).
+    context = multiprocessing.get_context("forkserver")
+    # workers fork from a server that imported these once (where this process starts the server)
+    context.set_forkserver_preload(sorted({job.__module__, type(policy).__module__}))
+    with ProcessPoolExecutor(
+        min(workers, len(args)),
+        mp_context=context,
+        initializer=_start,
+        initargs=(policy, torch.get_num_threads()),
+    ) as pool:
+        futures = [pool.submit(_run, job, a) for a in args]
+        try:
+            for future in futures:
+                yield future.result()
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+
+def _start(policy: Policy, threads: int) -> None:
+    global _policy
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    torch.set_num_threads(threads)
+    _policy = policy
+
+
+def _run(job: Callable[..., Result], args: tuple[Any, ...]) -> Result:
+    assert _policy is not None, "a worker runs jobs after its initializer"
+    return job(_policy, *args)
