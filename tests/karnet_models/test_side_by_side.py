@@ -28,8 +28,10 @@ def test_a_trained_policy_drives_the_same_episodes_in_two_workers(tmp_path: Path
     told: list[str] = []
     beside = drive_episodes(policy, SHORT, SEEDS, workers=2, notify=told.append)
     assert [r.record() for r in beside] == [r.record() for r in alone]
-    assert [r.seed for r in beside] == SEEDS and len(told) == 3 and told[0].endswith(
-        f"episode 1/3, route completion {alone[0].route_completion:.3f}"
+    assert (
+        [r.seed for r in beside] == SEEDS
+        and len(told) == 3
+        and told[0].endswith(f"episode 1/3, route completion {alone[0].route_completion:.3f}")
     )
 
 
