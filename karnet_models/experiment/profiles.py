@@ -70,14 +70,16 @@ PAPER = ExperimentConfig()
 # falls off. The loss on latents, not MS-SSIM on decoded frames: the decoder is fixed, so the true
 # frame's latent decodes to the ceiling's frame, and a step without the decoder's pass and backward is
 # what lets these profiles train at 10 frames in their time (see TrainConfig.latent_loss); the report
-# scores MS-SSIM.
+# scores MS-SSIM. 1,000 steps (under 2 epochs of --standard's 4,656 train windows): measured on its
+# seed-0 early-ego KARNet (400 test windows), 10 frames ahead 0.896 after 500 steps, 0.911 after 1,000,
+# 0.920 after 2,000 (copy-last 0.854), one frame ahead 0.952 / 0.953 / 0.955 (the AE's ceiling 0.962).
 OPEN_LOOP = TrainConfig(
     epochs=None,
-    max_steps=500,
+    max_steps=1000,
     batch_size=8,
     lr=2e-3,
     loss=Loss.MSE,
-    eval_every=250,  # a validation pass encodes every window of the split: twice a run, not ten times
+    eval_every=500,  # a validation pass encodes every window of the split: twice a run, not ten times
     window=12,
     horizon=10,
     freeze_autoencoder=True,
