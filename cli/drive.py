@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from .common import fails_cleanly
-from .options import MAX_SEED, AsJson, RouteM, TimeLimitS
+from .options import MAX_SEED, AsJson, RouteM, TimeLimitS, TorchThreads
 
 if TYPE_CHECKING:
     from karnet_models.experiment.closed_loop.policies import Policy
@@ -64,6 +64,7 @@ def eval_drive(
             show_default="the cores available",
         ),
     ] = None,
+    threads: TorchThreads = 1,
     as_json: AsJson = False,
 ) -> None:
     """Route completion and infractions per km with 95 % intervals, distance and speed: the same seed, the
@@ -86,6 +87,9 @@ def eval_drive(
         chosen = BUILTIN_POLICIES[policy]()
     elif model is not None:
         chosen, recorded = _model_policy(model)
+        import torch  # imported by the model's policy already
+
+        torch.set_num_threads(threads)  # each worker's too: the same arithmetic for any --workers
         data = data if data is not None else recorded
     if mcap is not None and chosen.autopilot:
         raise ConfigError(

@@ -179,7 +179,7 @@ def reproduce(
     start = time.perf_counter()
 
     notify = _notify
-    cache = episode_cache(out) if drive else None  # DAgger's rounds rebuild the dataset's episodes
+    cache = episode_cache(out) if drive and not rl else None  # DAgger's rounds rebuild its episodes
     data = dataset_for(data_config, out, notify, workers, cache=cache)
     runtime = Runtime(device=device)
     with stage_bars() as progress:

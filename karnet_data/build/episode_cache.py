@@ -13,6 +13,8 @@ renamed, so a stopped build leaves no half entry; a shard whose sha256 no longer
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import logging
 import os
@@ -22,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import karnet_data
 from karnet_data import FORMAT_VERSION
 from karnet_data.config import digest, to_dict
 from karnet_data.lineage.manifest import library_versions
@@ -33,6 +36,17 @@ log = logging.getLogger(__name__)
 
 SUMMARY = "summary.pkl"
 HASHES = "sha256.json"
+
+
+@functools.cache
+def code_digest() -> str:
+    """sha256 of karnet_data's sources: an edited stage, sensor or expert makes every key new (the
+    package's version alone does not change with each edit)."""
+    root = Path(karnet_data.__file__).parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -47,18 +61,25 @@ class EpisodeCache:
         return digest({
             "drive": cache_key(), "kind": type(drive).__qualname__, "index": index, "plan": plan,
             "config": to_dict(config), "versions": library_versions(), "format": FORMAT_VERSION,
+            "code": code_digest(),
         })  # fmt: skip
 
     def restore(self, key: str | None, into: Path) -> EpisodeSummary | None:
-        """The summary of entry `key`, its shards copied under the dataset folder `into`; None: a miss."""
+        """The summary of entry `key`, its shards copied under the dataset folder `into`; None: a miss
+        (a damaged entry is removed, so the build stores it again)."""
         entry = self.root / key if key else None
-        if entry is None or not (entry / SUMMARY).is_file():
+        if entry is None or not entry.is_dir():
             return None
-        hashes: dict[str, str] = json.loads((entry / HASHES).read_text())
-        if any(sha256_file(entry / name) != sha for name, sha in hashes.items()):
-            log.warning("episode cache %s: a shard changed since it was stored; building the episode", entry)
+        try:
+            hashes: dict[str, str] = json.loads((entry / HASHES).read_text())
+            intact = all(sha256_file(entry / name) == sha for name, sha in hashes.items())
+            summary: EpisodeSummary = pickle.loads((entry / SUMMARY).read_bytes())
+        except (OSError, ValueError, pickle.UnpicklingError, AttributeError, EOFError):
+            intact = False
+        if not intact or set(summary.shards) != set(hashes):
+            log.warning("episode cache %s: damaged; building the episode again", entry)
+            self._remove(entry)
             return None
-        summary: EpisodeSummary = pickle.loads((entry / SUMMARY).read_bytes())
         for name in summary.shards:
             (into / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(entry / name, into / name)
@@ -69,18 +90,29 @@ class EpisodeCache:
         if key is None or (self.root / key).is_dir():
             return
         partial = self.root / f".{key}.{os.getpid()}.tmp"
-        shutil.rmtree(partial, ignore_errors=True)
-        for name in summary.shards:
-            (partial / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(built / name, partial / name)
-        partial.mkdir(parents=True, exist_ok=True)
-        hashes = {name: sha256_file(partial / name) for name in summary.shards}
-        (partial / HASHES).write_text(json.dumps(hashes, sort_keys=True))
-        (partial / SUMMARY).write_bytes(pickle.dumps(summary))
         try:
-            partial.rename(self.root / key)
-        except OSError:  # another build stored it first: the same bytes
+            for name in summary.shards:
+                (partial / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(built / name, partial / name)
+            partial.mkdir(parents=True, exist_ok=True)
+            hashes = {name: sha256_file(partial / name) for name in summary.shards}
+            (partial / HASHES).write_text(json.dumps(hashes, sort_keys=True))
+            (partial / SUMMARY).write_bytes(pickle.dumps(summary))
+            try:
+                partial.rename(self.root / key)
+            except OSError:
+                if not (self.root / key / SUMMARY).is_file():  # not "another build stored it first"
+                    raise
+        finally:
             shutil.rmtree(partial, ignore_errors=True)
 
     def clear(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)
+
+    def _remove(self, entry: Path) -> None:
+        aside = entry.with_name(f".{entry.name}.{os.getpid()}.removed")  # out of the way first: atomic
+        try:
+            entry.rename(aside)
+        except OSError:
+            return
+        shutil.rmtree(aside, ignore_errors=True)

@@ -125,7 +125,7 @@ def run_dagger(
             row | {"minus_cloning": paired_completion_difference([row["records"]], [results[0]["records"]])}
         )
     return {
-        "experiment": "dagger", "dagger": to_dict(config), "drive": to_dict(drive), "karnet": str(karnet),
+        "experiment": "dagger", "dagger": _recorded(config), "drive": to_dict(drive), "karnet": str(karnet),
         "base_dataset": {"path": str(data), "version_id": base_ds.version_id}, "eval_seeds": evaluation,
         "rounds": results,
     }  # fmt: skip
@@ -224,6 +224,11 @@ class _Rounds:
         }  # fmt: skip
         self.say(f"round {r}: route completion {row['route_completion']:.3f} ({row['frames']} frames)")
         return row
+
+
+def _recorded(config: DaggerConfig) -> dict[str, Any]:
+    """The config as dagger.json records it: without `workers`, which changes no result."""
+    return {k: v for k, v in to_dict(config).items() if k != "workers"}
 
 
 def _drive_log(

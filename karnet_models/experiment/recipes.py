@@ -70,8 +70,8 @@ def dataset_for(
     name: str = "dataset",
     cache: EpisodeCache | None = None,
 ) -> Path:
-    """Reuse OUT/<name> when its recipe id is the planned one; otherwise (re)build it (keeping its
-    episodes in `cache`)."""
+    """Reuse OUT/<name> when its recipe id is the planned one; otherwise (re)build it, keeping its
+    episodes in `cache` (emptied first: it holds the episodes of this dataset, no older one's)."""
     path = out / name
     source, ingest = HighwaySource(data), highway_ingest_config()
     planned = planned_recipe_id(source, ingest)
@@ -82,5 +82,7 @@ def dataset_for(
         notify(f"{path} has another recipe: rebuilding it")
     else:
         notify(f"building the dataset in {path} (recipe {planned[:12]})")
+    if cache is not None:
+        cache.clear()
     build_dataset(source, ingest, path, workers=workers, overwrite=True, cache=cache)
     return path

@@ -144,8 +144,9 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("eval-drive", "env"): DriveConfig().highway.env_id,
         ("eval-drive", "route_m"): DriveConfig().route_m,
         ("eval-drive", "time_limit_s"): DriveConfig().time_limit_s,
-        ("eval-drive", "data"): "the one --model recorded",
-        ("eval-drive", "workers"): "the cores available",  # read from the model's run folder
+        ("eval-drive", "data"): "the one --model recorded",  # read from the model's run folder
+        ("eval-drive", "workers"): "the cores available",  # side_by_side.available_cores
+        ("eval-drive", "threads"): THREADS,
         ("dagger", "data"): "the one --karnet recorded",
         ("dagger", "rounds"): dagger.rounds,
         ("dagger", "episodes"): dagger.episodes,

@@ -15,6 +15,7 @@ from karnet_data.sources.highway import rollout
 from karnet_data.sources.highway.dagger import DaggerSource
 from karnet_data.sources.highway.drive_log import write_drive_log
 from karnet_data.sources.highway.rollout import HighwayConfig, HighwaySource, highway_ingest_config
+from karnet_data.stages.splits import PROVISIONAL, TIME_BLOCKS, plan_splits
 from karnet_models.experiment.closed_loop.environment import DriveConfig, logged_episode
 from karnet_models.experiment.closed_loop.policies import StraightPolicy
 
@@ -60,8 +61,13 @@ def test_a_changed_entry_is_built_again(aggregate: tuple[Path, DaggerSource], tm
     first = build_dataset(source, ingest, tmp_path / "first", inputs=[root], cache=cache)
     shard = next(cache.root.rglob("*.parquet"))
     shard.write_bytes(shard.read_bytes()[:-10])  # a damaged entry
+    entries = len(list(cache.root.iterdir()))
     again = build_dataset(source, ingest, tmp_path / "again", inputs=[root], cache=cache)
     assert again.version_id == first.version_id
+    assert len(list(cache.root.iterdir())) == entries  # stored again, intact
+    drives = source.drives()
+    plan = plan_splits([d.drive_id for d in drives], ingest.split, [getattr(d, "train_only", False) for d in drives])
+    assert all(cache.restore(cache.key(d, i, plan[i], ingest), tmp_path / "r") for i, d in enumerate(drives))
 
 
 def test_drives_without_a_cache_key_are_never_cached(tmp_path: Path) -> None:
@@ -72,21 +78,21 @@ def test_drives_without_a_cache_key_are_never_cached(tmp_path: Path) -> None:
     assert EpisodeCache(tmp_path).restore(None, tmp_path) is None
 
 
-def test_the_key_follows_the_index_plan_and_config() -> None:
-    drive = HighwaySource(BASE).drives()[0]
+def test_the_key_follows_the_drive_index_plan_and_config(aggregate: tuple[Path, DaggerSource]) -> None:
+    _, source = aggregate
+    drive, other = HighwaySource(BASE).drives()[:2]
+    logged = source.drives()[-1]
     cache, ingest = EpisodeCache(Path("unused")), highway_ingest_config()
-    keys = {
-        cache.key(drive, 0, "train", ingest),
-        cache.key(drive, 1, "train", ingest),
-        cache.key(drive, 0, "provisional", ingest),
-        cache.key(
-            drive,
-            0,
-            "train",
-            dataclasses.replace(ingest, image=dataclasses.replace(ingest.image, size_px=16)),
-        ),
-    }
-    assert len(keys) == 4 and cache.key(drive, 0, "train", ingest) in keys
+    smaller = dataclasses.replace(ingest, image=dataclasses.replace(ingest.image, size_px=16))
+    keys = [
+        cache.key(drive, 0, TIME_BLOCKS, ingest),
+        cache.key(drive, 1, TIME_BLOCKS, ingest),
+        cache.key(drive, 0, PROVISIONAL, ingest),
+        cache.key(drive, 0, TIME_BLOCKS, smaller),
+        cache.key(other, 0, TIME_BLOCKS, ingest),
+        cache.key(logged, 0, TIME_BLOCKS, ingest),
+    ]
+    assert len(set(keys)) == len(keys) and keys[0] == cache.key(drive, 0, TIME_BLOCKS, ingest)
 
 
 def test_ray_and_a_cache_are_refused(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from karnet_models.experiment.closed_loop.environment import DriveConfig
 from karnet_models.experiment.closed_loop.episodes import drive_episodes
 from karnet_models.experiment.closed_loop.policies import CopycatPolicy, StraightPolicy
-from karnet_models.experiment.closed_loop.side_by_side import available_cores, run_side_by_side
+from karnet_models.experiment.closed_loop.side_by_side import run_side_by_side
 from karnet_models.windows import StateForm
 
 SHORT = dataclasses.replace(DriveConfig(), route_m=20.0, time_limit_s=1.5)
@@ -50,4 +51,16 @@ def _fails(policy: object, seed: int) -> int:
 def test_a_failed_job_raises_its_error_in_the_caller() -> None:
     with pytest.raises(ValueError, match="episode 2 failed"):
         list(run_side_by_side(_fails, StraightPolicy(), [(1,), (2,), (3,)], workers=2))
-    assert available_cores() >= 1
+
+
+def _slow(policy: object, seconds: float) -> float:
+    time.sleep(seconds)
+    return seconds
+
+
+def test_a_consumer_that_stops_early_does_not_wait_for_the_running_jobs() -> None:
+    jobs = run_side_by_side(_slow, StraightPolicy(), [(0.0,), (30.0,), (30.0,)], workers=2)
+    assert next(jobs) == 0.0
+    start = time.perf_counter()
+    jobs.close()  # the 30-s jobs are killed, not waited for
+    assert time.perf_counter() - start < 10.0

@@ -95,7 +95,8 @@ class LoggedDrive(HighwayDrive):
         return (self.episode.path,)
 
     def cache_key(self) -> dict[str, Any]:
-        return super().cache_key() | {"log_sha256": self.episode.file.sha256, "round": self.episode.round}
+        f = self.episode.file  # its name too: the episode records it
+        return super().cache_key() | {"log": [f.name, f.sha256, f.size], "round": self.episode.round}
 
     def rollout(self) -> _Rollout:
         if self._rollout is None:

@@ -13,31 +13,31 @@ every core is what keeps the others busy.
 from __future__ import annotations
 
 import multiprocessing
-import os
 import signal
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing.connection import Connection
 from typing import Any, TypeVar
 
-import torch
-
+from karnet_data.build.lifeline import Lifeline, hold
+from karnet_data.stages.frame_pool import available_cores
 from karnet_models.experiment.closed_loop.policies import Policy
+
+__all__ = ["available_cores", "run_side_by_side"]
 
 Result = TypeVar("Result")
 
 _policy: Policy | None = None  # a worker's
 
 
-def available_cores() -> int:
-    """The cores this process may run on: the default number of episode workers."""
-    return max(1, len(os.sched_getaffinity(0)))
-
-
 def run_side_by_side(
     job: Callable[..., Result], policy: Policy, args: Sequence[tuple[Any, ...]], workers: int
 ) -> Iterator[Result]:
     """`job(policy, *a)` for each `a` of `args`, in order, on up to `workers` processes (in this one for
-    one worker or one job). `job` must be a module-level function (it is pickled by name)."""
+    one worker or one job). `job` must be a module-level function (it is pickled by name). An error,
+    Ctrl-C or a consumer that stops early kills the workers at once; they also die with this process
+    (`build.lifeline`), so none drives on unseen."""
     if workers <= 1 or len(args) <= 1:
         for a in args:
             yield job(policy, *a)
@@ -46,26 +46,39 @@ def run_side_by_side(
     context = multiprocessing.get_context("forkserver")
     # workers fork from a server that imported these once (where this process starts the server)
     context.set_forkserver_preload(sorted({job.__module__, type(policy).__module__}))
-    with ProcessPoolExecutor(
-        min(workers, len(args)),
-        mp_context=context,
-        initializer=_start,
-        initargs=(policy, torch.get_num_threads()),
-    ) as pool:
+    lifeline = Lifeline(context)
+    pool = ProcessPoolExecutor(
+        min(workers, len(args)), mp_context=context, initializer=_start,
+        initargs=(policy, _torch_threads(), lifeline.read),
+    )  # fmt: skip
+    finished = False
+    try:
         futures = [pool.submit(_run, job, a) for a in args]
-        try:
-            for future in futures:
-                yield future.result()
-        except BaseException:
-            for future in futures:
-                future.cancel()
-            raise
+        for future in futures:
+            yield future.result()
+        finished = True
+    finally:
+        if not finished:  # the running episodes' results would be thrown away: do not wait for them
+            for process in list(pool._processes.values()):
+                process.kill()
+        pool.shutdown(wait=finished, cancel_futures=True)
+        lifeline.close()
 
 
-def _start(policy: Policy, threads: int) -> None:
+def _torch_threads() -> int | None:
+    """The caller's torch thread count; None where it never imported torch (a policy without a model)."""
+    torch = sys.modules.get("torch")
+    return None if torch is None else int(torch.get_num_threads())
+
+
+def _start(policy: Policy, threads: int | None, lifeline: Connection) -> None:
     global _policy
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    torch.set_num_threads(threads)
+    hold(lifeline)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
     _policy = policy
 
 
