@@ -15,7 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from .common import console, fails_cleanly
-from .options import MAX_SEED, AsJson, EvalSeed, RouteM, TimeLimitS, TorchThreads, finite
+from .options import MAX_SEED, AsJson, EvalSeed, RouteM, TimeLimitS, TorchThreads, episode_workers, finite
 
 
 @fails_cleanly
@@ -63,17 +63,7 @@ def dagger(
     batch_size: Annotated[int, typer.Option(min=1, max=65536, help="Waypoint training batch size.")] = 64,
     route_m: RouteM = 150.0,
     time_limit_s: TimeLimitS = 40.0,
-    workers: Annotated[
-        int | None,
-        typer.Option(
-            "--workers",
-            "-j",
-            min=1,
-            max=256,
-            help="Processes for each round's drives and dataset build.",
-            show_default="the cores available",
-        ),
-    ] = None,
+    workers: Annotated[int | None, episode_workers("each round's drives and dataset build")] = None,
     device: Annotated[str, typer.Option(metavar="<auto|cpu|cuda>", help="Where to train.")] = "auto",
     mcap: Annotated[
         Path | None,

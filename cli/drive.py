@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from .common import fails_cleanly
-from .options import MAX_SEED, AsJson, RouteM, TimeLimitS, TorchThreads
+from .options import MAX_SEED, AsJson, RouteM, TimeLimitS, TorchThreads, episode_workers
 
 if TYPE_CHECKING:
     from karnet_models.experiment.closed_loop.policies import Policy
@@ -53,17 +53,7 @@ def eval_drive(
             show_default="the one --model recorded",
         ),
     ] = None,
-    workers: Annotated[
-        int | None,
-        typer.Option(
-            "--workers",
-            "-j",
-            min=1,
-            max=256,
-            help="Processes driving episodes side by side; the same numbers.",
-            show_default="the cores available",
-        ),
-    ] = None,
+    workers: Annotated[int | None, episode_workers("the episodes, driven side by side")] = None,
     threads: TorchThreads = 1,
     as_json: AsJson = False,
 ) -> None:

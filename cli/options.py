@@ -16,7 +16,7 @@ import math
 import re
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, TypeVar, cast
+from typing import Annotated, Any, TypeVar, cast
 
 import typer
 
@@ -253,6 +253,16 @@ TimeLimitS = Annotated[
 EvalSeed = Annotated[
     int, typer.Option(min=0, max=MAX_SEED, help="Seed of the evaluation episodes (as eval-drive's).")
 ]
+
+
+def episode_workers(what: str) -> Any:
+    """`--workers` of the commands that drive closed-loop episodes: `what` the processes run."""
+    return typer.Option(
+        "--workers", "-j", min=1, max=256, help=f"Processes for {what}; the same numbers for any count.",
+        show_default="the cores available",
+    )  # fmt: skip
+
+
 TorchThreads = Annotated[
     int, typer.Option(min=1, max=256, help="CPU threads for torch (one is fastest on a 2-core CPU).")
 ]
