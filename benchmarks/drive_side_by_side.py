@@ -22,11 +22,11 @@ from pathlib import Path
 import torch
 from bench_env import load_average
 
+from karnet_data.stages.frame_pool import available_cores
 from karnet_models.driving.policy import WaypointPolicy
 from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
 from karnet_models.experiment.closed_loop.episodes import drive_episodes, episode_seeds
 from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES, Policy
-from karnet_models.experiment.closed_loop.side_by_side import available_cores
 from karnet_models.training.waypoints import load_waypoint_net
 
 

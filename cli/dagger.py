@@ -88,10 +88,10 @@ def dagger(
 
     from karnet_data.errors import ConfigError
     from karnet_data.files import write_text_atomically
+    from karnet_data.stages.frame_pool import available_cores
     from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult
     from karnet_models.experiment.closed_loop.episodes import record_extremes
     from karnet_models.experiment.closed_loop.policies import Policy
-    from karnet_models.experiment.closed_loop.side_by_side import available_cores
     from karnet_models.experiment.dagger import RESULTS_FILE, run_dagger
     from karnet_models.experiment.profiles import DaggerConfig
     from karnet_models.training.config import TrainConfig

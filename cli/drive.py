@@ -61,10 +61,10 @@ def eval_drive(
     same numbers. Evaluation seeds come from their own stream and are checked against the training
     episodes of the model's dataset; each episode starts at a random point of the track."""
     from karnet_data.errors import ConfigError
+    from karnet_data.stages.frame_pool import available_cores
     from karnet_models.experiment.closed_loop.environment import DriveConfig
     from karnet_models.experiment.closed_loop.episodes import evaluate_policy
     from karnet_models.experiment.closed_loop.policies import BUILTIN_POLICIES
-    from karnet_models.experiment.closed_loop.side_by_side import available_cores
 
     if (policy is None) == (model is None):
         raise ConfigError(f"give exactly one of --policy {'|'.join(BUILTIN_POLICIES)} and --model RUN_FOLDER")

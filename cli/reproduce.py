@@ -151,7 +151,7 @@ def reproduce(
     import torch
 
     from karnet_data.config import to_dict
-    from karnet_models.experiment.closed_loop.side_by_side import available_cores
+    from karnet_data.stages.frame_pool import available_cores
     from karnet_models.experiment.recipes import dataset_for, drive_recipe, episode_cache, highway_recipe
     from karnet_models.training.stages import Runtime
 
@@ -186,7 +186,7 @@ def reproduce(
         if drive:
             episodes_mcap = out / "mcap" if mcap else None
             results = _drive_table(
-                profile, seeds, data, out, runtime, notify, progress, episodes_mcap, rl, (cache, workers)
+                profile, seeds, data, out, runtime, notify, progress, episodes_mcap, rl, cache, workers
             )
             results["data"] = to_dict(data_config)
         else:
@@ -225,7 +225,8 @@ def _drive_table(
     progress: StageBars,
     mcap: Path | None,
     rl: bool,
-    parallel: tuple[EpisodeCache | None, int],  # the episode cache, the processes driving episodes
+    cache: EpisodeCache | None,
+    workers: int,  # processes driving the episodes
 ) -> dict[str, Any]:
     """`--drive`: the closed-loop table of the profile (experiment.drive_table); `--rl`: with RL from
     every cell instead of DAgger."""
@@ -241,7 +242,7 @@ def _drive_table(
     drive = closed_loop_recipe()
     return run_drive_experiment(
         config, data, out, runtime=runtime, drive=drive, notify=notify, progress=progress, mcap=mcap,
-        cache=parallel[0], workers=parallel[1],
+        cache=cache, workers=workers,
     )  # fmt: skip
 
 

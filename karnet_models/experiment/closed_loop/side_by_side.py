@@ -21,10 +21,7 @@ from multiprocessing.connection import Connection
 from typing import Any, TypeVar
 
 from karnet_data.build.lifeline import Lifeline, hold
-from karnet_data.stages.frame_pool import available_cores
 from karnet_models.experiment.closed_loop.policies import Policy
-
-__all__ = ["available_cores", "run_side_by_side"]
 
 Result = TypeVar("Result")
 
