@@ -50,6 +50,7 @@ from karnet_data.records import (
 from karnet_data.sources.base import Source
 from karnet_data.sources.highway.expert import Decision, decide, execute, expert_plan, place_on_track
 from karnet_data.sources.highway.front_camera import FrontCameraConfig, render_front
+from karnet_data.sources.highway.lane_search import speed_up_lane_search
 from karnet_data.sources.highway.lanes import lane_change_side
 from karnet_data.sources.highway.perturb import steering_impulses
 from karnet_data.sources.highway.sensors import (
@@ -393,6 +394,7 @@ def start_episode(env: Any, config: HighwayConfig, seed: int, attempt: int = 0) 
     """Reset with the episode's seed and, for `start="track"`, move the ego to its seeded start (the
     `attempt`-th one)."""
     env.reset(seed=seed % 2**31)
+    speed_up_lane_search(env.road.network)  # the same lanes, ~3x faster (a new network every reset)
     if config.start == "track":
         place_on_track(env, np.random.default_rng([seed, 3] if attempt == 0 else [seed, 3, attempt]))
 
