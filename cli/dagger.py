@@ -56,6 +56,15 @@ def dagger(
     ] = 0.5,
     seed: Annotated[int, typer.Option(min=0, max=MAX_SEED, help="Seed of the rounds' drives.")] = 0,
     eval_episodes: Annotated[int, typer.Option(min=1, max=1000, help="Held-out episodes per round.")] = 10,
+    round_eval_episodes: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            max=1000,
+            help="Score the rounds between cloning and the last on only the first N of the held-out"
+            " episodes (a cheaper curve; cloning and the last round drive all). Default: all.",
+        ),
+    ] = None,
     eval_seed: EvalSeed = 0,
     max_steps: Annotated[
         int, typer.Option(min=1, max=10**7, help="Waypoint training steps per round (each from scratch).")
@@ -106,7 +115,8 @@ def dagger(
     train = TrainConfig(epochs=None, max_steps=max_steps, batch_size=batch_size, lr=1e-3, eval_every=100)
     config = DaggerConfig(
         rounds=rounds, episodes=episodes, expert_share=expert_share, decay=decay, seed=seed,
-        eval_episodes=eval_episodes, eval_seed=eval_seed, waypoints=train, workers=workers or available_cores(),
+        eval_episodes=eval_episodes, eval_seed=eval_seed, round_eval_episodes=round_eval_episodes,
+        waypoints=train, workers=workers or available_cores(),
     )  # fmt: skip
     drive = dataclasses.replace(DriveConfig(), route_m=route_m, time_limit_s=time_limit_s)
     start = time.perf_counter()

@@ -64,13 +64,14 @@ def reproduce(
     quick: bool = typer.Option(
         False,
         "--quick",
-        help="About 12 minutes on a 2-core CPU (--drive about 28, with DAgger; --data about 10):"
+        help="About 12 minutes on a 2-core CPU (--drive about 12, with DAgger; --data about 10):"
         " 64 px frames, short training, 1 seed (2 with --data).",
     ),
     standard: bool = typer.Option(
         False,
         "--standard",
-        help="At most 90 minutes on a 2-core CPU: the --quick sizes trained longer, 3 seeds.",
+        help="At most 90 minutes on a 2-core CPU: the --quick sizes trained longer, 3 seeds (--drive:"
+        " --quick's models, 20 held-out episodes per policy, four DAgger rounds).",
     ),
     seeds: int | None = typer.Option(
         None,

@@ -15,7 +15,8 @@ draw from a stream of their own (`DAGGER_STREAM`), the evaluation from `episodes
 evaluation seeds are checked against every training episode of every round.
 
 `run_dagger` returns plain data (the OUT/dagger.json the CLI writes): per round its share, seeds,
-dataset version, the mixed drives' own route completion and the evaluation's scores with intervals.
+dataset version, the mixed drives' own route completion and the evaluation's scores with intervals
+(the rounds between cloning and the last on the first `round_eval_episodes` episodes, where set).
 """
 
 from __future__ import annotations
@@ -121,9 +122,8 @@ def run_dagger(
         dataset = rounds.aggregate(r, DaggerSource.of(base, logs), ingest)
         run = rounds.train(r, dataset)
         row: dict[str, Any] = rounds.score(r, dataset, run, drives[r - 1], recorded) | {"log_frames": frames}
-        results.append(
-            row | {"minus_cloning": paired_completion_difference([row["records"]], [results[0]["records"]])}
-        )
+        cloning = results[0]["records"][: len(row["records"])]  # the same episodes, in the same order
+        results.append(row | {"minus_cloning": paired_completion_difference([row["records"]], [cloning])})
     return {
         "experiment": "dagger", "dagger": _recorded(config), "drive": to_dict(drive), "karnet": str(karnet),
         "base_dataset": {"path": str(data), "version_id": base_ds.version_id}, "eval_seeds": evaluation,
@@ -208,9 +208,10 @@ class _Rounds:
         """Round r's row: its data, and its policy on the evaluation episodes (`driven`: those results,
         where its policy has been driven on them already)."""
         policy = _policy(run, r)
-        if driven is None or [x.seed for x in driven] != self.evaluation:
-            self.say(f"round {r}: {len(self.evaluation)} evaluation episodes")
-            driven = drive_episodes(policy, self.drive, self.evaluation, workers=self.config.workers)
+        evaluation = self.evaluation[: self.config.scored_episodes(r)]
+        if driven is None or [x.seed for x in driven] != evaluation:
+            self.say(f"round {r}: {len(evaluation)} evaluation episodes")
+            driven = drive_episodes(policy, self.drive, evaluation, workers=self.config.workers)
         results = driven
         if self.on_round is not None:
             self.on_round(r, policy, results, self.drive)

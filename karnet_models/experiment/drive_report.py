@@ -112,6 +112,7 @@ def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
         "Round 0 is behaviour cloning; each round adds drives of the last round's policy (mixed with the",
         "expert), labelled by the expert from the states they reached, and retrains from scratch with the",
         "same budget. Mean over seeds; the frames are the aggregate dataset's.",
+        *_subset_sentence(results),
         "",
         "| KARNet | " + " | ".join(f"round {r}" for r in rounds) + " |",
         "|---|" + "---:|" * len(rounds),
@@ -125,6 +126,18 @@ def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
     curves = {label: [values[f"route_completion_round_{r}_mean"] for r in rounds] for label, values in cells}
     dagger_curve(curves, figures / "dagger.png")
     return [*lines, "", f"![route completion by DAgger round]({FIGURES}/dagger.png)", ""]
+
+
+def _subset_sentence(results: dict[str, Any]) -> list[str]:
+    """Where the rounds between cloning and the last drove only some of the episodes, say how many."""
+    fewer = results.get("drive_experiment", {}).get("dagger", {}).get("round_eval_episodes")
+    last = results["dagger_rounds"]
+    if fewer is None or last < 2:
+        return []
+    return [
+        f"Rounds 1 to {last - 1} are scored on the first {fewer} of the {results['episodes']} held-out "
+        f"episodes (a cheaper curve, noisier); rounds 0 and {last} on all {results['episodes']}."
+    ]
 
 
 def rl_lines(results: dict[str, Any], out: Path, figures: Path) -> list[str]:

@@ -123,12 +123,20 @@ class DaggerConfig:
     seed: int = 0  # of the rounds' drives
     eval_episodes: int = 10
     eval_seed: int = 0
+    # the rounds between cloning and the last scored on the first this many evaluation episodes (None:
+    # all): the curve over rounds for less driving; cloning and the last round always drive all of them
+    round_eval_episodes: int | None = None
     waypoints: TrainConfig = TrainConfig(epochs=None, max_steps=600, batch_size=64, lr=1e-3, eval_every=100)
     workers: int = 1  # processes for each round's drives and dataset build (the same results for any count)
 
     def __post_init__(self) -> None:
         if self.rounds < 0 or self.episodes < 1 or self.eval_episodes < 1:
             raise ConfigError("rounds must be >= 0, episodes and eval_episodes >= 1")
+        if self.round_eval_episodes is not None and not 1 <= self.round_eval_episodes <= self.eval_episodes:
+            raise ConfigError(
+                f"round_eval_episodes must be in 1..eval_episodes ({self.eval_episodes}), "
+                f"got {self.round_eval_episodes}"
+            )
         if not (0.0 <= self.expert_share <= 1.0 and 0.0 <= self.decay <= 1.0):
             raise ConfigError(
                 f"expert_share and decay must be in 0..1, got {self.expert_share}, {self.decay}"
@@ -136,6 +144,12 @@ class DaggerConfig:
 
     def share(self, round_: int) -> float:
         return self.expert_share * self.decay ** (round_ - 1)
+
+    def scored_episodes(self, round_: int) -> int:
+        """How many of the evaluation episodes round `round_` is scored on."""
+        if round_ in (0, self.rounds) or self.round_eval_episodes is None:
+            return self.eval_episodes
+        return self.round_eval_episodes
 
 
 Algo = Literal["ddpg", "td3"]
@@ -205,14 +219,18 @@ DRIVE_QUICK = DriveExperimentConfig(  # <= 25 min on a 2-core CPU: half QUICK's 
     dagger=DaggerConfig(rounds=2, episodes=6),
     dagger_cells=("none",),  # the images-only model: what --quick shows DAgger on
 )
+# <= 90 min on a 2-core CPU, where the closed loop's ~16 decisions/s bound it: --quick's models (four
+# DAgger rounds took those seed-0 KARNets from 0.08-0.42 to 0.50-0.79, 5 episodes), DAgger on the ego cells
+# and images only, the rounds between cloning and the last scored on 3 of the 20 episodes (the curve).
 DRIVE_STANDARD = DriveExperimentConfig(
     seeds=3,
     autoencoder=CPU_AUTOENCODER,
-    ae=STANDARD.ae,
-    karnet=STANDARD.karnet,
-    waypoints=TrainConfig(epochs=None, max_steps=3000, batch_size=64, lr=1e-3, eval_every=250),
+    ae=DRIVE_QUICK.ae,
+    karnet=DRIVE_QUICK.karnet,
+    waypoints=DRIVE_QUICK.waypoints,
     episodes=20,  # per policy: enough for a 95 % interval on route completion
-    dagger=DaggerConfig(rounds=3, episodes=8),
+    dagger=DaggerConfig(rounds=4, episodes=6, round_eval_episodes=3),
+    dagger_cells=("none", "late-ego", "early-ego"),
 )
 # `reproduce --rl`: RL from every cell's waypoint network (none, late, early x both states)
 RL_QUICK = RlConfig(steps=1_000, imitation_steps=200, critic_warmup=300, checkpoint_every=500)

@@ -70,3 +70,31 @@ def test_dagger_refuses_a_folder_it_did_not_write(tmp_path: Path) -> None:
     claim(tmp_path / "new")
     claim(tmp_path / "new")  # a rerun into its own folder
     assert (tmp_path / "mine" / "logs").is_dir()
+
+
+def test_the_rounds_between_cloning_and_the_last_can_be_scored_on_fewer_episodes(tmp_path: Path) -> None:
+    import torch
+
+    from tests.karnet_models.test_dagger import tiny_base
+    from tests.karnet_models.test_waypoints import tiny_waypoint_run
+
+    torch.set_num_threads(1)
+    tiny_waypoint_run(tiny_base(tmp_path), tmp_path)
+    fewer = ["--rounds", "2", "--eval-episodes", "2", "--round-eval-episodes", "1"]
+    result = CliRunner().invoke(
+        app, ["dagger", "--karnet", str(tmp_path / "karnet"), "--out", str(tmp_path / "d"), *TINY, *fewer]
+    )
+    assert result.exit_code == 0, result.output
+    rounds = json.loads((tmp_path / "d" / "dagger.json").read_text())["rounds"]
+    assert [len(r["records"]) for r in rounds] == [2, 1, 2]  # cloning and the last round drive all
+    assert rounds[1]["records"][0]["seed"] == rounds[0]["records"][0]["seed"]
+    zero, one = rounds[0]["records"][0], rounds[1]["records"][0]
+    assert rounds[1]["minus_cloning"]["difference"] == one["route_completion"] - zero["route_completion"]
+
+
+def test_round_eval_episodes_beyond_the_evaluation_is_refused() -> None:
+    from karnet_models.experiment.profiles import DaggerConfig
+
+    with pytest.raises(ConfigError, match=r"round_eval_episodes must be in 1..eval_episodes \(2\), got 3"):
+        DaggerConfig(eval_episodes=2, round_eval_episodes=3)
+    assert [DaggerConfig(rounds=3, round_eval_episodes=4).scored_episodes(r) for r in range(4)] == [10, 4, 4, 10]
