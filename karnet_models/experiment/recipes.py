@@ -37,8 +37,11 @@ def highway_recipe(profile: str) -> HighwayConfig:
 
 
 def drive_recipe(profile: str) -> HighwayConfig:
-    """The data of `--drive`: `highway_recipe` with the autopilot's steering perturbed."""
-    return dataclasses.replace(highway_recipe(profile), steering_impulse_rad=DRIVE_STEERING_IMPULSE_RAD)
+    """The data of `--drive`: `highway_recipe` with the autopilot's steering perturbed; --standard's is
+    --quick's (12 episodes x 15 s, each from its own point of the track), because every DAgger round
+    encodes its whole aggregate again, and DAgger's own drives are the data that make it drive."""
+    recipe = highway_recipe("quick" if profile == "standard" else profile)
+    return dataclasses.replace(recipe, steering_impulse_rad=DRIVE_STEERING_IMPULSE_RAD)
 
 
 def transfer_recipe(profile: str, fps: float) -> HighwayConfig:

@@ -16,10 +16,10 @@ from karnet_models.experiment.stats import drive_intervals
 
 
 def test_the_drive_recipe_is_the_highway_recipe_with_the_measured_steering_impulses() -> None:
-    for profile in ("quick", "standard", "paper"):
+    for profile, data in (("quick", "quick"), ("standard", "quick"), ("paper", "paper")):
         drive = recipes.drive_recipe(profile)
         assert drive.steering_impulse_rad == recipes.DRIVE_STEERING_IMPULSE_RAD > 0
-        assert dataclasses.replace(drive, steering_impulse_rad=0.0) == recipes.highway_recipe(profile)
+        assert dataclasses.replace(drive, steering_impulse_rad=0.0) == recipes.highway_recipe(data)
     assert recipes.highway_recipe("quick") == HighwayConfig()
     assert recipes.highway_recipe("standard") == HighwayConfig(episodes=70, steps=100)  # >= 10 test episodes
     assert (recipes.highway_recipe("paper").episodes, recipes.highway_recipe("paper").steps) == (30, 400)
