@@ -38,7 +38,7 @@ def _queries(network: Any, rng: np.random.Generator) -> list[tuple[np.ndarray, f
     return out
 
 
-@pytest.mark.parametrize("env_id", ["racetrack-v0", "highway-v0", "roundabout-v0"])
+@pytest.mark.parametrize("env_id", ["racetrack-v0", "racetrack-large-v0", "intersection-v0", "roundabout-v0"])
 def test_the_closest_lane_is_highway_envs_for_every_query(env_id: str) -> None:
     network = _network(env_id)
     queries = _queries(network, np.random.default_rng(7))
@@ -48,12 +48,60 @@ def test_the_closest_lane_is_highway_envs_for_every_query(env_id: str) -> None:
     assert len(queries) >= 100
 
 
-def test_a_position_that_is_not_finite_gets_highway_envs_answer() -> None:
+def test_highway_envs_own_distance_decides_between_near_lanes(monkeypatch: Any) -> None:
+    """With every bound off by up to a quarter of the margin, the answer is still highway-env's: its own
+    distance, not the bound, picks between lanes that nearly tie (where one lane ends and the next begins)."""
+    from karnet_data.sources.highway import lane_search
+
     network = _network("racetrack-v0")
-    nan = np.array([np.nan, 0.0])
-    expected = network.get_closest_lane_index(nan, 0.0)
+    queries = _queries(network, np.random.default_rng(3))
+    expected = [network.get_closest_lane_index(p, h) for p, h in queries]
+    exact_bound, signs = lane_search._bound, np.random.default_rng(0)
+
+    def off(*args: Any) -> float:
+        return float(exact_bound(*args) + signs.choice([-1, 1]) * 2.5e-7)  # a quarter of MARGIN
+
+    assert lane_search.MARGIN == 1e-6
+    monkeypatch.setattr(lane_search, "_bound", off)
     speed_up_lane_search(network)
-    assert network.get_closest_lane_index(nan, 0.0) == expected
+    assert [network.get_closest_lane_index(p, h) for p, h in queries] == expected
+
+
+def test_a_position_that_is_not_finite_gets_highway_envs_answer() -> None:
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import RoadNetwork
+
+    network = RoadNetwork()
+    network.add_lane("a", "b", StraightLane([0.0, 0.0], [10.0, 10.0]))  # a diagonal first: its bound is NaN
+    network.add_lane("b", "c", StraightLane([0.0, 0.0], [10.0, 0.0]))
+    queries = [np.array([np.inf, 0.0]), np.array([np.nan, 0.0]), np.array([5.0, 0.5])]
+    with np.errstate(invalid="ignore"):  # highway-env's own dot product of inf
+        expected = [network.get_closest_lane_index(p, 0.0) for p in queries]
+        speed_up_lane_search(network)
+        assert [network.get_closest_lane_index(p, 0.0) for p in queries] == expected
+
+
+def test_a_network_with_the_search_still_pickles() -> None:
+    import pickle
+
+    network = _network("racetrack-v0")
+    speed_up_lane_search(network)
+    again = pickle.loads(pickle.dumps(network))
+    assert again.get_closest_lane_index(np.array([10.0, 0.0]), 0.0) == network.get_closest_lane_index(
+        np.array([10.0, 0.0]), 0.0
+    )
+
+
+def test_a_network_class_with_its_own_search_keeps_it() -> None:
+    from highway_env.road.road import RoadNetwork
+
+    class Partitioned(RoadNetwork):  # type: ignore[misc]  # as highway-env's PartitionedRoadNetwork (random-road-v0)
+        def get_closest_lane_index(self, position: Any, heading: Any = None) -> Any:
+            return ("own", "search", 0)
+
+    network = Partitioned()
+    speed_up_lane_search(network)
+    assert network.get_closest_lane_index(np.zeros(2)) == ("own", "search", 0)
 
 
 @pytest.mark.parametrize("policy", ["oracle", "straight"])

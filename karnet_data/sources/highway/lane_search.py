@@ -14,6 +14,7 @@ highway-env's code.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,10 +35,23 @@ class _Lanes:
 
 
 def speed_up_lane_search(network: Any) -> None:
-    """Give `network` (a highway-env RoadNetwork, once built) the faster search; call again after
-    the network changes (highway-env builds a new one at every reset)."""
-    lanes = _collect(network)
-    network.get_closest_lane_index = lambda position, heading=None: _closest(lanes, position, heading)
+    """Give `network` (a highway-env RoadNetwork, once built) the faster search. Its lanes are read now:
+    call again after the network changes (highway-env builds a new one at every reset and changes none
+    after). A network class with a search of its own (PartitionedRoadNetwork) keeps it."""
+    from highway_env.road.road import RoadNetwork
+
+    if type(network).get_closest_lane_index is RoadNetwork.get_closest_lane_index:
+        network.get_closest_lane_index = _Search(_collect(network))
+
+
+@dataclass(frozen=True)
+class _Search:
+    """The installed search: a module-level class, so that a network holding it still pickles."""
+
+    lanes: _Lanes
+
+    def __call__(self, position: np.ndarray, heading: float | None = None) -> tuple[str, str, int]:
+        return _closest(self.lanes, position, heading)
 
 
 def _collect(network: Any) -> _Lanes:
@@ -93,7 +107,10 @@ def _closest(lanes: _Lanes, position: np.ndarray, heading: float | None) -> tupl
     h = None if heading is None else float(heading)
     bounds = [_bound(shape, x, y, h) for shape in lanes.shapes]
     nearest = min((b for b in bounds if b != -math.inf), default=math.inf)
-    # in the network's order, as highway-env's loop; a position that is not finite: every lane
-    candidates = [i for i, b in enumerate(bounds) if b <= nearest + MARGIN] or range(len(bounds))
+    # in the network's order, as highway-env's loop; where a distance is NaN (a position that is not
+    # finite, a lane of no length), every lane: np.argmin's first NaN is then highway-env's answer
+    candidates: Sequence[int] = [i for i, b in enumerate(bounds) if b <= nearest + MARGIN]
+    if any(math.isnan(b) for b in bounds) or not candidates:
+        candidates = range(len(bounds))
     exact = [lanes.lanes[i].distance_with_heading(position, heading) for i in candidates]
     return lanes.indexes[candidates[int(np.argmin(exact))]]
