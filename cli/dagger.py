@@ -144,13 +144,15 @@ def dagger(
 
 
 def _table(rounds: list[dict[str, Any]]) -> str:
-    lines = ["round  expert share  frames  route completion [95 %]   infractions/km  minus round 0 [95 %]"]
+    lines = [
+        "round  expert share  frames  episodes  route completion [95 %]   infractions/km  minus round 0 [95 %]"
+    ]
     for r in rounds:
         low, high = r["route_completion_ci"]
-        diff = r.get("minus_cloning")
+        diff = r.get("minus_cloning")  # on the round's episodes
         paired = f"{diff['difference']:+.3f} [{diff['low']:+.3f}, {diff['high']:+.3f}]" if diff else ""
         lines.append(
-            f"{r['round']:>5}  {r['expert_share']:>12.3f}  {r['frames']:>6}  "
+            f"{r['round']:>5}  {r['expert_share']:>12.3f}  {r['frames']:>6}  {len(r['records']):>8}  "
             f"{r['route_completion']:.3f} [{low:.3f}, {high:.3f}]  {r['infractions_per_km']:>14.2f}  {paired}"
         )
     return "\n".join(lines)

@@ -122,12 +122,14 @@ def confusion(matrix: npt.NDArray[np.int64], labels: Sequence[str], path: Path, 
 
 
 def dagger_curve(curves: Mapping[str, Sequence[float]], path: Path) -> None:
-    """Route completion after each DAgger round (round 0: behaviour cloning), one line per model."""
+    """Route completion gained over behaviour cloning (on the same episodes) after each DAgger round
+    (round 0: cloning itself, 0), one line per model."""
     fig = Figure(figsize=(6, 3.5), layout="constrained")
     ax = fig.add_subplot()
     for label, values in curves.items():
         ax.plot(range(len(values)), values, "o-", label=label)
-    ax.set(xlabel="DAgger round (0: behaviour cloning)", ylabel="route completion", ylim=(0, 1.05))
+    ax.axhline(0.0, color="0.6", lw=0.8)
+    ax.set(xlabel="DAgger round (0: behaviour cloning)", ylabel="route completion − cloning's")
     ax.set_xticks(range(max((len(v) for v in curves.values()), default=1)))
     ax.grid(alpha=0.3)
     ax.legend()

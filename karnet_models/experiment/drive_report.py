@@ -99,10 +99,11 @@ def drive_table(results: dict[str, Any]) -> list[str]:
 
 
 def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
-    """Route completion after each DAgger round (round 0: behaviour cloning) per cell, and its curve."""
+    """Route completion after each DAgger round (round 0: behaviour cloning) per cell, its gain over
+    cloning on the same episodes, and the curve of that gain."""
     default = results.get("default_state")
-    cells = [(f"{mode} ({state})", values) for state, modes in results.get("dagger_by_state", {}).items()
-             for mode, values in modes.items() if mode != "none" or state == default]  # fmt: skip
+    cells = [(f"{mode} ({state})", state, mode) for state, modes in results.get("dagger_by_state", {}).items()
+             for mode in modes if mode != "none" or state == default]  # fmt: skip
     if not cells:
         return []
     rounds = range(results["dagger_rounds"] + 1)
@@ -111,32 +112,67 @@ def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
         "",
         "Round 0 is behaviour cloning; each round adds drives of the last round's policy (mixed with the",
         "expert), labelled by the expert from the states they reached, and retrains from scratch with the",
-        "same budget. Mean over seeds; the frames are the aggregate dataset's.",
+        "same budget. Mean over seeds; the frames are the aggregate dataset's; in brackets the gain over",
+        "behaviour cloning on the same episodes.",
         *_subset_sentence(results),
         "",
         "| KARNet | " + " | ".join(f"round {r}" for r in rounds) + " |",
         "|---|" + "---:|" * len(rounds),
     ]
-    for label, values in cells:
-        cols = [f"{_number(values, f'route_completion_round_{r}', 3, False)} "
-                f"({_number(values, f'frames_round_{r}', 0, False)} frames)" for r in rounds]  # fmt: skip
+    gains = {}
+    for label, state, mode in cells:
+        values = results["dagger_by_state"][state][mode]
+        gains[label] = round_gains(results, state, mode)
+        cols = [f"{_number(values, f'route_completion_round_{r}', 3, False)} ({gain:+.3f}; "
+                f"{_number(values, f'frames_round_{r}', 0, False)} frames)"
+                for r, gain in zip(rounds, gains[label], strict=True)]  # fmt: skip
         lines.append(f"| {label} | " + " | ".join(cols) + " |")
     lines += ["", "Paired on the same episodes (seeds, then episodes resampled; 95 % intervals):", ""]
-    lines += [f"- {dagger_sentence(label, values['minus_cloning'])}" for label, values in cells]
-    curves = {label: [values[f"route_completion_round_{r}_mean"] for r in rounds] for label, values in cells}
-    dagger_curve(curves, figures / "dagger.png")
-    return [*lines, "", f"![route completion by DAgger round]({FIGURES}/dagger.png)", ""]
+    lines += [
+        f"- {dagger_sentence(label, results['dagger_by_state'][state][mode]['minus_cloning'])}"
+        for label, state, mode in cells
+    ]
+    dagger_curve(gains, figures / "dagger.png")
+    return [
+        *lines,
+        "",
+        f"![route completion gained over behaviour cloning, by DAgger round]({FIGURES}/dagger.png)",
+        "",
+    ]
+
+
+def scored_episodes(results: dict[str, Any], round_: int) -> int:
+    """How many of the table's episodes (the first ones) DAgger round `round_` was scored on."""
+    episodes, last = results["episodes"], results["dagger_rounds"]
+    fewer = results.get("drive_experiment", {}).get("dagger", {}).get("round_eval_episodes")
+    if round_ in (0, last) or fewer is None:
+        return int(episodes)
+    return int(min(fewer, episodes))
+
+
+def round_gains(results: dict[str, Any], state: str, mode: str) -> list[float]:
+    """Per round, the mean over seeds of its route completion minus behaviour cloning's on the same
+    episodes (a round scored on the first n episodes against cloning's first n): round 0's is 0."""
+    values = results["dagger_by_state"][state][mode]
+    cloning = [s[state][mode]["route_completion_per_episode"] for s in results["per_seed"]]
+    out = []
+    for r in range(results["dagger_rounds"] + 1):
+        n = scored_episodes(results, r)
+        after = values[f"route_completion_round_{r}_per_seed"]
+        out.append(float(np.mean([a - np.mean(c[:n]) for a, c in zip(after, cloning, strict=True)])))
+    return out
 
 
 def _subset_sentence(results: dict[str, Any]) -> list[str]:
     """Where the rounds between cloning and the last drove only some of the episodes, say how many."""
-    fewer = results.get("drive_experiment", {}).get("dagger", {}).get("round_eval_episodes")
-    last = results["dagger_rounds"]
-    if fewer is None or last < 2:
+    last, episodes = results["dagger_rounds"], results["episodes"]
+    if last < 2 or (fewer := scored_episodes(results, 1)) >= episodes:
         return []
+    middle = "Round 1 is" if last == 2 else f"Rounds 1 to {last - 1} are"
     return [
-        f"Rounds 1 to {last - 1} are scored on the first {fewer} of the {results['episodes']} held-out "
-        f"episodes (a cheaper curve, noisier); rounds 0 and {last} on all {results['episodes']}."
+        f"{middle} scored on the first {fewer} of the {episodes} held-out episodes (a cheaper curve: their",
+        f"route completion is of those episodes, their gain against cloning's on the same {fewer}); rounds 0",
+        f"and {last} on all {episodes}.",
     ]
 
 

@@ -207,6 +207,13 @@ class DriveExperimentConfig:
     rl: RlConfig | None = None
     rl_cells: tuple[str, ...] = ("none", "late-ego", "early-ego", "late-paper", "early-paper")
 
+    def __post_init__(self) -> None:
+        fewer = self.dagger.round_eval_episodes
+        if fewer is not None and fewer > self.episodes:  # DAgger is scored on the table's episodes
+            raise ConfigError(
+                f"dagger.round_eval_episodes must be <= episodes ({self.episodes}), got {fewer}"
+            )
+
 
 DRIVE_PAPER = DriveExperimentConfig()
 DRIVE_QUICK = DriveExperimentConfig(  # <= 25 min on a 2-core CPU: half QUICK's autoencoder steps

@@ -97,4 +97,13 @@ def test_round_eval_episodes_beyond_the_evaluation_is_refused() -> None:
 
     with pytest.raises(ConfigError, match=r"round_eval_episodes must be in 1..eval_episodes \(2\), got 3"):
         DaggerConfig(eval_episodes=2, round_eval_episodes=3)
-    assert [DaggerConfig(rounds=3, round_eval_episodes=4).scored_episodes(r) for r in range(4)] == [10, 4, 4, 10]
+    assert [DaggerConfig(rounds=3, round_eval_episodes=4).scored_episodes(r) for r in range(4)] == [
+        10,
+        4,
+        4,
+        10,
+    ]
+    from karnet_models.experiment.profiles import DriveExperimentConfig
+
+    with pytest.raises(ConfigError, match=r"dagger.round_eval_episodes must be <= episodes \(5\), got 6"):
+        DriveExperimentConfig(episodes=5, dagger=DaggerConfig(round_eval_episodes=6))
