@@ -103,7 +103,7 @@ def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
     cloning on the same episodes, and the curve of that gain."""
     default = results.get("default_state")
     cells = [(f"{mode} ({state})", state, mode) for state, modes in results.get("dagger_by_state", {}).items()
-             for mode in modes if mode != "none" or state == default]  # fmt: skip
+             for mode in MODES if mode in modes and (mode != "none" or state == default)]  # fmt: skip
     if not cells:
         return []
     rounds = range(results["dagger_rounds"] + 1)

@@ -223,7 +223,7 @@ DRIVE_QUICK = DriveExperimentConfig(  # <= 25 min on a 2-core CPU: half QUICK's 
     karnet=QUICK.karnet,
     waypoints=TrainConfig(epochs=None, max_steps=600, batch_size=64, lr=1e-3, eval_every=100),
     episodes=5,
-    dagger=DaggerConfig(rounds=2, episodes=6),
+    dagger=DaggerConfig(rounds=2, episodes=6, eval_episodes=5),  # scored on the table's episodes
     dagger_cells=("none",),  # the images-only model: what --quick shows DAgger on
 )
 # <= 90 min on a 2-core CPU, where the closed loop's ~16 decisions/s bound it: --quick's models (four
@@ -236,7 +236,7 @@ DRIVE_STANDARD = DriveExperimentConfig(
     karnet=DRIVE_QUICK.karnet,
     waypoints=DRIVE_QUICK.waypoints,
     episodes=20,  # per policy: enough for a 95 % interval on route completion
-    dagger=DaggerConfig(rounds=4, episodes=6, round_eval_episodes=3),
+    dagger=DaggerConfig(rounds=4, episodes=6, eval_episodes=20, round_eval_episodes=3),
     dagger_cells=("none", "late-ego", "early-ego"),
 )
 # `reproduce --rl`: RL from every cell's waypoint network (none, late, early x both states)
