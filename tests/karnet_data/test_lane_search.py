@@ -18,12 +18,15 @@ def _network(env_id: str) -> Any:
     import gymnasium as gym
     import highway_env  # noqa: F401
 
+    from karnet_data.sources.highway.rollout import restored_vehicle_classes
+
     warnings.filterwarnings("ignore", message=r".*is out of date.*")
-    env = gym.make(env_id)
-    env.reset(seed=0)
-    unwrapped: Any = env.unwrapped
-    network = unwrapped.road.network
-    env.close()
+    with restored_vehicle_classes():  # intersection-v0 sets IDM parameters for the whole process
+        env = gym.make(env_id)
+        env.reset(seed=0)
+        unwrapped: Any = env.unwrapped
+        network = unwrapped.road.network
+        env.close()
     return network
 
 
