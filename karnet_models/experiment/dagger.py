@@ -94,7 +94,8 @@ def run_dagger(
     """Behaviour cloning (or the waypoint run `cloned`, trained on `data` with `karnet`), then
     `config.rounds` DAgger rounds, into OUT/dataset-rNN, OUT/waypoints-rNN and OUT/logs (beside the
     datasets, where `karnet dataset rebuild` looks for their source files); each round's policy scored
-    on the same held-out episodes (the middle rounds on the first `round_eval_episodes` of them); `on_round(r, policy, results, drive)` sees each round's evaluation.
+    on the same held-out episodes (the middle rounds on the first `round_eval_episodes` of them);
+    `on_round(r, policy, results, drive)` sees each round's evaluation.
     `cloned_results`: `cloned`'s own results on those episodes, already driven (the drive table's), so
     round 0 is not driven twice. `cache`: where the aggregates keep and find their built episodes (the
     base episodes and the logs every round holds again; default a fresh OUT/episode-cache)."""

@@ -16,6 +16,7 @@ import numpy as np
 
 from karnet_data.config import canonical_json
 from karnet_models.experiment.drive_table import PATHS_PICTURE
+from karnet_models.experiment.profiles import DaggerConfig
 from karnet_models.experiment.report import FIGURES, data_lines, rerun_lines
 from karnet_models.experiment.stats import dagger_sentence, difference_sentence, paired_completion_difference
 from karnet_models.plots import dagger_curve, reward_curves
@@ -143,11 +144,13 @@ def dagger_lines(results: dict[str, Any], figures: Path) -> list[str]:
 
 def scored_episodes(results: dict[str, Any], round_: int) -> int:
     """How many of the table's episodes (the first ones) DAgger round `round_` was scored on."""
-    episodes, last = results["episodes"], results["dagger_rounds"]
+    episodes = results["episodes"]
     fewer = results.get("drive_experiment", {}).get("dagger", {}).get("round_eval_episodes")
-    if round_ in (0, last) or fewer is None:
-        return int(episodes)
-    return int(min(fewer, episodes))
+    config = DaggerConfig(
+        rounds=results["dagger_rounds"], eval_episodes=episodes,
+        round_eval_episodes=None if fewer is None else min(fewer, episodes),
+    )  # fmt: skip
+    return config.scored_episodes(round_)
 
 
 def round_gains(results: dict[str, Any], state: str, mode: str) -> list[float]:

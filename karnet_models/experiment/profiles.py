@@ -216,7 +216,7 @@ class DriveExperimentConfig:
 
 
 DRIVE_PAPER = DriveExperimentConfig()
-DRIVE_QUICK = DriveExperimentConfig(  # <= 25 min on a 2-core CPU: half QUICK's autoencoder steps
+DRIVE_QUICK = DriveExperimentConfig(  # <= 15 min on a 2-core CPU: half QUICK's autoencoder steps
     seeds=1,
     autoencoder=CPU_AUTOENCODER,
     ae=TrainConfig(epochs=None, max_steps=1000, batch_size=32, lr=2e-3, loss=Loss.MSE, eval_every=250),
@@ -226,7 +226,7 @@ DRIVE_QUICK = DriveExperimentConfig(  # <= 25 min on a 2-core CPU: half QUICK's 
     dagger=DaggerConfig(rounds=2, episodes=6, eval_episodes=5),  # scored on the table's episodes
     dagger_cells=("none",),  # the images-only model: what --quick shows DAgger on
 )
-# <= 90 min on a 2-core CPU, where the closed loop's ~16 decisions/s bound it: --quick's models (four
+# <= 90 min on a 2-core CPU, where the closed loop's speed bounds it: --quick's models (four
 # DAgger rounds took those seed-0 KARNets from 0.08-0.42 to 0.50-0.79, 5 episodes), DAgger on the ego cells
 # and images only, the rounds between cloning and the last scored on 3 of the 20 episodes (the curve).
 DRIVE_STANDARD = DriveExperimentConfig(

@@ -3,9 +3,9 @@
 highway-env asks `RoadNetwork.get_closest_lane_index` for every vehicle at every simulation step (100 Hz,
 nine vehicles) and answers with a Python loop of numpy scalar operations over every lane of the track:
 about a quarter of a closed-loop episode's time. `speed_up_lane_search` gives a network a search that
-first measures every straight and circular lane in plain Python floats (no numpy call per lane), then lets highway-env's
-own `distance_with_heading` decide between the lanes within `MARGIN` of the nearest, in the network's
-order. These distances differ from highway-env's by rounding only (~1e-12 m), far below
+first measures every straight and circular lane in plain Python floats (no numpy call per lane), then
+lets highway-env's own `distance_with_heading` decide between the lanes within `MARGIN` of the nearest,
+in the network's order. These distances differ from highway-env's by rounding only (~1e-12 m), far below
 `MARGIN`, so the lane picked, ties included, is always the one highway-env would pick, and every
 episode stays the same to the byte. Lanes of other kinds (sine lanes) are always decided by
 highway-env's code.
