@@ -120,6 +120,15 @@ def train_karnet(
             show_default="pixel-loss",
         ),
     ] = None,
+    relative_loss: Annotated[
+        bool | None,
+        typer.Option(
+            "--relative-loss/--plain-loss",
+            help="With --latent-loss: each predicted frame's MSE divided by copying the last latent's, so "
+            "that every horizon weighs alike (plain MSE lets the far frames drown the next one).",
+            show_default="plain-loss",
+        ),
+    ] = None,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
     batch_size: BatchSize = None,
@@ -148,7 +157,7 @@ def train_karnet(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed,
             loss=given(loss, Loss), window=window, checkpoint_every=checkpoint_every, horizon=horizon,
             freeze_autoencoder=freeze_autoencoder, reconstruction_weight=reconstruction_weight,
-            latent_loss=latent_loss,
+            latent_loss=latent_loss, relative_loss=relative_loss,
         ),
         ae=ae, fusion=given(fusion, Fusion), state=given(state, StateForm), predict=given(predict, Predict),
         init=init,

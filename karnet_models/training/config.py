@@ -90,6 +90,10 @@ class TrainConfig:
     # the true frames, not between decoded and true pixels (the decoder is fixed, so the true latent
     # decodes to the ceiling's frame; no decoder pass or backward: 2.5-3x cheaper a step on a CPU)
     latent_loss: bool = False
+    # KARNet with latent_loss: each predicted frame's MSE divided by that of copying the last latent the
+    # network read (the batch's, detached), so that every horizon weighs alike: plain MSE grows with the
+    # horizon and lets the far frames' errors drown the one-frame prediction (issue 21's 1-frame bar)
+    relative_loss: bool = False
     # Adam's L2 penalty; the classifier's default is HEAD_WEIGHT_DECAY (a head on a few thousand windows
     # of hundreds of features memorises the latents without it)
     weight_decay: float = 0.0
@@ -116,6 +120,8 @@ class TrainConfig:
             )
         if self.latent_loss and not self.freeze_autoencoder:
             raise ConfigError("--latent-loss scores latents of a fixed encoder: add --freeze-autoencoder")
+        if self.relative_loss and not self.latent_loss:
+            raise ConfigError("--relative-loss divides the latents' MSE by the latent copy's: add --latent-loss")
         if not self.weight_decay >= 0:
             raise ConfigError(f"--weight-decay must be >= 0, got {self.weight_decay}")
         if not self.reconstruction_weight >= 0:

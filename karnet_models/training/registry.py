@@ -79,6 +79,7 @@ class TrainOptions:
     freeze_autoencoder: bool | None = None
     reconstruction_weight: float | None = None
     latent_loss: bool | None = None
+    relative_loss: bool | None = None
     weight_decay: float | None = None
 
     def resolve(self, recorded: TrainConfig | None) -> TrainConfig:
@@ -269,13 +270,14 @@ class WaypointJob:
     karnet: Path | None  # None: resumed, the recorded KARNet, or the states alone of `state`
     state: StateForm | None = None
     init: InitRef | None = None
+    states: Path | None = None  # a states-alone run: the fused head's state branch starts as it
 
     def run(
         self, data: Path, out: Path, *, runtime: Runtime, resume: bool, on_progress: ProgressFn | None
     ) -> FitResult:
         return train_waypoints(  # precomputed features in memory: no loader workers to start
             data, out, karnet=self.karnet, train=self.train, state=self.state, device=runtime.device,
-            resume=resume, on_progress=on_progress, init=self.init,
+            resume=resume, on_progress=on_progress, init=self.init, states=self.states,
         )  # fmt: skip
 
 
@@ -286,12 +288,14 @@ class WaypointOptions:
     karnet: Path | None = None
     state: StateForm | None = None  # without karnet: the EKF states alone, in this form
     init: Path | None = None
+    states: Path | None = None
 
     def resolve(self, recorded: RunConfig | None) -> WaypointJob:
         init, _ = _start(self.init, recorded, self.stage)
         return WaypointJob(
-            train=_train(self.train, recorded), karnet=self.karnet, state=self.state, init=init
-        )
+            train=_train(self.train, recorded), karnet=self.karnet, state=self.state, init=init,
+            states=self.states,
+        )  # fmt: skip
 
 
 # ---- the table -----------------------------------------------------------------------------------------

@@ -117,7 +117,10 @@ def karnet_step(config: TrainConfig) -> StepFn:
         w = frames.shape[1] - 1
         predicted = model.rollout(latents[:, :w], state_c[:, :w], state_p[:, :w], context=context)
         if config.latent_loss:
-            return StepResult(F.mse_loss(predicted, latents[:, 1:]), len(frames))
+            target = latents[:, 1:]
+            if config.relative_loss:
+                return StepResult(relative_mse(predicted, target, latent_copy(latents[:, :w], context)), len(frames))
+            return StepResult(F.mse_loss(predicted, target), len(frames))
         decoded = model.autoencoder.decode(predicted.flatten(0, 1))  # frames 2..W
         loss = reconstruction_loss(config.loss, decoded, frames[:, 1:].flatten(0, 1))
         if rebuild:
@@ -127,6 +130,21 @@ def karnet_step(config: TrainConfig) -> StepFn:
         return StepResult(loss, len(frames))
 
     return step
+
+
+def latent_copy(latents: Tensor, context: int) -> Tensor:
+    """What "nothing changes" predicts at each step of `KARNet.rollout`: (B, T, L) -> (B, T, L), the
+    latent read at each of the first `context` steps, then the last of them held."""
+    held = latents[:, context - 1 : context].expand(-1, latents.shape[1] - context, -1)
+    return torch.cat([latents[:, :context], held], dim=1)
+
+
+def relative_mse(predicted: Tensor, target: Tensor, copy: Tensor) -> Tensor:
+    """The mean over steps of each step's MSE over the copy's MSE at that step (the batch's, no gradient):
+    1 is as good as the copy at every horizon, below 1 better."""
+    mse = (predicted - target).square().mean(dim=(0, 2))  # (T,)
+    floor = (copy - target).square().mean(dim=(0, 2)).detach().clamp_min(1e-12)
+    return (mse / floor).mean()
 
 
 def classifier_step(weights: Tensor) -> StepFn:

@@ -111,6 +111,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train karnet", "predict"): KARNetConfig().predict,
         ("train karnet", "horizon"): train.horizon,
         ("train karnet", "latent_loss"): "latent-loss" if train.latent_loss else "pixel-loss",
+        ("train karnet", "relative_loss"): "relative-loss" if train.relative_loss else "plain-loss",
         ("train karnet", "freeze_autoencoder"): "freeze-autoencoder"
         if train.freeze_autoencoder
         else "train-autoencoder",
