@@ -145,3 +145,27 @@ def test_the_latent_loss_is_mse_to_the_encoders_latents_of_the_true_frames() -> 
     torch.testing.assert_close(loss, torch.nn.functional.mse_loss(copied, latents[:, 1:]))
     with pytest.raises(ConfigError, match="--latent-loss scores latents of a fixed encoder"):
         TrainConfig(latent_loss=True)
+
+
+def test_the_relative_loss_is_one_for_the_latent_copy_at_every_horizon() -> None:
+    """A fresh change model copies the latent it reads, so each step's MSE equals the copy's: 1 exactly;
+    a prediction twice as far off as the copy at every step scores 4."""
+    from karnet_data.errors import ConfigError
+    from karnet_models.training.stages import latent_copy, relative_mse
+
+    net = _karnet()
+    net.frozen_autoencoder = True
+    net.autoencoder.requires_grad_(False)
+    net.eval()
+    config = TrainConfig(window=6, horizon=3, freeze_autoencoder=True, latent_loss=True, relative_loss=True)
+    frames = torch.randint(0, 255, (3, 6, 1, 32, 32), dtype=torch.uint8)
+    states = torch.randn(3, 6, 4)
+    loss = karnet_step(config)(net, {"frames": frames, "state_c": states, "state_p": states}).loss
+    torch.testing.assert_close(loss, torch.tensor(1.0))
+    latents = torch.randn(2, 5, 8)
+    copy = latent_copy(latents, context=2)
+    torch.testing.assert_close(copy[:, 2:], latents[:, 1:2].expand(-1, 3, -1))  # the last one read, held
+    target = torch.randn(2, 5, 8)
+    torch.testing.assert_close(relative_mse(target + 2 * (copy - target), target, copy), torch.tensor(4.0))
+    with pytest.raises(ConfigError, match="--relative-loss divides the latents' MSE"):
+        TrainConfig(freeze_autoencoder=True, relative_loss=True)
