@@ -41,6 +41,16 @@ def train_waypoints(
             "state form is the KARNet's.",
         ),
     ] = None,
+    states: Annotated[
+        Path | None,
+        typer.Option(
+            "--states",
+            metavar="RUN",
+            help="With a --karnet that fuses the state: the --out of a states-alone run (`train waypoints "
+            "--state`, the same data and window); the head gets a branch on the states that starts as "
+            "that network, and the images add to it.",
+        ),
+    ] = None,
     epochs: Epochs = None,
     max_steps: MaxSteps = None,
     batch_size: BatchSize = None,
@@ -64,13 +74,15 @@ def train_waypoints(
 
     if karnet is not None and state is not None:
         raise typer.BadParameter("--state is for the states-alone baseline: leave it out with --karnet")
+    if states is not None and karnet is None:
+        raise typer.BadParameter("--states gives a fused head its state branch: pass the --karnet too")
 
     options = registry.WaypointOptions(
         train=registry.TrainOptions(
             epochs=epochs, max_steps=max_steps, batch_size=batch_size, lr=lr, seed=seed, window=window,
             checkpoint_every=checkpoint_every,
         ),
-        karnet=karnet, state=given(state, StateForm), init=init,
+        karnet=karnet, state=given(state, StateForm), init=init, states=states,
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     with progress("train waypoints (L1)", out) as report:

@@ -10,20 +10,25 @@ Each branch (one per `stages.targets.Command`):
 The authors' head emitted the waypoint itself through tanh; here tanh bounds each step, so the
 scale is the largest distance one horizon (0.5 s) can cover: 8 m forward (16 m/s) and 4 m sideways.
 The command picks the branch; every branch runs on the batch and the chosen one is gathered.
+With `state_branch` (a KARNet that fuses the state), four more branches read the window's states alone
+and the output is theirs plus the full branches', whose last layers start at zero: the head starts as the
+states-alone model (`train waypoints --states RUN` loads a trained one) and the images add what the states
+cannot say (as `classifier.ActionClassifier`; without it the fused heads' validation L1 sat above the
+states alone's: 0.74-1.03 against 0.70-0.78 over drive-standard's seeds and modes).
 
 Loss (the authors'): L1 on the waypoints (metres) plus L1 on the speed (m/s), summed.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from karnet_data.stages.targets import WAYPOINT_HORIZONS_S, Command
-from karnet_models.features import FeatureInput, FrozenFeatures, mlp, robust_scaling
+from karnet_models.features import FeatureInput, FrozenFeatures, mlp, robust_scaling, sees_state
 from karnet_models.karnet import KARNet, KARNetConfig
 
 NUM_COMMANDS = len(Command)
@@ -42,10 +47,15 @@ class WaypointConfig:
     # what the branches read: `karnet`'s features, or `ekf`, the window's states alone (the baseline that
     # tells what the images add; no frozen network)
     input: FeatureInput = FeatureInput.KARNET
+    # a states-alone branch beside the full one (only where the KARNet fuses the state); off by default:
+    # the closed-loop tables drive the plain heads (the fused heads that read the states more drive worse)
+    state_branch: bool = False
 
     def __post_init__(self) -> None:
         if self.input is FeatureInput.LATENT:
             raise ValueError("the waypoint network reads `karnet` or `ekf` features")
+        if self.state_branch and not state_width(self):
+            raise ValueError("a state branch needs the features of a KARNet that fuses the state")
 
 
 class AutoRegressor(nn.Module):
@@ -78,6 +88,22 @@ class AutoRegressor(nn.Module):
         speed = self.config.speed_scale_mps * self.speed(features)[:, 0]
         return waypoints, speed
 
+    def start_at_zero(self) -> None:
+        """Zero steps and speed until trained: the branch adds nothing to another's output at first."""
+        last = self.speed[-1]
+        assert isinstance(last, nn.Linear)
+        for layer in (self.step, last):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+
+def state_width(config: WaypointConfig) -> int:
+    """How many of the features are the fused window's states: the trailing T x [s^c, s^p] of
+    `features.with_state` (0 for a KARNet that fuses none, and for the `ekf` input, which is all states)."""
+    if config.input is not FeatureInput.KARNET or config.karnet is None or not sees_state(config.karnet):
+        return 0
+    return config.in_features - 2 * config.karnet.autoencoder.latent_dim
+
 
 class WaypointNet(nn.Module):
     """The frozen KARNet (`features`, always in eval mode; None: features come precomputed) and the four
@@ -90,13 +116,25 @@ class WaypointNet(nn.Module):
         if self.features is not None:
             self.features.requires_grad_(False)
         self.branches = nn.ModuleList(AutoRegressor(config) for _ in range(NUM_COMMANDS))
+        self.states = state_width(config)
+        self.state_branches: nn.ModuleList | None = None
+        if config.state_branch:
+            alone = replace(
+                config, in_features=self.states, input=FeatureInput.EKF, karnet=None, state_branch=False
+            )
+            self.state_branches = nn.ModuleList(AutoRegressor(alone) for _ in range(NUM_COMMANDS))
+            for branch in self.branches:
+                assert isinstance(branch, AutoRegressor)
+                branch.start_at_zero()
         self.feature_mean: Tensor
         self.feature_std: Tensor
         self.register_buffer("feature_mean", torch.zeros(config.in_features))
         self.register_buffer("feature_std", torch.ones(config.in_features))
 
     def head_parameters(self) -> list[nn.Parameter]:
-        return list(self.branches.parameters())
+        """What training moves: both sets of branches (the frozen KARNet stays as it is)."""
+        alone = list(self.state_branches.parameters()) if self.state_branches is not None else []
+        return [*self.branches.parameters(), *alone]
 
     def set_scaling(self, features: Tensor) -> None:
         """Z-score with the (N, F) train features' robust scaling (`features.robust_scaling`)."""
@@ -122,11 +160,29 @@ class WaypointNet(nn.Module):
         """(B, F) features, (B,) commands -> (B, n, 2) waypoints (m, car frame), (B,) speed (m/s)."""
         z = (features - self.feature_mean) / self.feature_std
         outputs = [branch(z) for branch in self.branches]
+        if self.state_branches is not None:
+            states = z[:, -self.states :]
+            alone = [branch(states) for branch in self.state_branches]
+            outputs = [(w + w_s, v + v_s) for (w, v), (w_s, v_s) in zip(outputs, alone, strict=True)]
         waypoints = torch.stack([w for w, _ in outputs], dim=1)  # (B, 4, n, 2)
         speeds = torch.stack([s for _, s in outputs], dim=1)  # (B, 4)
         rows = torch.arange(len(features), device=features.device)
         index = command.long().clamp(0, NUM_COMMANDS - 1)
         return waypoints[rows, index], speeds[rows, index]
+
+    def start_states_from(self, alone: WaypointNet) -> None:
+        """The state branches from a trained states-alone network (the same windows, so the same scaling
+        of the state features: checked)."""
+        if self.state_branches is None or alone.config.input is not FeatureInput.EKF:
+            raise ValueError("start_states_from: a head with a state branch, from a states-alone network")
+        if alone.config.in_features != self.states:
+            raise ValueError(
+                f"the states-alone network reads {alone.config.in_features} features, the branch {self.states}"
+            )
+        own = (self.feature_mean[-self.states :], self.feature_std[-self.states :])
+        if not (torch.allclose(own[0], alone.feature_mean) and torch.allclose(own[1], alone.feature_std)):
+            raise ValueError("the states-alone network scales its states otherwise: another dataset or split")
+        self.state_branches.load_state_dict(alone.branches.state_dict())
 
 
 def waypoint_loss(

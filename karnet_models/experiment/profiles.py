@@ -40,6 +40,11 @@ CLASSIFIER = TrainConfig(
     epochs=None, max_steps=3000, batch_size=64, lr=1e-3, eval_every=100, weight_decay=HEAD_WEIGHT_DECAY
 )
 CPU_AUTOENCODER = AutoencoderConfig(widths=(16, 32, 64, 64), latent=Latent.SPATIAL)
+# The waypoint heads of the offline comparison (issue 21's "no worse than its parts"): the drive table's
+# budget, with the classifier's weight decay; a fused head's state branch starts as the states-alone run
+WAYPOINTS = TrainConfig(
+    epochs=None, max_steps=600, batch_size=64, lr=1e-3, eval_every=100, weight_decay=HEAD_WEIGHT_DECAY
+)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -60,6 +65,8 @@ class ExperimentConfig:
     horizons: tuple[int, ...] = HORIZONS  # frames ahead the world model is scored at (open loop)
     world_model_windows: int | None = None  # test windows scored at the horizons (None: all)
     compare_absolute: bool = False  # also the paper's absolute prediction (images only), for the report
+    # the waypoint network on every KARNet and on the states alone, scored by test L1 (None: not trained)
+    waypoints: TrainConfig | None = WAYPOINTS
 
 
 PAPER = ExperimentConfig()

@@ -270,6 +270,41 @@ def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]
     return [*lines, ""]
 
 
+def _waypoints(results: dict[str, Any]) -> list[str]:
+    """The waypoint heads' L1 (m + m/s, lower is better) per state form, and whether each fused head is at
+    most its parts."""
+    found = results.get("waypoints") or {}
+    states = [k for k in found if isinstance(found[k], dict) and "sentence" in found[k]]
+    if not states:
+        return []
+    lines = [
+        "## Waypoint heads: validation and test L1 (m + m/s, lower is better)",
+        "",
+        f"The waypoint network (the drive table's head) on each KARNet and on the window's EKF states alone; a "
+        f"fused head's state branch starts as the states-alone run. Test L1 over {found['test_windows']} "
+        "windows; the pairs resample seeds and windows.",
+        "",
+        "| state | head | validation L1 | test L1 |",
+        "|---|---|---:|---:|",
+    ]
+    for state in states:
+        for name, values in found[state].items():
+            if isinstance(values, dict) and "test_l1_mean" in values:
+                val = f"{values['val_l1_mean']:.3f} ± {values['val_l1_std']:.3f}"
+                lines.append(
+                    f"| {state} | {name} | {val} | {values['test_l1_mean']:.3f} ± {values['test_l1_std']:.3f} |"
+                )
+    lines.append("")
+    for state in states:
+        pairs = found[state]["differences"]
+        said = "; ".join(
+            f"{k.replace(' vs ', ' − ')} {v['difference']:+.3f} [{v['low']:+.3f}, {v['high']:+.3f}]"
+            for k, v in pairs.items()
+        )
+        lines += [f"- {found[state]['sentence']} {said}.", ""]
+    return lines
+
+
 def _confusions(figures: Path, results: dict[str, Any]) -> list[str]:
     lines = ["## Confusion matrices (test split, summed over seeds)", ""]
     labels = [str(row["label"]) for row in class_table()]
@@ -297,6 +332,7 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
         "",
         *(f"- {c['sentence']}" for c in results["comparison"].values()),
         *(f"- {c['parts']['sentence']}" for c in results["comparison"].values() if "parts" in c),
+        *(f"- {w['sentence']}" for w in (results.get("waypoints") or {}).values() if isinstance(w, dict)),
         "",
         f"Profile `{profile}`: test split of one highway-env dataset, {results['seeds']} seed(s) (model",
         "initialisation and data order vary, the data do not). Every figure is the mean ± standard deviation",
@@ -313,6 +349,7 @@ def write_report(results: dict[str, Any], out: Path) -> Path:
         *_horizons(results),
         *_quality(results),
         *_world_model(results, out, figures),
+        *_waypoints(results),
         "## The data",
         "",
         *data_lines(data, ekf),

@@ -27,6 +27,7 @@ from karnet_data.config import to_dict
 from karnet_data.format.dataset import open_dataset
 from karnet_models.autoencoder import Autoencoder
 from karnet_models.classifier import ClassifierInput
+from karnet_models.errors import WindowError
 from karnet_models.evaluate import evaluate_classifier
 from karnet_models.experiment.profiles import PAPER, QUICK, STANDARD, ExperimentConfig
 from karnet_models.experiment.stats import (
@@ -35,6 +36,7 @@ from karnet_models.experiment.stats import (
     paired_differences,
     paired_score_differences,
     parts_sentence,
+    verdict,
 )
 from karnet_models.karnet import Fusion, KARNet, KARNetConfig, Predict
 from karnet_models.quality import autoencoder_quality, karnet_quality, mean_train_frame
@@ -42,6 +44,7 @@ from karnet_models.training.config import BEST_CHECKPOINT, Stage, TrainConfig
 from karnet_models.training.loop import ProgressFn, resolve_device
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
+from karnet_models.training.waypoints import train_waypoints, window_errors
 from karnet_models.windows import Normaliser, StateForm
 from karnet_models.world_model import WindowScores, horizon_scores, horizon_strip
 
@@ -100,6 +103,7 @@ class _Seed:
         self.mean_frame: torch.Tensor | None = None  # the mean train frame, the MS-SSIM floor
         self.ae_model: Autoencoder | None = None  # the pre-trained autoencoder: the baselines' decoder
         self.world: dict[str, WindowScores] = {}  # each KARNet's open-loop scores at the horizons
+        self.waypoint_errors: dict[str, np.ndarray] = {}  # each waypoint head's test L1 per window
 
     def _train(self, config: TrainConfig) -> TrainConfig:
         return with_seed(config, self.seed)
@@ -198,7 +202,48 @@ class _Seed:
         }
         first = horizons[horizon_key(self.config.label_ahead_s[0])]
         world = {name: scores.summary() for name, scores in self.world.items()}
-        return {**first, "autoencoder": ae_quality, "label_ahead": horizons, "world_model": world}
+        waypoints = self.waypoints(karnets, notify) if self.config.waypoints is not None else {}
+        return {
+            **first, "autoencoder": ae_quality, "label_ahead": horizons, "world_model": world,
+            "waypoints": waypoints,
+        }  # fmt: skip
+
+    def waypoints(
+        self, karnets: dict[tuple[str, str], tuple[Path, dict[str, float]]], notify: Notify
+    ) -> dict[str, dict[str, float]]:
+        """The waypoint network on the window's states alone (per form) and on every KARNet, a fused
+        head's state branch starting as the states-alone run: {name: {val_l1, test_l1}}; the test split's
+        per-window L1 kept for the paired intervals."""
+        assert self.config.waypoints is not None
+        train, out = self._train(self.config.waypoints), {}
+        for state in self.config.states:
+            alone = f"{STATE_ALONE}_{state}"
+            notify(f"seed {self.seed}: waypoints on the EKF states alone ({state})")
+            out[alone] = self._waypoint_head(alone, train, karnet=None, state=state)
+            for fusion in FUSIONS:
+                name = world_name(fusion, state)
+                if name in out:
+                    continue  # images only: one run for every form
+                notify(f"seed {self.seed}: waypoints on KARNet {name}")
+                fused = fusion is not Fusion.NONE
+                karnet = karnets[(str(state), str(fusion))][0]
+                states = self.runs / f"waypoints-{alone}" if fused else None
+                out[name] = self._waypoint_head(name, train, karnet=karnet, states=states)
+        return out
+
+    def _waypoint_head(self, name: str, train: TrainConfig, **source: Any) -> dict[str, float]:
+        run = self.runs / f"waypoints-{name}"
+        fit = train_waypoints(
+            self.data, run, train=train, device=self.runtime.device,
+            on_progress=self.progress(f"seed {self.seed} waypoints {name}"), **source,
+        )  # fmt: skip
+        self.waypoint_errors[name] = window_errors(run, self.data, "test")
+        if not len(self.waypoint_errors[name]):
+            raise WindowError(
+                f"{self.data} (test): no window with driving targets to score the waypoint heads on; build "
+                "longer episodes or leave the waypoints out of the profile (waypoints=None)"
+            )
+        return {"val_l1": float(fit.best_loss), "test_l1": float(self.waypoint_errors[name].mean())}
 
     def _classifiers(
         self,
@@ -337,6 +382,7 @@ def run_experiment(
     first = horizons[horizon_key(config.label_ahead_s[0])]
     by_state, comparison = first["fusion_by_state"], first["comparison"]
     world = world_model_results(seeds, config)
+    waypoints = waypoint_results(per_seed, seeds, config) if config.waypoints is not None else {}
     autoencoder = aggregate([s["autoencoder"] for s in per_seed])
     karnets = [m for state in by_state.values() for m in state.values()]
     return {
@@ -352,6 +398,7 @@ def run_experiment(
         "baselines": first["baselines"],
         "label_ahead": horizons,
         "world_model": world,
+        "waypoints": waypoints,
         "autoencoder": autoencoder | {"mean_frame_msssim": autoencoder["mean_frame_msssim_mean"]},
         "copy_last_msssim": float(np.mean([m["copy_last_msssim_mean"] for m in karnets])),
         "mean_frame_msssim": float(np.mean([m["mean_frame_msssim_mean"] for m in karnets])),
@@ -362,6 +409,40 @@ def run_experiment(
         },
         "per_seed": per_seed,
     }
+
+
+STATE_ALONE = "ekf_only"  # the name of the states-alone runs, as the classifier's baseline
+
+
+def waypoint_results(
+    per_seed: list[dict[str, Any]], seeds: list[_Seed], config: ExperimentConfig
+) -> dict[str, Any]:
+    """The waypoint heads over seeds: {state: {name: val_l1 / test_l1 mean, std, per seed}}, and per state
+    form each fused head against its parts (the states alone, the images alone) on the test windows,
+    paired, with 95 % intervals: a head is worse than a part only where the whole interval lies above 0
+    (L1: lower is better)."""
+    names = list(per_seed[0]["waypoints"])
+    errors = {n: np.stack([s.waypoint_errors[n] for s in seeds]) for n in names}  # (S, W)
+    out: dict[str, Any] = {"test_windows": int(errors[names[0]].shape[1])}
+    for state in map(str, config.states):
+        alone, parts = f"{STATE_ALONE}_{state}", ("none", f"{STATE_ALONE}_{state}")
+        mine = [n for n in names if n in parts or n.endswith(f"-{state}")]
+        fused = [n for n in mine if n not in parts]
+        pairs = [(f, p) for f in fused for p in parts]
+        differences = paired_score_differences(errors, pairs, resamples=config.bootstrap)
+        worse = {f: [p for p in parts if verdict(differences[f"{f} vs {p}"]) == ">"] for f in fused}
+        said = [f"{f} above {' and '.join(p)}" for f, p in worse.items() if p]
+        sentence = (
+            f"State `{state}`: every fused waypoint head's test L1 at most its parts' (state alone, images "
+            f"alone) {'held' if not said else 'did not hold: ' + '; '.join(said)}."
+        )
+        out[state] = {
+            **{n: aggregate([s["waypoints"][n] for s in per_seed]) for n in (*parts[:1], alone, *fused)},
+            "differences": differences,
+            "fused_at_most_parts_held": not said,
+            "sentence": sentence,
+        }
+    return out
 
 
 COMPARED_HORIZON = 10  # frames (0.5 s at 20 Hz): where the world model's modes are compared

@@ -24,7 +24,7 @@ from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.stages.targets import Command
 from karnet_models.driving.waypoints import WaypointConfig, WaypointNet, waypoint_loss
 from karnet_models.errors import RunError, WindowError
-from karnet_models.features import FeatureInput, feature_width, window_features
+from karnet_models.features import FeatureInput, feature_width, sees_state, window_features
 from karnet_models.karnet import KARNetConfig
 from karnet_models.training.config import CONFIG_FILE, DataRef, InitRef, RunConfig, Stage, TrainConfig
 from karnet_models.training.frozen import FeatureNetwork, karnet_network, recorded_network, start_weights
@@ -141,9 +141,11 @@ def train_waypoints(
     resume: bool = False,
     on_progress: ProgressFn | None = None,
     init: InitRef | None = None,
+    states: Path | None = None,
 ) -> FitResult:
     """Train the waypoint network's branches on the frozen KARNet of `karnet` (a karnet run), or without
-    `karnet` on the window's EKF states of `state` alone (the baseline: what the images add)."""
+    `karnet` on the window's EKF states of `state` alone (the baseline: what the images add). `states`, a
+    states-alone run on the same data: a fused head gets a state branch that starts as that network."""
     dataset = open_dataset(data)
     refuse_existing_run(out, resume)  # before extracting anything into it
     if karnet is not None:
@@ -166,10 +168,16 @@ def train_waypoints(
         model = WaypointConfig(in_features=width, input=FeatureInput.EKF)
     else:  # [l̂, l_t (, T x [s^c, s^p])]
         width = feature_width(FeatureInput.KARNET, source.karnet, train.window)
-        model = WaypointConfig(in_features=width, karnet=source.karnet)
+        if states is not None and not sees_state(source.karnet):
+            raise RunError(f"--states {states}: the KARNet fuses no state, so its head has no state branch")
+        model = WaypointConfig(in_features=width, karnet=source.karnet, state_branch=states is not None)
+    if states is not None and source.karnet is None:
+        raise RunError(f"--states {states}: a states-alone head has no second state branch; pass --karnet")
+    alone = _states_alone(states, normaliser, train.window) if states is not None and not resume else None
+    parents = source.parents | ({"states": str(states)} if states is not None else {})
     config = RunConfig(
         stage=Stage.WAYPOINTS, train=train, data=DataRef.of(dataset, normaliser), model=model,
-        parents=source.parents, init=init,
+        parents=parents, init=init,
     )  # fmt: skip
     deterministic(train.seed)
     net = WaypointNet(model)
@@ -183,11 +191,49 @@ def train_waypoints(
     ]
     if len(sets[0]):
         net.set_scaling(sets[0].features.to(torch_device))
+    if alone is not None:
+        try:
+            net.start_states_from(alone.to(torch_device))
+        except ValueError as e:
+            raise RunError(f"--states {states}: {e}") from e
     task = Task(config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1], unused=True)
     result = fit(task, out, device=torch_device, resume=resume, on_progress=on_progress)
     draw_waypoints(net, sets[1] if len(sets[1]) else sets[0], out / WAYPOINTS_PICTURE)
     add_picture(out, out / WAYPOINTS_PICTURE, result.steps)  # also in the TensorBoard events
     return result
+
+
+def _states_alone(states: Path, normaliser: Normaliser, window: int) -> WaypointNet:
+    """The states-alone network of run `states`, where the fused head's state branch starts: it must have
+    read the same states (form, window; the scaling is checked once the train features are known)."""
+    alone, stored = load_waypoint_net(states)
+    if stored.model_of(WaypointConfig).input is not FeatureInput.EKF:
+        raise RunError(f"--states {states}: not a states-alone run; train one with `train waypoints --state`")
+    if stored.data.normaliser.state is not normaliser.state or stored.train.window != window:
+        raise RunError(
+            f"--states {states}: it read {stored.data.normaliser.state} states over {stored.train.window} "
+            f"frames, this head {normaliser.state} over {window}; train it with the KARNet's form and --window"
+        )
+    return alone
+
+
+@torch.no_grad()
+def window_errors(run: Path, data: Path, split: str = "test") -> npt.NDArray[np.float64]:
+    """The trained network of `run` on every window of `split` with driving targets: (N,) each window's
+    loss (L1 on the waypoints, metres, plus the weighted L1 on the speed), in the dataset's window order.
+    The split's features are cached in the run folder, as the train and validation ones are."""
+    net, config = load_waypoint_net(run)
+    dataset = open_dataset(data)
+    normaliser = config.data.normaliser
+    index = FrameIndex(dataset, normaliser.state, targets=True)
+    samples = split_set(
+        net, dataset, split, window=config.train.window, normaliser=normaliser, index=index, cache_dir=run
+    )
+    waypoints, speed = net(samples.features, samples.command)
+    model = net.config
+    per_window = (waypoints - samples.waypoints).abs().mean(dim=(1, 2))
+    per_window = per_window + model.speed_weight * (speed - samples.speed).abs()
+    return np.asarray(per_window.double().numpy(), dtype=np.float64)
 
 
 @torch.no_grad()

@@ -31,6 +31,7 @@ MICRO = ExperimentConfig(
     horizons=(1, 2),
     world_model_windows=6,
     compare_absolute=True,
+    waypoints=None,  # the micro episodes' test frames are their last 0.3 s: none has 1 s of targets
 )
 
 

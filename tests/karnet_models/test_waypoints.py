@@ -201,3 +201,117 @@ def test_the_states_alone_baseline_trains_on_the_window_of_ekf_states_and_drives
     assert waypoints.shape == (net.config.n_waypoints, 2) and np.isfinite(speed)
     both = CliRunner().invoke(app, [*args[:-2], "--karnet", str(tmp_path), "--out", str(tmp_path / "b")])
     assert both.exit_code != 0 and "leave it out with --karnet" in both.output
+
+
+def test_a_fused_heads_state_branch_starts_as_the_states_alone_network() -> None:
+    """Fused features [l̂, l_t, states]: with the full branches at zero and the state branches loaded from
+    a states-alone network (the same scaling), the head predicts exactly what that network does."""
+    from karnet_models.autoencoder import AutoencoderConfig
+    from karnet_models.features import FeatureInput
+    from karnet_models.karnet import Fusion, KARNetConfig
+
+    karnet = KARNetConfig(autoencoder=AutoencoderConfig(latent_dim=16), fusion=Fusion.LATE)
+    torch.manual_seed(0)
+    fused = WaypointNet(WaypointConfig(in_features=32 + 32, karnet=karnet, state_branch=True))
+    alone = WaypointNet(WaypointConfig(in_features=32, input=FeatureInput.EKF))
+    features = torch.randn(50, 64) * 3 + 1
+    fused.set_scaling(features)
+    alone.set_scaling(features[:, 32:])
+    with torch.no_grad():  # a trained states-alone network: not its fresh init
+        for p in alone.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    fused.start_states_from(alone)
+    command = torch.arange(50) % 4
+    for got, want in zip(fused(features, command), alone(features[:, 32:], command), strict=True):
+        torch.testing.assert_close(got, want)
+    assert len(fused.head_parameters()) == 2 * len(alone.head_parameters())  # both sets train
+    with pytest.raises(ValueError, match="scales its states otherwise"):
+        alone.set_scaling(features[:, 32:] * 2)
+        fused.start_states_from(alone)
+    with pytest.raises(ValueError, match="needs the features of a KARNet that fuses the state"):
+        WaypointConfig(in_features=32, karnet=KARNetConfig(fusion=Fusion.NONE), state_branch=True)
+
+
+def test_train_waypoints_states_gives_the_fused_head_its_branch_and_refuses_a_mismatch(
+    targets_data: Path, tmp_path: Path
+) -> None:
+    from typer.testing import CliRunner
+
+    from karnet_cli.app import app
+    from karnet_models.training.waypoints import load_waypoint_net
+
+    tiny_waypoint_run(targets_data, tmp_path, state=StateForm.EGO)  # karnet: early fusion, ego state
+    base = ["train", "waypoints", "--data", str(targets_data), "--max-steps", "3", "--batch-size", "4"]
+    for form in ("ego", "paper"):
+        alone = CliRunner().invoke(app, [*base, "--state", form, "--out", str(tmp_path / f"alone-{form}")])
+        assert alone.exit_code == 0, alone.output
+    fused = [*base, "--karnet", str(tmp_path / "karnet")]
+    result = CliRunner().invoke(
+        app, [*fused, "--states", str(tmp_path / "alone-ego"), "--out", str(tmp_path / "f")]
+    )
+    assert result.exit_code == 0, result.output
+    net, config = load_waypoint_net(tmp_path / "f")
+    assert net.config.state_branch and net.state_branches is not None
+    assert config.parents == {"karnet": str(tmp_path / "karnet"), "states": str(tmp_path / "alone-ego")}
+    wrong = CliRunner().invoke(
+        app, [*fused, "--states", str(tmp_path / "alone-paper"), "--out", str(tmp_path / "g")]
+    )
+    assert wrong.exit_code != 0 and "it read paper states over 4 frames, this head ego" in wrong.output
+    assert not (tmp_path / "g").exists()  # refused before any feature was computed
+    fused_run = CliRunner().invoke(
+        app, [*fused, "--states", str(tmp_path / "f"), "--out", str(tmp_path / "h")]
+    )
+    assert fused_run.exit_code != 0 and "not a states-alone run" in fused_run.output
+    no_karnet = CliRunner().invoke(
+        app, [*base, "--states", str(tmp_path / "alone-ego"), "--out", str(tmp_path / "i")]
+    )
+    assert no_karnet.exit_code != 0 and "pass the --karnet too" in no_karnet.output
+
+
+def test_the_experiment_scores_each_fused_head_against_its_parts_on_the_test_windows(tmp_path: Path) -> None:
+    """`reproduce`'s waypoint stage: the states alone, then every KARNet's head (a fused one's state
+    branch from the states-alone run), each scored per test window; the pairs and the sentence."""
+    from karnet_models.autoencoder import AutoencoderConfig
+    from karnet_models.experiment.profiles import ExperimentConfig
+    from karnet_models.experiment.reproduce import _Seed, waypoint_results
+    from karnet_models.karnet import Fusion
+    from karnet_models.training.stages import train_autoencoder, train_karnet
+
+    episodes = tuple(
+        EpisodeSpec(f"ep-{i:03d}", ((split, 40),))
+        for i, split in enumerate(("train", "train", "validation", "test"))
+    )
+    data = write_tiny_dataset(tmp_path / "dataset", episodes, image_size=32, targets=True)
+    one = TrainConfig(max_steps=1, epochs=None, batch_size=4)
+    runs, cpu = tmp_path / "runs", Runtime(device="cpu")
+    train_autoencoder(
+        data, runs / "ae", train=one, model=AutoencoderConfig(widths=(2, 4, 8), latent_dim=16), runtime=cpu
+    )
+    karnets = {}
+    for fusion in (Fusion.NONE, Fusion.LATE, Fusion.EARLY):
+        run = runs / f"karnet-{fusion}"
+        train_karnet(data, run, ae=runs / "ae", fusion=fusion, train=one, state=StateForm.EGO, runtime=cpu)
+        karnets[("ego", str(fusion))] = (run, {})
+    config = ExperimentConfig(
+        seeds=1,
+        states=(StateForm.EGO,),
+        waypoints=TrainConfig(max_steps=3, epochs=None, batch_size=4),
+        bootstrap=20,
+    )
+    seed = _Seed(0, config, data, runs, cpu, lambda _: None)
+    found = seed.waypoints(karnets, lambda _: None)
+    assert set(found) == {"ekf_only_ego", "none", "late-ego", "early-ego"}
+    windows = {len(e) for e in seed.waypoint_errors.values()}
+    assert len(windows) == 1 and windows.pop() > 0  # every head on the same test windows
+    for name, scores in found.items():
+        assert scores["test_l1"] == pytest.approx(float(seed.waypoint_errors[name].mean()))
+    fused = json.loads((runs / "waypoints-early-ego" / "config.json").read_text())
+    assert fused["parents"]["states"] == str(runs / "waypoints-ekf_only_ego")
+    assert "states" not in json.loads((runs / "waypoints-none" / "config.json").read_text())["parents"]
+    results = waypoint_results([{"waypoints": found}], [seed], config)
+    ego = results["ego"]
+    assert set(ego["differences"]) == {
+        f"{m}-ego vs {p}" for m in ("late", "early") for p in ("none", "ekf_only_ego")
+    }
+    assert ego["ekf_only_ego"]["test_l1_per_seed"] == [found["ekf_only_ego"]["test_l1"]]
+    assert ego["sentence"].startswith("State `ego`: every fused waypoint head's test L1 at most its parts'")
