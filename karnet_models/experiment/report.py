@@ -270,6 +270,10 @@ def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]
     return [*lines, ""]
 
 
+def _signed(value: float) -> str:
+    return f"{value:+.3f}".replace("-", "−")
+
+
 def _waypoints(results: dict[str, Any]) -> list[str]:
     """The waypoint heads' L1 (m + m/s, lower is better) per state form, and whether each fused head is at
     most its parts."""
@@ -298,7 +302,7 @@ def _waypoints(results: dict[str, Any]) -> list[str]:
     for state in states:
         pairs = found[state]["differences"]
         said = "; ".join(
-            f"{k.replace(' vs ', ' − ')} {v['difference']:+.3f} [{v['low']:+.3f}, {v['high']:+.3f}]"
+            f"{k.replace(' vs ', ' − ')} {_signed(v['difference'])} [{_signed(v['low'])}, {_signed(v['high'])}]"
             for k, v in pairs.items()
         )
         lines += [f"- {found[state]['sentence']} {said}.", ""]
