@@ -119,6 +119,9 @@ class Task:
     picture: PictureFn | None = None
     select: Select = Select.LOSS
     unused: bool = False  # some trained parameters may miss a step (a branch whose command is absent)
+    # validate before the first step, so that the start competes for best.pt: a model that starts as a
+    # trained one (a waypoint head's state branch) then never ends worse on validation than its start
+    validate_start: bool = False
 
 
 @dataclass(frozen=True)
@@ -355,6 +358,8 @@ def fit(
         steps_per_epoch = len(train_batches)
         every = config.eval_every
         started = time.perf_counter()
+        if task.validate_start and checkpoint is None and val_loader is not None:
+            final_loss = validate()  # step 0
         while pos.step < total:
             train_batches.set_epoch(pos.epoch, start=pos.step_in_epoch)
             stop = total if every is None else min(total, (pos.step // every + 1) * every)

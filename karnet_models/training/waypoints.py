@@ -170,7 +170,8 @@ def train_waypoints(
         width = feature_width(FeatureInput.KARNET, source.karnet, train.window)
         if states is not None and not sees_state(source.karnet):
             raise RunError(f"--states {states}: the KARNet fuses no state, so its head has no state branch")
-        model = WaypointConfig(in_features=width, karnet=source.karnet, state_branch=states is not None)
+        branch = states is not None or _resumed_branch(out, resume)
+        model = WaypointConfig(in_features=width, karnet=source.karnet, state_branch=branch)
     if states is not None and source.karnet is None:
         raise RunError(f"--states {states}: a states-alone head has no second state branch; pass --karnet")
     alone = _states_alone(states, normaliser, train.window) if states is not None and not resume else None
@@ -196,11 +197,21 @@ def train_waypoints(
             net.start_states_from(alone.to(torch_device))
         except ValueError as e:
             raise RunError(f"--states {states}: {e}") from e
-    task = Task(config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1], unused=True)
+    task = Task(
+        config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1], unused=True,
+        validate_start=alone is not None,  # best.pt is never worse on validation than the states alone
+    )  # fmt: skip
     result = fit(task, out, device=torch_device, resume=resume, on_progress=on_progress)
     draw_waypoints(net, sets[1] if len(sets[1]) else sets[0], out / WAYPOINTS_PICTURE)
     add_picture(out, out / WAYPOINTS_PICTURE, result.steps)  # also in the TensorBoard events
     return result
+
+
+def _resumed_branch(out: Path, resume: bool) -> bool:
+    """Whether the run being resumed has a state branch (it keeps it without --states again)."""
+    if not (resume and (out / CONFIG_FILE).is_file()):
+        return False
+    return read_run_config(out, expect=Stage.WAYPOINTS, flag="--out").model_of(WaypointConfig).state_branch
 
 
 def _states_alone(states: Path, normaliser: Normaliser, window: int) -> WaypointNet:

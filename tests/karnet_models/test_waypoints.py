@@ -232,6 +232,11 @@ def test_a_fused_heads_state_branch_starts_as_the_states_alone_network() -> None
         WaypointConfig(in_features=32, karnet=KARNetConfig(fusion=Fusion.NONE), state_branch=True)
 
 
+def _val_losses(run: Path) -> list[tuple[int, float]]:
+    rows = (line.split(",") for line in (run / "metrics.csv").read_text().splitlines()[1:])
+    return [(int(r[0]), float(r[3])) for r in rows if r[2] == "val"]
+
+
 def test_train_waypoints_states_gives_the_fused_head_its_branch_and_refuses_a_mismatch(
     targets_data: Path, tmp_path: Path
 ) -> None:
@@ -253,6 +258,16 @@ def test_train_waypoints_states_gives_the_fused_head_its_branch_and_refuses_a_mi
     net, config = load_waypoint_net(tmp_path / "f")
     assert net.config.state_branch and net.state_branches is not None
     assert config.parents == {"karnet": str(tmp_path / "karnet"), "states": str(tmp_path / "alone-ego")}
+    # validated before its first step, the head is its states-alone start: the same validation loss
+    val = {r: _val_losses(tmp_path / r) for r in ("f", "alone-ego")}
+    assert val["f"][0][0] == 0 and val["f"][0][1] == pytest.approx(
+        min(v for _, v in val["alone-ego"]), rel=1e-5
+    )
+    assert min(v for _, v in val["f"]) <= min(v for _, v in val["alone-ego"]) + 1e-6
+    more = ["train", "waypoints", "--data", str(targets_data), "--max-steps", "3", "--batch-size", "4"]
+    resumed = CliRunner().invoke(app, [*more, "--out", str(tmp_path / "f"), "--resume"])
+    assert resumed.exit_code == 0, resumed.output  # the branch is the run's own: no --states again
+    assert load_waypoint_net(tmp_path / "f")[0].state_branches is not None
     wrong = CliRunner().invoke(
         app, [*fused, "--states", str(tmp_path / "alone-paper"), "--out", str(tmp_path / "g")]
     )
