@@ -7,7 +7,12 @@ imitation start does), on the same evaluation seeds and closed loop; each timed 
 one untimed episode, so a change of load on a shared machine hits both. Prints decisions/s of each and
 their ratio, and where the time of one env step goes (render, physics, features, the rest).
 
-    python benchmarks/rl_env_steps.py --model runs/wp [--episodes 3] [--threads 1]
+With `--envs N` (N > 1) it also times N DriveEnvs side by side in Stable-Baselines3's SubprocVecEnv (one
+process each, one torch thread each, training episodes drawn from each env's seed), the actions computed
+in this process from the observations by the same waypoint network (its FOLLOW branch): env steps/s
+summed over the envs, against one env in the same run.
+
+    python benchmarks/rl_env_steps.py --model runs/wp [--episodes 3] [--threads 1] [--envs 2]
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import datetime
+import functools
 import platform
 import pstats
 import statistics
@@ -25,6 +31,7 @@ import numpy as np
 import torch
 from bench_env import load_average
 
+from karnet_data.stages.targets import Command
 from karnet_models.driving.policy import WaypointPolicy
 from karnet_models.experiment.closed_loop.environment import DriveConfig, run_episode
 from karnet_models.experiment.closed_loop.episodes import episode_seeds
@@ -52,11 +59,46 @@ def env_rate(env: DriveEnv, policy: WaypointPolicy, seeds: list[int]) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def make_env(model: Path) -> DriveEnv:
+    """One DriveEnv on the waypoint run's frozen KARNet (built in the worker process)."""
+    torch.set_num_threads(1)
+    net, run_config = load_waypoint_net(model)
+    features = policy_features(WaypointPolicy(net, run_config.data.normaliser))
+    return DriveEnv(features, net.config.in_features, DriveConfig())
+
+
+@torch.no_grad()
+def vector_rate(model: Path, envs: int, steps: int) -> float:
+    """Env steps/s of `envs` DriveEnvs in a SubprocVecEnv, `steps` vector steps after one untimed."""
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    net, _ = load_waypoint_net(model)
+    follow = torch.full((envs,), int(Command.FOLLOW))
+    vec = SubprocVecEnv([functools.partial(make_env, model) for _ in range(envs)])
+    vec.seed(0)  # env i draws its training episodes from seed i
+    obs = vec.reset()
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        features = torch.as_tensor(obs) * net.feature_std + net.feature_mean  # the observation is z-scored
+        waypoints, speed = net(features, follow)
+        return np.stack([unscaled_action(w, float(v)) for w, v in zip(waypoints.numpy(), speed, strict=True)])
+
+    obs = vec.step(act(obs))[0]
+    start = time.perf_counter()
+    for _ in range(steps):
+        obs = vec.step(act(obs))[0]
+    rate = envs * steps / (time.perf_counter() - start)
+    vec.close()
+    return rate
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, required=True)
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--envs", type=int, default=1, help="also time this many envs side by side")
+    parser.add_argument("--vector-steps", type=int, default=300, help="steps of each env in that timing")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     net, run_config = load_waypoint_net(args.model)
@@ -83,6 +125,13 @@ def main() -> None:
     print(f"{datetime.date.today()} {platform.machine()} {platform.processor() or ''} load {load_average()}")
     print(f"eval-drive: {drive:.1f} decisions/s; DriveEnv: {step:.1f} env steps/s; ratio {step / drive:.2f}")
     print("one env step: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))
+    if args.envs > 1:
+        one = vector_rate(args.model, 1, args.vector_steps)
+        many = vector_rate(args.model, args.envs, args.vector_steps)
+        print(
+            f"SubprocVecEnv: 1 env {one:.1f} env steps/s; {args.envs} envs {many:.1f} env steps/s "
+            f"({many / one:.2f}x)"
+        )
 
 
 if __name__ == "__main__":

@@ -54,6 +54,15 @@ def train_rl(
     eval_seed: EvalSeed = 0,
     route_m: RouteM = 150.0,
     time_limit_s: TimeLimitS = 40.0,
+    envs: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            max=64,
+            help="Training environments side by side, a process each (SB3's SubprocVecEnv); each learning "
+            "step takes a step in every one and makes one update.",
+        ),
+    ] = 1,
     device: Annotated[DeviceName, typer.Option(help="Where the agent learns.")] = DeviceName.AUTO,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from OUT/last.zip and its replay buffer.")
@@ -89,7 +98,7 @@ def train_rl(
         algo=algo.value, steps=steps, seed=seed, imitation_steps=imitation_steps,
         critic_warmup=critic_warmup,
         batch_size=batch_size, learning_rate=lr, checkpoint_every=checkpoint_every,
-        eval_episodes=eval_episodes, eval_seed=eval_seed,
+        eval_episodes=eval_episodes, eval_seed=eval_seed, envs=envs,
     )  # fmt: skip
     drive = dataclasses.replace(DriveConfig(), route_m=route_m, time_limit_s=time_limit_s)
     torch.set_num_threads(threads)

@@ -180,8 +180,13 @@ class RlConfig:
     checkpoint_every: int = 1_000
     eval_episodes: int = 10
     eval_seed: int = 0
+    # training environments side by side (SB3's SubprocVecEnv, a process each, when > 1): each learning
+    # step takes a step of every one and one update, so more envs also means fewer updates per transition
+    envs: int = 1
 
     def __post_init__(self) -> None:
+        if self.envs < 1:
+            raise ConfigError(f"--envs must be >= 1, got {self.envs}")
         if self.algo not in ("ddpg", "td3"):
             raise ConfigError(f"--algo must be ddpg or td3, got {self.algo!r}")
         if (

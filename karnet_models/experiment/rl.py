@@ -18,6 +18,7 @@ held-out episodes (eval-drive's seeds, checked disjoint from the dataset's), wit
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from collections.abc import Callable
@@ -33,6 +34,7 @@ from karnet_data.format.dataset import open_dataset
 from karnet_data.stages.targets import Command
 from karnet_models.driving.policy import WaypointPolicy
 from karnet_models.driving.waypoints import WaypointNet
+from karnet_models.errors import RunError
 from karnet_models.experiment.closed_loop.environment import DriveConfig
 from karnet_models.experiment.closed_loop.episodes import (
     check_disjoint,
@@ -74,8 +76,6 @@ def train_rl(
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Imitation, critic warm-up, RL; then both policies on the held-out episodes. rl.json's data."""
-    from stable_baselines3.common.monitor import Monitor
-
     net, run_config = load_waypoint_net(init)
     imitation = WaypointPolicy(net, run_config.data.normaliser, name="imitation")
     ds = open_dataset(run_config.data.path)
@@ -83,21 +83,24 @@ def train_rl(
     evaluation = episode_seeds(config.eval_seed, config.eval_episodes)
     check_disjoint(evaluation, train_seeds(ds))
     out.mkdir(parents=True, exist_ok=True)
-    env = DriveEnv(policy_features(imitation), net.config.in_features, drive)
-    monitored = Monitor(env, str(out / "monitor.csv"), info_keywords=SUM_KEYS, override_existing=not resume)
+    env = DriveEnv(policy_features(imitation), net.config.in_features, drive)  # imitation, evaluation
+    training = _training_env(config, env, init, drive, out / "monitor.csv", resume=resume)
     torch_device = resolve_device(device)  # the training stages' rule for --device
     if resume and (out / "last.zip").is_file():
-        model = _algo(config.algo).load(out / "last.zip", env=monitored, device=torch_device)
+        model = _algo(config.algo).load(out / "last.zip", env=training, device=torch_device)
         model.load_replay_buffer(out / "replay.pkl")
         if (out / ENV_RNG_FILE).is_file():  # at learn's first reset, after the seed SB3's load gives it
-            env.restore_rng(json.loads((out / ENV_RNG_FILE).read_text()))
+            _restore_rngs(training, env, config, json.loads((out / ENV_RNG_FILE).read_text()))
     else:
-        model = _agent(config, monitored, out, torch_device)
+        model = _agent(config, training, out, torch_device)
         _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
     model.learn(  # a resumed run learns what is left of `steps` (SB3 adds the steps already done)
-        total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps, callback=_callbacks(config, out, env, progress),
+        total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps,
+        callback=_callbacks(config, out, lambda: _rngs(training, env, config), progress),
         reset_num_timesteps=not resume, tb_log_name="rl",
     )  # fmt: skip
+    if config.envs > 1:
+        training.close()
     model.save(out / "model.zip")
     before = evaluate(env, lambda _: unscaled_action(*imitation.plan(env.observation)), evaluation)
     after = evaluate(env, lambda obs: model.predict(obs, deterministic=True)[0], evaluation)
@@ -110,6 +113,57 @@ def train_rl(
     }  # fmt: skip
     write_text_atomically(out / RESULTS_FILE, json.dumps(results, indent=1, sort_keys=True) + "\n")
     return results
+
+
+def _worker_env(init: Path, drive: DriveConfig) -> DriveEnv:
+    """A training environment in a process of its own, on the frozen KARNet of `init` loaded there."""
+    torch.set_num_threads(1)  # one core per environment
+    net, run_config = load_waypoint_net(init)
+    features = policy_features(WaypointPolicy(net, run_config.data.normaliser, name="imitation"))
+    return DriveEnv(features, net.config.in_features, drive)
+
+
+def _training_env(
+    config: RlConfig, env: DriveEnv, init: Path, drive: DriveConfig, monitor: Path, *, resume: bool
+) -> Any:
+    """What the agent learns in: `env` itself under a Monitor, or `config.envs` environments side by
+    side (SubprocVecEnv) under a VecMonitor, both writing each episode's reward and terms to `monitor`
+    (appended to on resume)."""
+    from stable_baselines3.common.monitor import Monitor, ResultsWriter
+
+    if config.envs == 1:
+        return Monitor(env, str(monitor), info_keywords=SUM_KEYS, override_existing=not resume)
+    from stable_baselines3.common.vec_env import SubprocVecEnv, VecMonitor
+
+    vec = VecMonitor(
+        SubprocVecEnv([functools.partial(_worker_env, init, drive)] * config.envs), info_keywords=SUM_KEYS
+    )
+    header: dict[str, float | str] = {
+        "t_start": vec.t_start,
+        "env_id": "DriveEnv",
+    }  # VecMonitor's own writer would truncate on resume
+    vec.results_writer = ResultsWriter(
+        str(monitor), header=header, extra_keys=SUM_KEYS, override_existing=not resume
+    )
+    return vec
+
+
+def _rngs(training: Any, env: DriveEnv, config: RlConfig) -> list[dict[str, Any]]:
+    """Where each training environment's draw of episodes stands (JSON-ready)."""
+    return [env.rng_state()] if config.envs == 1 else list(training.env_method("rng_state"))
+
+
+def _restore_rngs(training: Any, env: DriveEnv, config: RlConfig, states: Any) -> None:
+    states = states if isinstance(states, list) else [states]  # a single env's state: runs before --envs
+    if len(states) != config.envs:
+        raise RunError(
+            f"{ENV_RNG_FILE} holds {len(states)} environments' draws; resume with --envs {len(states)}"
+        )
+    if config.envs == 1:
+        env.restore_rng(states[0])
+        return
+    for i, state in enumerate(states):
+        training.env_method("restore_rng", state, indices=[i])
 
 
 def evaluate(env: DriveEnv, act: Callable[[Any], Any], seeds: list[int]) -> dict[str, Any]:
@@ -173,12 +227,15 @@ def _imitate(
     to in the environment, whose transitions also fill the replay buffer."""
     observations, actions = pairs
     obs, _ = env.reset(seed=config.seed)
+    pending: list[tuple[Vector, Vector, Vector, float, bool, dict[str, Any]]] = []
     for _ in range(config.imitation_steps):
         action = unscaled_action(*teacher.plan(env.observation)).astype(np.float32)
         nxt, reward, terminated, truncated, info = env.step(action)
-        model.replay_buffer.add(
-            obs[None], nxt[None], action[None], np.array([reward]), np.array([terminated]), [info]
-        )
+        pending.append((obs, nxt, action, float(reward), terminated, info))
+        # the buffer stores a transition per training env at a time (a last incomplete group is left out)
+        if len(pending) == config.envs:
+            _add(model.replay_buffer, pending)
+            pending = []
         observations.append(obs)
         actions.append(action)
         obs = env.reset()[0] if terminated or truncated else nxt
@@ -194,6 +251,14 @@ def _imitate(
             actor.optimizer.step()
     model.actor_target.load_state_dict(actor.state_dict())
     log.info("actor imitation loss %.4f on %d samples", loss.item(), len(x))
+
+
+def _add(buffer: Any, rows: list[tuple[Vector, Vector, Vector, float, bool, dict[str, Any]]]) -> None:
+    """Transitions of one environment, added as one step of `len(rows)` environments."""
+    obs, nxt, action, reward, terminated, infos = zip(*rows, strict=True)
+    buffer.add(
+        np.stack(obs), np.stack(nxt), np.stack(action), np.array(reward), np.array(terminated), list(infos)
+    )
 
 
 @torch.no_grad()
@@ -216,7 +281,9 @@ def _dataset_pairs(net: WaypointNet, run: RunConfig, out: Path) -> tuple[list[Ve
     return list(z), actions
 
 
-def _callbacks(config: RlConfig, out: Path, env: DriveEnv, progress: Progress | None) -> Any:
+def _callbacks(
+    config: RlConfig, out: Path, rngs: Callable[[], list[dict[str, Any]]], progress: Progress | None
+) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Steps(BaseCallback):
@@ -224,13 +291,13 @@ def _callbacks(config: RlConfig, out: Path, env: DriveEnv, progress: Progress | 
 
         def _on_step(self) -> bool:
             model: Any = self.model  # TD3 or DDPG: an actor and a replay buffer
-            done = self.num_timesteps
+            done = self.num_timesteps  # every environment's steps: `envs` a call
             # no gradient reaches a frozen actor (SB3 resets learning rates itself before each update)
             model.actor.requires_grad_(done >= config.critic_warmup)
-            if done % config.checkpoint_every == 0:
+            if done // config.checkpoint_every > (done - model.n_envs) // config.checkpoint_every:
                 model.save(out / "last.zip")
                 model.save_replay_buffer(out / "replay.pkl")
-                write_text_atomically(out / ENV_RNG_FILE, json.dumps(env.rng_state()) + "\n")
+                write_text_atomically(out / ENV_RNG_FILE, json.dumps(rngs()) + "\n")
             if progress is not None:
                 progress(done, config.steps)
             return True

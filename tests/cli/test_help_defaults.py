@@ -171,6 +171,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train rl", "checkpoint_every"): rl.checkpoint_every,
         ("train rl", "eval_episodes"): rl.eval_episodes,
         ("train rl", "eval_seed"): rl.eval_seed,
+        ("train rl", "envs"): rl.envs,
         ("train rl", "route_m"): DriveConfig().route_m,
         ("train rl", "time_limit_s"): DriveConfig().time_limit_s,
         ("train rl", "device"): runtime.device,

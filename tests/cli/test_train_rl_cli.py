@@ -53,3 +53,40 @@ def test_train_rl_refuses_a_karnet_the_waypoints_were_not_trained_on(waypoints: 
     args = ["train", "rl", "--init", str(waypoints), "--karnet", str(tmp_path), "--out", str(tmp_path / "o")]
     result = CliRunner().invoke(app, [*args, *SHORT])
     assert result.exit_code == 1 and "was trained on the KARNet" in result.output
+
+
+def test_train_rl_learns_in_two_environments_side_by_side_and_resumes_them(
+    waypoints: Path, tmp_path: Path
+) -> None:
+    """--envs 2: two DriveEnvs in SubprocVecEnv; each step of the learner is a step of both, the episodes
+    of both reach monitor.csv, and the checkpoint keeps both environments' draws for --resume."""
+    out = tmp_path / "rl2"
+    short = [a if a != "100" else "20" for a in SHORT]  # checkpoint every 20 steps
+    args = [
+        "train",
+        "rl",
+        "--init",
+        str(waypoints),
+        "--out",
+        str(out),
+        "--steps",
+        "60",
+        "--envs",
+        "2",
+        *short,
+    ]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    full = json.loads((out / "rl.json").read_text())
+    assert full["config"]["envs"] == 2 and len(full["after"]["episodes"]) == 1
+    draws = json.loads((out / "env_rng.json").read_text())
+    assert isinstance(draws, list) and len(draws) == 2 and draws[0] != draws[1]
+    with (out / "monitor.csv").open() as f:
+        rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
+    assert len(rows) >= 2 and {"r", "l", "sum_out"} <= set(rows[0])  # 2 s episodes: several in 60 steps
+    again = CliRunner().invoke(app, [*args[:6], "--steps", "140", "--envs", "2", *short, "--resume"])
+    assert again.exit_code == 0, again.output
+    with (out / "monitor.csv").open() as f:
+        assert len([line for line in f if not line.startswith("#")]) > len(rows) + 1  # appended, not cut
+    wrong = CliRunner().invoke(app, [*args[:6], "--steps", "160", "--envs", "1", *short, "--resume"])
+    assert wrong.exit_code != 0 and "resume with --envs 2" in wrong.output
