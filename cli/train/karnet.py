@@ -164,7 +164,9 @@ def train_karnet(
     )  # fmt: skip
     job = registry.resolve(options, out, resume=resume)
     loss_name = (
-        "MSE on latents"
+        "MSE on latents over the latent copy's"
+        if job.train.relative_loss
+        else "MSE on latents"
         if job.train.latent_loss
         else str(job.train.loss).replace("msssim", "MS-SSIM").upper()
     )

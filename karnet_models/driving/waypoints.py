@@ -21,7 +21,7 @@ Loss (the authors'): L1 on the waypoints (metres) plus L1 on the speed (m/s), su
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import torch
 import torch.nn.functional as F
@@ -118,6 +118,8 @@ class WaypointNet(nn.Module):
         self.branches = nn.ModuleList(AutoRegressor(config) for _ in range(NUM_COMMANDS))
         self.states = state_width(config)
         self.state_branches: nn.ModuleList | None = None
+        self.state_mean: Tensor
+        self.state_std: Tensor
         if config.state_branch:
             alone = replace(
                 config, in_features=self.states, input=FeatureInput.EKF, karnet=None, state_branch=False
@@ -126,6 +128,10 @@ class WaypointNet(nn.Module):
             for branch in self.branches:
                 assert isinstance(branch, AutoRegressor)
                 branch.start_at_zero()
+            # the state branch's own scaling, as the states-alone network scales them (robust_scaling's
+            # floor depends on every column it sees: the latents' would change the states')
+            self.register_buffer("state_mean", torch.zeros(self.states))
+            self.register_buffer("state_std", torch.ones(self.states))
         self.feature_mean: Tensor
         self.feature_std: Tensor
         self.register_buffer("feature_mean", torch.zeros(config.in_features))
@@ -141,6 +147,10 @@ class WaypointNet(nn.Module):
         mean, std = robust_scaling(features)
         self.feature_mean.copy_(mean)
         self.feature_std.copy_(std)
+        if self.state_branches is not None:
+            mean, std = robust_scaling(features[:, -self.states :])
+            self.state_mean.copy_(mean)
+            self.state_std.copy_(std)
 
     def train(self, mode: bool = True) -> WaypointNet:
         super().train(mode)
@@ -161,7 +171,7 @@ class WaypointNet(nn.Module):
         z = (features - self.feature_mean) / self.feature_std
         outputs = [branch(z) for branch in self.branches]
         if self.state_branches is not None:
-            states = z[:, -self.states :]
+            states = (features[:, -self.states :] - self.state_mean) / self.state_std
             alone = [branch(states) for branch in self.state_branches]
             outputs = [(w + w_s, v + v_s) for (w, v), (w_s, v_s) in zip(outputs, alone, strict=True)]
         waypoints = torch.stack([w for w, _ in outputs], dim=1)  # (B, 4, n, 2)
@@ -175,12 +185,16 @@ class WaypointNet(nn.Module):
         of the state features: checked)."""
         if self.state_branches is None or alone.config.input is not FeatureInput.EKF:
             raise ValueError("start_states_from: a head with a state branch, from a states-alone network")
-        if alone.config.in_features != self.states:
-            raise ValueError(
-                f"the states-alone network reads {alone.config.in_features} features, the branch {self.states}"
-            )
-        own = (self.feature_mean[-self.states :], self.feature_std[-self.states :])
-        if not (torch.allclose(own[0], alone.feature_mean) and torch.allclose(own[1], alone.feature_std)):
+        mine = replace(
+            self.config, in_features=self.states, input=FeatureInput.EKF, karnet=None, state_branch=False
+        )
+        differ = [f.name for f in fields(mine) if getattr(mine, f.name) != getattr(alone.config, f.name)]
+        if differ:
+            raise ValueError(f"the states-alone network differs from the branch in {', '.join(differ)}")
+        if not (
+            torch.allclose(self.state_mean, alone.feature_mean)
+            and torch.allclose(self.state_std, alone.feature_std)
+        ):
             raise ValueError("the states-alone network scales its states otherwise: another dataset or split")
         self.state_branches.load_state_dict(alone.branches.state_dict())
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from karnet_data.config import to_dict
-from karnet_data.format.dataset import open_dataset
+from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_models.autoencoder import Autoencoder
 from karnet_models.classifier import ClassifierInput
 from karnet_models.errors import WindowError
@@ -45,7 +45,7 @@ from karnet_models.training.loop import ProgressFn, resolve_device
 from karnet_models.training.run_folder import load_checkpoint, load_weights, read_run_config
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
 from karnet_models.training.waypoints import train_waypoints, window_errors
-from karnet_models.windows import Normaliser, StateForm
+from karnet_models.windows import FrameIndex, Normaliser, StateForm, WindowDataset
 from karnet_models.world_model import WindowScores, horizon_scores, horizon_strip
 
 __all__ = ["PAPER", "QUICK", "STANDARD", "ExperimentConfig", "run_experiment"]
@@ -237,12 +237,7 @@ class _Seed:
             self.data, run, train=train, device=self.runtime.device,
             on_progress=self.progress(f"seed {self.seed} waypoints {name}"), **source,
         )  # fmt: skip
-        self.waypoint_errors[name] = window_errors(run, self.data, "test")
-        if not len(self.waypoint_errors[name]):
-            raise WindowError(
-                f"{self.data} (test): no window with driving targets to score the waypoint heads on; build "
-                "longer episodes or leave the waypoints out of the profile (waypoints=None)"
-            )
+        self.waypoint_errors[name] = window_errors(run, self.data, "test")  # checked non-empty at the start
         return {"val_l1": float(fit.best_loss), "test_l1": float(self.waypoint_errors[name].mean())}
 
     def _classifiers(
@@ -369,6 +364,8 @@ def run_experiment(
     say = notify or log.info
     bars = progress or (lambda _: None)
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
+    if config.waypoints is not None:
+        _require_waypoint_windows(ds, config.waypoints.window)
     seeds, per_seed = [], []
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"
@@ -411,6 +408,20 @@ def run_experiment(
     }
 
 
+def _require_waypoint_windows(ds: Dataset, window: int) -> None:
+    """Test windows with driving targets, checked before any seed trains (the waypoint heads come last)."""
+    normaliser = Normaliser.from_dataset(ds)
+    index = FrameIndex(ds, normaliser.state, targets=True)  # names the shard that lacks the columns
+    windows = WindowDataset(
+        ds, "test", window=window, normaliser=normaliser, images=False, index=index, targets=True
+    )
+    if not len(windows):
+        raise WindowError(
+            f"{ds.where} (test): no window with driving targets to score the waypoint heads on; build "
+            "longer episodes or leave the waypoints out of the profile (waypoints=None)"
+        )
+
+
 STATE_ALONE = "ekf_only"  # the name of the states-alone runs, as the classifier's baseline
 
 
@@ -429,7 +440,9 @@ def waypoint_results(
         mine = [n for n in names if n in parts or n.endswith(f"-{state}")]
         fused = [n for n in mine if n not in parts]
         pairs = [(f, p) for f in fused for p in parts]
-        differences = paired_score_differences(errors, pairs, resamples=config.bootstrap)
+        differences = paired_score_differences(
+            errors, pairs, resamples=config.bootstrap, block=config.bootstrap_block
+        )  # consecutive windows
         worse = {f: [p for p in parts if verdict(differences[f"{f} vs {p}"]) == ">"] for f in fused}
         said = [f"{f} above {' and '.join(p)}" for f, p in worse.items() if p]
         sentence = (

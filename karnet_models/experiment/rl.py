@@ -84,23 +84,27 @@ def train_rl(
     check_disjoint(evaluation, train_seeds(ds))
     out.mkdir(parents=True, exist_ok=True)
     env = DriveEnv(policy_features(imitation), net.config.in_features, drive)  # imitation, evaluation
+    resuming = resume and (out / "last.zip").is_file()
+    draws = _recorded_draws(out / ENV_RNG_FILE, config) if resuming else None  # before any worker starts
     training = _training_env(config, env, init, drive, out / "monitor.csv", resume=resume)
     torch_device = resolve_device(device)  # the training stages' rule for --device
-    if resume and (out / "last.zip").is_file():
-        model = _algo(config.algo).load(out / "last.zip", env=training, device=torch_device)
-        model.load_replay_buffer(out / "replay.pkl")
-        if (out / ENV_RNG_FILE).is_file():  # at learn's first reset, after the seed SB3's load gives it
-            _restore_rngs(training, env, config, json.loads((out / ENV_RNG_FILE).read_text()))
-    else:
-        model = _agent(config, training, out, torch_device)
-        _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
-    model.learn(  # a resumed run learns what is left of `steps` (SB3 adds the steps already done)
-        total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps,
-        callback=_callbacks(config, out, lambda: _rngs(training, env, config), progress),
-        reset_num_timesteps=not resume, tb_log_name="rl",
-    )  # fmt: skip
-    if config.envs > 1:
-        training.close()
+    try:
+        if resuming:
+            model = _algo(config.algo).load(out / "last.zip", env=training, device=torch_device)
+            model.load_replay_buffer(out / "replay.pkl")
+            if draws is not None:  # at learn's first reset, after the seed SB3's load gives it
+                _restore_rngs(training, env, config, draws)
+        else:
+            model = _agent(config, training, out, torch_device)
+            _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
+        model.learn(  # a resumed run learns what is left of `steps` (SB3 adds the steps already done)
+            total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps,
+            callback=_callbacks(config, out, lambda: _rngs(training, env, config), progress),
+            reset_num_timesteps=not resume, tb_log_name="rl",
+        )  # fmt: skip
+    finally:
+        if config.envs > 1:
+            training.close()  # the worker processes
     model.save(out / "model.zip")
     before = evaluate(env, lambda _: unscaled_action(*imitation.plan(env.observation)), evaluation)
     after = evaluate(env, lambda obs: model.predict(obs, deterministic=True)[0], evaluation)
@@ -153,12 +157,19 @@ def _rngs(training: Any, env: DriveEnv, config: RlConfig) -> list[dict[str, Any]
     return [env.rng_state()] if config.envs == 1 else list(training.env_method("rng_state"))
 
 
-def _restore_rngs(training: Any, env: DriveEnv, config: RlConfig, states: Any) -> None:
-    states = states if isinstance(states, list) else [states]  # a single env's state: runs before --envs
+def _recorded_draws(path: Path, config: RlConfig) -> list[dict[str, Any]] | None:
+    """The checkpoint's draws of episodes, one per training environment (None: no file); refused in one
+    line where their count is not `config.envs`."""
+    if not path.is_file():
+        return None
+    recorded = json.loads(path.read_text())
+    states = recorded if isinstance(recorded, list) else [recorded]  # one env's state: before --envs
     if len(states) != config.envs:
-        raise RunError(
-            f"{ENV_RNG_FILE} holds {len(states)} environments' draws; resume with --envs {len(states)}"
-        )
+        raise RunError(f"{path} holds {len(states)} environments' draws; resume with --envs {len(states)}")
+    return states
+
+
+def _restore_rngs(training: Any, env: DriveEnv, config: RlConfig, states: list[dict[str, Any]]) -> None:
     if config.envs == 1:
         env.restore_rng(states[0])
         return

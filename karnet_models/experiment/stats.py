@@ -176,17 +176,21 @@ def paired_score_differences(
     *,
     resamples: int = 2000,
     seed: int = 0,
+    block: int = 1,
 ) -> dict[str, dict[str, Any]]:
     """{"a vs b": {"difference", "low", "high"}}: the mean over seeds and windows of a - b for (S, W) arrays
     of per-window scores (MS-SSIM at one horizon) scored on the same windows, with a 95 % bootstrap
     interval resampling seeds and windows together (fixed generator: a rerun gives the same interval).
-    The windows were spread evenly over the split, so they are resampled one by one."""
+    Windows spread evenly over the split are resampled one by one (block 1); consecutive windows, which
+    overlap, in blocks of `block` (as `paired_differences` does)."""
     rng = np.random.default_rng(seed)
     first = next(iter(scores.values()))
     seeds, windows = first.shape
+    blocks = _blocks(windows, block)
     draws: dict[str, list[float]] = {f"{a} vs {b}": [] for a, b in pairs}
     for _ in range(resamples):
-        s, w = rng.integers(0, seeds, seeds), rng.integers(0, windows, windows)
+        s = rng.integers(0, seeds, seeds)
+        w = np.concatenate([blocks[i] for i in rng.integers(0, len(blocks), len(blocks))])
         for a, b in pairs:
             draws[f"{a} vs {b}"].append(float((scores[a][s][:, w] - scores[b][s][:, w]).mean()))
     out = {}

@@ -121,7 +121,9 @@ class TrainConfig:
         if self.latent_loss and not self.freeze_autoencoder:
             raise ConfigError("--latent-loss scores latents of a fixed encoder: add --freeze-autoencoder")
         if self.relative_loss and not self.latent_loss:
-            raise ConfigError("--relative-loss divides the latents' MSE by the latent copy's: add --latent-loss")
+            raise ConfigError(
+                "--relative-loss divides the latents' MSE by the latent copy's: add --latent-loss"
+            )
         if not self.weight_decay >= 0:
             raise ConfigError(f"--weight-decay must be >= 0, got {self.weight_decay}")
         if not self.reconstruction_weight >= 0:

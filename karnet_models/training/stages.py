@@ -119,7 +119,9 @@ def karnet_step(config: TrainConfig) -> StepFn:
         if config.latent_loss:
             target = latents[:, 1:]
             if config.relative_loss:
-                return StepResult(relative_mse(predicted, target, latent_copy(latents[:, :w], context)), len(frames))
+                return StepResult(
+                    relative_mse(predicted, target, latent_copy(latents[:, :w], context)), len(frames)
+                )
             return StepResult(F.mse_loss(predicted, target), len(frames))
         decoded = model.autoencoder.decode(predicted.flatten(0, 1))  # frames 2..W
         loss = reconstruction_loss(config.loss, decoded, frames[:, 1:].flatten(0, 1))

@@ -45,11 +45,14 @@ HParam = bool | int | float | str
 
 def loss_name(config: RunConfig) -> str:
     """What a run's loss column measures, as its tags name it: `mse`, `msssim_loss` (1 - MS-SSIM),
-    `cross_entropy` (the classifier's, class-weighted or not) or `l1` (waypoints and speed)."""
+    `cross_entropy` (the classifier's, class-weighted or not), `l1` (waypoints and speed) or
+    `relative_mse` (KARNet's latent MSE over the latent copy's, `--relative-loss`)."""
     if config.stage is Stage.CLASSIFIER:
         return "cross_entropy"
     if config.stage is Stage.WAYPOINTS:
         return "l1"
+    if config.train.relative_loss:
+        return "relative_mse"
     return "msssim_loss" if config.train.loss is Loss.MSSSIM else "mse"
 
 

@@ -26,7 +26,15 @@ from karnet_models.driving.waypoints import WaypointConfig, WaypointNet, waypoin
 from karnet_models.errors import RunError, WindowError
 from karnet_models.features import FeatureInput, feature_width, sees_state, window_features
 from karnet_models.karnet import KARNetConfig
-from karnet_models.training.config import CONFIG_FILE, DataRef, InitRef, RunConfig, Stage, TrainConfig
+from karnet_models.training.config import (
+    CONFIG_FILE,
+    LAST_CHECKPOINT,
+    DataRef,
+    InitRef,
+    RunConfig,
+    Stage,
+    TrainConfig,
+)
 from karnet_models.training.frozen import FeatureNetwork, karnet_network, recorded_network, start_weights
 from karnet_models.training.loop import (
     FitResult,
@@ -174,8 +182,10 @@ def train_waypoints(
         model = WaypointConfig(in_features=width, karnet=source.karnet, state_branch=branch)
     if states is not None and source.karnet is None:
         raise RunError(f"--states {states}: a states-alone head has no second state branch; pass --karnet")
-    alone = _states_alone(states, normaliser, train.window) if states is not None and not resume else None
     parents = source.parents | ({"states": str(states)} if states is not None else {})
+    restarting = resume and (out / LAST_CHECKPOINT).is_file()  # else the head starts afresh, resumed or not
+    start = states or (Path(parents["states"]) if model.state_branch and "states" in parents else None)
+    alone = _states_alone(start, normaliser, train.window) if start is not None and not restarting else None
     config = RunConfig(
         stage=Stage.WAYPOINTS, train=train, data=DataRef.of(dataset, normaliser), model=model,
         parents=parents, init=init,
@@ -196,7 +206,7 @@ def train_waypoints(
         try:
             net.start_states_from(alone.to(torch_device))
         except ValueError as e:
-            raise RunError(f"--states {states}: {e}") from e
+            raise RunError(f"--states {start}: {e}") from e
     task = Task(
         config, net, net.head_parameters(), waypoint_step(model), sets[0], sets[1], unused=True,
         validate_start=alone is not None,  # best.pt is never worse on validation than the states alone
@@ -217,7 +227,7 @@ def _resumed_branch(out: Path, resume: bool) -> bool:
 def _states_alone(states: Path, normaliser: Normaliser, window: int) -> WaypointNet:
     """The states-alone network of run `states`, where the fused head's state branch starts: it must have
     read the same states (form, window; the scaling is checked once the train features are known)."""
-    alone, stored = load_waypoint_net(states)
+    stored = read_run_config(states, expect=Stage.WAYPOINTS, flag="--states")
     if stored.model_of(WaypointConfig).input is not FeatureInput.EKF:
         raise RunError(f"--states {states}: not a states-alone run; train one with `train waypoints --state`")
     if stored.data.normaliser.state is not normaliser.state or stored.train.window != window:
@@ -225,7 +235,7 @@ def _states_alone(states: Path, normaliser: Normaliser, window: int) -> Waypoint
             f"--states {states}: it read {stored.data.normaliser.state} states over {stored.train.window} "
             f"frames, this head {normaliser.state} over {window}; train it with the KARNet's form and --window"
         )
-    return alone
+    return load_waypoint_net(states)[0]
 
 
 @torch.no_grad()

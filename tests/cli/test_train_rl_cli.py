@@ -84,9 +84,11 @@ def test_train_rl_learns_in_two_environments_side_by_side_and_resumes_them(
     with (out / "monitor.csv").open() as f:
         rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
     assert len(rows) >= 2 and {"r", "l", "sum_out"} <= set(rows[0])  # 2 s episodes: several in 60 steps
+    before = (out / "monitor.csv").read_text()
     again = CliRunner().invoke(app, [*args[:6], "--steps", "140", "--envs", "2", *short, "--resume"])
     assert again.exit_code == 0, again.output
-    with (out / "monitor.csv").open() as f:
-        assert len([line for line in f if not line.startswith("#")]) > len(rows) + 1  # appended, not cut
+    after = (out / "monitor.csv").read_text()
+    assert after.startswith(before) and len(after) > len(before)  # appended to, not rewritten
+    assert sum(line.startswith("#") for line in after.splitlines()) == 1
     wrong = CliRunner().invoke(app, [*args[:6], "--steps", "160", "--envs", "1", *short, "--resume"])
     assert wrong.exit_code != 0 and "resume with --envs 2" in wrong.output

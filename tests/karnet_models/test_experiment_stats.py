@@ -120,3 +120,18 @@ def test_the_paired_completion_difference_is_exact_for_a_constant_shift() -> Non
     assert dagger_sentence("none", shift) == "none: DAgger − behaviour cloning = +0.25 [+0.25, +0.25]"
     same = paired_completion_difference(before, before)
     assert dagger_sentence("none", same).endswith("(a tie)")
+
+
+def test_score_differences_resample_consecutive_windows_in_blocks() -> None:
+    """Windows that overlap (runs of equal values here) are resampled in blocks: the interval widens to
+    what the runs allow; one block of every window leaves nothing to resample but the seeds."""
+    from karnet_models.experiment.stats import paired_score_differences
+
+    runs = np.repeat(np.random.default_rng(0).normal(size=10), 20)  # 10 runs of 20 equal windows
+    scores = {"a": runs[None, :], "b": np.zeros((1, 200))}
+    plain = paired_score_differences(scores, [("a", "b")], resamples=400)["a vs b"]
+    blocked = paired_score_differences(scores, [("a", "b")], resamples=400, block=20)["a vs b"]
+    assert blocked["difference"] == plain["difference"] == pytest.approx(runs.mean())
+    assert blocked["high"] - blocked["low"] > 3 * (plain["high"] - plain["low"])
+    whole = paired_score_differences(scores, [("a", "b")], resamples=50, block=200)["a vs b"]
+    assert whole["low"] == pytest.approx(whole["high"]) == pytest.approx(runs.mean())

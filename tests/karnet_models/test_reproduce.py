@@ -163,3 +163,19 @@ def test_the_profiles_fit_their_budgets_and_keep_the_paper_head() -> None:
 def test_quick_and_standard_together_are_refused(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path), "--quick", "--standard"])
     assert result.exit_code != 0 and "not both" in result.output
+
+
+def test_a_dataset_without_test_windows_for_the_waypoint_heads_is_refused_before_training(
+    quick_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    import dataclasses
+
+    from karnet_models.errors import WindowError
+    from karnet_models.experiment.reproduce import run_experiment
+    from karnet_models.training.stages import Runtime
+
+    out, _ = quick_run  # the micro episodes' test frames are their last 0.3 s: none has 1 s of targets
+    config = dataclasses.replace(MICRO, waypoints=TrainConfig(epochs=None, max_steps=2, batch_size=4))
+    with pytest.raises(WindowError, match=r"\(test\): no window with driving targets .*\(waypoints=None\)"):
+        run_experiment(config, out / "dataset", tmp_path / "o", runtime=Runtime(device="cpu"))
+    assert not (tmp_path / "o" / "runs").exists()  # nothing trained

@@ -225,6 +225,10 @@ def test_a_fused_heads_state_branch_starts_as_the_states_alone_network() -> None
     for got, want in zip(fused(features, command), alone(features[:, 32:], command), strict=True):
         torch.testing.assert_close(got, want)
     assert len(fused.head_parameters()) == 2 * len(alone.head_parameters())  # both sets train
+    other = WaypointNet(WaypointConfig(in_features=32, input=FeatureInput.EKF, gru_hidden=32))
+    other.set_scaling(features[:, 32:])
+    with pytest.raises(ValueError, match="differs from the branch in gru_hidden"):
+        fused.start_states_from(other)
     with pytest.raises(ValueError, match="scales its states otherwise"):
         alone.set_scaling(features[:, 32:] * 2)
         fused.start_states_from(alone)
