@@ -286,7 +286,8 @@ def _waypoints(results: dict[str, Any]) -> list[str]:
         "",
         f"The waypoint network (the drive table's head) on each KARNet and on the window's EKF states alone; a "
         f"fused head's state branch starts as the states-alone run. Test L1 over {found['test_windows']} "
-        "windows; the pairs resample seeds and windows.",
+        f"windows; the pairs resample seeds and blocks of {results['experiment']['bootstrap_block']} "
+        "consecutive windows (95 % intervals).",
         "",
         "| state | head | validation L1 | test L1 |",
         "|---|---|---:|---:|",
