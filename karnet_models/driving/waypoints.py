@@ -118,13 +118,15 @@ class WaypointNet(nn.Module):
         self.branches = nn.ModuleList(AutoRegressor(config) for _ in range(NUM_COMMANDS))
         self.states = state_width(config)
         self.state_branches: nn.ModuleList | None = None
+        self.state_config: WaypointConfig | None = None  # what each state branch is
         self.state_mean: Tensor
         self.state_std: Tensor
-        if config.state_branch:
+        if config.state_branch:  # each branch as a states-alone network's
             alone = replace(
                 config, in_features=self.states, input=FeatureInput.EKF, karnet=None, state_branch=False
             )
             self.state_branches = nn.ModuleList(AutoRegressor(alone) for _ in range(NUM_COMMANDS))
+            self.state_config = alone
             for branch in self.branches:
                 assert isinstance(branch, AutoRegressor)
                 branch.start_at_zero()
@@ -183,11 +185,9 @@ class WaypointNet(nn.Module):
     def start_states_from(self, alone: WaypointNet) -> None:
         """The state branches from a trained states-alone network (the same windows, so the same scaling
         of the state features: checked)."""
-        if self.state_branches is None or alone.config.input is not FeatureInput.EKF:
+        mine = self.state_config
+        if self.state_branches is None or mine is None or alone.config.input is not FeatureInput.EKF:
             raise ValueError("start_states_from: a head with a state branch, from a states-alone network")
-        mine = replace(
-            self.config, in_features=self.states, input=FeatureInput.EKF, karnet=None, state_branch=False
-        )
         differ = [f.name for f in fields(mine) if getattr(mine, f.name) != getattr(alone.config, f.name)]
         if differ:
             raise ValueError(f"the states-alone network differs from the branch in {', '.join(differ)}")
@@ -204,3 +204,11 @@ def waypoint_loss(
 ) -> Tensor:
     """L1 on the (B, n, 2) waypoints (m) plus `speed_weight` x L1 on the (B,) speed (m/s)."""
     return F.l1_loss(predicted[0], waypoints) + speed_weight * F.l1_loss(predicted[1], speed)
+
+
+def window_losses(
+    predicted: tuple[Tensor, Tensor], waypoints: Tensor, speed: Tensor, speed_weight: float = 1.0
+) -> Tensor:
+    """`waypoint_loss` per window, (B,): its mean over the windows is the batch's loss."""
+    on_waypoints = (predicted[0] - waypoints).abs().mean(dim=(1, 2))
+    return on_waypoints + speed_weight * (predicted[1] - speed).abs()

@@ -43,7 +43,7 @@ from karnet_models.experiment.closed_loop.track import draw_episode_paths
 from karnet_models.experiment.dagger import run_dagger
 from karnet_models.experiment.profiles import DriveExperimentConfig, RlConfig
 from karnet_models.experiment.report import FIGURES
-from karnet_models.experiment.reproduce import FUSIONS, Notify, Progress, with_seed
+from karnet_models.experiment.reproduce import FUSIONS, STATE_ONLY, Notify, Progress, with_seed
 from karnet_models.experiment.rl import train_rl
 from karnet_models.experiment.stats import drive_intervals, mean_interval, paired_completion_difference
 from karnet_models.karnet import Fusion
@@ -61,7 +61,6 @@ DRIVE_METRICS = (
     "mean_speed_mps",
 )  # fmt: skip
 PATHS_PICTURE = "paths.png"
-STATE_ONLY = "ekf_only"  # per seed and state form, beside the fusion modes: the states-alone network
 RECORD_KEYS = ("seed", "route_completion", "distance_m", "collision", "offroad")  # per episode
 
 

@@ -53,6 +53,7 @@ __all__ = ["PAPER", "QUICK", "STANDARD", "ExperimentConfig", "run_experiment"]
 log = logging.getLogger(__name__)
 
 FUSIONS = (Fusion.NONE, Fusion.LATE, Fusion.EARLY)
+STATE_ONLY = "ekf_only"  # the states-alone runs and baselines, per state form: `ekf_only_<state>`
 METRICS = ("balanced_accuracy", "macro_f1", "accuracy")  # the headline first
 
 Notify = Callable[[str], None]
@@ -217,7 +218,7 @@ class _Seed:
         assert self.config.waypoints is not None
         train, out = self._train(self.config.waypoints), {}
         for state in self.config.states:
-            alone = f"{STATE_ALONE}_{state}"
+            alone = f"{STATE_ONLY}_{state}"
             notify(f"seed {self.seed}: waypoints on the EKF states alone ({state})")
             out[alone] = self._waypoint_head(alone, train, karnet=None, state=state)
             for fusion in FUSIONS:
@@ -422,9 +423,6 @@ def _require_waypoint_windows(ds: Dataset, window: int) -> None:
         )
 
 
-STATE_ALONE = "ekf_only"  # the name of the states-alone runs, as the classifier's baseline
-
-
 def waypoint_results(
     per_seed: list[dict[str, Any]], seeds: list[_Seed], config: ExperimentConfig
 ) -> dict[str, Any]:
@@ -436,9 +434,8 @@ def waypoint_results(
     errors = {n: np.stack([s.waypoint_errors[n] for s in seeds]) for n in names}  # (S, W)
     out: dict[str, Any] = {"test_windows": int(errors[names[0]].shape[1])}
     for state in map(str, config.states):
-        alone, parts = f"{STATE_ALONE}_{state}", ("none", f"{STATE_ALONE}_{state}")
-        mine = [n for n in names if n in parts or n.endswith(f"-{state}")]
-        fused = [n for n in mine if n not in parts]
+        parts = ("none", f"{STATE_ONLY}_{state}")
+        fused = [n for n in names if n.endswith(f"-{state}")]  # late-<state>, early-<state>
         pairs = [(f, p) for f in fused for p in parts]
         differences = paired_score_differences(
             errors, pairs, resamples=config.bootstrap, block=config.bootstrap_block
@@ -450,7 +447,7 @@ def waypoint_results(
             f"alone) {'held' if not said else 'did not hold: ' + '; '.join(said)}."
         )
         out[state] = {
-            **{n: aggregate([s["waypoints"][n] for s in per_seed]) for n in (*parts[:1], alone, *fused)},
+            **{n: aggregate([s["waypoints"][n] for s in per_seed]) for n in (*parts, *fused)},
             "differences": differences,
             "fused_at_most_parts_held": not said,
             "sentence": sentence,

@@ -142,10 +142,8 @@ def _training_env(
     vec = VecMonitor(
         SubprocVecEnv([functools.partial(_worker_env, init, drive)] * config.envs), info_keywords=SUM_KEYS
     )
-    header: dict[str, float | str] = {
-        "t_start": vec.t_start,
-        "env_id": "DriveEnv",
-    }  # VecMonitor's own writer would truncate on resume
+    # VecMonitor's own writer would truncate monitor.csv on resume
+    header: dict[str, float | str] = {"t_start": vec.t_start, "env_id": "DriveEnv"}
     vec.results_writer = ResultsWriter(
         str(monitor), header=header, extra_keys=SUM_KEYS, override_existing=not resume
     )

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from karnet_data.format.dataset import Dataset, open_dataset
 from karnet_data.stages.targets import Command
-from karnet_models.driving.waypoints import WaypointConfig, WaypointNet, waypoint_loss
+from karnet_models.driving.waypoints import WaypointConfig, WaypointNet, waypoint_loss, window_losses
 from karnet_models.errors import RunError, WindowError
 from karnet_models.features import FeatureInput, feature_width, sees_state, window_features
 from karnet_models.karnet import KARNetConfig
@@ -250,11 +250,9 @@ def window_errors(run: Path, data: Path, split: str = "test") -> npt.NDArray[np.
     samples = split_set(
         net, dataset, split, window=config.train.window, normaliser=normaliser, index=index, cache_dir=run
     )
-    waypoints, speed = net(samples.features, samples.command)
-    model = net.config
-    per_window = (waypoints - samples.waypoints).abs().mean(dim=(1, 2))
-    per_window = per_window + model.speed_weight * (speed - samples.speed).abs()
-    return np.asarray(per_window.double().numpy(), dtype=np.float64)
+    predicted = net(samples.features, samples.command)
+    losses = window_losses(predicted, samples.waypoints, samples.speed, net.config.speed_weight)
+    return np.asarray(losses.double().numpy(), dtype=np.float64)
 
 
 @torch.no_grad()
