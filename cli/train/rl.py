@@ -63,6 +63,22 @@ def train_rl(
             "step takes a step in every one and makes one update.",
         ),
     ] = 1,
+    residual: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=2.0,
+            help="0: the agent's action is the whole action (the paper). > 0: it is a correction added to "
+            "the --init network's action, at most this share of each component's [-1, 1] range; the "
+            "agent starts at a zero correction (residual policy learning).",
+        ),
+    ] = 0.0,
+    noise_sigma: Annotated[
+        float,
+        typer.Option(
+            min=0.0, max=2.0, help="Std of the Gaussian exploration noise on the agent's [-1, 1] action."
+        ),
+    ] = 0.1,
     device: Annotated[DeviceName, typer.Option(help="Where the agent learns.")] = DeviceName.AUTO,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from OUT/last.zip and its replay buffer.")
@@ -98,7 +114,8 @@ def train_rl(
         algo=algo.value, steps=steps, seed=seed, imitation_steps=imitation_steps,
         critic_warmup=critic_warmup,
         batch_size=batch_size, learning_rate=lr, checkpoint_every=checkpoint_every,
-        eval_episodes=eval_episodes, eval_seed=eval_seed, envs=envs,
+        eval_episodes=eval_episodes, eval_seed=eval_seed, envs=envs, residual=residual,
+        noise_sigma=noise_sigma,
     )  # fmt: skip
     drive = dataclasses.replace(DriveConfig(), route_m=route_m, time_limit_s=time_limit_s)
     torch.set_num_threads(threads)

@@ -183,10 +183,17 @@ class RlConfig:
     # training environments side by side (SB3's SubprocVecEnv, a process each, when > 1): each learning
     # step takes a step of every one and one update, so more envs also means fewer updates per transition
     envs: int = 1
+    # > 0: the agent's action is a correction of the imitation policy's, at most this much of the [-1, 1]
+    # range per component (experiment.closed_loop.rl_env.ResidualAction); 0: the whole action, the paper's
+    residual: float = 0.0
 
     def __post_init__(self) -> None:
         if self.envs < 1:
             raise ConfigError(f"--envs must be >= 1, got {self.envs}")
+        if not 0.0 <= self.residual <= 2.0:
+            raise ConfigError(
+                f"--residual must be in [0, 2] (a share of the [-1, 1] range), got {self.residual}"
+            )
         if self.algo not in ("ddpg", "td3"):
             raise ConfigError(f"--algo must be ddpg or td3, got {self.algo!r}")
         if (

@@ -7,6 +7,9 @@ for the route's command) on every train window of its dataset and on the `imitat
 drives to in the environment, whose transitions are the replay buffer's first ones; then the critic learns alone for
 `critic_warmup` steps (the actor's parameters take no gradient) before both learn. SB3 chooses random actions
 before `learning_starts`; that is 0 here, so exploration is the actor plus Gaussian noise from the start.
+With `residual` > 0 the agent's action is a bounded correction of the waypoint network's instead
+(`rl_env.ResidualAction`): the actor starts at a zero correction (no regression needed), the replay
+buffer's first transitions are the waypoint network's drives, and "before" is the zero correction.
 
 OUT holds model.zip (the agent), last.zip + replay.pkl + env_rng.json (what `--resume` continues from:
 the agent, its replay buffer, and where the draw of training episodes stood; the episode under way at the
@@ -43,11 +46,14 @@ from karnet_models.experiment.closed_loop.episodes import (
     train_seeds,
 )
 from karnet_models.experiment.closed_loop.rl_env import (
+    ACTION_LOW,
     SUM_KEYS,
     TERMS,
     DriveEnv,
     HandoverNotReached,
+    ResidualAction,
     Vector,
+    imitation_action,
     policy_features,
     unscaled_action,
 )
@@ -84,9 +90,10 @@ def train_rl(
     check_disjoint(evaluation, train_seeds(ds))
     out.mkdir(parents=True, exist_ok=True)
     env = DriveEnv(policy_features(imitation), net.config.in_features, drive)  # imitation, evaluation
+    agent_env = _agent_env(env, net, config)  # what the agent's actions drive
     resuming = resume and (out / "last.zip").is_file()
     draws = _recorded_draws(out / ENV_RNG_FILE, config) if resuming else None  # before any worker starts
-    training = _training_env(config, env, init, drive, out / "monitor.csv", resume=resume)
+    training = _training_env(config, agent_env, init, drive, out / "monitor.csv", resume=resume)
     torch_device = resolve_device(device)  # the training stages' rule for --device
     try:
         if resuming:
@@ -96,7 +103,10 @@ def train_rl(
                 _restore_rngs(training, env, config, draws)
         else:
             model = _agent(config, training, out, torch_device)
-            _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
+            if config.residual > 0:
+                _start_residual(model, agent_env, config)
+            else:
+                _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
         model.learn(  # a resumed run learns what is left of `steps` (SB3 adds the steps already done)
             total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps,
             callback=_callbacks(config, out, lambda: _rngs(training, env, config), progress),
@@ -106,8 +116,11 @@ def train_rl(
         if config.envs > 1:
             training.close()  # the worker processes
     model.save(out / "model.zip")
-    before = evaluate(env, lambda _: unscaled_action(*imitation.plan(env.observation)), evaluation)
-    after = evaluate(env, lambda obs: model.predict(obs, deterministic=True)[0], evaluation)
+    if config.residual > 0:  # the imitation start is the zero correction, on the path the agent drives
+        before = evaluate(agent_env, lambda _: np.zeros(len(ACTION_LOW), np.float32), evaluation)
+    else:
+        before = evaluate(env, lambda _: unscaled_action(*imitation.plan(env.observation)), evaluation)
+    after = evaluate(agent_env, lambda obs: model.predict(obs, deterministic=True)[0], evaluation)
     env.close()
     results = {
         "config": to_dict(config), "init": str(init), "drive": to_dict(drive), "eval_seeds": evaluation,
@@ -119,16 +132,27 @@ def train_rl(
     return results
 
 
-def _worker_env(init: Path, drive: DriveConfig) -> DriveEnv:
+def _worker_env(init: Path, drive: DriveConfig, config: RlConfig) -> DriveEnv | ResidualAction:
     """A training environment in a process of its own, on the frozen KARNet of `init` loaded there."""
     torch.set_num_threads(1)  # one core per environment
     net, run_config = load_waypoint_net(init)
     features = policy_features(WaypointPolicy(net, run_config.data.normaliser, name="imitation"))
-    return DriveEnv(features, net.config.in_features, drive)
+    return _agent_env(DriveEnv(features, net.config.in_features, drive), net, config)
+
+
+def _agent_env(env: DriveEnv, net: WaypointNet, config: RlConfig) -> DriveEnv | ResidualAction:
+    """`env`, or where `config.residual` > 0 `env` driven by corrections of the waypoint network."""
+    return ResidualAction(env, imitation_action(net), config.residual) if config.residual > 0 else env
 
 
 def _training_env(
-    config: RlConfig, env: DriveEnv, init: Path, drive: DriveConfig, monitor: Path, *, resume: bool
+    config: RlConfig,
+    env: DriveEnv | ResidualAction,
+    init: Path,
+    drive: DriveConfig,
+    monitor: Path,
+    *,
+    resume: bool,
 ) -> Any:
     """What the agent learns in: `env` itself under a Monitor, or `config.envs` environments side by
     side (SubprocVecEnv) under a VecMonitor, both writing each episode's reward and terms to `monitor`
@@ -140,7 +164,8 @@ def _training_env(
     from stable_baselines3.common.vec_env import SubprocVecEnv, VecMonitor
 
     vec = VecMonitor(
-        SubprocVecEnv([functools.partial(_worker_env, init, drive)] * config.envs), info_keywords=SUM_KEYS
+        SubprocVecEnv([functools.partial(_worker_env, init, drive, config)] * config.envs),
+        info_keywords=SUM_KEYS,
     )
     # VecMonitor's own writer would truncate monitor.csv on resume
     header: dict[str, float | str] = {"t_start": vec.t_start, "env_id": "DriveEnv"}
@@ -175,7 +200,7 @@ def _restore_rngs(training: Any, env: DriveEnv, config: RlConfig, states: list[d
         training.env_method("restore_rng", state, indices=[i])
 
 
-def evaluate(env: DriveEnv, act: Callable[[Any], Any], seeds: list[int]) -> dict[str, Any]:
+def evaluate(env: DriveEnv | ResidualAction, act: Callable[[Any], Any], seeds: list[int]) -> dict[str, Any]:
     """One episode per seed under `act` (observation -> [-1, 1] action): reward and its terms, route
     completion and infractions per km, with 95 % intervals over the episodes."""
     rows = []
@@ -235,19 +260,11 @@ def _imitate(
     features, the teacher's output for the route's command, FOLLOW) and on the states the teacher drives
     to in the environment, whose transitions also fill the replay buffer."""
     observations, actions = pairs
-    obs, _ = env.reset(seed=config.seed)
-    pending: list[tuple[Vector, Vector, Vector, float, bool, dict[str, Any]]] = []
-    for _ in range(config.imitation_steps):
-        action = unscaled_action(*teacher.plan(env.observation)).astype(np.float32)
-        nxt, reward, terminated, truncated, info = env.step(action)
-        pending.append((obs, nxt, action, float(reward), terminated, info))
-        # the buffer stores a transition per training env at a time (a last incomplete group is left out)
-        if len(pending) == config.envs:
-            _add(model.replay_buffer, pending)
-            pending = []
-        observations.append(obs)
-        actions.append(action)
-        obs = env.reset()[0] if terminated or truncated else nxt
+    driven = _drive(
+        model, env, lambda: unscaled_action(*teacher.plan(env.observation)).astype(np.float32), config
+    )
+    observations += driven[0]
+    actions += driven[1]
     device = model.device
     x = torch.as_tensor(np.stack(observations), device=device)
     y = torch.as_tensor(np.clip(np.stack(actions), -0.999, 0.999), device=device)  # inside tanh's range
@@ -260,6 +277,39 @@ def _imitate(
             actor.optimizer.step()
     model.actor_target.load_state_dict(actor.state_dict())
     log.info("actor imitation loss %.4f on %d samples", loss.item(), len(x))
+
+
+def _start_residual(model: Any, env: DriveEnv | ResidualAction, config: RlConfig) -> None:
+    """A residual agent starts at a zero correction (the actor's last layer zeroed: tanh(0) = 0), so it
+    begins as the imitation policy; the replay buffer's first transitions are that policy's drives."""
+    zero: Vector = np.zeros(len(ACTION_LOW), np.float32)
+    _drive(model, env, lambda: zero, config)
+    for actor in (model.actor, model.actor_target):
+        last = [m for m in actor.mu if isinstance(m, torch.nn.Linear)][-1]
+        torch.nn.init.zeros_(last.weight)
+        torch.nn.init.zeros_(last.bias)
+
+
+def _drive(
+    model: Any, env: DriveEnv | ResidualAction, act: Callable[[], Vector], config: RlConfig
+) -> tuple[list[Vector], list[Vector]]:
+    """`config.imitation_steps` steps of `act` (the env's current state -> its action) from a reset at the
+    run's seed, their transitions added to the replay buffer: (observations, actions)."""
+    observations, actions = [], []
+    obs, _ = env.reset(seed=config.seed)
+    pending: list[tuple[Vector, Vector, Vector, float, bool, dict[str, Any]]] = []
+    for _ in range(config.imitation_steps):
+        action = act()
+        nxt, reward, terminated, truncated, info = env.step(action)
+        pending.append((obs, nxt, action, float(reward), terminated, info))
+        # the buffer stores a transition per training env at a time (a last incomplete group is left out)
+        if len(pending) == config.envs:
+            _add(model.replay_buffer, pending)
+            pending = []
+        observations.append(obs)
+        actions.append(action)
+        obs = env.reset()[0] if terminated or truncated else nxt
+    return observations, actions
 
 
 def _add(buffer: Any, rows: list[tuple[Vector, Vector, Vector, float, bool, dict[str, Any]]]) -> None:

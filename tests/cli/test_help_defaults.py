@@ -163,6 +163,8 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("dagger", "threads"): THREADS,
         ("train rl", "algo"): rl.algo,
         ("train rl", "steps"): rl.steps,
+        ("train rl", "residual"): rl.residual,
+        ("train rl", "noise_sigma"): rl.noise_sigma,
         ("train rl", "seed"): rl.seed,
         ("train rl", "imitation_steps"): rl.imitation_steps,
         ("train rl", "critic_warmup"): rl.critic_warmup,

@@ -49,6 +49,24 @@ def test_train_rl_learns_200_steps_and_scores_the_agent_beside_its_imitation_sta
     assert again.exit_code == 0, again.output  # continues from last.zip and its replay buffer
 
 
+def test_a_residual_agent_that_never_moved_drives_as_its_imitation_start(
+    waypoints: Path, tmp_path: Path
+) -> None:
+    """--residual: the agent's action corrects the waypoint network's, from a zero correction; with the
+    actor held still (the critic's warm-up outlasts the run) it is the imitation policy exactly."""
+    out = tmp_path / "residual"
+    short = [a if a != "50" else "1000" for a in SHORT]  # --critic-warmup 1000 > --steps
+    args = ["train", "rl", "--init", str(waypoints), "--out", str(out), "--steps", "60", "--residual", "0.2",
+            "--noise-sigma", "0.5", *short, "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    brief = json.loads(result.stdout.strip().splitlines()[-1])
+    assert brief["config"]["residual"] == 0.2 and brief["config"]["noise_sigma"] == 0.5
+    before, after = brief["before"], brief["after"]
+    assert after["route_completion_mean"] == pytest.approx(before["route_completion_mean"], abs=1e-6)
+    assert after["reward_mean"] == pytest.approx(before["reward_mean"], rel=1e-4)
+
+
 def test_train_rl_refuses_a_karnet_the_waypoints_were_not_trained_on(waypoints: Path, tmp_path: Path) -> None:
     args = ["train", "rl", "--init", str(waypoints), "--karnet", str(tmp_path), "--out", str(tmp_path / "o")]
     result = CliRunner().invoke(app, [*args, *SHORT])

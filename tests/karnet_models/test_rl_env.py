@@ -8,10 +8,13 @@ import dataclasses
 import numpy as np
 import pytest
 
+from karnet_models.driving.policy import WaypointPolicy
 from karnet_models.experiment.closed_loop.environment import DriveConfig
 from karnet_models.experiment.closed_loop.rl_env import (
     DriveEnv,
+    ResidualAction,
     RewardConfig,
+    imitation_action,
     policy_features,
     reward_terms,
     scaled_action,
@@ -23,15 +26,39 @@ SHORT = dataclasses.replace(DriveConfig(), route_m=20.0, time_limit_s=1.0)
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory: pytest.TempPathFactory) -> DriveEnv:
-    from karnet_models.driving.policy import WaypointPolicy
+def policy(tmp_path_factory: pytest.TempPathFactory) -> WaypointPolicy:
     from karnet_models.training.waypoints import load_waypoint_net
     from tests.cli.test_eval_drive_cli import _tiny_run
 
     run = _tiny_run(tmp_path_factory.mktemp("rl"), StateForm.EGO)
     net, config = load_waypoint_net(run)
-    policy = WaypointPolicy(net, config.data.normaliser)
-    return DriveEnv(policy_features(policy), net.config.in_features, SHORT)
+    return WaypointPolicy(net, config.data.normaliser)
+
+
+@pytest.fixture(scope="module")
+def env(policy: WaypointPolicy) -> DriveEnv:
+    return DriveEnv(policy_features(policy), policy.net.config.in_features, SHORT)
+
+
+def test_the_imitation_action_read_from_the_observation_is_the_policy_s_own(
+    env: DriveEnv, policy: WaypointPolicy
+) -> None:
+    """The residual agent's base reads the z-scored observation instead of the frames: the same action
+    as the waypoint policy planning on the observation itself."""
+    observation, _ = env.reset(seed=3)
+    base = imitation_action(policy.net)(observation, env.observation.command)
+    assert base.dtype == np.float32 and base.shape == (5,)
+    np.testing.assert_allclose(base, unscaled_action(*policy.plan(env.observation)), atol=1e-5)
+
+
+def test_a_residual_action_drives_the_base_plus_its_bounded_correction(env: DriveEnv) -> None:
+    base = np.array([0.5, -0.2, 0.0, 0.9, -1.0], np.float32)
+    residual = ResidualAction(env, lambda obs, command: base, 0.3)
+    residual.reset(seed=4)
+    *_, info = residual.step(np.ones(5, np.float32))
+    np.testing.assert_allclose(info["driven_action"], [0.8, 0.1, 0.3, 1.0, -0.7], atol=1e-6)  # 1 clipped
+    *_, info = residual.step(np.zeros(5, np.float32))
+    np.testing.assert_array_equal(info["driven_action"], base)  # no correction: the base itself
 
 
 def test_gymnasium_finds_nothing_wrong_with_the_environment(env: DriveEnv) -> None:

@@ -35,12 +35,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
+import torch
 from gymnasium import spaces
 
 from karnet_data.records import FloatArray
 from karnet_data.sources.highway.rollout import make_env, restored_vehicle_classes
 from karnet_models.driving.pid import PidConfig, PidController
 from karnet_models.driving.policy import WaypointPolicy
+from karnet_models.driving.waypoints import WaypointNet
 from karnet_models.experiment.closed_loop.environment import DriveConfig, EpisodeResult, _Episode
 from karnet_models.experiment.closed_loop.policies import WAYPOINT_INDEX, Control, Controls, Observation
 
@@ -55,11 +57,29 @@ Vector = npt.NDArray[np.float32]
 Features = Callable[[Observation], npt.ArrayLike]
 
 
+Base = Callable[[Vector, int], Vector]  # (observation, the route's command) -> a [-1, 1] action
+
+
 def policy_features(policy: WaypointPolicy) -> Features:
     """The observation of a waypoint policy's frozen KARNet: the features its branches read, z-scored
     by the waypoint network's own train-split scaling (an MLP learns badly from raw latents)."""
     net = policy.net
     return lambda obs: ((policy.features(obs) - net.feature_mean) / net.feature_std).cpu().numpy()
+
+
+def imitation_action(net: WaypointNet) -> Base:
+    """The waypoint network's action read from an observation (the features `policy_features` z-scored),
+    without computing the KARNet's features again: what a residual agent's correction is added to."""
+
+    @torch.no_grad()
+    def act(observation: Vector, command: int) -> Vector:
+        z = torch.as_tensor(observation, device=net.feature_mean.device)[None]
+        waypoints, speed = net(
+            z * net.feature_std + net.feature_mean, torch.tensor([command], device=z.device)
+        )
+        return unscaled_action(waypoints[0].cpu().numpy(), float(speed[0])).astype(np.float32)
+
+    return act
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -250,3 +270,29 @@ class DriveEnv(gym.Env[Vector, Vector]):
 
     def _vector(self, obs: Observation) -> Vector:
         return np.asarray(self.features(obs), np.float32).reshape(-1)
+
+
+class ResidualAction(gym.Wrapper[Vector, Vector, Vector, Vector]):
+    """The agent's action as a correction of a base policy's (residual policy learning, Silver et al.
+    2018): the action driven is clip(base(observation) + scale x correction) in [-1, 1], so a zero
+    correction drives the base, and no correction moves an action by more than `scale`: the agent
+    explores and learns near the imitation policy instead of wherever a young critic points."""
+
+    def __init__(self, env: DriveEnv, base: Base, scale: float) -> None:
+        super().__init__(env)
+        self.drive, self.base, self.scale = env, base, scale
+        self._last: Vector | None = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Vector, dict[str, Any]]:
+        self._last, info = self.env.reset(seed=seed, options=options)
+        return self._last, info
+
+    def step(self, action: Vector) -> tuple[Vector, float, bool, bool, dict[str, Any]]:
+        if self._last is None:
+            raise RuntimeError("call reset() before step()")
+        base = self.base(self._last, self.drive.observation.command)
+        driven = np.clip(base + self.scale * np.asarray(action, np.float32), -1.0, 1.0)
+        self._last, reward, terminated, truncated, info = self.drive.step(driven.astype(np.float32))
+        return self._last, reward, terminated, truncated, info | {"driven_action": driven}
