@@ -79,6 +79,19 @@ def train_rl(
             min=0.0, max=2.0, help="Std of the Gaussian exploration noise on the agent's [-1, 1] action."
         ),
     ] = 0.1,
+    reward_scale: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1e6,
+            callback=finite(above=0.0),
+            help="The critic learns from the reward x this (~0.01 puts its targets near 1); the reward "
+            "logged and reported is the paper's.",
+        ),
+    ] = 1.0,
+    n_steps: Annotated[
+        int, typer.Option(min=1, max=1000, help="The critic's targets: n-step returns when > 1.")
+    ] = 1,
     device: Annotated[DeviceName, typer.Option(help="Where the agent learns.")] = DeviceName.AUTO,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from OUT/last.zip and its replay buffer.")
@@ -115,7 +128,7 @@ def train_rl(
         critic_warmup=critic_warmup,
         batch_size=batch_size, learning_rate=lr, checkpoint_every=checkpoint_every,
         eval_episodes=eval_episodes, eval_seed=eval_seed, envs=envs, residual=residual,
-        noise_sigma=noise_sigma,
+        noise_sigma=noise_sigma, reward_scale=reward_scale, n_steps=n_steps,
     )  # fmt: skip
     drive = dataclasses.replace(DriveConfig(), route_m=route_m, time_limit_s=time_limit_s)
     torch.set_num_threads(threads)

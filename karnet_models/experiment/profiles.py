@@ -21,6 +21,7 @@ training as the profile of the same name, then the waypoint network (head only, 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -186,10 +187,16 @@ class RlConfig:
     # > 0: the agent's action is a correction of the imitation policy's, at most this much of the [-1, 1]
     # range per component (experiment.closed_loop.rl_env.ResidualAction); 0: the whole action, the paper's
     residual: float = 0.0
+    reward_scale: float = 1.0  # the critic learns from reward x this (experiment.replay says why)
+    n_steps: int = 1  # the critic's targets: n-step returns (SB3's NStepReplayBuffer) when > 1
 
     def __post_init__(self) -> None:
         if self.envs < 1:
             raise ConfigError(f"--envs must be >= 1, got {self.envs}")
+        if not (self.reward_scale > 0.0 and math.isfinite(self.reward_scale)) or self.n_steps < 1:
+            raise ConfigError(
+                f"--reward-scale must be > 0 and --n-steps >= 1, got {self.reward_scale}, {self.n_steps}"
+            )
         if not 0.0 <= self.residual <= 2.0:
             raise ConfigError(
                 f"--residual must be in [0, 2] (a share of the [-1, 1] range), got {self.residual}"

@@ -69,6 +69,7 @@ log = logging.getLogger(__name__)
 RESULTS_FILE = "rl.json"
 ENV_RNG_FILE = "env_rng.json"  # the training episodes' generator at the last checkpoint
 Progress = Callable[[int, int], None]  # (step, total)
+GAMMA = 0.99  # the agent's discount (SB3's default), the n-step buffer's too
 
 
 def train_rl(
@@ -246,7 +247,18 @@ def _agent(config: RlConfig, env: Any, out: Path, device: torch.device) -> Any:
         "MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
         learning_starts=0, batch_size=config.batch_size, action_noise=noise, seed=config.seed,
         policy_kwargs={"net_arch": list(config.hidden)}, tensorboard_log=_tensorboard(out), device=device,
+        gamma=GAMMA, **_buffer(config),
     )  # fmt: skip
+
+
+def _buffer(config: RlConfig) -> dict[str, Any]:
+    """SB3's own replay buffer for the paper's setting; the scaled n-step one otherwise."""
+    if config.reward_scale == 1.0 and config.n_steps == 1:
+        return {}
+    from karnet_models.experiment.replay import ScaledReplayBuffer
+
+    kwargs = {"n_steps": config.n_steps, "gamma": GAMMA, "reward_scale": config.reward_scale}
+    return {"replay_buffer_class": ScaledReplayBuffer, "replay_buffer_kwargs": kwargs}
 
 
 def _imitate(

@@ -165,6 +165,8 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train rl", "steps"): rl.steps,
         ("train rl", "residual"): rl.residual,
         ("train rl", "noise_sigma"): rl.noise_sigma,
+        ("train rl", "reward_scale"): rl.reward_scale,
+        ("train rl", "n_steps"): rl.n_steps,
         ("train rl", "seed"): rl.seed,
         ("train rl", "imitation_steps"): rl.imitation_steps,
         ("train rl", "critic_warmup"): rl.critic_warmup,

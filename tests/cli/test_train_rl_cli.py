@@ -53,15 +53,19 @@ def test_a_residual_agent_that_never_moved_drives_as_its_imitation_start(
     waypoints: Path, tmp_path: Path
 ) -> None:
     """--residual: the agent's action corrects the waypoint network's, from a zero correction; with the
-    actor held still (the critic's warm-up outlasts the run) it is the imitation policy exactly."""
+    actor held still (the critic's warm-up outlasts the run) it is the imitation policy exactly. The
+    critic learns from scaled 3-step returns meanwhile."""
     out = tmp_path / "residual"
-    short = [a if a != "50" else "1000" for a in SHORT]  # --critic-warmup 1000 > --steps
+    swap = {"50": "1000", "100": "30"}  # --critic-warmup 1000 > --steps; a checkpoint every 30 steps
+    short = [swap.get(a, a) for a in SHORT]
     args = ["train", "rl", "--init", str(waypoints), "--out", str(out), "--steps", "60", "--residual", "0.2",
-            "--noise-sigma", "0.5", *short, "--json"]  # fmt: skip
+            "--noise-sigma", "0.5", "--reward-scale", "0.01", "--n-steps", "3", *short, "--json"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     brief = json.loads(result.stdout.strip().splitlines()[-1])
     assert brief["config"]["residual"] == 0.2 and brief["config"]["noise_sigma"] == 0.5
+    assert brief["config"]["reward_scale"] == 0.01 and brief["config"]["n_steps"] == 3
+    assert (out / "replay.pkl").is_file()  # the scaled n-step buffer pickles (a resume reads it)
     before, after = brief["before"], brief["after"]
     assert after["route_completion_mean"] == pytest.approx(before["route_completion_mean"], abs=1e-6)
     assert after["reward_mean"] == pytest.approx(before["reward_mean"], rel=1e-4)
