@@ -79,11 +79,16 @@ def eval_world_model(
     if as_json:
         typer.echo(json.dumps(report, sort_keys=True))
         return
-    names = ["model", *report["baselines"]]
-    typer.echo(f"{'horizon':>14} " + " ".join(f"{n:>12}" for n in names))
+    series = {"model": report["model"]} | ({"+detail": report["detail"]} if "detail" in report else {})
+    series |= report["baselines"]
+    typer.echo(f"{'horizon':>14} " + " ".join(f"{n:>12}" for n in series))
     for h, s in zip(report["horizons"], report["horizons_s"], strict=True):
-        row = [report["model"][f"horizon_{h}"]["msssim_mean"]] + [
-            report["baselines"][b][f"horizon_{h}"]["msssim_mean"] for b in report["baselines"]
-        ]
+        row = [values[f"horizon_{h}"]["msssim_mean"] for values in series.values()]
         typer.echo(f"{h:>4} ({s:5.2f} s) " + " ".join(f"{v:>12.3f}" for v in row))
+    if "detail" in report:
+        weights = ", ".join(f"{w:g}" for w in report["detail"]["weights"])
+        typer.echo(
+            f"+detail: the model's frame plus w x the last frame's reconstruction error, w per horizon "
+            f"({weights}) fitted on the {report['detail_fit_split']} split"
+        )
     typer.echo(f"({report['windows']} windows; {model}/world-model-{split}.json)")

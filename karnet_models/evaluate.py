@@ -9,6 +9,7 @@ was trained on and records a mismatch (the CLI also warns on stderr); it never r
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -126,6 +127,19 @@ def evaluate_classifier(
     return report
 
 
+def _detail_weights(
+    scores: world_model.WindowScores, split: str, scores_on: Callable[[str], world_model.WindowScores]
+) -> tuple[float, ...] | None:
+    """The detail weights fitted on the validation split (on `split` itself where it is that split);
+    None where the validation split has no window long enough (the report then has no "detail")."""
+    if split_name(split) == world_model.DETAIL_FIT_SPLIT:
+        return scores.detail_weights()
+    try:
+        return scores_on(world_model.DETAIL_FIT_SPLIT).detail_weights()
+    except WindowError:
+        return None
+
+
 def evaluate_world_model(
     run_dir: Any,
     data: Any,
@@ -147,15 +161,15 @@ def evaluate_world_model(
     load_weights(model, load_checkpoint(run_dir, BEST_CHECKPOINT), run_dir)
     model.to(resolve_device(device))
     normaliser = config.data.normaliser
-    scores = world_model.horizon_scores(
-        model,
-        dataset,
-        split,
-        normaliser=normaliser,
-        horizons=horizons,
-        context=context,
-        max_windows=max_windows,
-    )
+
+    def scores_on(on: str) -> world_model.WindowScores:
+        return world_model.horizon_scores(
+            model, dataset, on, normaliser=normaliser, horizons=horizons, context=context,
+            max_windows=max_windows,
+        )  # fmt: skip
+
+    scores = scores_on(split)
+    weights = _detail_weights(scores, split, scores_on)
     report: dict[str, Any] = {
         "model": str(run_dir),
         "split": split,
@@ -165,7 +179,8 @@ def evaluate_world_model(
         "fusion": str(model.config.fusion),
         "state": str(model.config.state),
         "predict": str(model.config.predict),
-        **scores.summary(),
+        **scores.summary(weights),
+        "detail_fit_split": world_model.DETAIL_FIT_SPLIT,
     }
     (run_dir / f"world-model-{split}.json").write_text(canonical_json(report))
     world_model.horizon_strip(

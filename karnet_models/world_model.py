@@ -15,6 +15,12 @@ horizon h. Beside it, on the same targets:
   turn of the heading-up picture about the car (the "physics only" answer; static road right, other
   cars wrong); only for heading-up highway datasets, whose picture geometry the recipe records.
 
+The model's frame is also read out with the last frame's detail carried (`DETAIL_WEIGHTS`): the decoded
+prediction plus w x (the last context frame - its own reconstruction), the texture the autoencoder's
+bottleneck drops, which stays in place for a few frames. w = 0 is the decoded prediction; w = 1 adds
+the whole error (at 1 frame close to the last frame plus the predicted change). The weight per horizon
+is fitted on one split (`WindowScores.detail_weights`, the validation split) and scored on another.
+
 Horizons are frames; `frame_interval_s` gives them in seconds at the dataset's own camera rate.
 Per-window scores are kept (`WindowScores`) so an experiment can draw intervals over seeds and windows.
 """
@@ -48,6 +54,8 @@ from karnet_models.windows import (
 HORIZONS = (1, 2, 5, 10, 20)  # frames: 50 ms to 1 s at 20 Hz
 CONTEXT = 4  # frames read before the rollout: KARNet's T
 BASELINES = ("copy_last", "latent_copy", "ae_ceiling", "ego_warp")
+DETAIL_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)  # shares of the last frame's reconstruction error carried
+DETAIL_FIT_SPLIT = "validation"  # where the detail weights are fitted
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -59,9 +67,23 @@ class WindowScores:
     frame_interval_s: float
     model: FloatArray
     baselines: dict[str, FloatArray]  # ego_warp absent where the geometry is unknown
+    detail: FloatArray  # (W, len(horizons), len(DETAIL_WEIGHTS)): the model with the last frame's detail
 
-    def summary(self) -> dict[str, Any]:
-        """{"horizon_<n>": {"msssim_mean", "seconds"}} of the model, and per baseline."""
+    def detail_weights(self) -> tuple[float, ...]:
+        """Per horizon, the DETAIL_WEIGHTS entry with the best mean score on these windows."""
+        return tuple(DETAIL_WEIGHTS[int(i)] for i in self.detail.mean(axis=0).argmax(axis=1))
+
+    def with_detail(self, weights: tuple[float, ...]) -> FloatArray:
+        """(W, len(horizons)) the model read out with the last frame's detail at `weights` (one a horizon,
+        each in DETAIL_WEIGHTS: fitted on another split's windows)."""
+        if len(weights) != len(self.horizons):
+            raise ValueError(f"{len(weights)} detail weights for {len(self.horizons)} horizons")
+        columns = [DETAIL_WEIGHTS.index(w) for w in weights]
+        return self.detail[:, np.arange(len(self.horizons)), columns]
+
+    def summary(self, detail_weights: tuple[float, ...] | None = None) -> dict[str, Any]:
+        """{"horizon_<n>": {"msssim_mean", "seconds"}} of the model, and per baseline; with
+        `detail_weights` also the model with the last frame's detail ("detail": weights and means)."""
 
         def means(values: FloatArray) -> dict[str, Any]:
             return {
@@ -78,6 +100,11 @@ class WindowScores:
             "windows": len(self.model),
             "model": means(self.model),
             "baselines": {name: means(values) for name, values in self.baselines.items()},
+            **(
+                {"detail": {"weights": list(detail_weights), **means(self.with_detail(detail_weights))}}
+                if detail_weights is not None
+                else {}
+            ),
         }
 
 
@@ -166,7 +193,7 @@ def horizon_scores(
     was_training = model.training
     model.eval()
     ae.eval()
-    series: dict[str, list[FloatArray]] = {name: [] for name in ("model", *BASELINES)}
+    series: dict[str, list[FloatArray]] = {name: [] for name in ("model", "detail", *BASELINES)}
     for start in range(0, len(picked), batch_size):
         idx = picked[start : start + batch_size]
         batch = collate_windows([windows[int(i)] for i in idx])
@@ -185,7 +212,9 @@ def horizon_scores(
     model.train(was_training)
     interval = _frame_interval_s(dataset)
     baselines = {name: np.vstack(series[name]) for name in BASELINES if series[name]}
-    return WindowScores(tuple(horizons), interval, np.vstack(series["model"]), baselines)
+    return WindowScores(
+        tuple(horizons), interval, np.vstack(series["model"]), baselines, np.concatenate(series["detail"])
+    )
 
 
 def open_loop(model: KARNet, frames: Tensor, state_c: Tensor, state_p: Tensor, context: int) -> Tensor:
@@ -202,18 +231,28 @@ def _batch_scores(
     model: KARNet, ae: Autoencoder, frames: Tensor, state_c: Tensor, state_p: Tensor, horizons: tuple[int, ...],
     context: int,
 ) -> dict[str, FloatArray]:  # fmt: skip
-    """(B, len(horizons)) MS-SSIM of the model and the learnt-free baselines but the warp."""
+    """(B, len(horizons)) MS-SSIM of the model and the learnt-free baselines but the warp; "detail":
+    (B, len(horizons), len(DETAIL_WEIGHTS)) of the model with the last frame's detail."""
     predicted = open_loop(model, frames, state_c, state_p, context)  # frames 2..
     last = frames[:, context - 1]  # (B, 1, S, S)
     own_last = ae.decode(ae.encode(last))
+    dropped = last - model.autoencoder.decode(model.autoencoder.encode(last))  # what the model's AE loses
     out: dict[str, list[Tensor]] = {"model": [], "copy_last": [], "latent_copy": [], "ae_ceiling": []}
+    detail = []
     for h in horizons:
         target = frames[:, context - 1 + h]
-        out["model"].append(ms_ssim_each(model.autoencoder.decode(predicted[:, context - 2 + h]), target))
+        decoded = model.autoencoder.decode(predicted[:, context - 2 + h])
+        out["model"].append(ms_ssim_each(decoded, target))
+        detail.append(
+            torch.stack(
+                [ms_ssim_each((decoded + w * dropped).clamp(0.0, 1.0), target) for w in DETAIL_WEIGHTS], 1
+            )
+        )
         out["copy_last"].append(ms_ssim_each(last, target))
         out["latent_copy"].append(ms_ssim_each(own_last, target))
         out["ae_ceiling"].append(ms_ssim_each(ae.decode(ae.encode(target)), target))
-    return {name: torch.stack(values, dim=1).double().cpu().numpy() for name, values in out.items()}
+    scores = {name: torch.stack(values, dim=1).double().cpu().numpy() for name, values in out.items()}
+    return scores | {"detail": torch.stack(detail, dim=1).double().cpu().numpy()}
 
 
 def _warp_scores(

@@ -244,10 +244,15 @@ def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]
     models = [
         k
         for k in world
-        if k not in ("horizons", "horizons_s", "windows", "baselines", "comparison", "compared_horizon")
+        if k
+        not in ("horizons", "horizons_s", "windows", "baselines", "comparison", "compared_horizon", "detail")
     ]
     lines += [row(f"KARNet {name}", world[name]) for name in models]
+    detail = world.get("detail") or {}
+    lines += [row(f"KARNet {name} + last frame's detail", detail[name]) for name in models if name in detail]
     lines += [row(f"baseline: {WORLD_BASELINES.get(b, b)}", v) for b, v in world["baselines"].items()]
+    if detail:
+        lines += ["", *_detail_lines(detail)]
     at = world["compared_horizon"]
     lines += [
         "",
@@ -268,6 +273,26 @@ def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]
             shutil.copyfile(run / "world-model.png", figures / f"{run.name}-world-model.png")
             lines.append(f"![{run.name} at horizons]({FIGURES}/{run.name}-world-model.png)")
     return [*lines, ""]
+
+
+def _detail_lines(detail: dict[str, Any]) -> list[str]:
+    """What "+ last frame's detail" is, and its paired differences at 1 frame and the compared horizon."""
+    lines = [
+        "\"+ last frame's detail\": the decoded prediction plus w × (the last context frame − the model's own",
+        "reconstruction of it), the texture the autoencoder's bottleneck drops; w per horizon (0, 0.25, …, 1)",
+        f"fitted on the {detail['fit_split']} split of each seed, scored here on the test split.",
+        "",
+        "| horizon | difference | estimate | 95 % interval |",
+        "|---|---|---:|---|",
+    ]
+    for horizon, pairs in detail["comparison"].items():
+        for pair, d in pairs.items():
+            a, b = pair.split(" vs ")
+            lines.append(
+                f"| {horizon.removeprefix('horizon_')} | {a} + detail − {WORLD_BASELINES.get(b, b)} | "
+                f"{d['difference']:+.3f} | [{d['low']:+.3f}, {d['high']:+.3f}] |"
+            )
+    return lines
 
 
 def _signed(value: float) -> str:

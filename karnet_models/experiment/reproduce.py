@@ -46,7 +46,7 @@ from karnet_models.training.run_folder import load_checkpoint, load_weights, rea
 from karnet_models.training.stages import Runtime, train_autoencoder, train_classifier, train_karnet
 from karnet_models.training.waypoints import train_waypoints, window_errors
 from karnet_models.windows import FrameIndex, Normaliser, StateForm, WindowDataset
-from karnet_models.world_model import WindowScores, horizon_scores, horizon_strip
+from karnet_models.world_model import DETAIL_FIT_SPLIT, WindowScores, horizon_scores, horizon_strip
 
 __all__ = ["PAPER", "QUICK", "STANDARD", "ExperimentConfig", "run_experiment"]
 
@@ -104,6 +104,7 @@ class _Seed:
         self.mean_frame: torch.Tensor | None = None  # the mean train frame, the MS-SSIM floor
         self.ae_model: Autoencoder | None = None  # the pre-trained autoencoder: the baselines' decoder
         self.world: dict[str, WindowScores] = {}  # each KARNet's open-loop scores at the horizons
+        self.detail: dict[str, tuple[float, ...]] = {}  # each KARNet's detail weights, fitted on validation
         self.waypoint_errors: dict[str, np.ndarray] = {}  # each waypoint head's test L1 per window
 
     def _train(self, config: TrainConfig) -> TrainConfig:
@@ -172,10 +173,15 @@ class _Seed:
         """The KARNet rolled open loop at the horizons, its pictures drawn for seed 0."""
         dataset = open_dataset(self.data)
         fill = float(self.mean_frame.mean()) if self.mean_frame is not None else 0.5
-        self.world[name] = horizon_scores(
-            model, dataset, "test", normaliser=normaliser, autoencoder=self.ae_model,
-            horizons=self.config.horizons, max_windows=self.config.world_model_windows, fill=fill,
-        )  # fmt: skip
+
+        def scores_on(split: str) -> WindowScores:
+            return horizon_scores(
+                model, dataset, split, normaliser=normaliser, autoencoder=self.ae_model,
+                horizons=self.config.horizons, max_windows=self.config.world_model_windows, fill=fill,
+            )  # fmt: skip
+
+        self.world[name] = scores_on("test")
+        self.detail[name] = scores_on(DETAIL_FIT_SPLIT).detail_weights()
         if self.seed == 0:
             horizon_strip(
                 model, dataset, run / WORLD_PICTURE, normaliser=normaliser, horizons=self.config.horizons
@@ -202,7 +208,7 @@ class _Seed:
             for ahead in self.config.label_ahead_s
         }
         first = horizons[horizon_key(self.config.label_ahead_s[0])]
-        world = {name: scores.summary() for name, scores in self.world.items()}
+        world = {name: scores.summary(self.detail[name]) for name, scores in self.world.items()}
         waypoints = self.waypoints(karnets, notify) if self.config.waypoints is not None else {}
         return {
             **first, "autoencoder": ae_quality, "label_ahead": horizons, "world_model": world,
@@ -488,7 +494,42 @@ def world_model_results(seeds: list[_Seed], config: ExperimentConfig) -> dict[st
         )
         for state in config.states
     }
+    out["detail"] = _detail_results(seeds, names, config)
     return out
+
+
+def _detail_results(seeds: list[_Seed], names: list[str], config: ExperimentConfig) -> dict[str, Any]:
+    """Each KARNet read out with the last frame's detail (world_model's module docstring) at the weights
+    fitted on its validation split: means over seeds per horizon, and at 1 frame and at the compared
+    horizon paired differences against copying the last frame and the autoencoder's ceiling."""
+    sample = seeds[0].world[names[0]]
+    horizons = sample.horizons
+    series = {name: np.stack([s.world[name].with_detail(s.detail[name]) for s in seeds]) for name in names}
+    out: dict[str, Any] = {"fit_split": DETAIL_FIT_SPLIT}
+    for name in names:
+        weights = [list(s.detail[name]) for s in seeds]
+        out[name] = {"weights_per_seed": weights, **_horizon_means(series[name], horizons)}
+    baselines = {
+        b: np.stack([s.world[names[0]].baselines[b] for s in seeds]) for b in ("copy_last", "ae_ceiling")
+    }
+    compared = {
+        h: i
+        for i, h in enumerate(horizons)
+        if h == min(horizons) or h == _nearest(horizons, COMPARED_HORIZON)
+    }
+    out["comparison"] = {
+        f"horizon_{h}": paired_score_differences(
+            {k: v[:, :, i] for k, v in (series | baselines).items()},
+            [(name, b) for name in names for b in baselines],
+            resamples=config.bootstrap,
+        )
+        for h, i in compared.items()
+    }
+    return out
+
+
+def _nearest(horizons: tuple[int, ...], wanted: int) -> int:
+    return min(horizons, key=lambda h: abs(h - wanted))
 
 
 def _horizon_means(values: np.ndarray, horizons: tuple[int, ...]) -> dict[str, Any]:

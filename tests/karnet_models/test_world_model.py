@@ -17,7 +17,7 @@ from karnet_models.training.config import TrainConfig
 from karnet_models.training.run_folder import config_from_dict
 from karnet_models.training.stages import karnet_step
 from karnet_models.windows import Normaliser, StateForm
-from karnet_models.world_model import HeadingUpCamera, horizon_scores, to_frames
+from karnet_models.world_model import DETAIL_WEIGHTS, HeadingUpCamera, horizon_scores, to_frames
 from tests.karnet_models.tiny_dataset import EpisodeSpec
 
 SMALL_AE = AutoencoderConfig(image_size=32, widths=(4, 8, 8), latent=Latent.SPATIAL)
@@ -93,6 +93,29 @@ def test_a_fresh_change_model_scores_exactly_the_latent_copy_at_every_horizon(
     assert (scores.baselines["copy_last"] <= 1.0 + 1e-9).all()
     summary = scores.summary()
     assert summary["horizons"] == [1, 3] and summary["horizons_s"] == pytest.approx([0.05, 0.15], rel=1e-3)
+
+
+def test_the_last_frame_s_detail_carried_whole_turns_a_fresh_change_model_into_copy_last(
+    make_dataset: Callable[..., Path],
+) -> None:
+    """A fresh change model decodes the last frame's latent; adding w = 1 of that frame's reconstruction
+    error gives the last frame itself, and w = 0 the decoded prediction: the detail readout's two ends."""
+    episodes = (EpisodeSpec("ep-000", (("train", 20),)), EpisodeSpec("ep-001", (("test", 20),)))
+    ds = open_dataset(make_dataset(episodes=episodes, image_size=32))
+    scores = horizon_scores(
+        _karnet(fusion=Fusion.NONE), ds, "test", normaliser=Normaliser.from_dataset(ds, StateForm.PAPER),
+        horizons=(1, 3),
+    )  # fmt: skip
+    assert scores.detail.shape == (*scores.model.shape, len(DETAIL_WEIGHTS))
+    np.testing.assert_allclose(scores.with_detail((0.0, 0.0)), scores.model, atol=1e-6)
+    np.testing.assert_allclose(scores.with_detail((1.0, 1.0)), scores.baselines["copy_last"], atol=1e-5)
+    fitted = scores.with_detail(scores.detail_weights()).mean(axis=0)
+    np.testing.assert_allclose(fitted, scores.detail.mean(axis=0).max(axis=1))  # the best weight a horizon
+    summary = scores.summary((1.0, 0.0))
+    assert summary["detail"]["weights"] == [1.0, 0.0]
+    assert summary["detail"]["horizon_3"]["msssim_mean"] == pytest.approx(float(scores.model[:, 1].mean()))
+    with pytest.raises(ValueError, match="2 horizons"):
+        scores.with_detail((1.0,))
 
 
 def test_the_training_step_rolls_out_and_a_frozen_autoencoder_does_not_move() -> None:
