@@ -20,6 +20,7 @@ from karnet_data.config import canonical_json
 from karnet_data.format.schema import SPLITS
 from karnet_data.stages.actions import class_table
 from karnet_models.plots import confusion, learning_curves
+from karnet_models.world_model import BASELINES
 
 FIGURES = "figures"
 MODES = {"none": "no EKF state", "late": "late fusion", "early": "early fusion"}
@@ -241,16 +242,30 @@ def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]
         ]
         return f"| {label} | {' | '.join(cells)} |"
 
-    models = [
-        k
-        for k in world
-        if k
-        not in ("horizons", "horizons_s", "windows", "baselines", "comparison", "compared_horizon", "detail")
-    ]
+    models = sorted(
+        (
+            k
+            for k in world
+            if k
+            not in (
+                "horizons",
+                "horizons_s",
+                "windows",
+                "baselines",
+                "comparison",
+                "compared_horizon",
+                "detail",
+            )
+        ),
+        key=_mode_key,
+    )
     lines += [row(f"KARNet {name}", world[name]) for name in models]
     detail = world.get("detail") or {}
     lines += [row(f"KARNet {name} + last frame's detail", detail[name]) for name in models if name in detail]
-    lines += [row(f"baseline: {WORLD_BASELINES.get(b, b)}", v) for b, v in world["baselines"].items()]
+    lines += [
+        row(f"baseline: {WORLD_BASELINES.get(b, b)}", world["baselines"][b])
+        for b in sorted(world["baselines"], key=_baseline_key)
+    ]
     if detail:
         lines += ["", *_detail_lines(detail)]
     at = world["compared_horizon"]
@@ -262,7 +277,7 @@ def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]
         "|---|---|---:|---|",
     ]
     for state, pairs in world["comparison"].items():
-        for pair, d in pairs.items():
+        for pair, d in sorted(pairs.items(), key=lambda item: _pair_key(item[0])):
             a, b = pair.split(" vs ")
             lines.append(
                 f"| {state} | {a} − {b} | {d['difference']:+.3f} | [{d['low']:+.3f}, {d['high']:+.3f}] |"
@@ -275,6 +290,38 @@ def _world_model(results: dict[str, Any], out: Path, figures: Path) -> list[str]
     return [*lines, ""]
 
 
+# The world model's rows in the order a run writes them (results.json's keys are sorted): no state, then
+# per state form late and early, the paper's absolute form last; the pairs as reproduce makes them.
+def _mode_key(name: str) -> tuple[int, int, int]:
+    fusion, _, state = name.partition("-")
+    if name == "none":
+        return (0, 0, 0)
+    if fusion not in ("late", "early"):  # none-absolute
+        return (2, 0, 0)
+    return (
+        1,
+        ("ego", "paper").index(state) if state in ("ego", "paper") else 2,
+        ("late", "early").index(fusion),
+    )
+
+
+def _baseline_key(name: str) -> int:
+    return BASELINES.index(name) if name in BASELINES else len(BASELINES)
+
+
+def _pair_key(pair: str) -> tuple[int, tuple[int, int, int], int]:
+    """Fused modes against no state, early against late, each model against the easy answers, none
+    against the paper's absolute form."""
+    a, _, b = pair.partition(" vs ")
+    if b == "none":
+        return (0, _mode_key(a), 0)
+    if a.startswith("early") and b.startswith("late"):
+        return (1, _mode_key(a), 0)
+    if b in BASELINES:
+        return (2, _mode_key(a), _baseline_key(b))
+    return (3, _mode_key(a), 0)
+
+
 def _detail_lines(detail: dict[str, Any]) -> list[str]:
     """What "+ last frame's detail" is, and its paired differences at 1 frame and the compared horizon."""
     lines = [
@@ -285,8 +332,8 @@ def _detail_lines(detail: dict[str, Any]) -> list[str]:
         "| horizon | difference | estimate | 95 % interval |",
         "|---|---|---:|---|",
     ]
-    for horizon, pairs in detail["comparison"].items():
-        for pair, d in pairs.items():
+    for horizon, pairs in sorted(detail["comparison"].items(), key=lambda item: int(item[0].split("_")[1])):
+        for pair, d in sorted(pairs.items(), key=lambda item: _pair_key(item[0])):
             a, b = pair.split(" vs ")
             lines.append(
                 f"| {horizon.removeprefix('horizon_')} | {a} + detail − {WORLD_BASELINES.get(b, b)} | "

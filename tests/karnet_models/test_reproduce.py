@@ -14,8 +14,10 @@ from karnet_data.sources.highway.rollout import HighwayConfig
 from karnet_models.autoencoder import AutoencoderConfig, Latent
 from karnet_models.experiment import profiles, recipes
 from karnet_models.experiment.profiles import QUICK, STANDARD, ExperimentConfig
+from karnet_models.experiment.report import _world_model
 from karnet_models.losses import Loss
 from karnet_models.training.config import TrainConfig
+from karnet_models.world_model import DETAIL_WEIGHTS
 
 MICRO_DATA = HighwayConfig(episodes=3, steps=40)
 MICRO = ExperimentConfig(
@@ -105,6 +107,27 @@ def test_the_world_model_is_scored_at_each_horizon_beside_its_baselines(quick_ru
     assert "none vs none-absolute" in world["comparison"]["ego"]
     report = (out / "report.md").read_text()
     assert "## The world model at horizons" in report and "karnet-none-world-model.png" in report
+
+
+def test_the_world_model_is_also_read_out_with_the_last_frame_s_detail(quick_run: tuple[Path, str]) -> None:
+    """Weights fitted on each seed's validation split, one a horizon; the readout's differences against
+    copy-last and the ceiling; the report's section rendered again from results.json is the same text
+    (its rows in the run's order, though the file's keys are sorted)."""
+    out, _ = quick_run
+    results = json.loads((out / "results.json").read_text())
+    detail = results["world_model"]["detail"]
+    assert detail["fit_split"] == "validation"
+    for mode in ("none", "late-ego", "early-paper", "none-absolute"):
+        assert len(detail[mode]["weights_per_seed"]) == 2
+        assert all(len(w) == 2 and set(w) <= set(DETAIL_WEIGHTS) for w in detail[mode]["weights_per_seed"])
+        assert 0.0 < detail[mode]["horizon_1"]["msssim_mean"] <= 1.0
+    assert set(detail["comparison"]) == {"horizon_1", "horizon_2"}
+    assert {"early-ego vs copy_last", "none vs ae_ceiling"} <= set(detail["comparison"]["horizon_1"])
+    seed = results["per_seed"][0]["world_model"]["late-ego"]
+    assert seed["detail"]["weights"] == detail["late-ego"]["weights_per_seed"][0]
+    report = (out / "report.md").read_text()
+    assert "KARNet late-ego + last frame's detail" in report
+    assert "\n".join(_world_model(results, out, out / "figures")) in report
 
 
 def test_the_report_states_a_verdict_with_intervals_for_each_state_form(quick_run: tuple[Path, str]) -> None:
