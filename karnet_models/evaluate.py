@@ -128,14 +128,14 @@ def evaluate_classifier(
 
 
 def _detail_weights(
-    scores: world_model.WindowScores, split: str, scores_on: Callable[[str], world_model.WindowScores]
+    scores: world_model.WindowScores, split: str, scores_on: Callable[[str, bool], world_model.WindowScores]
 ) -> tuple[float, ...] | None:
     """The detail weights fitted on the validation split (on `split` itself where it is that split);
     None where the validation split has no window long enough (the report then has no "detail")."""
     if split_name(split) == world_model.DETAIL_FIT_SPLIT:
         return scores.detail_weights()
     try:
-        return scores_on(world_model.DETAIL_FIT_SPLIT).detail_weights()
+        return scores_on(world_model.DETAIL_FIT_SPLIT, False).detail_weights()  # the model's series alone
     except WindowError:
         return None
 
@@ -162,10 +162,10 @@ def evaluate_world_model(
     model.to(resolve_device(device))
     normaliser = config.data.normaliser
 
-    def scores_on(on: str) -> world_model.WindowScores:
+    def scores_on(on: str, baselines: bool = True) -> world_model.WindowScores:
         return world_model.horizon_scores(
             model, dataset, on, normaliser=normaliser, horizons=horizons, context=context,
-            max_windows=max_windows,
+            max_windows=max_windows, baselines=baselines,
         )  # fmt: skip
 
     scores = scores_on(split)

@@ -172,10 +172,12 @@ def horizon_scores(
     max_windows: int | None = None,
     batch_size: int = 16,
     fill: float = 0.5,
+    baselines: bool = True,
 ) -> WindowScores:
     """Every series' MS-SSIM per window and horizon (module docstring). `autoencoder`: the one the
     baselines decode with (default the model's own); `fill`: the grey of what the warp uncovers (the
-    mean train frame's mean, say)."""
+    mean train frame's mean, say); `baselines` False: the model's series alone (what fitting the detail
+    weights reads), the baselines left empty."""
     size = model.config.autoencoder.image_size
     windows = WindowDataset(
         dataset, split, window=context + max(horizons), normaliser=normaliser, image_size=size
@@ -199,11 +201,12 @@ def horizon_scores(
         batch = collate_windows([windows[int(i)] for i in idx])
         frames = batch["frames"].to(device).float().div_(255.0)  # (B, C + Hmax, 1, S, S)
         scores = _batch_scores(
-            model, ae, frames, batch["state_c"].to(device), batch["state_p"].to(device), horizons, context
-        )
+            model, ae, frames, batch["state_c"].to(device), batch["state_p"].to(device), horizons, context,
+            baselines=baselines,
+        )  # fmt: skip
         for name, values in scores.items():
             series[name].append(values)
-        if camera is not None and raw is not None:
+        if camera is not None and raw is not None and baselines:
             series["ego_warp"].append(
                 _warp_scores(
                     camera, batch["frames"], windows.starts[idx], raw, horizons, context, fill, device
@@ -211,9 +214,9 @@ def horizon_scores(
             )
     model.train(was_training)
     interval = _frame_interval_s(dataset)
-    baselines = {name: np.vstack(series[name]) for name in BASELINES if series[name]}
+    scored = {name: np.vstack(series[name]) for name in BASELINES if series[name]}
     return WindowScores(
-        tuple(horizons), interval, np.vstack(series["model"]), baselines, np.concatenate(series["detail"])
+        tuple(horizons), interval, np.vstack(series["model"]), scored, np.concatenate(series["detail"])
     )
 
 
@@ -229,15 +232,17 @@ def open_loop(model: KARNet, frames: Tensor, state_c: Tensor, state_p: Tensor, c
 
 def _batch_scores(
     model: KARNet, ae: Autoencoder, frames: Tensor, state_c: Tensor, state_p: Tensor, horizons: tuple[int, ...],
-    context: int,
+    context: int, *, baselines: bool = True,
 ) -> dict[str, FloatArray]:  # fmt: skip
     """(B, len(horizons)) MS-SSIM of the model and the learnt-free baselines but the warp; "detail":
     (B, len(horizons), len(DETAIL_WEIGHTS)) of the model with the last frame's detail."""
     predicted = open_loop(model, frames, state_c, state_p, context)  # frames 2..
     last = frames[:, context - 1]  # (B, 1, S, S)
-    own_last = ae.decode(ae.encode(last))
     dropped = last - model.autoencoder.decode(model.autoencoder.encode(last))  # what the model's AE loses
-    out: dict[str, list[Tensor]] = {"model": [], "copy_last": [], "latent_copy": [], "ae_ceiling": []}
+    out: dict[str, list[Tensor]] = {"model": []}
+    if baselines:
+        own_last = ae.decode(ae.encode(last))
+        out |= {"copy_last": [], "latent_copy": [], "ae_ceiling": []}
     detail = []
     for h in horizons:
         target = frames[:, context - 1 + h]
@@ -248,9 +253,10 @@ def _batch_scores(
                 [ms_ssim_each((decoded + w * dropped).clamp(0.0, 1.0), target) for w in DETAIL_WEIGHTS], 1
             )
         )
-        out["copy_last"].append(ms_ssim_each(last, target))
-        out["latent_copy"].append(ms_ssim_each(own_last, target))
-        out["ae_ceiling"].append(ms_ssim_each(ae.decode(ae.encode(target)), target))
+        if baselines:
+            out["copy_last"].append(ms_ssim_each(last, target))
+            out["latent_copy"].append(ms_ssim_each(own_last, target))
+            out["ae_ceiling"].append(ms_ssim_each(ae.decode(ae.encode(target)), target))
     scores = {name: torch.stack(values, dim=1).double().cpu().numpy() for name, values in out.items()}
     return scores | {"detail": torch.stack(detail, dim=1).double().cpu().numpy()}
 

@@ -21,6 +21,13 @@ class AlgoName(enum.StrEnum):
     DDPG = "ddpg"
 
 
+class ResidualOnName(enum.StrEnum):
+    """karnet_models.experiment.profiles.ResidualOn."""
+
+    ALL = "all"
+    SPEED = "speed"
+
+
 @fails_cleanly
 def train_rl(
     init: Annotated[
@@ -69,10 +76,17 @@ def train_rl(
             min=0.0,
             max=2.0,
             help="0: the agent's action is the whole action (the paper). > 0: it is a correction added to "
-            "the --init network's action, at most this share of each component's [-1, 1] range; the "
-            "agent starts at a zero correction (residual policy learning).",
+            "the --init network's action, at most this much in the [-1, 1] action units (half that share "
+            "of each component's range); the agent starts at a zero correction (residual policy learning).",
         ),
     ] = 0.0,
+    residual_on: Annotated[
+        ResidualOnName,
+        typer.Option(
+            help="What a --residual agent corrects: the whole action, or the target speed alone (the "
+            "waypoints, so the steering, stay the --init network's)."
+        ),
+    ] = ResidualOnName.ALL,
     noise_sigma: Annotated[
         float,
         typer.Option(
@@ -103,8 +117,9 @@ def train_rl(
     (here SB3's actor: KARNet features -> two waypoints and a speed, through the PID) learns from the
     paper's reward in the closed loop.
 
-    The actor first imitates the waypoint network of --init on the states it drives to, the critic then
-    learns alone for --critic-warmup steps, then both. OUT/monitor.csv holds each training episode's
+    The actor first imitates the waypoint network of --init on the states it drives to (with --residual:
+    the agent's action corrects that network's instead, from a zero correction), the critic then learns
+    alone for --critic-warmup steps, then both. OUT/monitor.csv holds each training episode's
     reward and reward terms, OUT/tb/ TensorBoard's curves; OUT/rl.json the imitation policy ("before") and
     the agent ("after") on held-out episodes: reward and its terms, route completion, infractions per km,
     with 95 % intervals. Needs the `rl` extra (pip install -e ".\\[rl]").
@@ -127,7 +142,7 @@ def train_rl(
         algo=algo.value, steps=steps, seed=seed, imitation_steps=imitation_steps,
         critic_warmup=critic_warmup,
         batch_size=batch_size, learning_rate=lr, checkpoint_every=checkpoint_every,
-        eval_episodes=eval_episodes, eval_seed=eval_seed, envs=envs, residual=residual,
+        eval_episodes=eval_episodes, eval_seed=eval_seed, envs=envs, residual=residual, residual_on=residual_on.value,
         noise_sigma=noise_sigma, reward_scale=reward_scale, n_steps=n_steps,
     )  # fmt: skip
     drive = dataclasses.replace(DriveConfig(), route_m=route_m, time_limit_s=time_limit_s)

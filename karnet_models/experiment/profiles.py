@@ -161,6 +161,7 @@ class DaggerConfig:
 
 
 Algo = Literal["ddpg", "td3"]
+ResidualOn = Literal["all", "speed"]  # experiment.closed_loop.rl_env.CORRECTED
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -184,9 +185,10 @@ class RlConfig:
     # training environments side by side (SB3's SubprocVecEnv, a process each, when > 1): each learning
     # step takes a step of every one and one update, so more envs also means fewer updates per transition
     envs: int = 1
-    # > 0: the agent's action is a correction of the imitation policy's, at most this much of the [-1, 1]
-    # range per component (experiment.closed_loop.rl_env.ResidualAction); 0: the whole action, the paper's
+    # > 0: the agent's action is a correction of the imitation policy's, at most this much in the [-1, 1]
+    # action units per component (experiment.closed_loop.rl_env.ResidualAction); 0: the whole action
     residual: float = 0.0
+    residual_on: ResidualOn = "all"  # what a residual agent corrects: the whole action, or the speed alone
     reward_scale: float = 1.0  # the critic learns from reward x this (experiment.replay says why)
     n_steps: int = 1  # the critic's targets: n-step returns (SB3's NStepReplayBuffer) when > 1
 
@@ -197,9 +199,11 @@ class RlConfig:
             raise ConfigError(
                 f"--reward-scale must be > 0 and --n-steps >= 1, got {self.reward_scale}, {self.n_steps}"
             )
+        if self.residual_on not in ("all", "speed"):
+            raise ConfigError(f"--residual-on must be all or speed, got {self.residual_on!r}")
         if not 0.0 <= self.residual <= 2.0:
             raise ConfigError(
-                f"--residual must be in [0, 2] (a share of the [-1, 1] range), got {self.residual}"
+                f"--residual must be in [0, 2] (the [-1, 1] action's units), got {self.residual}"
             )
         if self.algo not in ("ddpg", "td3"):
             raise ConfigError(f"--algo must be ddpg or td3, got {self.algo!r}")

@@ -104,7 +104,8 @@ class _Seed:
         self.mean_frame: torch.Tensor | None = None  # the mean train frame, the MS-SSIM floor
         self.ae_model: Autoencoder | None = None  # the pre-trained autoencoder: the baselines' decoder
         self.world: dict[str, WindowScores] = {}  # each KARNet's open-loop scores at the horizons
-        self.detail: dict[str, tuple[float, ...]] = {}  # each KARNet's detail weights, fitted on validation
+        # each KARNet's detail weights, fitted on validation (None: no validation window long enough)
+        self.detail: dict[str, tuple[float, ...] | None] = {}
         self.waypoint_errors: dict[str, np.ndarray] = {}  # each waypoint head's test L1 per window
 
     def _train(self, config: TrainConfig) -> TrainConfig:
@@ -174,14 +175,18 @@ class _Seed:
         dataset = open_dataset(self.data)
         fill = float(self.mean_frame.mean()) if self.mean_frame is not None else 0.5
 
-        def scores_on(split: str) -> WindowScores:
+        def scores_on(split: str, windows: int | None, baselines: bool = True) -> WindowScores:
             return horizon_scores(
                 model, dataset, split, normaliser=normaliser, autoencoder=self.ae_model,
-                horizons=self.config.horizons, max_windows=self.config.world_model_windows, fill=fill,
+                horizons=self.config.horizons, max_windows=windows, fill=fill, baselines=baselines,
             )  # fmt: skip
 
-        self.world[name] = scores_on("test")
-        self.detail[name] = scores_on(DETAIL_FIT_SPLIT).detail_weights()
+        self.world[name] = scores_on("test", self.config.world_model_windows)
+        try:  # the weights from the model's series alone, on at most DETAIL_FIT_WINDOWS windows
+            fit = _at_most(self.config.world_model_windows, DETAIL_FIT_WINDOWS)
+            self.detail[name] = scores_on(DETAIL_FIT_SPLIT, fit, baselines=False).detail_weights()
+        except WindowError:  # reported without the detail readout, not failed
+            self.detail[name] = None
         if self.seed == 0:
             horizon_strip(
                 model, dataset, run / WORLD_PICTURE, normaliser=normaliser, horizons=self.config.horizons
@@ -462,6 +467,9 @@ def waypoint_results(
 
 
 COMPARED_HORIZON = 10  # frames (0.5 s at 20 Hz): where the world model's modes are compared
+# validation windows the detail weights are fitted on: five weights a horizon need few (results/standard's
+# 400 chose the same weights in every seed and mode but one)
+DETAIL_FIT_WINDOWS = 100
 
 
 def world_model_results(seeds: list[_Seed], config: ExperimentConfig) -> dict[str, Any]:
@@ -494,7 +502,8 @@ def world_model_results(seeds: list[_Seed], config: ExperimentConfig) -> dict[st
         )
         for state in config.states
     }
-    out["detail"] = _detail_results(seeds, names, config)
+    if all(s.detail[name] is not None for s in seeds for name in names):
+        out["detail"] = _detail_results(seeds, names, config)
     return out
 
 
@@ -504,10 +513,10 @@ def _detail_results(seeds: list[_Seed], names: list[str], config: ExperimentConf
     horizon paired differences against copying the last frame and the autoencoder's ceiling."""
     sample = seeds[0].world[names[0]]
     horizons = sample.horizons
-    series = {name: np.stack([s.world[name].with_detail(s.detail[name]) for s in seeds]) for name in names}
+    series = {name: np.stack([s.world[name].with_detail(_fitted(s, name)) for s in seeds]) for name in names}
     out: dict[str, Any] = {"fit_split": DETAIL_FIT_SPLIT}
     for name in names:
-        weights = [list(s.detail[name]) for s in seeds]
+        weights = [list(_fitted(s, name)) for s in seeds]
         out[name] = {"weights_per_seed": weights, **_horizon_means(series[name], horizons)}
     baselines = {
         b: np.stack([s.world[names[0]].baselines[b] for s in seeds]) for b in ("copy_last", "ae_ceiling")
@@ -526,6 +535,17 @@ def _detail_results(seeds: list[_Seed], names: list[str], config: ExperimentConf
         for h, i in compared.items()
     }
     return out
+
+
+def _at_most(windows: int | None, limit: int) -> int:
+    return limit if windows is None else min(windows, limit)
+
+
+def _fitted(seed: _Seed, name: str) -> tuple[float, ...]:
+    weights = seed.detail[name]
+    if weights is None:  # world_model_results reads the detail only where every KARNet has weights
+        raise ValueError(f"seed {seed.seed}: KARNet {name} has no detail weights")
+    return weights
 
 
 def _nearest(horizons: tuple[int, ...], wanted: int) -> int:

@@ -7,13 +7,15 @@ for the route's command) on every train window of its dataset and on the `imitat
 drives to in the environment, whose transitions are the replay buffer's first ones; then the critic learns alone for
 `critic_warmup` steps (the actor's parameters take no gradient) before both learn. SB3 chooses random actions
 before `learning_starts`; that is 0 here, so exploration is the actor plus Gaussian noise from the start.
-With `residual` > 0 the agent's action is a bounded correction of the waypoint network's instead
+With `residual` > 0 the agent's action is a correction of the waypoint network's instead (at most
+`residual` in the [-1, 1] action units, half that share of each component's range)
 (`rl_env.ResidualAction`): the actor starts at a zero correction (no regression needed), the replay
 buffer's first transitions are the waypoint network's drives, and "before" is the zero correction.
 
 OUT holds model.zip (the agent), last.zip + replay.pkl + env_rng.json (what `--resume` continues from:
 the agent, its replay buffer, and where the draw of training episodes stood; the episode under way at the
-checkpoint is not resumed, the next one is drawn), monitor.csv
+checkpoint is not resumed, the next one is drawn), agent.json (algo, residual, reward scale, n-steps: a
+resume with others is refused), monitor.csv
 (each training episode's reward, length and reward terms), tb/ (TensorBoard, when installed) and
 rl.json: the config, the evaluation of the imitation policy ("before") and of the agent ("after") on
 held-out episodes (eval-drive's seeds, checked disjoint from the dataset's), with intervals.
@@ -46,7 +48,7 @@ from karnet_models.experiment.closed_loop.episodes import (
     train_seeds,
 )
 from karnet_models.experiment.closed_loop.rl_env import (
-    ACTION_LOW,
+    CORRECTED,
     SUM_KEYS,
     TERMS,
     DriveEnv,
@@ -68,6 +70,8 @@ log = logging.getLogger(__name__)
 
 RESULTS_FILE = "rl.json"
 ENV_RNG_FILE = "env_rng.json"  # the training episodes' generator at the last checkpoint
+AGENT_FILE = "agent.json"  # what the checkpoint's actions and replay buffer mean: a resume must match
+AGENT_KEYS = ("algo", "residual", "residual_on", "reward_scale", "n_steps")
 Progress = Callable[[int, int], None]  # (step, total)
 GAMMA = 0.99  # the agent's discount (SB3's default), the n-step buffer's too
 
@@ -94,17 +98,23 @@ def train_rl(
     agent_env = _agent_env(env, net, config)  # what the agent's actions drive
     resuming = resume and (out / "last.zip").is_file()
     draws = _recorded_draws(out / ENV_RNG_FILE, config) if resuming else None  # before any worker starts
+    if resuming:
+        _check_agent(out / AGENT_FILE, config)
+    else:
+        agent = {key: getattr(config, key) for key in AGENT_KEYS}
+        write_text_atomically(out / AGENT_FILE, json.dumps(agent, sort_keys=True) + "\n")
     training = _training_env(config, agent_env, init, drive, out / "monitor.csv", resume=resume)
     torch_device = resolve_device(device)  # the training stages' rule for --device
     try:
         if resuming:
             model = _algo(config.algo).load(out / "last.zip", env=training, device=torch_device)
             model.load_replay_buffer(out / "replay.pkl")
+            _cut_at_checkpoint(model.replay_buffer)
             if draws is not None:  # at learn's first reset, after the seed SB3's load gives it
                 _restore_rngs(training, env, config, draws)
         else:
             model = _agent(config, training, out, torch_device)
-            if config.residual > 0:
+            if isinstance(agent_env, ResidualAction):
                 _start_residual(model, agent_env, config)
             else:
                 _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
@@ -117,8 +127,9 @@ def train_rl(
         if config.envs > 1:
             training.close()  # the worker processes
     model.save(out / "model.zip")
-    if config.residual > 0:  # the imitation start is the zero correction, on the path the agent drives
-        before = evaluate(agent_env, lambda _: np.zeros(len(ACTION_LOW), np.float32), evaluation)
+    if isinstance(agent_env, ResidualAction):  # the imitation start: the zero correction, the same path
+        zero = agent_env.zero()
+        before = evaluate(agent_env, lambda _: zero, evaluation)
     else:
         before = evaluate(env, lambda _: unscaled_action(*imitation.plan(env.observation)), evaluation)
     after = evaluate(agent_env, lambda obs: model.predict(obs, deterministic=True)[0], evaluation)
@@ -143,7 +154,9 @@ def _worker_env(init: Path, drive: DriveConfig, config: RlConfig) -> DriveEnv | 
 
 def _agent_env(env: DriveEnv, net: WaypointNet, config: RlConfig) -> DriveEnv | ResidualAction:
     """`env`, or where `config.residual` > 0 `env` driven by corrections of the waypoint network."""
-    return ResidualAction(env, imitation_action(net), config.residual) if config.residual > 0 else env
+    if config.residual == 0:
+        return env
+    return ResidualAction(env, imitation_action(net), config.residual, CORRECTED[config.residual_on])
 
 
 def _training_env(
@@ -191,6 +204,19 @@ def _recorded_draws(path: Path, config: RlConfig) -> list[dict[str, Any]] | None
     if len(states) != config.envs:
         raise RunError(f"{path} holds {len(states)} environments' draws; resume with --envs {len(states)}")
     return states
+
+
+def _check_agent(path: Path, config: RlConfig) -> None:
+    """Refuse in one line a resume whose --algo, --residual, --reward-scale or --n-steps differ from the
+    checkpoint's: its actor's output and its replay buffer's rewards mean what they were trained as."""
+    if not path.is_file():  # a checkpoint from before these options: the defaults
+        recorded: dict[str, Any] = {key: getattr(RlConfig(), key) for key in AGENT_KEYS}
+    else:
+        recorded = json.loads(path.read_text())
+    for key in AGENT_KEYS:
+        if recorded.get(key) != getattr(config, key):
+            flag = "--" + key.replace("_", "-")
+            raise RunError(f"{path.parent} was trained with {flag} {recorded.get(key)}; resume with the same")
 
 
 def _restore_rngs(training: Any, env: DriveEnv, config: RlConfig, states: list[dict[str, Any]]) -> None:
@@ -291,10 +317,10 @@ def _imitate(
     log.info("actor imitation loss %.4f on %d samples", loss.item(), len(x))
 
 
-def _start_residual(model: Any, env: DriveEnv | ResidualAction, config: RlConfig) -> None:
+def _start_residual(model: Any, env: ResidualAction, config: RlConfig) -> None:
     """A residual agent starts at a zero correction (the actor's last layer zeroed: tanh(0) = 0), so it
     begins as the imitation policy; the replay buffer's first transitions are that policy's drives."""
-    zero: Vector = np.zeros(len(ACTION_LOW), np.float32)
+    zero = env.zero()
     _drive(model, env, lambda: zero, config)
     for actor in (model.actor, model.actor_target):
         last = [m for m in actor.mu if isinstance(m, torch.nn.Linear)][-1]
@@ -325,11 +351,23 @@ def _drive(
 
 
 def _add(buffer: Any, rows: list[tuple[Vector, Vector, Vector, float, bool, dict[str, Any]]]) -> None:
-    """Transitions of one environment, added as one step of `len(rows)` environments."""
-    obs, nxt, action, reward, terminated, infos = zip(*rows, strict=True)
-    buffer.add(
-        np.stack(obs), np.stack(nxt), np.stack(action), np.array(reward), np.array(terminated), list(infos)
-    )
+    """Transitions of one environment, added as one step of `len(rows)` environments. Each is its own
+    one-step piece: the buffer's columns are environments, so consecutive steps of one drive spread over
+    them must not be chained into n-step returns; a transition that did not end its episode is stored
+    as ended by a time limit (n-step sampling stops there, its target bootstraps from its own next
+    observation), one that did is a real end."""
+    obs, nxt, action, reward, terminated, _ = zip(*rows, strict=True)
+    ended = [{"TimeLimit.truncated": not t} for t in terminated]
+    buffer.add(np.stack(obs), np.stack(nxt), np.stack(action), np.array(reward), np.ones(len(rows)), ended)
+
+
+def _cut_at_checkpoint(buffer: Any) -> None:
+    """A resumed run starts new episodes: the checkpoint's last transitions, whose episodes are not
+    continued, are marked ended by a time limit so no n-step return runs into the next episode."""
+    last = (buffer.pos - 1) % buffer.buffer_size
+    if buffer.full or buffer.pos > 0:
+        buffer.timeouts[last] = np.logical_or(buffer.timeouts[last], np.logical_not(buffer.dones[last]))
+        buffer.dones[last] = True
 
 
 @torch.no_grad()

@@ -164,6 +164,7 @@ def expected_defaults() -> dict[tuple[str, str], Any]:
         ("train rl", "algo"): rl.algo,
         ("train rl", "steps"): rl.steps,
         ("train rl", "residual"): rl.residual,
+        ("train rl", "residual_on"): rl.residual_on,
         ("train rl", "noise_sigma"): rl.noise_sigma,
         ("train rl", "reward_scale"): rl.reward_scale,
         ("train rl", "n_steps"): rl.n_steps,

@@ -69,6 +69,9 @@ def test_a_residual_agent_that_never_moved_drives_as_its_imitation_start(
     before, after = brief["before"], brief["after"]
     assert after["route_completion_mean"] == pytest.approx(before["route_completion_mean"], abs=1e-6)
     assert after["reward_mean"] == pytest.approx(before["reward_mean"], rel=1e-4)
+    changed = [a if a != "0.2" else "0.3" for a in args[:-1]]
+    refused = CliRunner().invoke(app, [*changed, "--resume"])
+    assert refused.exit_code == 1 and "was trained with --residual 0.2; resume with the same" in refused.output
 
 
 def test_train_rl_refuses_a_karnet_the_waypoints_were_not_trained_on(waypoints: Path, tmp_path: Path) -> None:

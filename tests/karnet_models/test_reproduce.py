@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -17,6 +19,7 @@ from karnet_models.experiment.profiles import QUICK, STANDARD, ExperimentConfig
 from karnet_models.experiment.report import _world_model
 from karnet_models.losses import Loss
 from karnet_models.training.config import TrainConfig
+from karnet_models.windows import StateForm
 from karnet_models.world_model import DETAIL_WEIGHTS
 
 MICRO_DATA = HighwayConfig(episodes=3, steps=40)
@@ -202,3 +205,33 @@ def test_a_dataset_without_test_windows_for_the_waypoint_heads_is_refused_before
     with pytest.raises(WindowError, match=r"\(test\): no window with driving targets .*\(waypoints=None\)"):
         run_experiment(config, out / "dataset", tmp_path / "o", runtime=Runtime(device="cpu"))
     assert not (tmp_path / "o" / "runs").exists()  # nothing trained
+
+
+def test_a_karnet_without_detail_weights_leaves_the_readout_out_instead_of_failing() -> None:
+    """A validation split with no window long enough gives no detail weights (reproduce catches the
+    WindowError): the world model's results then have no "detail", the rest is scored."""
+    from types import SimpleNamespace
+
+    from karnet_models.experiment.reproduce import world_model_results
+    from karnet_models.world_model import WindowScores
+
+    rng = np.random.default_rng(0)
+
+    def scores() -> WindowScores:
+        base = {b: rng.uniform(0.5, 1.0, (5, 2)) for b in ("copy_last", "latent_copy", "ae_ceiling")}
+        return WindowScores(
+            (1, 2), 0.05, rng.uniform(0.5, 1.0, (5, 2)), base, rng.uniform(0.5, 1.0, (5, 2, 5))
+        )
+
+    names = ("none", "late-ego", "early-ego")
+    fitted = [SimpleNamespace(seed=k, world={n: scores() for n in names}, detail=dict.fromkeys(names, (1.0, 0.0)))
+              for k in range(2)]  # fmt: skip
+    config = dataclasses.replace(MICRO, states=(StateForm.EGO,), compare_absolute=False)
+    found = world_model_results(fitted, config)  # type: ignore[arg-type]
+    assert found["detail"]["late-ego"]["weights_per_seed"] == [[1.0, 0.0], [1.0, 0.0]]
+    assert found["detail"]["none"]["horizon_1"]["msssim_mean"] == pytest.approx(
+        np.mean([s.world["none"].detail[:, 0, 4].mean() for s in fitted])  # w = 1 is the grid's last
+    )
+    fitted[1].detail["early-ego"] = None
+    found = world_model_results(fitted, config)  # type: ignore[arg-type]
+    assert "detail" not in found and found["early-ego"]["horizon_2"]["msssim_mean"] > 0.0

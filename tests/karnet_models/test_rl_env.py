@@ -11,6 +11,7 @@ import pytest
 from karnet_models.driving.policy import WaypointPolicy
 from karnet_models.experiment.closed_loop.environment import DriveConfig
 from karnet_models.experiment.closed_loop.rl_env import (
+    CORRECTED,
     DriveEnv,
     ResidualAction,
     RewardConfig,
@@ -59,6 +60,11 @@ def test_a_residual_action_drives_the_base_plus_its_bounded_correction(env: Driv
     np.testing.assert_allclose(info["driven_action"], [0.8, 0.1, 0.3, 1.0, -0.7], atol=1e-6)  # 1 clipped
     *_, info = residual.step(np.zeros(5, np.float32))
     np.testing.assert_array_equal(info["driven_action"], base)  # no correction: the base itself
+    speed = ResidualAction(env, lambda obs, command: base, 0.3, CORRECTED["speed"])
+    assert speed.action_space.shape == (1,) and speed.zero().shape == (1,)
+    speed.reset(seed=4)
+    *_, info = speed.step(np.ones(1, np.float32))  # the waypoints stay the base's
+    np.testing.assert_allclose(info["driven_action"], [0.5, -0.2, 0.0, 0.9, -0.7], atol=1e-6)
 
 
 def test_gymnasium_finds_nothing_wrong_with_the_environment(env: DriveEnv) -> None:

@@ -51,6 +51,9 @@ RL_STREAM = 0x726C  # "rl": the seeds of RL episodes, disjoint from evaluation a
 ACTION_LOW = np.array([0.0, -6.0, 0.0, -12.0, 0.0])
 ACTION_HIGH = np.array([15.0, 6.0, 30.0, 12.0, 15.0])
 
+# what a residual agent may correct (indices into the action): everything, or the target speed alone
+# (the waypoints, so the steering, stay the imitation network's)
+CORRECTED: dict[str, tuple[int, ...]] = {"all": (0, 1, 2, 3, 4), "speed": (4,)}
 TERMS = ("collision", "v_lon", "fast", "out", "steering", "lateral", "step")  # reward_terms' keys
 SUM_KEYS = tuple(f"sum_{name}" for name in TERMS)  # an episode's totals, in its last step's info
 Vector = npt.NDArray[np.float32]
@@ -276,12 +279,21 @@ class ResidualAction(gym.Wrapper[Vector, Vector, Vector, Vector]):
     """The agent's action as a correction of a base policy's (residual policy learning, Silver et al.
     2018): the action driven is clip(base(observation) + scale x correction) in [-1, 1], so a zero
     correction drives the base, and no correction moves an action by more than `scale`: the agent
-    explores and learns near the imitation policy instead of wherever a young critic points."""
+    explores and learns near the imitation policy instead of wherever a young critic points.
+    `components` (indices into the action, `CORRECTED`) are what the agent corrects, its own action
+    one entry each; the others are the base's."""
 
-    def __init__(self, env: DriveEnv, base: Base, scale: float) -> None:
+    def __init__(
+        self, env: DriveEnv, base: Base, scale: float, components: tuple[int, ...] = CORRECTED["all"]
+    ) -> None:
         super().__init__(env)
-        self.drive, self.base, self.scale = env, base, scale
+        self.drive, self.base, self.scale, self.components = env, base, scale, list(components)
+        self.action_space = spaces.Box(-1.0, 1.0, (len(components),), np.float32)
         self._last: Vector | None = None
+
+    def zero(self) -> Vector:
+        """The correction that drives the base itself."""
+        return np.zeros(len(self.components), np.float32)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -292,7 +304,8 @@ class ResidualAction(gym.Wrapper[Vector, Vector, Vector, Vector]):
     def step(self, action: Vector) -> tuple[Vector, float, bool, bool, dict[str, Any]]:
         if self._last is None:
             raise RuntimeError("call reset() before step()")
-        base = self.base(self._last, self.drive.observation.command)
-        driven = np.clip(base + self.scale * np.asarray(action, np.float32), -1.0, 1.0)
+        driven = self.base(self._last, self.drive.observation.command).copy()
+        driven[self.components] += self.scale * np.asarray(action, np.float32)
+        driven = np.clip(driven, -1.0, 1.0)
         self._last, reward, terminated, truncated, info = self.drive.step(driven.astype(np.float32))
         return self._last, reward, terminated, truncated, info | {"driven_action": driven}
