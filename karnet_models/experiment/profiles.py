@@ -201,6 +201,8 @@ class RlConfig:
             )
         if self.residual_on not in ("all", "speed"):
             raise ConfigError(f"--residual-on must be all or speed, got {self.residual_on!r}")
+        if self.residual == 0.0 and self.residual_on != "all":
+            raise ConfigError("--residual-on needs a --residual above 0 (the agent's correction's bound)")
         if not 0.0 <= self.residual <= 2.0:
             raise ConfigError(
                 f"--residual must be in [0, 2] (the [-1, 1] action's units), got {self.residual}"

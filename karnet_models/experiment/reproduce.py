@@ -467,8 +467,8 @@ def waypoint_results(
 
 
 COMPARED_HORIZON = 10  # frames (0.5 s at 20 Hz): where the world model's modes are compared
-# validation windows the detail weights are fitted on: five weights a horizon need few (results/standard's
-# 400 chose the same weights in every seed and mode but one)
+# validation windows the detail weights are fitted on: five weights a horizon need few (on
+# results/standard, 100 and 400 windows chose the same weights but four, and the means moved < 0.001)
 DETAIL_FIT_WINDOWS = 100
 
 

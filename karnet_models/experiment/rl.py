@@ -100,9 +100,6 @@ def train_rl(
     draws = _recorded_draws(out / ENV_RNG_FILE, config) if resuming else None  # before any worker starts
     if resuming:
         _check_agent(out / AGENT_FILE, config)
-    else:
-        agent = {key: getattr(config, key) for key in AGENT_KEYS}
-        write_text_atomically(out / AGENT_FILE, json.dumps(agent, sort_keys=True) + "\n")
     training = _training_env(config, agent_env, init, drive, out / "monitor.csv", resume=resume)
     torch_device = resolve_device(device)  # the training stages' rule for --device
     try:
@@ -206,10 +203,15 @@ def _recorded_draws(path: Path, config: RlConfig) -> list[dict[str, Any]] | None
     return states
 
 
+def _agent_json(config: RlConfig) -> str:
+    return json.dumps({key: getattr(config, key) for key in AGENT_KEYS}, sort_keys=True) + "\n"
+
+
 def _check_agent(path: Path, config: RlConfig) -> None:
-    """Refuse in one line a resume whose --algo, --residual, --reward-scale or --n-steps differ from the
-    checkpoint's: its actor's output and its replay buffer's rewards mean what they were trained as."""
-    if not path.is_file():  # a checkpoint from before these options: the defaults
+    """Refuse in one line a resume whose --algo, --residual, --residual-on, --reward-scale or --n-steps
+    differ from the checkpoint's: its actor's output and its replay buffer's rewards mean what they were
+    trained as. agent.json is written with every checkpoint, so it always describes last.zip."""
+    if not path.is_file():  # a checkpoint from before agent.json, made when these options were defaults
         recorded: dict[str, Any] = {key: getattr(RlConfig(), key) for key in AGENT_KEYS}
     else:
         recorded = json.loads(path.read_text())
@@ -407,6 +409,7 @@ def _callbacks(
                 model.save(out / "last.zip")
                 model.save_replay_buffer(out / "replay.pkl")
                 write_text_atomically(out / ENV_RNG_FILE, json.dumps(rngs()) + "\n")
+                write_text_atomically(out / AGENT_FILE, _agent_json(config))  # beside the checkpoint
             if progress is not None:
                 progress(done, config.steps)
             return True

@@ -71,7 +71,15 @@ def test_a_residual_agent_that_never_moved_drives_as_its_imitation_start(
     assert after["reward_mean"] == pytest.approx(before["reward_mean"], rel=1e-4)
     changed = [a if a != "0.2" else "0.3" for a in args[:-1]]
     refused = CliRunner().invoke(app, [*changed, "--resume"])
-    assert refused.exit_code == 1 and "was trained with --residual 0.2; resume with the same" in refused.output
+    assert (
+        refused.exit_code == 1 and "was trained with --residual 0.2; resume with the same" in refused.output
+    )
+
+
+def test_train_rl_refuses_a_residual_target_without_a_residual(waypoints: Path, tmp_path: Path) -> None:
+    args = ["train", "rl", "--init", str(waypoints), "--out", str(tmp_path / "o"), "--residual-on", "speed"]
+    result = CliRunner().invoke(app, [*args, *SHORT])
+    assert result.exit_code == 1 and "--residual-on needs a --residual above 0" in result.output
 
 
 def test_train_rl_refuses_a_karnet_the_waypoints_were_not_trained_on(waypoints: Path, tmp_path: Path) -> None:
