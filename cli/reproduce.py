@@ -85,7 +85,8 @@ def reproduce(
         "--workers",
         "-j",
         min=1,
-        help="Processes for the dataset build and the closed-loop episodes; the same numbers for any count.",
+        help="Processes for the dataset build, the training stages (side by side where they do not need "
+        "each other) and the closed-loop episodes; the same numbers for any count.",
         show_default="the cores available",
     ),
     drive: bool = typer.Option(
@@ -191,7 +192,7 @@ def reproduce(
             )
             results["data"] = to_dict(data_config)
         else:
-            results = _fusion_table(profile, seeds, data, out, runtime, notify, progress)
+            results = _fusion_table(profile, seeds, data, out, runtime, notify, progress, workers)
             results["experiment"]["data"] = to_dict(data_config)  # the whole recipe, data and training
     results |= {"profile": profile, "threads": threads, "wall_time_s": round(time.perf_counter() - start, 1)}
     _report(results, out, drive)
@@ -205,6 +206,7 @@ def _fusion_table(
     runtime: Runtime,
     notify: Notify,
     progress: StageBars,
+    workers: int,  # processes training the stages side by side
 ) -> dict[str, Any]:
     """The fusion comparison of the profile (experiment.reproduce)."""
     from karnet_models.experiment.profiles import PROFILES
@@ -213,7 +215,9 @@ def _fusion_table(
     config = PROFILES[profile]
     if seeds is not None:
         config = dataclasses.replace(config, seeds=seeds)
-    return run_experiment(config, data, out, runtime=runtime, notify=notify, progress=progress)
+    return run_experiment(
+        config, data, out, runtime=runtime, notify=notify, progress=progress, workers=workers
+    )
 
 
 def _drive_table(

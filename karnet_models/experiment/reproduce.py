@@ -17,6 +17,8 @@ import dataclasses
 import logging
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +31,7 @@ from karnet_models.autoencoder import Autoencoder
 from karnet_models.classifier import ClassifierInput
 from karnet_models.errors import WindowError
 from karnet_models.evaluate import evaluate_classifier
+from karnet_models.experiment.jobs import Job, run_jobs
 from karnet_models.experiment.profiles import PAPER, QUICK, STANDARD, ExperimentConfig
 from karnet_models.experiment.stats import (
     PAIRS,
@@ -82,81 +85,49 @@ def horizon_key(ahead_s: float) -> str:
     return f"{ahead_s:g}"
 
 
-class _Seed:
-    """The runs of one seed, in OUT/runs/seed-N/<run>."""
+@dataclass(frozen=True)
+class _Stages:
+    """The stages of one seed, each training one run in OUT/runs/seed-N/<run> and scoring it on the
+    test split. They are `jobs` (run in worker processes): each returns plain data, and takes the
+    runs it builds on by their folders."""
 
-    def __init__(
-        self,
-        seed: int,
-        config: ExperimentConfig,
-        data: Path,
-        runs: Path,
-        runtime: Runtime,
-        progress: Progress,
-    ) -> None:
-        self.seed, self.config, self.data, self.runs = seed, config, data, runs
-        self.runtime, self.progress = runtime, progress
-        # per label horizon: each model's test predictions, the true classes, the majority-class row
-        self.predictions: dict[str, dict[str, list[int]]] = {}
-        self.true: dict[str, list[int]] = {}
-        self.majority: dict[str, dict[str, Any]] = {}
-        self.learning_free: dict[str, dict[str, Any]] = {}  # evaluate's baselines of each horizon
-        self.mean_frame: torch.Tensor | None = None  # the mean train frame, the MS-SSIM floor
-        self.ae_model: Autoencoder | None = None  # the pre-trained autoencoder: the baselines' decoder
-        self.world: dict[str, WindowScores] = {}  # each KARNet's open-loop scores at the horizons
-        # each KARNet's detail weights, fitted on validation (None: no validation window long enough)
-        self.detail: dict[str, tuple[float, ...] | None] = {}
-        self.waypoint_errors: dict[str, np.ndarray] = {}  # each waypoint head's test L1 per window
+    seed: int
+    config: ExperimentConfig
+    data: Path
+    runs: Path
+    runtime: Runtime
+    mean_frame: torch.Tensor  # the mean train frame, the MS-SSIM floor
 
     def _train(self, config: TrainConfig) -> TrainConfig:
         return with_seed(config, self.seed)
 
-    def classify(self, name: str, ahead_s: float, **options: Any) -> dict[str, Any]:
-        """Train classifier-<name> (for the action `ahead_s` later), score it on the test split, keep its
-        per-window predictions."""
-        key = horizon_key(ahead_s)
-        run = self.runs / (f"classifier-{name}" if ahead_s == 0 else f"classifier-{name}-ahead{key}s")
-        train_classifier(
-            self.data, run, train=self._train(self.config.classifier), class_weights=self.config.class_weights,
-            label_ahead_s=ahead_s, runtime=self.runtime,
-            on_progress=self.progress(f"seed {self.seed} classifier {name}" + (f" +{key} s" if ahead_s else "")),
-            **options,
-        )  # fmt: skip
-        report = evaluate_classifier(
-            run, self.data, split="test", batch_size=self.config.eval_batch_size, runtime=self.runtime
-        )
-        self.predictions.setdefault(key, {})[name] = report["predicted"]
-        self.true[key], self.majority[key] = report["true"], report["majority_class"]
-        self.learning_free[key] = report["baselines"]
-        return _scores(report)
-
-    def autoencoder(self) -> tuple[Path, dict[str, float]]:
-        run = self.runs / "ae"
+    def autoencoder(self, on_progress: ProgressFn | None) -> dict[str, float]:
         train_autoencoder(
-            self.data, run, train=self._train(self.config.ae), model=self.config.autoencoder,
-            runtime=self.runtime, on_progress=self.progress(f"seed {self.seed} ae"),
+            self.data, self.runs / "ae", train=self._train(self.config.ae), model=self.config.autoencoder,
+            runtime=self.runtime, on_progress=on_progress,
         )  # fmt: skip
-        model = Autoencoder(self.config.autoencoder)
-        load_weights(model, load_checkpoint(run, BEST_CHECKPOINT), run)
-        model.to(resolve_device(self.runtime.device))
-        self.ae_model = model
         quality = autoencoder_quality(
-            model, self.data, "test", max_frames=self.config.quality_windows, mean_frame=self.mean_frame
-        )
-        return run, {
+            self.ae_model(), self.data, "test", max_frames=self.config.quality_windows, mean_frame=self.mean_frame
+        )  # fmt: skip
+        return {
             "msssim": float(quality["msssim_mean"]),
             "mean_frame_msssim": float(quality["mean_frame_msssim"]),
         }
 
+    def ae_model(self) -> Autoencoder:
+        """The pre-trained autoencoder (best.pt): the baselines' decoder."""
+        model = Autoencoder(self.config.autoencoder)
+        load_weights(model, load_checkpoint(self.runs / "ae", BEST_CHECKPOINT), self.runs / "ae")
+        return model.to(resolve_device(self.runtime.device))
+
     def karnet(
-        self, ae: Path, fusion: Fusion, state: StateForm, predict: Predict = Predict.CHANGE
-    ) -> tuple[Path, dict[str, float]]:
+        self, fusion: Fusion, state: StateForm, predict: Predict, on_progress: ProgressFn | None
+    ) -> _World:
         name = world_name(fusion, state, predict)
         run = self.runs / f"karnet-{name}"
         train_karnet(
-            self.data, run, ae=ae, fusion=fusion, state=state, predict=predict,
-            train=self._train(self.config.karnet), runtime=self.runtime,
-            on_progress=self.progress(f"seed {self.seed} karnet {name}"),
+            self.data, run, ae=self.runs / "ae", fusion=fusion, state=state, predict=predict,
+            train=self._train(self.config.karnet), runtime=self.runtime, on_progress=on_progress,
         )  # fmt: skip
         config = read_run_config(run, expect=Stage.KARNET, flag="--karnet")
         model = KARNet(config.model_of(KARNetConfig))
@@ -167,122 +138,258 @@ class _Seed:
             max_windows=self.config.quality_windows, mean_frame=self.mean_frame,
         )  # fmt: skip
         keys = ("msssim_mean", "copy_last_msssim", "mean_frame_msssim")
-        self._world_model(name, model, config.data.normaliser, run)
-        return run, {("msssim" if k == "msssim_mean" else k): float(quality[k]) for k in keys}
+        return _World(
+            {("msssim" if k == "msssim_mean" else k): float(quality[k]) for k in keys},
+            *self._world_model(model, config.data.normaliser, run),
+        )
 
-    def _world_model(self, name: str, model: KARNet, normaliser: Normaliser, run: Path) -> None:
-        """The KARNet rolled open loop at the horizons, its pictures drawn for seed 0."""
+    def _world_model(
+        self, model: KARNet, normaliser: Normaliser, run: Path
+    ) -> tuple[WindowScores, tuple[float, ...] | None]:
+        """The KARNet rolled open loop at the horizons, and its detail weights fitted on validation (None:
+        no validation window long enough); its pictures drawn for seed 0."""
         dataset = open_dataset(self.data)
-        fill = float(self.mean_frame.mean()) if self.mean_frame is not None else 0.5
+        fill = float(self.mean_frame.mean())
+        autoencoder = self.ae_model()
 
         def scores_on(split: str, windows: int | None, baselines: bool = True) -> WindowScores:
             return horizon_scores(
-                model, dataset, split, normaliser=normaliser, autoencoder=self.ae_model,
+                model, dataset, split, normaliser=normaliser, autoencoder=autoencoder,
                 horizons=self.config.horizons, max_windows=windows, fill=fill, baselines=baselines,
             )  # fmt: skip
 
-        self.world[name] = scores_on("test", self.config.world_model_windows)
+        scores = scores_on("test", self.config.world_model_windows)
         try:  # the weights from the model's series alone, on at most DETAIL_FIT_WINDOWS windows
             fit = _at_most(self.config.world_model_windows, DETAIL_FIT_WINDOWS)
-            self.detail[name] = scores_on(DETAIL_FIT_SPLIT, fit, baselines=False).detail_weights()
+            detail = scores_on(DETAIL_FIT_SPLIT, fit, baselines=False).detail_weights()
         except WindowError:  # reported without the detail readout, not failed
-            self.detail[name] = None
+            detail = None
         if self.seed == 0:
             horizon_strip(
                 model, dataset, run / WORLD_PICTURE, normaliser=normaliser, horizons=self.config.horizons
             )
+        return scores, detail
 
-    def run(self, notify: Notify) -> dict[str, Any]:
-        """Every model of the seed: the world models once, then per label horizon the classifiers and
-        baselines; test scores per horizon, state form and fusion mode, and per baseline."""
-        notify(f"seed {self.seed}: autoencoder")
-        self.mean_frame = mean_train_frame(self.data, self.config.autoencoder.image_size)
-        ae, ae_quality = self.autoencoder()
-        karnets: dict[tuple[str, str], tuple[Path, dict[str, float]]] = {}
+    def classify(
+        self, name: str, ahead_s: float, options: dict[str, Any], on_progress: ProgressFn | None
+    ) -> dict[str, Any]:
+        """Train classifier-<name> (for the action `ahead_s` later) and score it on the test split: its
+        scores, its per-window predictions, the true classes and evaluate's baselines."""
+        train_classifier(
+            self.data, self.runs / classifier_run(name, ahead_s), train=self._train(self.config.classifier),
+            class_weights=self.config.class_weights, label_ahead_s=ahead_s, runtime=self.runtime,
+            on_progress=on_progress, **options,
+        )  # fmt: skip
+        report = evaluate_classifier(
+            self.runs / classifier_run(name, ahead_s), self.data, split="test",
+            batch_size=self.config.eval_batch_size, runtime=self.runtime,
+        )  # fmt: skip
+        return {"scores": _scores(report)} | {
+            k: report[k] for k in ("predicted", "true", "majority_class", "baselines")
+        }
+
+    def waypoint_head(
+        self, name: str, source: dict[str, Any], on_progress: ProgressFn | None
+    ) -> tuple[dict[str, float], np.ndarray]:
+        """The waypoint network on `source`: {val_l1, test_l1} and the test split's per-window L1."""
+        assert self.config.waypoints is not None
+        run = self.runs / f"waypoints-{name}"
+        fit = train_waypoints(
+            self.data, run, train=self._train(self.config.waypoints), device=self.runtime.device,
+            on_progress=on_progress, **source,
+        )  # fmt: skip
+        errors = window_errors(run, self.data, "test")  # checked non-empty at the start
+        return {"val_l1": float(fit.best_loss), "test_l1": float(errors.mean())}, errors
+
+
+@dataclass(frozen=True)
+class _World:
+    """A KARNet's stage: its test quality, its open-loop scores at the horizons, its detail weights."""
+
+    quality: dict[str, float]
+    scores: WindowScores
+    detail: tuple[float, ...] | None
+
+
+def classifier_run(name: str, ahead_s: float) -> str:
+    return f"classifier-{name}" if ahead_s == 0 else f"classifier-{name}-ahead{horizon_key(ahead_s)}s"
+
+
+class _Seed:
+    """The runs of one seed: its stages as jobs (`jobs`), then their results read in one order (`collect`)."""
+
+    def __init__(self, stages: _Stages) -> None:
+        self.stages, self.seed, self.config = stages, stages.seed, stages.config
+        # per label horizon: each model's test predictions, the true classes, the majority-class row
+        self.predictions: dict[str, dict[str, list[int]]] = {}
+        self.true: dict[str, list[int]] = {}
+        self.majority: dict[str, dict[str, Any]] = {}
+        self.learning_free: dict[str, dict[str, Any]] = {}  # evaluate's baselines of each horizon
+        self.world: dict[str, WindowScores] = {}  # each KARNet's open-loop scores at the horizons
+        # each KARNet's detail weights, fitted on validation (None: no validation window long enough)
+        self.detail: dict[str, tuple[float, ...] | None] = {}
+        self.waypoint_errors: dict[str, np.ndarray] = {}  # each waypoint head's test L1 per window
+
+    def key(self, run: str) -> str:
+        return f"seed-{self.seed}/{run}"
+
+    def karnets(self) -> list[tuple[Fusion, StateForm, Predict]]:
+        """KARNet per state form and fusion mode (images only once: it reads no state), then the paper's
+        absolute prediction (images only) where compared."""
+        states = self.config.states
+        out = [
+            (f, s, Predict.CHANGE) for s in states for f in FUSIONS if f is not Fusion.NONE or s == states[0]
+        ]
+        return out + ([(Fusion.NONE, states[0], Predict.ABSOLUTE)] if self.config.compare_absolute else [])
+
+    def classifiers(self) -> list[tuple[str, dict[str, Any], str]]:
+        """(name, training options, what is told) of each classifier of a label horizon, in the results' order."""
+        out: list[tuple[str, dict[str, Any], str]] = []
         for state in self.config.states:
             for fusion in FUSIONS:
-                if fusion is Fusion.NONE and karnets:
-                    continue  # images only: the same run for every state form
-                notify(f"seed {self.seed}: KARNet fusion {fusion} ({state} state)")
-                karnets[(str(state), str(fusion))] = self.karnet(ae, fusion, state)
-        if self.config.compare_absolute:  # the paper's form of the prediction, images only, beside it
-            notify(f"seed {self.seed}: KARNet fusion none, the paper's absolute prediction")
-            self.karnet(ae, Fusion.NONE, self.config.states[0], Predict.ABSOLUTE)
-        horizons = {
-            horizon_key(ahead): self._classifiers(ae, karnets, ahead, notify)
-            for ahead in self.config.label_ahead_s
-        }
+                if fusion is Fusion.NONE and state != self.config.states[0]:
+                    continue  # reads no state: the first form's
+                name = world_name(fusion, state)
+                karnet = {"karnet": self.stages.runs / f"karnet-{name}", "input": ClassifierInput.KARNET}
+                out.append((name, karnet, f"classifier on KARNet {name}"))
+            ekf = {"karnet": None, "input": ClassifierInput.EKF, "state": state}
+            out.append((f"{STATE_ONLY}_{state}", ekf, f"baseline EKF states alone ({state})"))
+        latent = {"karnet": None, "ae": self.stages.runs / "ae", "input": ClassifierInput.LATENT}
+        return [*out, ("latent_only", latent, "baseline autoencoder latent alone")]
+
+    def waypoint_heads(self) -> list[tuple[str, dict[str, Any], tuple[str, ...]]]:
+        """(name, source, the runs it needs) of the waypoint network on the window's states alone (per
+        form) and on every KARNet, a fused head's state branch starting as the states-alone run."""
+        out: list[tuple[str, dict[str, Any], tuple[str, ...]]] = []
+        for state in self.config.states:
+            alone = f"{STATE_ONLY}_{state}"
+            out.append((alone, {"karnet": None, "state": state}, ()))
+            for fusion in FUSIONS:
+                name = world_name(fusion, state)
+                if fusion is Fusion.NONE and state != self.config.states[0]:
+                    continue  # images only: one run for every form
+                fused = fusion is not Fusion.NONE
+                source = {"karnet": self.stages.runs / f"karnet-{name}", "states": None}
+                if fused:
+                    source["states"] = self.stages.runs / f"waypoints-{alone}"
+                needs = (f"karnet-{name}",) + ((f"waypoints-{alone}",) if fused else ())
+                out.append((name, source, needs))
+        return out
+
+    def jobs(self) -> list[Job]:
+        """Every stage of the seed; those that need nothing first (the autoencoder, the states-alone heads)."""
+        s, seed = self.stages, self.seed
+        ae = self.key("ae")
+        jobs = [Job(ae, f"seed {seed} ae", s.autoencoder, say=f"seed {seed}: autoencoder")]
+        for name, options, said in self.classifiers():
+            if options["input"] is ClassifierInput.EKF:
+                jobs += self._classifier_jobs(name, options, said, needs=())
+        if self.config.waypoints is not None:
+            for name, source, needs in self.waypoint_heads():
+                if not needs:
+                    jobs.append(self._waypoint_job(name, source, needs))
+        for fusion, state, predict in self.karnets():
+            name = world_name(fusion, state, predict)
+            said = (
+                f"KARNet fusion none, the paper's {predict} prediction"
+                if predict is not Predict.CHANGE
+                else f"KARNet fusion {fusion} ({state} state)"
+            )
+            work = partial(s.karnet, fusion, state, predict)
+            jobs.append(
+                Job(
+                    self.key(f"karnet-{name}"),
+                    f"seed {seed} karnet {name}",
+                    work,
+                    (ae,),
+                    f"seed {seed}: {said}",
+                )
+            )
+        for name, options, said in self.classifiers():
+            if options["input"] is not ClassifierInput.EKF:
+                needs = (f"karnet-{name}",) if options["input"] is ClassifierInput.KARNET else ("ae",)
+                jobs += self._classifier_jobs(name, options, said, needs)
+        if self.config.waypoints is not None:
+            jobs += [self._waypoint_job(*head) for head in self.waypoint_heads() if head[2]]
+        return jobs
+
+    def _classifier_jobs(
+        self, name: str, options: dict[str, Any], said: str, needs: tuple[str, ...]
+    ) -> list[Job]:
+        jobs = []
+        for ahead in self.config.label_ahead_s:
+            key = horizon_key(ahead)
+            when = f" (the action {key} s ahead)" if ahead else ""
+            label = f"seed {self.seed} classifier {name}" + (f" +{key} s" if ahead else "")
+            work = partial(self.stages.classify, name, ahead, options)
+            needs_keys = tuple(self.key(n) for n in needs)
+            jobs.append(
+                Job(
+                    self.key(classifier_run(name, ahead)),
+                    label,
+                    work,
+                    needs_keys,
+                    f"seed {self.seed}: {said}{when}",
+                )
+            )
+        return jobs
+
+    def _waypoint_job(self, name: str, source: dict[str, Any], needs: tuple[str, ...]) -> Job:
+        said = (
+            f"waypoints on the EKF states alone ({source['state']})"
+            if not needs
+            else f"waypoints on KARNet {name}"
+        )
+        work = partial(self.stages.waypoint_head, name, source)
+        return Job(
+            self.key(f"waypoints-{name}"), f"seed {self.seed} waypoints {name}", work,
+            tuple(self.key(n) for n in needs), f"seed {self.seed}: {said}",
+        )  # fmt: skip
+
+    def collect(self, done: dict[str, Any]) -> dict[str, Any]:
+        """The seed's results from its jobs': test scores per label horizon, state form and fusion mode,
+        per baseline; the world models at the horizons; the waypoint heads."""
+        quality: dict[tuple[str, str], dict[str, float]] = {}
+        for fusion, state, predict in self.karnets():
+            name = world_name(fusion, state, predict)
+            world: _World = done[self.key(f"karnet-{name}")]
+            self.world[name], self.detail[name] = world.scores, world.detail
+            if predict is Predict.CHANGE:
+                quality[(str(state), str(fusion))] = world.quality
+        horizons = {horizon_key(a): self._classifiers(done, quality, a) for a in self.config.label_ahead_s}
         first = horizons[horizon_key(self.config.label_ahead_s[0])]
-        world = {name: scores.summary(self.detail[name]) for name, scores in self.world.items()}
-        waypoints = self.waypoints(karnets, notify) if self.config.waypoints is not None else {}
+        world_summary = {name: scores.summary(self.detail[name]) for name, scores in self.world.items()}
+        waypoints = {}
+        if self.config.waypoints is not None:
+            for name, _, _ in self.waypoint_heads():
+                waypoints[name], self.waypoint_errors[name] = done[self.key(f"waypoints-{name}")]
         return {
-            **first, "autoencoder": ae_quality, "label_ahead": horizons, "world_model": world,
+            **first, "autoencoder": done[self.key("ae")], "label_ahead": horizons, "world_model": world_summary,
             "waypoints": waypoints,
         }  # fmt: skip
 
-    def waypoints(
-        self, karnets: dict[tuple[str, str], tuple[Path, dict[str, float]]], notify: Notify
-    ) -> dict[str, dict[str, float]]:
-        """The waypoint network on the window's states alone (per form) and on every KARNet, a fused
-        head's state branch starting as the states-alone run: {name: {val_l1, test_l1}}; the test split's
-        per-window L1 kept for the paired intervals."""
-        assert self.config.waypoints is not None
-        train, out = self._train(self.config.waypoints), {}
-        for state in self.config.states:
-            alone = f"{STATE_ONLY}_{state}"
-            notify(f"seed {self.seed}: waypoints on the EKF states alone ({state})")
-            out[alone] = self._waypoint_head(alone, train, karnet=None, state=state)
-            for fusion in FUSIONS:
-                name = world_name(fusion, state)
-                if name in out:
-                    continue  # images only: one run for every form
-                notify(f"seed {self.seed}: waypoints on KARNet {name}")
-                fused = fusion is not Fusion.NONE
-                karnet = karnets[(str(state), str(fusion))][0]
-                states = self.runs / f"waypoints-{alone}" if fused else None
-                out[name] = self._waypoint_head(name, train, karnet=karnet, states=states)
-        return out
-
-    def _waypoint_head(self, name: str, train: TrainConfig, **source: Any) -> dict[str, float]:
-        run = self.runs / f"waypoints-{name}"
-        fit = train_waypoints(
-            self.data, run, train=train, device=self.runtime.device,
-            on_progress=self.progress(f"seed {self.seed} waypoints {name}"), **source,
-        )  # fmt: skip
-        self.waypoint_errors[name] = window_errors(run, self.data, "test")  # checked non-empty at the start
-        return {"val_l1": float(fit.best_loss), "test_l1": float(self.waypoint_errors[name].mean())}
-
     def _classifiers(
-        self,
-        ae: Path,
-        karnets: dict[tuple[str, str], tuple[Path, dict[str, float]]],
-        ahead: float,
-        notify: Notify,
+        self, done: dict[str, Any], quality: dict[tuple[str, str], dict[str, float]], ahead: float
     ) -> dict[str, Any]:
         """The classifier of every KARNet and the baselines, for the action `ahead` seconds later."""
-        when = f" (the action {horizon_key(ahead)} s ahead)" if ahead else ""
-        results: dict[str, Any] = {"fusion_by_state": {}, "baselines": {}}
-        for state in self.config.states:
-            by_mode = results["fusion_by_state"].setdefault(str(state), {})
-            for fusion in FUSIONS:
-                if fusion is Fusion.NONE and str(state) != str(self.config.states[0]):  # reads no state
-                    by_mode[str(fusion)] = results["fusion_by_state"][str(self.config.states[0])][str(fusion)]
-                    continue
-                run, quality = karnets[(str(state), str(fusion))]
-                name = str(fusion) if fusion is Fusion.NONE else f"{fusion}-{state}"
-                notify(f"seed {self.seed}: classifier on KARNet {name}{when}")
-                by_mode[str(fusion)] = (
-                    self.classify(name, ahead, karnet=run, input=ClassifierInput.KARNET) | quality
-                )
-            notify(f"seed {self.seed}: baseline EKF states alone ({state}){when}")
-            results["baselines"][f"ekf_only_{state}"] = self.classify(
-                f"ekf_only_{state}", ahead, karnet=None, input=ClassifierInput.EKF, state=state
-            )
-        notify(f"seed {self.seed}: baseline autoencoder latent alone{when}")
-        results["baselines"]["latent_only"] = self.classify(
-            "latent_only", ahead, karnet=None, ae=ae, input=ClassifierInput.LATENT
-        )
         key = horizon_key(ahead)
+        results: dict[str, Any] = {"fusion_by_state": {}, "baselines": {}}
+        for name, options, _ in self.classifiers():
+            report = done[self.key(classifier_run(name, ahead))]
+            self.predictions.setdefault(key, {})[name] = report["predicted"]
+            self.true[key], self.majority[key] = report["true"], report["majority_class"]
+            self.learning_free[key] = report["baselines"]
+            if options["input"] is ClassifierInput.KARNET:
+                fusion, _, state = name.partition("-")
+                state = state or str(self.config.states[0])
+                results["fusion_by_state"].setdefault(state, {})[fusion] = (
+                    report["scores"] | quality[(state, fusion)]
+                )
+            else:
+                results["baselines"][name] = report["scores"]
+        for state in map(str, self.config.states[1:]):  # images only reads no state: the first form's
+            none = results["fusion_by_state"][str(self.config.states[0])][str(Fusion.NONE)]
+            results["fusion_by_state"][state] = {str(Fusion.NONE): none, **results["fusion_by_state"][state]}
         results["baselines"]["majority_class"] = {m: self.majority[key][m] for m in METRICS}
         for name, scores in self.learning_free[key].items():  # previous_action, state_rule
             results["baselines"][name] = {m: scores[m] for m in METRICS}
@@ -368,8 +475,10 @@ def run_experiment(
     runtime: Runtime,
     notify: Notify | None = None,
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """Train and score every model of every seed on the dataset `data` into OUT/runs; results.json's data.
+    """Train and score every model of every seed on the dataset `data` into OUT/runs, the stages on up to
+    `workers` processes (`jobs`: the same results for any count); results.json's data.
 
     The top-level scores are those of the first label horizon (0 s: the paper's task); every horizon's
     are under `label_ahead.<seconds>`."""
@@ -378,12 +487,14 @@ def run_experiment(
     ds = open_dataset(data)  # a DatasetError names the folder before any training starts
     if config.waypoints is not None:
         _require_waypoint_windows(ds, config.waypoints.window)
-    seeds, per_seed = [], []
+    mean_frame = mean_train_frame(data, config.autoencoder.image_size)
+    seeds = []
     for seed in range(config.seeds):
         runs = out / "runs" / f"seed-{seed}"
         shutil.rmtree(runs, ignore_errors=True)  # a rerun trains afresh: same arguments, same numbers
-        seeds.append(_Seed(seed, config, data, runs, runtime, bars))
-        per_seed.append(seeds[-1].run(say))
+        seeds.append(_Seed(_Stages(seed, config, data, runs, runtime, mean_frame)))
+    done = run_jobs([job for s in seeds for job in s.jobs()], workers, say, bars, preload=(__name__,))
+    per_seed = [s.collect(done) for s in seeds]
     default = str(config.states[0])
     horizons = {
         horizon_key(a): _horizon(per_seed, seeds, config, horizon_key(a)) for a in config.label_ahead_s

@@ -46,7 +46,8 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(profiles.PROFILES, "quick", MICRO)
         patch.setattr(recipes, "highway_recipe", lambda profile: MICRO_DATA)
-        result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
+        args = ["reproduce", "--out", str(out), "--quick", "--device", "cpu", "--workers", "2"]
+        result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     return out, result.stdout
 
@@ -162,16 +163,29 @@ def test_every_picture_the_report_links_exists(quick_run: tuple[Path, str]) -> N
         assert f"figures/curves-{stage}.png" in links
 
 
-def test_a_rerun_reuses_the_dataset_and_gives_the_same_numbers(quick_run: tuple[Path, str]) -> None:
+def test_a_rerun_on_one_worker_reuses_the_dataset_and_gives_the_same_numbers(
+    quick_run: tuple[Path, str],
+) -> None:
+    """The first run trained its stages side by side on two processes (`jobs`), this one in order here."""
     out, _ = quick_run
     first = json.loads((out / "results.json").read_text())
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(profiles.PROFILES, "quick", MICRO)
         patch.setattr(recipes, "highway_recipe", lambda profile: MICRO_DATA)
-        result = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick", "--device", "cpu"])
+        args = ["reproduce", "--out", str(out), "--quick", "--device", "cpu", "--workers", "1"]
+        result = CliRunner().invoke(app, args)
     assert result.exit_code == 0 and "reusing the dataset" in result.output
     second = json.loads((out / "results.json").read_text())
-    for key in ("fusion_by_state", "baselines", "autoencoder", "comparison", "label_ahead"):
+    keys = (
+        "fusion_by_state",
+        "baselines",
+        "autoencoder",
+        "comparison",
+        "label_ahead",
+        "world_model",
+        "per_seed",
+    )
+    for key in keys:
         assert second[key] == first[key], key
 
 

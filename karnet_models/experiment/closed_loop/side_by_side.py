@@ -46,7 +46,7 @@ def run_side_by_side(
     lifeline = Lifeline(context)
     pool = ProcessPoolExecutor(
         min(workers, len(args)), mp_context=context, initializer=_start,
-        initargs=(policy, _torch_threads(), lifeline.read),
+        initargs=(policy, torch_threads(), lifeline.read),
     )  # fmt: skip
     finished = False
     try:
@@ -62,7 +62,7 @@ def run_side_by_side(
         lifeline.close()
 
 
-def _torch_threads() -> int | None:
+def torch_threads() -> int | None:
     """The caller's torch thread count; None where it never imported torch (a policy without a model)."""
     torch = sys.modules.get("torch")
     return None if torch is None else int(torch.get_num_threads())
