@@ -610,6 +610,7 @@ def world_model_results(seeds: list[_Seed], config: ExperimentConfig) -> dict[st
             _world_pairs([n for n in names if n == "none" or n.endswith(f"-{state}")], list(sample.baselines))
             + ([("none", "none-absolute")] if "none-absolute" in names else []),
             resamples=config.bootstrap,
+            block=_world_block(config),
         )
         for state in config.states
     }
@@ -642,10 +643,17 @@ def _detail_results(seeds: list[_Seed], names: list[str], config: ExperimentConf
             {k: v[:, :, i] for k, v in (series | baselines).items()},
             [(name, b) for name in names for b in baselines],
             resamples=config.bootstrap,
+            block=_world_block(config),
         )
         for h, i in compared.items()
     }
     return out
+
+
+def _world_block(config: ExperimentConfig) -> int:
+    """Windows resampled together in the world model's intervals: spread ones (world_model_windows set)
+    one by one, every window of the split (consecutive, overlapping) in blocks."""
+    return config.bootstrap_block if config.world_model_windows is None else 1
 
 
 def _at_most(windows: int | None, limit: int) -> int:

@@ -14,8 +14,8 @@ buffer's first transitions are the waypoint network's drives, and "before" is th
 
 OUT holds model.zip (the agent), last.zip + replay.pkl + env_rng.json (what `--resume` continues from:
 the agent, its replay buffer, and where the draw of training episodes stood; the episode under way at the
-checkpoint is not resumed, the next one is drawn), agent.json (algo, residual, reward scale, n-steps: a
-resume with others is refused), monitor.csv
+checkpoint is not resumed, the next one is drawn), agent.json (algo, residual, reward scale, n-steps, noise,
+learning rate, batch size: a resume with others is refused), monitor.csv
 (each training episode's reward, length and reward terms), tb/ (TensorBoard, when installed) and
 rl.json: the config, the evaluation of the imitation policy ("before") and of the agent ("after") on
 held-out episodes (eval-drive's seeds, checked disjoint from the dataset's), with intervals.
@@ -71,7 +71,18 @@ log = logging.getLogger(__name__)
 RESULTS_FILE = "rl.json"
 ENV_RNG_FILE = "env_rng.json"  # the training episodes' generator at the last checkpoint
 AGENT_FILE = "agent.json"  # what the checkpoint's actions and replay buffer mean: a resume must match
-AGENT_KEYS = ("algo", "residual", "residual_on", "reward_scale", "n_steps")
+# SB3's load brings back the agent's noise, learning rate and batch size: a resume cannot change them
+AGENT_KEYS = (
+    "algo",
+    "residual",
+    "residual_on",
+    "reward_scale",
+    "n_steps",
+    "noise_sigma",
+    "learning_rate",
+    "batch_size",
+)
+FLAGS = {"learning_rate": "--lr"}  # the CLI's names where they are not the field's
 Progress = Callable[[int, int], None]  # (step, total)
 GAMMA = 0.99  # the agent's discount (SB3's default), the n-step buffer's too
 
@@ -100,7 +111,7 @@ def train_rl(
     draws = _recorded_draws(out / ENV_RNG_FILE, config) if resuming else None  # before any worker starts
     if resuming:
         _check_agent(out / AGENT_FILE, config)
-    training = _training_env(config, agent_env, init, drive, out / "monitor.csv", resume=resume)
+    training = _training_env(config, agent_env, init, drive, out / "monitor.csv", resume=resuming)
     torch_device = resolve_device(device)  # the training stages' rule for --device
     try:
         if resuming:
@@ -116,9 +127,9 @@ def train_rl(
             else:
                 _imitate(model, env, imitation, config, _dataset_pairs(net, run_config, out))
         model.learn(  # a resumed run learns what is left of `steps` (SB3 adds the steps already done)
-            total_timesteps=max(config.steps - model.num_timesteps, 0) if resume else config.steps,
+            total_timesteps=max(config.steps - model.num_timesteps, 0) if resuming else config.steps,
             callback=_callbacks(config, out, lambda: _rngs(training, env, config), progress),
-            reset_num_timesteps=not resume, tb_log_name="rl",
+            reset_num_timesteps=not resuming, tb_log_name="rl",
         )  # fmt: skip
     finally:
         if config.envs > 1:
@@ -209,15 +220,17 @@ def _agent_json(config: RlConfig) -> str:
 
 def _check_agent(path: Path, config: RlConfig) -> None:
     """Refuse in one line a resume whose --algo, --residual, --residual-on, --reward-scale or --n-steps
-    differ from the checkpoint's: its actor's output and its replay buffer's rewards mean what they were
-    trained as. agent.json is written with every checkpoint, so it always describes last.zip."""
-    if not path.is_file():  # a checkpoint from before agent.json, made when these options were defaults
-        recorded: dict[str, Any] = {key: getattr(RlConfig(), key) for key in AGENT_KEYS}
-    else:
-        recorded = json.loads(path.read_text())
+    differ from the checkpoint's (its actor's output and its replay buffer's rewards mean what they were
+    trained as), or whose --noise-sigma, --lr or --batch-size do (the checkpoint's would be used, and
+    rl.json would say otherwise). agent.json is written with every checkpoint, so it always describes
+    last.zip."""
+    # a checkpoint from before agent.json (or before a key was in it) was made with the defaults
+    recorded: dict[str, Any] = {key: getattr(RlConfig(), key) for key in AGENT_KEYS}
+    if path.is_file():
+        recorded |= json.loads(path.read_text())
     for key in AGENT_KEYS:
         if recorded.get(key) != getattr(config, key):
-            flag = "--" + key.replace("_", "-")
+            flag = FLAGS.get(key, "--" + key.replace("_", "-"))
             raise RunError(f"{path.parent} was trained with {flag} {recorded.get(key)}; resume with the same")
 
 

@@ -178,7 +178,9 @@ def train_waypoints(
         width = feature_width(FeatureInput.KARNET, source.karnet, train.window)
         if states is not None and not sees_state(source.karnet):
             raise RunError(f"--states {states}: the KARNet fuses no state, so its head has no state branch")
-        branch = states is not None or _resumed_branch(out, resume)
+        resumed_branch, resumed_states = _resumed_branch(out, resume)
+        states = states or resumed_states  # a resume without --states starts where the run started
+        branch = states is not None or resumed_branch
         model = WaypointConfig(in_features=width, karnet=source.karnet, state_branch=branch)
     if states is not None and source.karnet is None:
         raise RunError(f"--states {states}: a states-alone head has no second state branch; pass --karnet")
@@ -217,11 +219,14 @@ def train_waypoints(
     return result
 
 
-def _resumed_branch(out: Path, resume: bool) -> bool:
-    """Whether the run being resumed has a state branch (it keeps it without --states again)."""
+def _resumed_branch(out: Path, resume: bool) -> tuple[bool, Path | None]:
+    """Whether the run being resumed has a state branch, and the states-alone run (--states) it started
+    from: it keeps both without --states again."""
     if not (resume and (out / CONFIG_FILE).is_file()):
-        return False
-    return read_run_config(out, expect=Stage.WAYPOINTS, flag="--out").model_of(WaypointConfig).state_branch
+        return False, None
+    stored = read_run_config(out, expect=Stage.WAYPOINTS, flag="--out")
+    states = stored.parents.get("states")
+    return stored.model_of(WaypointConfig).state_branch, Path(states) if states is not None else None
 
 
 def _states_alone(states: Path, normaliser: Normaliser, window: int) -> WaypointNet:

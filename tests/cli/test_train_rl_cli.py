@@ -74,6 +74,9 @@ def test_a_residual_agent_that_never_moved_drives_as_its_imitation_start(
     assert (
         refused.exit_code == 1 and "was trained with --residual 0.2; resume with the same" in refused.output
     )
+    noisier = [a if a != "0.5" else "0.3" for a in args[:-1]]  # SB3's load would keep the checkpoint's
+    refused = CliRunner().invoke(app, [*noisier, "--resume"])
+    assert refused.exit_code == 1 and "was trained with --noise-sigma 0.5; resume" in refused.output
 
 
 def test_train_rl_refuses_a_residual_target_without_a_residual(waypoints: Path, tmp_path: Path) -> None:

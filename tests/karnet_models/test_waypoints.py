@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any, cast
 
@@ -12,7 +13,7 @@ import torch
 
 from karnet_data.format.dataset import open_dataset
 from karnet_models.driving.waypoints import AutoRegressor, WaypointConfig, WaypointNet, waypoint_loss
-from karnet_models.training.config import TrainConfig
+from karnet_models.training.config import BEST_CHECKPOINT, LAST_CHECKPOINT, METRICS_FILE, TrainConfig
 from karnet_models.training.stages import Runtime
 from karnet_models.windows import Normaliser, StateForm, WindowDataset
 from tests.karnet_models.tiny_dataset import EpisodeSpec, write_tiny_dataset
@@ -272,6 +273,14 @@ def test_train_waypoints_states_gives_the_fused_head_its_branch_and_refuses_a_mi
     resumed = CliRunner().invoke(app, [*more, "--out", str(tmp_path / "f"), "--resume"])
     assert resumed.exit_code == 0, resumed.output  # the branch is the run's own: no --states again
     assert load_waypoint_net(tmp_path / "f")[0].state_branches is not None
+    # cut off before its first checkpoint, then resumed with --karnet and no --states: the same start
+    shutil.copytree(tmp_path / "f", tmp_path / "f2")
+    for name in (LAST_CHECKPOINT, BEST_CHECKPOINT, METRICS_FILE):
+        (tmp_path / "f2" / name).unlink()
+    again = CliRunner().invoke(app, [*fused, "--out", str(tmp_path / "f2"), "--resume"])
+    assert again.exit_code == 0, again.output
+    assert load_waypoint_net(tmp_path / "f2")[1].parents["states"] == str(tmp_path / "alone-ego")
+    assert _val_losses(tmp_path / "f2")[0] == pytest.approx(val["f"][0], rel=1e-6)
     wrong = CliRunner().invoke(
         app, [*fused, "--states", str(tmp_path / "alone-paper"), "--out", str(tmp_path / "g")]
     )
@@ -292,8 +301,9 @@ def test_the_experiment_scores_each_fused_head_against_its_parts_on_the_test_win
     branch from the states-alone run), each scored per test window; the pairs and the sentence."""
     from karnet_models.autoencoder import AutoencoderConfig
     from karnet_models.experiment.profiles import ExperimentConfig
-    from karnet_models.experiment.reproduce import _Seed, waypoint_results
+    from karnet_models.experiment.reproduce import _Seed, _Stages, waypoint_results, world_name
     from karnet_models.karnet import Fusion
+    from karnet_models.quality import mean_train_frame
     from karnet_models.training.stages import train_autoencoder, train_karnet
 
     episodes = tuple(
@@ -306,19 +316,19 @@ def test_the_experiment_scores_each_fused_head_against_its_parts_on_the_test_win
     train_autoencoder(
         data, runs / "ae", train=one, model=AutoencoderConfig(widths=(2, 4, 8), latent_dim=16), runtime=cpu
     )
-    karnets = {}
     for fusion in (Fusion.NONE, Fusion.LATE, Fusion.EARLY):
-        run = runs / f"karnet-{fusion}"
+        run = runs / f"karnet-{world_name(fusion, StateForm.EGO)}"
         train_karnet(data, run, ae=runs / "ae", fusion=fusion, train=one, state=StateForm.EGO, runtime=cpu)
-        karnets[("ego", str(fusion))] = (run, {})
     config = ExperimentConfig(
         seeds=1,
         states=(StateForm.EGO,),
         waypoints=TrainConfig(max_steps=3, epochs=None, batch_size=4),
         bootstrap=20,
     )
-    seed = _Seed(0, config, data, runs, cpu, lambda _: None)
-    found = seed.waypoints(karnets, lambda _: None)
+    seed = _Seed(_Stages(0, config, data, runs, cpu, mean_train_frame(data, 32)))
+    found = {}
+    for name, source, _ in seed.waypoint_heads():  # in the jobs' order: the states alone first
+        found[name], seed.waypoint_errors[name] = seed.stages.waypoint_head(name, source, None)
     assert set(found) == {"ekf_only_ego", "none", "late-ego", "early-ego"}
     windows = {len(e) for e in seed.waypoint_errors.values()}
     assert len(windows) == 1 and windows.pop() > 0  # every head on the same test windows
