@@ -9,6 +9,9 @@
 
 Fix a failure with `python -m tests.data_cards.regenerate`. With other library versions installed than
 a card records, the version and recipe ids differ by design: those checks are skipped, naming the library.
+So is the rebuild on a machine whose float kernels (numpy's SIMD targets, OpenBLAS's core) are not the
+ones the card was built with (data_cards/kernels.json): the same code and libraries give other last bits
+there, so another version id (same-machine determinism is what a version id promises).
 """
 
 from __future__ import annotations
@@ -23,7 +26,16 @@ from typer.testing import CliRunner
 import karnet_data.build.pipeline as pipeline
 from karnet_cli.app import app
 from karnet_data.lineage.manifest import library_versions
-from tests.data_cards.cards import CARDS_DIR, GENERATED, HAND_WRITTEN, header, library_line, recipe_args
+from tests.data_cards.cards import (
+    CARDS_DIR,
+    GENERATED,
+    HAND_WRITTEN,
+    float_kernels,
+    header,
+    library_line,
+    recipe_args,
+    recorded_kernels,
+)
 
 runner = CliRunner()
 FIX = "regenerate the cards with `python -m tests.data_cards.regenerate`"
@@ -76,6 +88,8 @@ def test_a_card_command_plans_the_recipe_id_the_card_records(
 def test_the_tiny_card_is_what_its_recorded_command_builds_today(tmp_path: Path) -> None:
     card = CARDS_DIR / "highway-tiny.md"
     skip_on_other_libraries(card)
+    if recorded_kernels(card.name) != float_kernels():
+        pytest.skip(f"{card.name} was built where other float kernels ran ({recorded_kernels(card.name)})")
     result = runner.invoke(app, recipe_args(card, tmp_path / "ds"))
     assert result.exit_code == 0, result.output
     built = (tmp_path / "ds" / "README.md").read_text()
