@@ -48,6 +48,7 @@ def main() -> None:
     args = parser.parse_args()
     out = args.work / "quick"
     print(f"{datetime.date.today()} {platform.machine()} {platform.processor() or ''} load {load_average()}")
+    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     dataset_for(highway_recipe("quick"), out, print, args.workers)  # what reproduce --quick then reuses
     print(f"dataset build: {time.perf_counter() - start:.0f} s")
