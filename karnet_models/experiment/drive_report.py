@@ -206,7 +206,7 @@ def rl_lines(results: dict[str, Any], out: Path, figures: Path) -> list[str]:
             f"{_number(v, 'route_completion', 3, False)} | {_interval(v, 'route_completion', 3)} | "
             f"{_number(v, 'infractions_per_km', 2, False)} |"
         )
-    lines += ["", *_rl_order(results), ""]
+    lines += ["", *_rl_gains(cells), *_rl_order(results), ""]
     curves = {}
     for state, mode, _ in cells:
         name = "none" if mode == "none" else f"{mode}-{state}"
@@ -217,6 +217,17 @@ def rl_lines(results: dict[str, Any], out: Path, figures: Path) -> list[str]:
         reward_curves(curves, figures / "rl.png")
         lines += [f"![RL reward curves]({FIGURES}/rl.png)", ""]
     return lines
+
+
+def _rl_gains(cells: list[tuple[str, str, dict[str, Any]]]) -> list[str]:
+    """After RL − before, paired on the same episodes: route completion (issue 23 asks + 0.10) and reward."""
+    out = []
+    for state, mode, v in cells:
+        if "minus_before" in v:  # results.json of runs before it was recorded lack it
+            label = MODES[mode] + ("" if mode == "none" else f" ({state})")
+            out.append(f"- {label}: {difference_sentence('after', 'before', v['minus_before'])} in route "
+                       f"completion, {difference_sentence('after', 'before', v['reward_minus_before'])} in reward")  # fmt: skip
+    return out
 
 
 def _rl_order(results: dict[str, Any]) -> list[str]:

@@ -194,7 +194,9 @@ class _DriveSeed:
             **{f"{t}_reward": after[f"{t}_mean"] for t in TERMS},
         }  # fmt: skip
         out["episode_records"] = [{k: r[k] for k in RECORD_KEYS} for r in after["episodes"]]
+        out["episode_records_before"] = [{k: r[k] for k in RECORD_KEYS} for r in before["episodes"]]
         out["episode_rewards"] = [r["reward"] for r in after["episodes"]]
+        out["episode_rewards_before"] = [r["reward"] for r in before["episodes"]]
         return out
 
     def dagger(
@@ -276,6 +278,21 @@ def _by_state(
     return out
 
 
+def _rl_gains(seeds: list[dict[str, Any]]) -> dict[str, Any]:
+    """A cell's RL runs (one a seed): the reward's interval, and RL − its own start paired on the same
+    episodes, route completion (issue 23's line: + 0.10) and reward."""
+    rewards = [
+        [[{"reward": x} for x in r[k]] for r in seeds] for k in ("episode_rewards", "episode_rewards_before")
+    ]
+    return {
+        "reward_ci": mean_interval([r["episode_rewards"] for r in seeds]),
+        "minus_before": paired_completion_difference(
+            [r["episode_records"] for r in seeds], [r["episode_records_before"] for r in seeds]
+        ),
+        "reward_minus_before": paired_completion_difference(*rewards, key="reward"),
+    }
+
+
 def run_drive_experiment(
     config: DriveExperimentConfig,
     data: Path,
@@ -323,7 +340,7 @@ def run_drive_experiment(
     rl = _by_state(config, per_seed, lambda cell: cell.get("rl"))
     for state, modes in rl.items():
         for mode, cell in modes.items():
-            cell["reward_ci"] = mean_interval([s[state][mode]["rl"]["episode_rewards"] for s in per_seed])
+            cell.update(_rl_gains([s[state][mode]["rl"] for s in per_seed]))
     for state, modes in dagger.items():
         for mode, cell in modes.items():
             after = [s[state][mode]["dagger"]["episode_records"] for s in per_seed]

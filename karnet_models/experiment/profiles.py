@@ -270,10 +270,18 @@ DRIVE_STANDARD = DriveExperimentConfig(
     episodes=20,  # per policy: enough for a 95 % interval on route completion
     dagger=DaggerConfig(rounds=4, episodes=6, eval_episodes=20, round_eval_episodes=3),
     dagger_cells=("none", "late-ego", "early-ego"),
+    rl_cells=("none", "late-ego", "early-ego"),  # --rl's 90 minutes hold these three
 )
-# `reproduce --rl`: RL from every cell's waypoint network (none, late, early x both states)
-RL_QUICK = RlConfig(steps=1_000, imitation_steps=200, critic_warmup=300, checkpoint_every=500)
-RL_STANDARD = RlConfig(steps=5_000, imitation_steps=400, critic_warmup=1_000)
+# `reproduce --rl`: the form that RESULTS's probes (issue 23, runs A-K) found to gain over imitation: a
+# residual on the target speed alone (whole actions and steering corrections left the road sooner), the
+# critic on scaled 5-step returns, two envs side by side; run G's flags at the standard budget
+RL_STANDARD = RlConfig(
+    steps=5_000, imitation_steps=400, critic_warmup=2_000, residual=0.3, residual_on="speed",
+    reward_scale=0.01, n_steps=5, noise_sigma=0.3, envs=2,
+)  # fmt: skip
+RL_QUICK = dataclasses.replace(
+    RL_STANDARD, steps=1_000, imitation_steps=200, critic_warmup=300, checkpoint_every=500
+)
 RL_PROFILES = {"quick": RL_QUICK, "standard": RL_STANDARD, "paper": RlConfig()}
 DRIVE_PROFILES = {"quick": DRIVE_QUICK, "standard": DRIVE_STANDARD, "paper": DRIVE_PAPER}
 

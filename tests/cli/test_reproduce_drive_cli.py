@@ -186,8 +186,14 @@ def test_reproduce_rl_trains_each_cell_by_rl_and_scores_it_before_and_after(tmp_
         low, high = cell["reward_ci"]
         assert low <= cell["reward_mean"] <= high and "route_completion_ci" in cell
         assert 0.0 <= cell["route_completion_before_mean"] <= 1.0
+        gain = cell["minus_before"]  # paired on the same episodes: the mean of the differences
+        assert gain["low"] <= gain["difference"] <= gain["high"]
+        assert gain["difference"] == pytest.approx(
+            cell["route_completion_mean"] - cell["route_completion_before_mean"]
+        )
         assert (tmp_path / "rl" / "runs" / "seed-0" / f"rl-{mode}-ego" / "model.zip").is_file()
     report = (tmp_path / "rl" / "report.md").read_text()
     assert "## Reinforcement learning on the frozen KARNet" in report
+    assert "- late fusion (ego): after − before = " in report and " in route completion, after" in report
     assert "- ego: early − late = " in report and "(the paper: 6324 early against 715.2 late)" in report
     assert (tmp_path / "rl" / "figures" / "rl.png").is_file()
