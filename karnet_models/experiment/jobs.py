@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import multiprocessing
 import queue
-import signal
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -25,8 +24,8 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
-from karnet_data.build.lifeline import Lifeline, hold
-from karnet_models.experiment.closed_loop.side_by_side import torch_threads
+from karnet_data.build.lifeline import Lifeline
+from karnet_models.experiment.closed_loop.side_by_side import start_worker, torch_threads
 from karnet_models.training.loop import Progress as Event
 from karnet_models.training.loop import ProgressFn
 
@@ -132,12 +131,7 @@ _events: Any = None  # a worker's queue back to the caller
 
 def _start(threads: int | None, lifeline: Connection, events: Any) -> None:
     global _events
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle
-    hold(lifeline)
-    if threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)
+    start_worker(threads, lifeline)
     _events = events
 
 

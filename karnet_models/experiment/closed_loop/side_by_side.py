@@ -68,14 +68,20 @@ def torch_threads() -> int | None:
     return None if torch is None else int(torch.get_num_threads())
 
 
-def _start(policy: Policy, threads: int | None, lifeline: Connection) -> None:
-    global _policy
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+def start_worker(threads: int | None, lifeline: Connection) -> None:
+    """A worker's first lines: Ctrl-C is the parent's to handle, exit with the parent, the parent's
+    torch thread count (`torch_threads`) where it had one."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     hold(lifeline)
     if threads is not None:
         import torch
 
         torch.set_num_threads(threads)
+
+
+def _start(policy: Policy, threads: int | None, lifeline: Connection) -> None:
+    global _policy
+    start_worker(threads, lifeline)
     _policy = policy
 
 
