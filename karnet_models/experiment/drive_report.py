@@ -194,6 +194,7 @@ def rl_lines(results: dict[str, Any], out: Path, figures: Path) -> list[str]:
         "The waypoint network's behaviour-cloned start (before) and the RL agent (after: its actor first",
         "distilled from that network, the critic warmed up, then TD3 or DDPG on the paper's reward), on the",
         "table's episodes; mean over seeds, 95 % intervals over seeds and episodes.",
+        *_rl_agent(results["drive_experiment"].get("rl")),
         "",
         "| KARNet | reward before | reward after | 95 % | route completion before | after | 95 % | infractions/km |",
         "|---|---:|---:|---|---:|---:|---|---:|",
@@ -217,6 +218,21 @@ def rl_lines(results: dict[str, Any], out: Path, figures: Path) -> list[str]:
         reward_curves(curves, figures / "rl.png")
         lines += [f"![RL reward curves]({FIGURES}/rl.png)", ""]
     return lines
+
+
+def _rl_agent(rl: dict[str, Any] | None) -> list[str]:
+    """The agent's settings in words (`karnet train rl`'s flags)."""
+    if not rl:
+        return []
+    what = "the whole action" if rl["residual"] == 0 else (
+        f"a correction of the start's {'target speed' if rl['residual_on'] == 'speed' else 'action'} "
+        f"of at most {rl['residual']} action units (`--residual`)"
+    )  # fmt: skip
+    return [
+        f"Agent: {rl['algo'].upper()}, {rl['steps']} steps on {rl['envs']} env(s), the critic alone for the first "
+        f"{rl['critic_warmup']}, acting on {what}; the critic learns from {rl['n_steps']}-step returns of the "
+        f"reward x {rl['reward_scale']} (the reported reward is the paper's), exploration noise {rl['noise_sigma']}."
+    ]
 
 
 def _rl_gains(cells: list[tuple[str, str, dict[str, Any]]]) -> list[str]:
