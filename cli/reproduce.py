@@ -64,7 +64,7 @@ def reproduce(
     quick: bool = typer.Option(
         False,
         "--quick",
-        help="About 5 minutes on a 2-core CPU (--drive about 12, with DAgger; --data about 10):"
+        help="About 5 minutes on a 2-core CPU (--drive about 12, with DAgger; --rl and --data about 10):"
         " 64 px frames, short training, 1 seed (2 with --data).",
     ),
     standard: bool = typer.Option(
