@@ -62,6 +62,7 @@ from karnet_data.sources.highway.sensors import (
     speed_stream,
     truth_stream,
 )
+from karnet_data.sources.highway.topdown import render_gray
 from karnet_data.stages.align import AlignConfig, AlignMethod, SignalAlign
 from karnet_data.stages.ekf import EkfConfig
 from karnet_data.stages.recipe import IngestConfig
@@ -489,8 +490,7 @@ def render_camera(env: Any, ego: Any, config: HighwayConfig) -> ImageArray:
     """The ego's camera frame in the recipe's view: (image_px, image_px) uint8 grayscale."""
     if config.front is not None:  # view "front": drawn from the road and vehicles, no render of the env
         return render_front(env.road, ego, config.front)
-    rgb = env.render()
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    gray = render_gray(env)  # env.render()'s pixels in grey, faster
     if not gray.any():
         raise SourceError(
             "highway-env rendered an all-black frame; unset SDL_VIDEODRIVER or set it to 'offscreen'"
