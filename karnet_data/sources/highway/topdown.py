@@ -34,8 +34,8 @@ def render_gray(env: Any) -> ImageArray:
     rgb_array and offscreen rendering (`rollout.make_env`)."""
     base = env.unwrapped
     viewer = base.viewer
-    if viewer is None or viewer.vehicle_trajectory or type(viewer).agent_display is not None:
-        return _gray(env)  # the first frame makes the viewer; the rest is what this file does not draw
+    if viewer is None or not viewer.offscreen or viewer.vehicle_trajectory or type(viewer).agent_display:
+        return _gray(env)  # the first frame makes the viewer; the rest: a window, or what is not drawn here
     surface = viewer.sim_surface
     if surface.get_bitsize() != 32 or tuple(surface.get_masks()) != BGRA_MASKS or not np.little_endian:
         return _gray(env)
