@@ -175,15 +175,14 @@ class _Stages:
     ) -> dict[str, Any]:
         """Train classifier-<name> (for the action `ahead_s` later) and score it on the test split: its
         scores, its per-window predictions, the true classes and evaluate's baselines."""
+        run = self.runs / classifier_run(name, ahead_s)
         train_classifier(
-            self.data, self.runs / classifier_run(name, ahead_s), train=self._train(self.config.classifier),
-            class_weights=self.config.class_weights, label_ahead_s=ahead_s, runtime=self.runtime,
-            on_progress=on_progress, **options,
+            self.data, run, train=self._train(self.config.classifier), class_weights=self.config.class_weights,
+            label_ahead_s=ahead_s, runtime=self.runtime, on_progress=on_progress, **options,
         )  # fmt: skip
         report = evaluate_classifier(
-            self.runs / classifier_run(name, ahead_s), self.data, split="test",
-            batch_size=self.config.eval_batch_size, runtime=self.runtime,
-        )  # fmt: skip
+            run, self.data, split="test", batch_size=self.config.eval_batch_size, runtime=self.runtime
+        )
         return {"scores": _scores(report)} | {
             k: report[k] for k in ("predicted", "true", "majority_class", "baselines")
         }
